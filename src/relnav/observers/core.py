@@ -1,0 +1,306 @@
+"""Pure step functions of the cascade (§4.1-4.3) and coupled (§4.4) observers.
+
+Everything here is a function of a frozen :class:`ObserverState` and returns a new one; arrays may carry a
+leading batch axis (Monte Carlo runs share one time line and one ``ObserverParams``).  The streaming classes
+in :mod:`relnav.observers.streaming` are thin layers over these functions.
+
+Discretisation (see docs/conventions.md and the design notes): between two IMU samples the rates and specific
+forces are a first-order hold of the samples; rotations are integrated with the exponential of the 4th-order
+Magnus vector (exact for a constant rate), ``xi`` and ``v`` in the body frame frozen at the step start, the
+Riccati matrix with the exact transition matrix of ``A(t)``.  A vision sample is fused *after* propagating to its
+time, in Kalman form with covariance ``(D dt_v)^-1`` for the bearing and with the exact flow of the attitude
+innovation over ``dt_v`` for the normal, so the gains keep their continuous-time meaning at any vision rate.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..lie import E3, exp_so3, hat, proj, rotation_between
+from .params import ObserverParams
+
+Array = np.ndarray
+
+
+def _mv(M: Array, v: Array) -> Array:
+    """Batched matrix-vector product."""
+    return (M @ v[..., None])[..., 0]
+
+
+def _T(M: Array) -> Array:
+    return np.swapaxes(M, -1, -2)
+
+
+def _sym(P: Array) -> Array:
+    return 0.5 * (P + _T(P))
+
+
+@dataclass(frozen=True)
+class ImuSample:
+    """Both IMUs at one instant: rates [rad/s] and specific forces [m/s^2] in their own body frames."""
+
+    omega_B: Array
+    a_B: Array
+    omega_T: Array
+    a_T: Array
+
+    @staticmethod
+    def lerp(t0: float, s0: "ImuSample", t1: float, s1: "ImuSample", t: float) -> "ImuSample":
+        """Linear interpolation (the first-order hold) between two samples."""
+        if t1 == t0:
+            return s1
+        u = (t - t0) / (t1 - t0)
+        return ImuSample(*(a + u * (b - a) for a, b in zip(dataclasses.astuple(s0), dataclasses.astuple(s1))))
+
+
+@dataclass(frozen=True)
+class ObserverState:
+    """Estimate ``(R_hat, xi_hat, v_hat, P)`` at time ``t`` plus the bookkeeping the next step needs.
+
+    ``R`` maps body to target vectors (``R = Q_T^T Q_B``), ``xi`` and ``v`` are in the body frame.
+    ``normal_err`` is the last ``1 - e3^T R_hat eta`` (drives ``gamma`` in ``S(t)``; 1 before any normal).
+    ``t_bearing``/``t_normal`` are the times of the last consumed bearing/normal (NaN: none yet), ``t0`` the
+    time origin; they give the interval ``dt_v`` a vision sample stands for.
+    """
+
+    t: float
+    R: Array
+    xi: Array
+    v: Array
+    P: Array
+    normal_err: Array
+    t0: float
+    t_bearing: float = float("nan")
+    t_normal: float = float("nan")
+    R_init: bool = True
+    xi_init: bool = True
+
+    @property
+    def batch_shape(self) -> tuple[int, ...]:
+        return self.xi.shape[:-1]
+
+    def replace(self, **kw: object) -> "ObserverState":
+        return dataclasses.replace(self, **kw)
+
+
+def initial_state(params: ObserverParams, t0: float, R0: Array | None = None, xi0: Array | None = None,
+                  v0: Array | None = None, batch_shape: tuple[int, ...] = ()) -> ObserverState:
+    """State at the time origin; missing ``R0``/``xi0`` are set from the first normal/bearing (§ init)."""
+    if R0 is None:
+        R = np.broadcast_to(np.eye(3), batch_shape + (3, 3)).copy()
+    else:
+        R = np.array(np.broadcast_to(R0, batch_shape + (3, 3)), dtype=float)
+    xi = np.zeros(batch_shape + (3,)) if xi0 is None else np.array(np.broadcast_to(xi0, batch_shape + (3,)), float)
+    v = np.zeros(batch_shape + (3,)) if v0 is None else np.array(np.broadcast_to(v0, batch_shape + (3,)), float)
+    P = np.broadcast_to(params.P0, batch_shape + (params.n, params.n)).copy()
+    return ObserverState(t=float(t0), R=R, xi=xi, v=v, P=P, normal_err=np.ones(batch_shape), t0=float(t0),
+                         R_init=R0 is not None, xi_init=xi0 is not None)
+
+
+# ----------------------------------------------------------------------------------------- propagation
+
+
+def magnus_rotvec(h: float, w0: Array, w1: Array) -> Array:
+    """Rotation vector of ``Gamma(h)`` for ``Gamma_dot = Gamma w(t)^x`` with ``w`` linear from ``w0`` to ``w1``.
+
+    4th-order Magnus expansion: ``h (w0 + w1)/2 + h^2/12 (w0 x w1)`` (local error O(h^5)).
+    """
+    return 0.5 * h * (w0 + w1) + (h * h / 12.0) * np.cross(w0, w1)
+
+
+def preintegrate(h: float, w0: Array, w1: Array, a0: Array, a1: Array) -> tuple[Array, Array, Array, Array]:
+    """Rotation and specific-force integrals of one IMU over a step of length ``h`` (first-order hold).
+
+    Returns ``(G_mid, G, dV, dX)``: the rotations ``Gamma(h/2)``, ``Gamma(h)`` from the body frame at the end
+    (resp. middle) to the frame at the step start, ``dV = int_0^h Gamma a`` and
+    ``dX = int_0^h int_0^s Gamma a = int_0^h (h - s) Gamma(s) a(s) ds``, both by Simpson's rule
+    (exact for cubic integrands, local error O(h^5)).
+    """
+    wm = 0.5 * (w0 + w1)
+    am = 0.5 * (a0 + a1)
+    G_mid = exp_so3(magnus_rotvec(0.5 * h, w0, wm))
+    G = exp_so3(magnus_rotvec(h, w0, w1))
+    Ga_mid = _mv(G_mid, am)
+    dV = (h / 6.0) * (a0 + 4.0 * Ga_mid + _mv(G, a1))
+    dX = (h * h / 6.0) * (a0 + 2.0 * Ga_mid)
+    return G_mid, G, dV, dX
+
+
+def _gamma(state: ObserverState, params: ObserverParams, a_T: Array) -> Array:
+    """``gamma = |a_T|^2 (1 - e3^T R_hat eta + floor)`` of §5 (1 if the rule is off)."""
+    if not params.gamma_rule:
+        return np.ones(state.batch_shape)
+    return np.sum(a_T * a_T, axis=-1) * (state.normal_err + params.gamma_floor)
+
+
+def process_noise(params: ObserverParams, h: float, s_v: Array, b: Array | None) -> Array:
+    """``Q_d = int_0^h Phi(h, s) S Phi(h, s)^T ds`` for ``S = diag(s_xi I3, s_v I3[, s_theta])``.
+
+    Exact for the 6-state block (the rotation in ``Phi`` cancels on isotropic blocks); for the coupled
+    observer the ``theta`` column of ``Phi`` is taken with ``b`` (the column ``A[3:6, 6]``) frozen over the step.
+    """
+    s_v = np.asarray(s_v, dtype=float)
+    batch = s_v.shape
+    n = params.n
+    Q = np.zeros(batch + (n, n))
+    I3 = np.eye(3)
+    sx, sv = params.s_xi, s_v[..., None, None]
+    Q[..., 0:3, 0:3] = (sx * h + sv * h**3 / 3.0) * I3
+    Q[..., 0:3, 3:6] = (sv * h**2 / 2.0) * I3
+    Q[..., 3:6, 0:3] = Q[..., 0:3, 3:6]
+    Q[..., 3:6, 3:6] = (sv * h) * I3
+    if params.coupled:
+        st = params.s_theta
+        assert b is not None
+        bb = b[..., :, None] * b[..., None, :]
+        Q[..., 0:3, 0:3] += st * h**5 / 20.0 * bb
+        Q[..., 0:3, 3:6] += st * h**4 / 8.0 * bb
+        Q[..., 3:6, 0:3] += st * h**4 / 8.0 * bb
+        Q[..., 3:6, 3:6] += st * h**3 / 3.0 * bb
+        Q[..., 0:3, 6] = st * h**3 / 6.0 * b
+        Q[..., 3:6, 6] = st * h**2 / 2.0 * b
+        Q[..., 6, 0:3] = Q[..., 0:3, 6]
+        Q[..., 6, 3:6] = Q[..., 3:6, 6]
+        Q[..., 6, 6] = st * h
+    return Q
+
+
+def propagate(state: ObserverState, params: ObserverParams, t1: float, imu0: ImuSample,
+              imu1: ImuSample) -> ObserverState:
+    """Propagate from ``state.t`` to ``t1`` with the IMU samples at both ends (eqs. R_observer, pv_observer, cre
+    without innovation; the innovations are applied by :func:`fuse_vision` at the measurement times).
+
+    ``R_hat(t1) = Gamma_T^T R_hat Gamma_B`` (exact solution of ``R_dot = -w_T^x R + R w_B^x``), and in the body
+    frame at the step start ``V = v + dV_B - R_hat^T dV_T``, ``X = xi + h v + dX_B - R_hat^T dX_T`` (the target's
+    specific force enters through ``Gamma_B R_hat(s)^T = R_hat^T Gamma_T(s)``).  ``P <- Phi P Phi^T + Q_d``.
+    """
+    h = float(t1) - state.t
+    if h == 0.0:
+        return state
+    GBm, GB, dVB, dXB = preintegrate(h, imu0.omega_B, imu1.omega_B, imu0.a_B, imu1.a_B)
+    GTm, GT, dVT, dXT = preintegrate(h, imu0.omega_T, imu1.omega_T, imu0.a_T, imu1.a_T)
+    R, xi, v = state.R, state.xi, state.v
+    Rt = _T(R)
+    V = v + dVB - _mv(Rt, dVT)
+    X = xi + h * v + dXB - _mv(Rt, dXT)
+    GBt = _T(GB)
+    R1 = _T(GT) @ R @ GB
+    xi1 = _mv(GBt, X)
+    v1 = _mv(GBt, V)
+
+    n = params.n
+    Phi = np.zeros(state.batch_shape + (n, n))
+    Phi[..., 0:3, 0:3] = GBt
+    Phi[..., 0:3, 3:6] = h * GBt
+    Phi[..., 3:6, 3:6] = GBt
+    b1 = None
+    if params.coupled:
+        # theta column: int Gamma_B R_hat^T (a_T x e3) = R_hat^T int Gamma_T (a_T x e3), by Simpson's rule.
+        c0 = np.cross(imu0.a_T, E3)
+        cm = np.cross(0.5 * (imu0.a_T + imu1.a_T), E3)
+        c1 = np.cross(imu1.a_T, E3)
+        Gcm = _mv(GTm, cm)
+        dB = (h / 6.0) * (c0 + 4.0 * Gcm + _mv(GT, c1))
+        dXb = (h * h / 6.0) * (c0 + 2.0 * Gcm)
+        Phi[..., 3:6, 6] = _mv(GBt, _mv(Rt, dB))
+        Phi[..., 0:3, 6] = _mv(GBt, _mv(Rt, dXb))
+        Phi[..., 6, 6] = 1.0
+        b1 = _mv(_T(R1), c1)  # A_theta[3:6, 6] = R_hat^T a_T^x e3 at the step end
+    a_Tm = 0.5 * (imu0.a_T + imu1.a_T)
+    s_v = params.s_v * _gamma(state, params, a_Tm)
+    P1 = _sym(Phi @ state.P @ _T(Phi) + process_noise(params, h, s_v, b1))
+    return state.replace(t=float(t1), R=R1, xi=xi1, v=v1, P=P1)
+
+
+# ------------------------------------------------------------------------------------------ innovation
+
+
+def normal_flow(R: Array, eta: Array, k_R: float, dt: float) -> tuple[Array, Array]:
+    """Attitude correction by the normal (eqs. R_observer, sigma_R) over ``dt`` with ``eta`` held.
+
+    The innovation ``sigma_R = 2 k_R (R_hat eta) x e3`` rotates ``R_hat eta`` towards ``e3`` about a fixed axis
+    with ``theta_dot = -2 k_R sin(theta)``, whose exact solution is ``tan(theta/2) e^(-2 k_R dt)``; applying that
+    rotation is rate independent and keeps Lemma 1's ``tr(I - R_tilde)`` non-increasing.
+    Returns ``(R_new, 1 - e3^T R_hat eta)`` (the latter before the correction).
+    """
+    r = _mv(R, eta)
+    c = r[..., 2]
+    axis = np.cross(r, E3)
+    s = np.linalg.norm(axis, axis=-1)
+    th0 = np.arctan2(s, c)
+    th1 = 2.0 * np.arctan(np.tan(0.5 * th0) * np.exp(-2.0 * k_R * dt))
+    scale = np.where(s > 1e-300, (th0 - th1) / np.where(s > 1e-300, s, 1.0), 0.0)
+    return exp_so3(scale[..., None] * axis) @ R, 1.0 - c
+
+
+def bearing_update(state: ObserverState, params: ObserverParams, y: Array, dt: float) -> ObserverState:
+    """Riccati correction by the bearing (eqs. sigma_pv, pv output) in discrete Kalman form.
+
+    Output ``pi_y xi_tilde = -pi_y (xi_hat + p_BC)`` with ``C = [pi_y, 0]``; the sample stands for ``dt``
+    seconds, so its covariance is ``(D dt)^-1 I3`` and ``C P C^T + (D dt)^-1`` is invertible although ``C`` has
+    rank 2.  Joseph form keeps ``P`` symmetric positive definite.  For the coupled observer the 7th component
+    of the correction is the yaw angle ``sigma_theta`` applied as ``R_hat <- exp(-sigma_theta e3^x) R_hat``
+    (eq. attitude_obs_theta).
+    """
+    if dt <= 0.0:
+        return state
+    n = params.n
+    P = state.P
+    Pi = proj(y)
+    r_d = 1.0 / (params.D * dt)
+    PCt = P[..., :, 0:3] @ Pi  # P C^T, (n, 3)
+    Sinn = Pi @ P[..., 0:3, 0:3] @ Pi + r_d * np.eye(3)
+    K = _T(np.linalg.solve(Sinn, _T(PCt)))  # Sinn symmetric
+    z = -_mv(Pi, state.xi + np.asarray(params.p_BC))
+    dx = _mv(K, z)
+    KC = np.zeros(state.batch_shape + (n, n))
+    KC[..., :, 0:3] = K @ Pi
+    IKC = np.eye(n) - KC
+    P1 = _sym(IKC @ P @ _T(IKC) + r_d * (K @ _T(K)))
+    R = state.R
+    if params.coupled:
+        R = exp_so3(-dx[..., 6, None] * E3) @ R
+    return state.replace(xi=state.xi + dx[..., 0:3], v=state.v + dx[..., 3:6], P=P1, R=R)
+
+
+def _dt_since(state: ObserverState, t_last: float, params: ObserverParams) -> float:
+    ref = state.t0 if np.isnan(t_last) else t_last
+    return float(min(max(state.t - ref, 0.0), params.max_vision_dt))
+
+
+def fuse_vision(state: ObserverState, params: ObserverParams, bearing: Array | None = None,
+                normal: Array | None = None) -> ObserverState:
+    """Fuse a vision sample taken at ``state.t`` (propagate first).  Normal first, then bearing.
+
+    A sample stands for the time since the previous one of its kind (at most ``max_vision_dt``; the first one
+    since the time origin).  Where the observer was started without ``R0``/``xi0`` the first normal sets
+    ``R_hat`` to the smallest rotation taking ``eta`` onto ``e3`` (zero yaw) and the first bearing sets
+    ``xi_hat = init_range * y - p_BC``.
+    """
+    s = state
+    if normal is not None:
+        eta = np.asarray(normal, dtype=float)
+        if not s.R_init:
+            s = s.replace(R=np.broadcast_to(rotation_between(eta, E3), s.R.shape).copy(), R_init=True)
+        R1, nerr = normal_flow(s.R, eta, params.k_R, _dt_since(s, s.t_normal, params))
+        s = s.replace(R=R1, normal_err=np.broadcast_to(nerr, s.batch_shape).copy(), t_normal=s.t)
+    if bearing is not None:
+        y = np.asarray(bearing, dtype=float)
+        if not s.xi_init:
+            xi = params.init_range * y - np.asarray(params.p_BC)
+            s = s.replace(xi=np.broadcast_to(xi, s.xi.shape).copy(), xi_init=True)
+        s = bearing_update(s, params, y, _dt_since(s, s.t_bearing, params))
+        s = s.replace(t_bearing=s.t)
+    return s
+
+
+def step(state: ObserverState, params: ObserverParams, t1: float, imu0: ImuSample, imu1: ImuSample,
+         bearing: Array | None = None, normal: Array | None = None) -> ObserverState:
+    """One observer step: propagate to ``t1``, then fuse the vision sample taken at ``t1`` (if any)."""
+    s = propagate(state, params, t1, imu0, imu1)
+    if bearing is not None or normal is not None:
+        s = fuse_vision(s, params, bearing, normal)
+    return s

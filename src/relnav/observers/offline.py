@@ -1,0 +1,111 @@
+"""Run an observer over whole recorded (or simulated) streams, optionally over a batch of initial estimates.
+
+This is the procedural driver used by ``relnav estimate`` and the Monte Carlo engine.  It calls the same pure
+step functions as the streaming classes, on the same time line (union of IMU and vision times, the IMU
+interpolated linearly at vision times), so both give the same numbers (tested).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from .core import ImuSample, ObserverState, fuse_vision, initial_state, propagate
+from .params import ObserverParams
+
+Array = np.ndarray
+
+
+@dataclass(frozen=True)
+class Timeline:
+    """Merged event times with the IMU at each of them and the index of the vision sample there (-1: none)."""
+
+    t: Array
+    imu: Array  # (K, 4, 3): omega_B, a_B, omega_T, a_T
+    vis: Array  # (K,) int
+    is_imu: Array  # (K,) bool: an IMU sample time (recorded in the output)
+
+
+def build_timeline(t_imu: Array, omega_B: Array, a_B: Array, omega_T: Array, a_T: Array,
+                   t_vis: Array | None) -> Timeline:
+    t_imu = np.asarray(t_imu, dtype=float)
+    imu = np.stack([omega_B, a_B, omega_T, a_T], axis=1)  # (N, 4, 3)
+    if t_vis is None or len(t_vis) == 0:
+        return Timeline(t_imu, imu, np.full(len(t_imu), -1), np.ones(len(t_imu), bool))
+    t_vis = np.asarray(t_vis, dtype=float)
+    t_all = np.union1d(t_imu, t_vis)
+    pos = np.searchsorted(t_imu, t_all)
+    on_imu = (pos < len(t_imu)) & (t_imu[np.minimum(pos, len(t_imu) - 1)] == t_all)
+    flat = imu.reshape(len(t_imu), 12)
+    interp = np.stack([np.interp(t_all, t_imu, flat[:, j]) for j in range(12)], axis=1).reshape(-1, 4, 3)
+    interp[on_imu] = imu[pos[on_imu]]  # exact samples where they exist
+    vis = np.full(len(t_all), -1)
+    vis[np.searchsorted(t_all, t_vis)] = np.arange(len(t_vis))
+    return Timeline(t_all, interp, vis, on_imu)
+
+
+@dataclass(frozen=True)
+class History:
+    """Estimates at the recorded times: ``t`` (K,), ``R`` (K, ..., 3, 3), ``xi``/``v`` (K, ..., 3), ``P`` diag."""
+
+    t: Array
+    R: Array
+    xi: Array
+    v: Array
+    P_diag: Array
+    final: ObserverState
+
+
+def _imu_at(tl: Timeline, k: int) -> ImuSample:
+    x = tl.imu[k]
+    return ImuSample(x[0], x[1], x[2], x[3])
+
+
+def run_offline(params: ObserverParams, t_imu: Array, omega_B: Array, a_B: Array, omega_T: Array, a_T: Array,
+                t_vis: Array | None = None, bearing: Array | None = None, normal: Array | None = None, *,
+                R0: Array | None = None, xi0: Array | None = None, v0: Array | None = None,
+                batch_shape: tuple[int, ...] = (), record_every: int = 1,
+                callback: Callable[[int, ObserverState], None] | None = None) -> History:
+    """Run the observer of ``params`` over the streams; record the estimate at every ``record_every``-th IMU time.
+
+    ``bearing``/``normal`` are (M, 3) or, per batch member, (M, *batch_shape, 3); a row with a non-finite
+    value (in any batch member) is no measurement.  Initial values may carry the batch shape.
+    """
+    tl = build_timeline(t_imu, omega_B, a_B, omega_T, a_T, t_vis)
+    state = initial_state(params, tl.t[0], R0, xi0, v0, batch_shape)
+    ok_b = ok_n = None
+    if bearing is not None:
+        bearing = np.asarray(bearing, dtype=float)
+        ok_b = np.all(np.isfinite(bearing.reshape(len(bearing), -1)), axis=1)
+    if normal is not None:
+        normal = np.asarray(normal, dtype=float)
+        ok_n = np.all(np.isfinite(normal.reshape(len(normal), -1)), axis=1)
+    rec_idx = np.nonzero(tl.is_imu)[0][::record_every]
+    K = len(rec_idx)
+    out_R = np.empty((K,) + batch_shape + (3, 3))
+    out_xi = np.empty((K,) + batch_shape + (3,))
+    out_v = np.empty_like(out_xi)
+    out_P = np.empty((K,) + batch_shape + (params.n,))
+    record = np.zeros(len(tl.t), dtype=int) - 1
+    record[rec_idx] = np.arange(K)
+    imu_prev = _imu_at(tl, 0)
+    for k in range(len(tl.t)):
+        imu_k = _imu_at(tl, k)
+        if k > 0:
+            state = propagate(state, params, tl.t[k], imu_prev, imu_k)
+        j = tl.vis[k]
+        if j >= 0:
+            b = bearing[j] if ok_b is not None and ok_b[j] else None
+            n = normal[j] if ok_n is not None and ok_n[j] else None
+            if b is not None or n is not None:
+                state = fuse_vision(state, params, b, n)
+        imu_prev = imu_k
+        r = record[k]
+        if r >= 0:
+            out_R[r], out_xi[r], out_v[r] = state.R, state.xi, state.v
+            out_P[r] = np.diagonal(state.P, axis1=-2, axis2=-1)
+        if callback is not None:
+            callback(k, state)
+    return History(t=tl.t[rec_idx], R=out_R, xi=out_xi, v=out_v, P_diag=out_P, final=state)

@@ -1,0 +1,103 @@
+"""Observer gains and options (paper §5 defaults) as frozen dataclasses."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from ..errors import InputError
+
+
+def _vec3(x: Any, name: str) -> np.ndarray:
+    a = np.asarray(x, dtype=float)
+    if a.shape != (3,) or not np.all(np.isfinite(a)):
+        raise InputError(f"expected 3 finite numbers, got {x!r}", where=name)
+    return a
+
+
+@dataclass(frozen=True)
+class ObserverParams:
+    """Gains of the cascade (§4.1-4.3) and coupled (§4.4) observers, continuous-time.
+
+    ``S(t) = diag(s_xi I3, s_v * gamma(t) I3[, s_theta])`` with
+    ``gamma = |a_T|^2 (1 - e3^T R_hat eta + gamma_floor)`` (§5); set ``gamma_rule=False`` for a constant
+    ``S = diag(s_xi I3, s_v I3[, s_theta])``.  ``D`` is the inverse measurement-noise density of the bearing
+    (a scalar times I3); a bearing sample standing for ``dt`` seconds is fused with covariance ``(D dt)^-1``.
+    """
+
+    coupled: bool = False
+    k_R: float = 2.5
+    D: float = 50.0
+    p0_xi: float = 2.0
+    p0_v: float = 2.0
+    p0_theta: float = 0.1
+    s_xi: float = 0.005
+    s_v: float = 0.01
+    s_theta: float = 0.001
+    gamma_rule: bool = True
+    gamma_floor: float = 1e-2
+    #: range used to initialise ``xi_hat`` along the first bearing when ``xi0`` is not given [m]
+    init_range: float = 5.0
+    #: a vision sample stands for the time since the previous one, at most this long [s]
+    max_vision_dt: float = 0.2
+    #: largest gap between IMU samples that is integrated; a longer one is an input error [s]
+    max_imu_gap: float = 0.5
+    #: camera centre in the body frame (lever arm) [m]; output equation pi_y (xi + p_BC) = 0
+    p_BC: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            if f.name in ("coupled", "gamma_rule", "p_BC"):
+                continue
+            val = getattr(self, f.name)
+            if not isinstance(val, (int, float)) or isinstance(val, bool) or not np.isfinite(val):
+                raise InputError(f"must be a finite number, got {val!r}", where=f.name)
+        positive = ("k_R", "D", "p0_xi", "p0_v", "p0_theta", "init_range", "max_vision_dt", "max_imu_gap")
+        for name in positive:
+            if getattr(self, name) <= 0:
+                raise InputError(f"must be > 0, got {getattr(self, name)!r}", where=name)
+        for name in ("s_xi", "s_v", "s_theta", "gamma_floor"):
+            if getattr(self, name) < 0:
+                raise InputError(f"must be >= 0, got {getattr(self, name)!r}", where=name)
+        object.__setattr__(self, "p_BC", tuple(float(x) for x in _vec3(self.p_BC, "p_BC")))
+
+    @property
+    def n(self) -> int:
+        """Dimension of the Riccati state: 6 for ``(xi, v)``, 7 with the yaw error ``theta``."""
+        return 7 if self.coupled else 6
+
+    @property
+    def P0(self) -> np.ndarray:
+        d = [self.p0_xi] * 3 + [self.p0_v] * 3 + ([self.p0_theta] if self.coupled else [])
+        return np.diag(d)
+
+    @classmethod
+    def cascade(cls, **overrides: Any) -> "ObserverParams":
+        """Paper §5, first scenario: k_R=2.5, P0=2 I6, D=50 I3, S=diag(0.005 I3, 0.01 gamma I3)."""
+        return cls.from_overrides(dict(coupled=False), overrides)
+
+    @classmethod
+    def coupled_default(cls, **overrides: Any) -> "ObserverParams":
+        """Paper §5, second scenario: P0=diag(2 I6, 0.1), D=30 I3, S=diag(0.005 I3, 0.005 gamma I3, 0.001)."""
+        return cls.from_overrides(dict(coupled=True, D=30.0, s_v=0.005), overrides)
+
+    @classmethod
+    def from_overrides(cls, base: dict[str, Any], overrides: dict[str, Any]) -> "ObserverParams":
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(overrides) - names)
+        if unknown:
+            raise InputError(f"unknown gain or option {unknown[0]!r}; known: {', '.join(sorted(names))}",
+                             where=unknown[0])
+        kw = {**base, **overrides}
+        return cls(**kw)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["p_BC"] = list(self.p_BC)
+        return d
+
+
+__all__ = ["ObserverParams"]

@@ -1,0 +1,86 @@
+"""Synthetic measurements: project a pad at a known pose, or render -> detect -> measure."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ._util import InputError, as_matrix, as_rotation
+from .camera import Camera
+from .measure import MeasureConfig, VisionMeasurement, measure
+from .pad import Pad
+
+__all__ = ["project", "pad_in_camera", "true_bearing_normal", "vision_from_pose"]
+
+
+def pad_in_camera(cam: Camera, R: np.ndarray, xi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pose of the pad in the camera, ``(R_CT, t_C)`` with ``X_C = R_CT X_T + t_C``.
+
+    From ``X_C = R_BC^T (R^T X_T - xi - p_BC)``: ``R_CT = R_BC^T R^T``, ``t_C = -R_BC^T (xi + p_BC)``.
+    """
+    R = as_rotation(R, "R")
+    xi = as_matrix(xi, (3,), "xi")
+    return cam.R_BC.T @ R.T, -cam.R_BC.T @ (xi + cam.p_BC)
+
+
+def true_bearing_normal(cam: Camera, R: np.ndarray, xi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Ground truth ``(bearing, normal)`` in B: ``(xi + p_BC)/|xi + p_BC|`` and ``R^T e3``."""
+    R = as_rotation(R, "R")
+    xi = as_matrix(xi, (3,), "xi")
+    c = xi + cam.p_BC
+    return c / np.linalg.norm(c), R.T[:, 2].copy()
+
+
+def project(cam: Camera, pad: Pad, R: np.ndarray, xi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels of all pad landmarks seen at relative pose ``(R, xi)``.
+
+    Returns ``uv`` (N, 2) in the order of ``pad.points_T`` (NaN for points behind the camera) and
+    ``visible`` (N,), True for points in front of the camera and inside the image.
+    """
+    if not isinstance(cam, Camera) or not isinstance(pad, Pad):
+        raise InputError("project(cam: Camera, pad: Pad, R, xi)")
+    R_CT, t = pad_in_camera(cam, R, xi)
+    X_C = pad.points_T @ R_CT.T + t
+    uv, front = cam.project_camera_points(X_C)
+    return uv, front & cam.in_image(uv)
+
+
+def vision_from_pose(
+    cam: Camera,
+    pad: Pad,
+    R: np.ndarray,
+    xi: np.ndarray,
+    rng: np.random.Generator | None = None,
+    pixel_noise: float = 0.0,
+    image: bool = False,
+    *,
+    normal_prior: np.ndarray | None = None,
+    config: MeasureConfig | None = None,
+    blur_sigma: float = 0.0,
+    backend: str = "opencv",
+) -> VisionMeasurement:
+    """A vision measurement at relative pose ``(R, xi)``, for the simulator.
+
+    * ``image=False``: project the landmarks, keep the visible ones, add i.i.d. Gaussian pixel noise
+      of standard deviation ``pixel_noise`` (px) and call :func:`measure`.
+    * ``image=True``: :func:`relnav.vision.render.render` (with ``blur_sigma`` and ``noise_std =
+      pixel_noise`` grey levels of image noise) -> :func:`relnav.vision.detect.detect` -> :func:`measure`.
+      Needs a marker pad (:meth:`Pad.aruco_grid`).
+
+    ``rng`` is required when noise is requested (seeded by the caller).
+    """
+    if pixel_noise < 0:
+        raise InputError("pixel_noise must be >= 0", where="pixel_noise")
+    if pixel_noise > 0 and rng is None:
+        raise InputError("pass a seeded numpy Generator as rng when pixel_noise > 0", where="rng")
+    if image:
+        from .detect import detect  # noqa: PLC0415
+        from .render import render  # noqa: PLC0415
+
+        img = render(cam, pad, R, xi, blur_sigma=blur_sigma, noise_std=pixel_noise, rng=rng)
+        pts, ids = detect(img, pad, backend=backend)
+        return measure(cam, pad, pts, ids, normal_prior, config=config)
+    uv, vis = project(cam, pad, R, xi)
+    pts = uv[vis]
+    if pixel_noise > 0 and len(pts):
+        pts = pts + rng.normal(0.0, pixel_noise, size=pts.shape)
+    return measure(cam, pad, pts, np.asarray(pad.ids)[vis], normal_prior, config=config)
