@@ -1,0 +1,172 @@
+"""Marker detection: ArUco / AprilTag corners and ids from a grey image.
+
+Backends
+--------
+* ``"opencv"``: :class:`cv2.aruco.ArucoDetector` (OpenCV >= 4.7) with any predefined dictionary,
+  including the AprilTag ones (``DICT_APRILTAG_36h11``...), corners refined to sub-pixel
+  (``CORNER_REFINE_SUBPIX`` by default).
+* ``"apriltag"``: the AprilTag 3 library through ``pupil_apriltags`` (optional extra ``[apriltag]``),
+  AprilTag dictionaries only.
+
+Both return corners in OpenCV order (top-left, top-right, bottom-right, bottom-left of the marker as
+printed), which is the order of :meth:`relnav.vision.Pad.aruco_grid`'s landmarks.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from ._util import InputError, cv2
+from .pad import Pad, corner_id
+
+__all__ = ["BACKENDS", "MarkerDetection", "detect", "detect_markers"]
+
+BACKENDS = ("opencv", "apriltag")
+
+_APRILTAG_FAMILY = {
+    "DICT_APRILTAG_16h5": "tag16h5",
+    "DICT_APRILTAG_25h9": "tag25h9",
+    "DICT_APRILTAG_36h10": "tag36h10",
+    "DICT_APRILTAG_36h11": "tag36h11",
+}
+
+_REFINE = {"none": "CORNER_REFINE_NONE", "subpix": "CORNER_REFINE_SUBPIX", "contour": "CORNER_REFINE_CONTOUR",
+           "apriltag": "CORNER_REFINE_APRILTAG"}
+
+_DETECTORS: dict[tuple, Any] = {}
+
+
+@dataclass(frozen=True, eq=False)
+class MarkerDetection:
+    """One detected marker: its dictionary id and its 4 corners (4, 2) in pixels, OpenCV order."""
+
+    marker_id: int
+    corners: np.ndarray
+
+    @property
+    def centre(self) -> np.ndarray:
+        """Mean of the four corners (px)."""
+        return self.corners.mean(axis=0)
+
+
+def _canonical_dict(name: str) -> str:
+    cv = cv2()
+    if not isinstance(name, str) or not hasattr(cv.aruco, name):
+        raise InputError(f"unknown marker dictionary {name!r}", where="dictionary")
+    # normalise the case of the AprilTag names (OpenCV has both DICT_APRILTAG_36h11 and _36H11)
+    for key in _APRILTAG_FAMILY:
+        if key.upper() == name.upper():
+            return key
+    return name
+
+
+def _grey(image: Any) -> np.ndarray:
+    img = np.asarray(image)
+    if img.ndim == 3 and img.shape[2] in (3, 4):
+        cv = cv2()
+        img = cv.cvtColor(img, cv.COLOR_BGR2GRAY if img.shape[2] == 3 else cv.COLOR_BGRA2GRAY)
+    if img.ndim != 2 or img.size == 0:
+        raise InputError(f"image must be a (h, w) grey or (h, w, 3) BGR array, got shape {img.shape}", where="image")
+    if img.dtype != np.uint8:
+        if not np.issubdtype(img.dtype, np.number):
+            raise InputError("image must be numeric", where="image")
+        img = np.clip(np.nan_to_num(img.astype(np.float64)), 0, 255).astype(np.uint8)
+    return np.ascontiguousarray(img)
+
+
+def _opencv_detector(dictionary: str, refine: str) -> Any:
+    key = ("opencv", dictionary, refine)
+    if key not in _DETECTORS:
+        cv = cv2()
+        params = cv.aruco.DetectorParameters()
+        params.cornerRefinementMethod = getattr(cv.aruco, _REFINE[refine])
+        params.cornerRefinementWinSize = 5
+        params.cornerRefinementMaxIterations = 50
+        params.cornerRefinementMinAccuracy = 0.01
+        d = cv.aruco.getPredefinedDictionary(getattr(cv.aruco, dictionary))
+        _DETECTORS[key] = cv.aruco.ArucoDetector(d, params)
+    return _DETECTORS[key]
+
+
+def _apriltag_detector(family: str) -> Any:
+    key = ("apriltag", family)
+    if key not in _DETECTORS:
+        try:
+            from pupil_apriltags import Detector  # noqa: PLC0415
+        except ImportError as exc:
+            raise ImportError("backend 'apriltag' needs pupil-apriltags: pip install 'relnav[apriltag]'") from exc
+        _DETECTORS[key] = Detector(families=family, nthreads=1, quad_decimate=1.0, refine_edges=True)
+    return _DETECTORS[key]
+
+
+def detect_markers(
+    image: np.ndarray, dictionary: str, *, backend: str = "opencv", refine: str = "subpix"
+) -> tuple[MarkerDetection, ...]:
+    """All markers of ``dictionary`` in ``image`` (grey uint8, or BGR), sorted by id then position.
+
+    ``refine`` (OpenCV backend only): ``"subpix"`` (default), ``"apriltag"``, ``"contour"`` or ``"none"``.
+    """
+    if backend not in BACKENDS:
+        raise InputError(f"backend must be one of {BACKENDS}, got {backend!r}", where="backend")
+    if refine not in _REFINE:
+        raise InputError(f"refine must be one of {tuple(_REFINE)}", where="refine")
+    dictionary = _canonical_dict(dictionary)
+    img = _grey(image)
+    out: list[MarkerDetection] = []
+    if backend == "opencv":
+        cv = cv2()
+        try:
+            corners, ids, _ = _opencv_detector(dictionary, refine).detectMarkers(img)
+        except cv.error:  # pragma: no cover - OpenCV only fails on invalid images, checked above
+            return ()
+        if ids is not None:
+            for c, i in zip(corners, np.asarray(ids).ravel()):
+                out.append(MarkerDetection(int(i), np.asarray(c, dtype=np.float64).reshape(4, 2)))
+    else:
+        family = _APRILTAG_FAMILY.get(dictionary)
+        if family is None:
+            raise InputError(f"backend 'apriltag' handles {tuple(_APRILTAG_FAMILY)}, not {dictionary}",
+                             where="dictionary")
+        for det in _apriltag_detector(family).detect(img):
+            c = np.asarray(det.corners, dtype=np.float64).reshape(4, 2)
+            # AprilTag 3 lists corners counter-clockwise from the printed bottom-left; OpenCV clockwise
+            # from the printed top-left: (BL, BR, TR, TL) -> (TL, TR, BR, BL)
+            out.append(MarkerDetection(int(det.tag_id), c[[3, 2, 1, 0]]))
+    out.sort(key=lambda m: (m.marker_id, float(m.centre[1]), float(m.centre[0])))
+    return tuple(out)
+
+
+def detect(
+    image: np.ndarray, pad: Pad | str, *, backend: str = "opencv", refine: str = "subpix"
+) -> tuple[np.ndarray, np.ndarray]:
+    """Corners of the pad's markers in ``image``: ``(image_points (N, 2), ids (N,))``.
+
+    ``ids`` are landmark ids ``4 * marker_id + k`` (corner ``k`` in OpenCV order), ready for
+    :func:`relnav.vision.measure`. ``pad`` is a marker pad (only its own marker ids are kept; a marker
+    seen twice is dropped, being ambiguous) or a dictionary name such as ``"DICT_APRILTAG_36h11"`` to
+    get every detection of that dictionary (repeated ids are then kept). Finds nothing -> empty arrays.
+    """
+    if isinstance(pad, Pad):
+        if not pad.is_marker_pad:
+            raise InputError("detect needs a marker pad (Pad.aruco_grid) or a dictionary name", where="pad")
+        dictionary, wanted = pad.dictionary, set(pad.marker_ids)
+    elif isinstance(pad, str):
+        dictionary, wanted = pad, None
+    else:
+        raise InputError(f"pad must be a Pad or a dictionary name, got {type(pad).__name__}", where="pad")
+    dets = detect_markers(image, dictionary, backend=backend, refine=refine)
+    if wanted is not None:
+        seen: dict[int, int] = {}
+        for d in dets:
+            seen[d.marker_id] = seen.get(d.marker_id, 0) + 1
+        dets = tuple(d for d in dets if d.marker_id in wanted and seen[d.marker_id] == 1)
+    if not dets:
+        return np.zeros((0, 2)), np.zeros(0, dtype=np.int64)
+    pts = np.concatenate([d.corners for d in dets])
+    ids = np.array([corner_id(d.marker_id, k) for d in dets for k in range(4)], dtype=np.int64)
+    return pts, ids
+
+
