@@ -8,6 +8,9 @@ Backends
 * ``"apriltag"``: the AprilTag 3 library through ``pupil_apriltags`` (optional extra ``[apriltag]``),
   AprilTag dictionaries only.
 
+All corners are returned in OpenCV's pixel convention (pixel centre at integer coordinates); the
+AprilTag library's corners (centres at ``i + 0.5``) are shifted by -0.5 px.
+
 Both return corners in OpenCV order (top-left, top-right, bottom-right, bottom-left of the marker as
 printed), which is the order of :meth:`relnav.vision.Pad.aruco_grid`'s landmarks.
 """
@@ -37,6 +40,10 @@ _REFINE = {"none": "CORNER_REFINE_NONE", "subpix": "CORNER_REFINE_SUBPIX", "cont
            "apriltag": "CORNER_REFINE_APRILTAG"}
 
 _DETECTORS: dict[tuple, Any] = {}
+
+#: AprilTag 3 (and OpenCV's CORNER_REFINE_APRILTAG) put pixel centres at integer + 0.5; relnav, like
+#: OpenCV's projectPoints and camera matrices, at integers. Subtracted from those corners.
+_APRILTAG_PIXEL_OFFSET = 0.5
 
 
 @dataclass(frozen=True, eq=False)
@@ -123,8 +130,10 @@ def detect_markers(
         except cv.error:  # pragma: no cover - OpenCV only fails on invalid images, checked above
             return ()
         if ids is not None:
+            # OpenCV's CORNER_REFINE_APRILTAG keeps AprilTag's pixel convention (centres at i + 0.5)
+            off = _APRILTAG_PIXEL_OFFSET if refine == "apriltag" else 0.0
             for c, i in zip(corners, np.asarray(ids).ravel()):
-                out.append(MarkerDetection(int(i), np.asarray(c, dtype=np.float64).reshape(4, 2)))
+                out.append(MarkerDetection(int(i), np.asarray(c, dtype=np.float64).reshape(4, 2) - off))
     else:
         family = _APRILTAG_FAMILY.get(dictionary)
         if family is None:
@@ -132,9 +141,10 @@ def detect_markers(
                              where="dictionary")
         for det in _apriltag_detector(family).detect(img):
             c = np.asarray(det.corners, dtype=np.float64).reshape(4, 2)
-            # AprilTag 3 lists corners counter-clockwise from the printed bottom-left; OpenCV clockwise
-            # from the printed top-left: (BL, BR, TR, TL) -> (TL, TR, BR, BL)
-            out.append(MarkerDetection(int(det.tag_id), c[[3, 2, 1, 0]]))
+            # AprilTag 3 lists the corners as (TR, TL, BL, BR) of the printed marker (measured on rendered
+            # markers and on the reference photos) and puts pixel centres at i + 0.5; OpenCV wants
+            # (TL, TR, BR, BL) with pixel centres at i.
+            out.append(MarkerDetection(int(det.tag_id), c[[1, 0, 3, 2]] - _APRILTAG_PIXEL_OFFSET))
     out.sort(key=lambda m: (m.marker_id, float(m.centre[1]), float(m.centre[0])))
     return tuple(out)
 

@@ -15,13 +15,14 @@ Method, by number of usable landmarks ``n`` (finite pixels, known distinct ids):
   or the single landmark's own ray (``n = 1``: error up to ``r/d``).
 * normal: planar pose by IPPE (:func:`cv2.solvePnPGeneric` with ``SOLVEPNP_IPPE``, both branches),
   each branch refined by Levenberg-Marquardt; the two-fold ambiguity is resolved by the ratio of the
-  branches' RMS reprojection errors, else by ``normal_prior``; the normal is dropped (``None``) with the
+  branches' RMS reprojection errors (an F-test, see :class:`MeasureConfig`), else by ``normal_prior``; the normal is dropped (``None``) with the
   reason in :attr:`MeasurementQuality.normal_dropped` when it cannot be trusted.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import numpy as np
 
@@ -49,12 +50,19 @@ class MeasureConfig:
 
     Attributes
     ----------
+    ambiguity_alpha:
+        Significance of the ambiguity test. The IPPE branch with the lower RMS reprojection error ``e0``
+        is taken without a prior when the other's ``e1`` satisfies ``e1 >= k * max(e0, noise_floor_px)``
+        with ``k = sqrt(F^-1(1 - alpha; d, d))``, ``d = 2 n - 6`` the residual degrees of freedom of a
+        pose from ``n`` points (``k`` = 9.95 for n = 4, 3.1 for n = 8, 1.6 for n = 16 at alpha = 0.01):
+        under pure noise the squared error ratio is roughly F(d, d)-distributed.
     ambiguity_ratio:
-        The IPPE branch with the lower RMS reprojection error ``e0`` is taken without a prior when the
-        other's ``e1`` satisfies ``e1 >= ambiguity_ratio * max(e0, noise_floor_px)``.
+        If given, a fixed ``k`` replacing the F-quantile.
     noise_floor_px:
-        Floor on ``e0`` in that test (px). With 0 the test is a pure ratio (noise-free data always
-        decide); set it to the detector's corner noise to refuse decisions the noise cannot support.
+        Floor on ``e0`` in that test (px): a branch is only preferred when the other's error is large
+        compared with the corner noise, not merely with a best fit that happens to be near-perfect
+        (which 2 residual degrees of freedom for a single marker make common). Default 0.3 px, the
+        corner noise of OpenCV's detector on rendered markers; 0 makes noise-free data always decide.
     branch_merge_angle:
         When the two branches' normals are closer than this (rad), the ambiguity is harmless: the best
         branch is kept whatever the ratio (``decided_by = "branches_agree"``).
@@ -71,8 +79,9 @@ class MeasureConfig:
         normal is kept) for ``n >= 4``.
     """
 
-    ambiguity_ratio: float = 2.0
-    noise_floor_px: float = 0.0
+    ambiguity_alpha: float = 0.01
+    ambiguity_ratio: float | None = None
+    noise_floor_px: float = 0.3
     branch_merge_angle: float = np.deg2rad(1.0)
     min_spread_px: float = 5.0
     min_aspect: float = 0.05
@@ -83,7 +92,11 @@ class MeasureConfig:
     def __post_init__(self) -> None:
         if self.bearing_from not in ("homography", "pose"):
             raise InputError("bearing_from must be 'homography' or 'pose'", where="bearing_from")
-        for name in ("ambiguity_ratio", "noise_floor_px", "branch_merge_angle", "min_spread_px", "min_aspect",
+        if not (0 < self.ambiguity_alpha < 1):
+            raise InputError("ambiguity_alpha must be in (0, 1)", where="ambiguity_alpha")
+        if self.ambiguity_ratio is not None and not (np.isfinite(self.ambiguity_ratio) and self.ambiguity_ratio >= 1):
+            raise InputError("ambiguity_ratio must be >= 1 (or None)", where="ambiguity_ratio")
+        for name in ("noise_floor_px", "branch_merge_angle", "min_spread_px", "min_aspect",
                      "max_reprojection_px"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and np.isfinite(v) and v >= 0):
@@ -106,6 +119,7 @@ class MeasurementQuality:
     reprojection_error_px: RMS reprojection error of the chosen IPPE branch (or the best one if none).
     reprojection_error_alt_px: the same for the other branch.
     ratio: ``reprojection_error_alt_px / max(best error, noise floor)`` as tested.
+    ratio_threshold: the ``k`` it was tested against.
     branch_angle_rad: angle between the two branches' normals.
     branch: 0 if the branch with the lower reprojection error was chosen, 1 for the other one.
     decided_by: ``"reprojection" | "prior" | "branches_agree" | "single_valid_branch"``.
@@ -126,6 +140,7 @@ class MeasurementQuality:
     reprojection_error_px: float | None = None
     reprojection_error_alt_px: float | None = None
     ratio: float | None = None
+    ratio_threshold: float | None = None
     branch_angle_rad: float | None = None
     branch: int | None = None
     decided_by: str | None = None
@@ -168,6 +183,19 @@ def _ro(a: np.ndarray) -> np.ndarray:
     a = np.array(a, dtype=np.float64)
     a.setflags(write=False)
     return a
+
+
+@lru_cache(maxsize=256)
+def _f_quantile(q: float, d: int) -> float:
+    from scipy.stats import f as f_dist  # noqa: PLC0415 - scipy is a core dependency; imported lazily
+
+    return float(f_dist.ppf(q, d, d))
+
+
+def _ratio_threshold(n: int, cfg: MeasureConfig) -> float:
+    if cfg.ambiguity_ratio is not None:
+        return float(cfg.ambiguity_ratio)
+    return float(np.sqrt(_f_quantile(1.0 - cfg.ambiguity_alpha, max(2 * n - 6, 1))))
 
 
 def _hartley(p: np.ndarray) -> np.ndarray:
@@ -430,10 +458,11 @@ def measure(
         den = max(e0, cfg.noise_floor_px, 1e-300)
         ratio = e1 / den
         bang = angle_between(valid[0].normal_B, valid[1].normal_B)
-        info.update(reprojection_error_alt_px=e1, ratio=ratio, branch_angle_rad=bang)
+        thr = _ratio_threshold(len(X), cfg)
+        info.update(reprojection_error_alt_px=e1, ratio=ratio, ratio_threshold=thr, branch_angle_rad=bang)
         if bang < cfg.branch_merge_angle:
             choice, decided = 0, "branches_agree"
-        elif ratio >= cfg.ambiguity_ratio:
+        elif ratio >= thr:
             choice, decided = 0, "reprojection"
         elif prior is not None:
             angles = [angle_between(b.normal_B, prior) for b in valid[:2]]

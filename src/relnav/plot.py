@@ -1,0 +1,81 @@
+"""Figures (needs the ``plot`` extra: matplotlib).  The core never imports this module."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+if TYPE_CHECKING:  # pragma: no cover
+    from .montecarlo import MonteCarloResult
+
+#: values below this are drawn at it on the log axes (round-off of errors that converged to zero)
+LOG_FLOOR = 1e-16
+
+_PANELS = (
+    ("normal", r"normal error  $1 - e_3^\top \hat R \eta$", "[-]"),
+    ("position", r"position error  $\|\xi - \hat\xi\|$", "[m]"),
+    ("attitude", r"attitude error  $\mathrm{tr}(I_3 - \hat R R^\top)$", "[-]"),
+    ("velocity", r"velocity error  $\|v - \hat v\|$", "[m/s]"),
+)
+
+
+def _mpl() -> Any:
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError as e:  # pragma: no cover - depends on the environment
+        raise ImportError("plots need matplotlib: pip install 'relnav[plot]'") from e
+    return plt
+
+
+def plot_errors(result: "MonteCarloResult", path: str | Path | None = None, *, title: str | None = None) -> Any:
+    """The analogue of the paper's Figs. 3-4: median (solid) and 5th-95th percentile band over runs of the
+    normal, attitude, position and velocity errors, on log axes.  Saves ``path`` (PNG) and the same name with
+    ``.svg`` when given; returns the figure."""
+    plt = _mpl()
+    fig, axes = plt.subplots(2, 2, figsize=(10, 6.2), sharex=True, constrained_layout=True)
+    t = result.t
+    colour = "#1f5fa8" if result.scenario.observer == "cascade" else "#b3461f"
+    for ax, (name, label, unit) in zip(axes.T.reshape(-1), _PANELS):
+        lo, med, hi = np.maximum(result.bands(name), LOG_FLOOR)
+        ax.fill_between(t, lo, hi, color=colour, alpha=0.25, linewidth=0, label="5th-95th percentile")
+        ax.plot(t, med, color=colour, linewidth=1.6, label="median")
+        ax.set_yscale("log")
+        ax.set_ylabel(f"{label} {unit}")
+        ax.grid(True, which="major", alpha=0.35)
+        ax.grid(True, which="minor", alpha=0.12)
+        ax.set_xlim(t[0], t[-1])
+        top = max(float(np.max(hi)), 1e-12)
+        ax.set_ylim(max(LOG_FLOOR, float(np.min(med[-max(1, len(med) // 10):])) / 30.0), top * 3.0)
+    for ax in axes[1]:
+        ax.set_xlabel("time [s]")
+    axes[0, 0].legend(loc="upper right", fontsize=8, frameon=False)
+    n = result.runs
+    fig.suptitle(title or f"{result.scenario.name}: {result.scenario.observer} observer, {n} Monte Carlo runs",
+                 fontsize=11)
+    if path is not None:
+        path = Path(path)
+        fig.savefig(path, dpi=200)
+        fig.savefig(path.with_suffix(".svg"))
+        plt.close(fig)
+    return fig
+
+
+def plot_history(t: np.ndarray, errors: dict[str, np.ndarray], path: str | Path, title: str = "") -> None:
+    """Single-run error curves (used by ``relnav simulate --plot``)."""
+    plt = _mpl()
+    fig, axes = plt.subplots(2, 2, figsize=(10, 6.2), sharex=True, constrained_layout=True)
+    for ax, (name, label, unit) in zip(axes.T.reshape(-1), _PANELS):
+        ax.plot(t, np.maximum(errors[name], LOG_FLOOR))
+        ax.set_yscale("log")
+        ax.set_ylabel(f"{label} {unit}")
+        ax.grid(True, alpha=0.35)
+    for ax in axes[1]:
+        ax.set_xlabel("time [s]")
+    fig.suptitle(title)
+    fig.savefig(path, dpi=150)
+    plt.close(fig)

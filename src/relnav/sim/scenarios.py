@@ -1,0 +1,263 @@
+"""Named scenarios (the paper's §5 and variations) and TOML scenario files with strict validation.
+
+A scenario fixes both trajectories, the sensors, the observer and its gains, the initial-error distribution
+of the Monte Carlo, the number of runs and the seed.  Values the paper leaves open are chosen here and
+documented in the README (UAV circle radius 4 m at 5 m above the pad, 0.5 rad/s, i.e. 2 m/s; platform circle
+5 m at -0.8 rad/s, i.e. 4 m/s; 60 s; IMU 200 Hz, vision 50 Hz).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..errors import ConfigError
+from ..observers.params import ObserverParams
+from .sensors import ImuNoise, SensorConfig, SimData, simulate
+from .trajectory import BodyMotion, Signal
+
+
+@dataclass(frozen=True)
+class InitialError:
+    """Distribution of the initial estimates (§5): ZYX Euler-angle attitude errors ``N(mean, std)`` per axis
+    (in degrees, independent signs not drawn: the paper states a mean error of 45 deg per axis),
+    ``xi_hat(0) ~ N(xi_mean, xi_std^2)`` and ``v_hat(0) ~ N(v_mean, v_std^2)`` per axis.
+    With ``uniform_attitude`` the attitude error is uniform on SO(3) instead."""
+
+    attitude_mean_deg: float = 45.0
+    attitude_std_deg: float = 30.0
+    xi_mean: tuple[float, float, float] = (-4.5, -5.0, 6.0)
+    xi_std: float = 5.0
+    v_mean: tuple[float, float, float] = (2.0, -1.5, 0.5)
+    v_std: float = 2.0
+    uniform_attitude: bool = False
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """Everything one Monte Carlo experiment needs."""
+
+    name: str
+    description: str = ""
+    uav: BodyMotion = field(default_factory=BodyMotion)
+    target: BodyMotion = field(default_factory=BodyMotion)
+    duration: float = 60.0
+    sensors: SensorConfig = field(default_factory=SensorConfig)
+    observer: str = "cascade"
+    gains: dict[str, Any] = field(default_factory=dict)
+    initial: InitialError = field(default_factory=InitialError)
+    runs: int = 50
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.observer not in ("cascade", "coupled"):
+            raise ConfigError(f"observer must be 'cascade' or 'coupled', got {self.observer!r}", where="observer")
+        if self.duration <= 0:
+            raise ConfigError("duration must be > 0", where="duration")
+        if self.runs < 1:
+            raise ConfigError("runs must be >= 1", where="runs")
+        self.params()  # validates the gains
+
+    def params(self) -> ObserverParams:
+        base = ObserverParams.coupled_default if self.observer == "coupled" else ObserverParams.cascade
+        gains = dict(self.gains)
+        gains.setdefault("p_BC", self.sensors.p_BC)
+        return base(**gains)
+
+    def simulate(self, seed: int | None = None) -> SimData:
+        return simulate(self.uav, self.target, self.duration, self.sensors, self.seed if seed is None else seed)
+
+    def to_dict(self) -> dict[str, Any]:
+        return _to_plain(self)
+
+
+def _to_plain(x: Any) -> Any:
+    if dataclasses.is_dataclass(x):
+        return {f.name: _to_plain(getattr(x, f.name)) for f in dataclasses.fields(x)}
+    if isinstance(x, (tuple, list)):
+        return [_to_plain(v) for v in x]
+    if isinstance(x, dict):
+        return {k: _to_plain(v) for k, v in x.items()}
+    if isinstance(x, float) and not np.isfinite(x):
+        return str(x)
+    return x
+
+
+# ------------------------------------------------------------------------------------------ built-ins
+
+_UAV_CIRCLE = BodyMotion(p0=(0.0, 0.0, -5.0), circle_radius=4.0, circle_rate=0.5, yaw_follows_velocity=True)
+
+BUILTIN: dict[str, Scenario] = {
+    "paper-cascade": Scenario(
+        name="paper-cascade",
+        description="§5 first scenario: UAV on a horizontal circle (omega_B=(0,0,0.5)), platform fixed in space "
+                    "and rolling with omega_T=(-1.5 sin t,0,0); cascade observer, §5 gains.",
+        uav=_UAV_CIRCLE,
+        target=BodyMotion(roll=Signal(amp=(1.5,), freq=(1.0,), phase=(np.pi / 2,))),
+        observer="cascade",
+    ),
+    "paper-coupled": Scenario(
+        name="paper-coupled",
+        description="§5 second scenario: platform yawing at omega_T=(0,0,-0.8) while driving a 5 m circle "
+                    "(a_T = omega_T x v_T - g Q_T^T e3); coupled observer, §5 gains.",
+        uav=_UAV_CIRCLE,
+        target=BodyMotion(circle_radius=5.0, circle_rate=-0.8, yaw_follows_velocity=True),
+        observer="coupled",
+    ),
+    "level-static": Scenario(
+        name="level-static",
+        description="No excitation: platform level and still. The cascade observer cannot recover the yaw.",
+        uav=_UAV_CIRCLE,
+        target=BodyMotion(),
+        observer="cascade",
+    ),
+}
+
+
+def get(name_or_path: str) -> Scenario:
+    """A built-in scenario by name, or a scenario read from a TOML file."""
+    if name_or_path in BUILTIN:
+        return BUILTIN[name_or_path]
+    p = Path(name_or_path)
+    if p.suffix == ".toml" or p.exists():
+        return load_toml(p)
+    raise ConfigError(f"unknown scenario {name_or_path!r}; built-in: {', '.join(BUILTIN)} (or a .toml file)",
+                      where="scenario")
+
+
+# ---------------------------------------------------------------------------------------- TOML loader
+
+
+def load_toml(path: str | Path) -> Scenario:
+    """Read a scenario file.  Unknown keys and values of the wrong type are :class:`ConfigError` naming the key.
+
+    Layout (every table optional; ``base`` starts from a built-in scenario)::
+
+        name = "my-run"
+        base = "paper-cascade"
+        duration = 30.0
+        runs = 20
+        seed = 1
+        observer = "cascade"
+        [uav]     # BodyMotion fields; [uav.roll] etc. are Signal tables (offset, rate, amp, freq, phase)
+        [target]
+        [sensors] # imu_rate, vision_rate, p_BC, bearing_noise, normal_noise, normal_max_range, dropouts
+        [sensors.uav_imu]   # gyro_density, accel_density, gyro_bias, accel_bias
+        [gains]   # ObserverParams fields, e.g. k_R = 2.5, D = 50.0
+        [initial] # InitialError fields
+    """
+    p = Path(path)
+    try:
+        raw = tomllib.loads(p.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"no such file: {p}", where="scenario") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{p}: not valid TOML: {e}", where="scenario") from None
+    return scenario_from_dict(raw, default_name=p.stem)
+
+
+def scenario_from_dict(raw: dict[str, Any], default_name: str = "custom") -> Scenario:
+    raw = dict(raw)
+    base_name = raw.pop("base", None)
+    if base_name is not None:
+        if base_name not in BUILTIN:
+            raise ConfigError(f"unknown base scenario {base_name!r}", where="base")
+        base = _to_plain(BUILTIN[base_name])
+        merged = _deep_merge(base, raw)
+    else:
+        merged = raw
+    merged.setdefault("name", default_name)
+    if "gains" in merged:
+        _check_gains(merged["gains"])
+    try:
+        return _build(Scenario, merged, "")
+    except ConfigError:
+        raise
+    except (TypeError, ValueError) as e:
+        raise ConfigError(str(e), where="scenario") from None
+
+
+def _deep_merge(a: dict[str, Any], b: dict[str, Any]) -> dict[str, Any]:
+    out = dict(a)
+    for k, v in b.items():
+        out[k] = _deep_merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) and k != "gains" \
+            else v
+    return out
+
+
+def _check_gains(gains: Any) -> None:
+    if not isinstance(gains, dict):
+        raise ConfigError("must be a table", where="gains")
+    hints = typing.get_type_hints(ObserverParams)
+    for k, v in gains.items():
+        if k not in hints:
+            raise ConfigError(f"unknown key (known: {', '.join(sorted(hints))})", where=f"gains.{k}")
+        _convert(hints[k], v, f"gains.{k}")
+
+
+def _build(cls: type, data: Any, path: str) -> Any:
+    if not isinstance(data, dict):
+        raise ConfigError(f"must be a table, got {type(data).__name__}", where=path or "scenario")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    kw = {}
+    for k, v in data.items():
+        key = f"{path}.{k}" if path else k
+        if k not in names:
+            raise ConfigError(f"unknown key (known: {', '.join(sorted(names))})", where=key)
+        kw[k] = _convert(hints[k], v, key)
+    try:
+        return cls(**kw)
+    except ConfigError:
+        raise
+    except (TypeError, ValueError) as e:
+        raise ConfigError(str(e), where=path or "scenario") from None
+
+
+def _convert(tp: Any, v: Any, key: str) -> Any:
+    origin = typing.get_origin(tp)
+    if dataclasses.is_dataclass(tp):
+        return _build(tp, v, key)
+    if tp is bool:
+        if not isinstance(v, bool):
+            raise ConfigError(f"expected true/false, got {v!r}", where=key)
+        return v
+    if tp is float:
+        if isinstance(v, bool) or not isinstance(v, (int, float, str)):
+            raise ConfigError(f"expected a number, got {v!r}", where=key)
+        if isinstance(v, str):
+            if v.lower() not in ("inf", "+inf", "-inf", "nan"):
+                raise ConfigError(f"expected a number, got {v!r}", where=key)
+        return float(v)
+    if tp is int:
+        if isinstance(v, bool) or not isinstance(v, int):
+            raise ConfigError(f"expected an integer, got {v!r}", where=key)
+        return v
+    if tp is str:
+        if not isinstance(v, str):
+            raise ConfigError(f"expected a string, got {v!r}", where=key)
+        return v
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if not isinstance(v, (list, tuple)):
+            raise ConfigError(f"expected a list, got {v!r}", where=key)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_convert(args[0], x, f"{key}[{i}]") for i, x in enumerate(v))
+        if len(v) != len(args):
+            raise ConfigError(f"expected {len(args)} values, got {len(v)}", where=key)
+        return tuple(_convert(a, x, f"{key}[{i}]") for i, (a, x) in enumerate(zip(args, v)))
+    if origin is dict:
+        if not isinstance(v, dict):
+            raise ConfigError(f"expected a table, got {v!r}", where=key)
+        return dict(v)
+    return v
+
+
+__all__ = ["BUILTIN", "ImuNoise", "InitialError", "Scenario", "SensorConfig", "get", "load_toml",
+           "scenario_from_dict"]
