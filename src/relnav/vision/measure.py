@@ -263,6 +263,18 @@ def _shape(points: np.ndarray) -> tuple[float, float]:
     return spread, float(np.sqrt(max(ev[0], 0.0) / ev[1])) if ev[1] > 0 else 0.0
 
 
+def _pose_from_homography(H: np.ndarray, XY: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``[r1 r2 t] ~ H`` -> (rvec, tvec), with the sign that puts the landmarks in front."""
+    w = H[2, :2] @ XY.T + H[2, 2]
+    H = H * np.sign(np.sum(np.sign(w)) or 1.0)
+    lam = 2.0 / (np.linalg.norm(H[:, 0]) + np.linalg.norm(H[:, 1]))
+    r1, r2, t = lam * H[:, 0], lam * H[:, 1], lam * H[:, 2]
+    U, _, Vt = np.linalg.svd(np.column_stack([r1, r2, np.cross(r1, r2)]))
+    R = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+    rvec, _ = cv2().Rodrigues(R)
+    return rvec.reshape(3, 1), t.reshape(3, 1)
+
+
 @dataclass
 class _Branch:
     R_CT: np.ndarray
@@ -286,9 +298,17 @@ def _ippe(cam: Camera, X: np.ndarray, uv: np.ndarray, xy: np.ndarray, refine: bo
         return []
     out: list[_Branch] = []
     crit = (cv.TERM_CRITERIA_COUNT | cv.TERM_CRITERIA_EPS, 50, 1e-14)
-    for k in range(int(n)):
-        rvec = np.asarray(rvecs[k], dtype=np.float64).reshape(3, 1)
-        tvec = np.asarray(tvecs[k], dtype=np.float64).reshape(3, 1)
+    starts = [(np.asarray(rvecs[k], dtype=np.float64).reshape(3, 1), np.asarray(tvecs[k], dtype=np.float64).reshape(3, 1))
+              for k in range(int(n))]
+    starts = [(r, t) for r, t in starts if np.all(np.isfinite(r)) and np.all(np.isfinite(t))]
+    if not starts:
+        # OpenCV's IPPE returns NaN for some exactly fronto-parallel views (no ambiguity there): fall
+        # back to the decomposition of the plane-to-image homography, refined below.
+        H = _homography(X[:, :2], xy)
+        if H is not None:
+            notes.append("IPPE returned no finite pose; used the homography decomposition")
+            starts = [_pose_from_homography(H, X[:, :2])]
+    for rvec, tvec in starts:
         if refine:
             try:
                 r2, t2 = cv.solvePnPRefineLM(obj, img, K, dist, rvec.copy(), tvec.copy(), criteria=crit)
@@ -451,6 +471,10 @@ def measure(
     cands = tuple(_ro(b.normal_B) for b in valid)
     e0 = valid[0].err_px
     info: dict = dict(reprojection_error_px=e0, cands=cands)
+    if e0 > cfg.max_reprojection_px:  # even the best branch does not explain the pixels
+        if len(valid) > 1:
+            info["reprojection_error_alt_px"] = valid[1].err_px
+        return done(REPROJECTION, **info)
     if len(valid) == 1:
         choice, decided = 0, "single_valid_branch"
     else:

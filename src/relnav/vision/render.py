@@ -91,6 +91,9 @@ def render(
 ) -> np.ndarray:
     """Grey image (h, w) uint8 of ``pad`` seen by ``cam`` at relative pose ``(R, xi)``.
 
+    The plate is white (255), the markers are drawn on its ``-z`` face (seen from the back, the plate
+    is blank). Pixel centres are at integer coordinates, as in :func:`relnav.vision.project`.
+
     Parameters
     ----------
     blur_sigma:
@@ -120,7 +123,10 @@ def render(
     K_hi = _hi_K(cam.K, s)
     canvas = np.full((h * s, w * s), float(background), np.float32)
     rays = None
-    for src, A in _layers(cam, pad, G, K_hi):
+    layers = _layers(cam, pad, G, K_hi)
+    if (-R_CT.T @ t)[2] >= 0:  # camera on the +z (back) side: a blank plate, no markers
+        layers = layers[:1]
+    for src, A in layers:
         hs, ws = src.shape
         corners = np.array([[-0.5, -0.5, 1], [ws - 0.5, -0.5, 1], [ws - 0.5, hs - 0.5, 1], [-0.5, hs - 0.5, 1]])
         depth = (corners @ A.T) @ G.T

@@ -55,32 +55,35 @@ def vision_from_pose(
     *,
     normal_prior: np.ndarray | None = None,
     config: MeasureConfig | None = None,
-    blur_sigma: float = 0.0,
+    blur_sigma: float = 0.8,
+    image_noise: float = 2.0,
     backend: str = "opencv",
 ) -> VisionMeasurement:
     """A vision measurement at relative pose ``(R, xi)``, for the simulator.
 
-    * ``image=False``: project the landmarks, keep the visible ones, add i.i.d. Gaussian pixel noise
-      of standard deviation ``pixel_noise`` (px) and call :func:`measure`.
-    * ``image=True``: :func:`relnav.vision.render.render` (with ``blur_sigma`` and ``noise_std =
-      pixel_noise`` grey levels of image noise) -> :func:`relnav.vision.detect.detect` -> :func:`measure`.
-      Needs a marker pad (:meth:`Pad.aruco_grid`).
+    * ``image=False``: project the landmarks, keep the visible ones, add i.i.d. Gaussian noise of
+      standard deviation ``pixel_noise`` (px) to each coordinate and call :func:`measure`.
+    * ``image=True``: :func:`relnav.vision.render.render` (Gaussian blur ``blur_sigma`` px, image noise
+      ``image_noise`` grey levels) -> :func:`relnav.vision.detect.detect` (``backend``) -> (plus
+      ``pixel_noise`` on the detected corners, if > 0) -> :func:`measure`. Needs a marker pad
+      (:meth:`Pad.aruco_grid`). The range at which bearing and normal appear then follows from the pixels.
 
-    ``rng`` is required when noise is requested (seeded by the caller).
+    ``normal_prior`` (the observer's predicted normal, body frame) and ``config`` go to :func:`measure`.
+    ``rng`` (a seeded :class:`numpy.random.Generator`) is required whenever noise is requested.
     """
-    if pixel_noise < 0:
-        raise InputError("pixel_noise must be >= 0", where="pixel_noise")
-    if pixel_noise > 0 and rng is None:
-        raise InputError("pass a seeded numpy Generator as rng when pixel_noise > 0", where="rng")
+    if pixel_noise < 0 or image_noise < 0 or blur_sigma < 0:
+        raise InputError("pixel_noise, image_noise and blur_sigma must be >= 0")
+    if rng is None and (pixel_noise > 0 or (image and image_noise > 0)):
+        raise InputError("pass a seeded numpy Generator as rng when noise is requested", where="rng")
     if image:
         from .detect import detect  # noqa: PLC0415
         from .render import render  # noqa: PLC0415
 
-        img = render(cam, pad, R, xi, blur_sigma=blur_sigma, noise_std=pixel_noise, rng=rng)
+        img = render(cam, pad, R, xi, blur_sigma=blur_sigma, noise_std=image_noise, rng=rng)
         pts, ids = detect(img, pad, backend=backend)
-        return measure(cam, pad, pts, ids, normal_prior, config=config)
-    uv, vis = project(cam, pad, R, xi)
-    pts = uv[vis]
+    else:
+        uv, vis = project(cam, pad, R, xi)
+        pts, ids = uv[vis], np.asarray(pad.ids)[vis]
     if pixel_noise > 0 and len(pts):
         pts = pts + rng.normal(0.0, pixel_noise, size=pts.shape)
-    return measure(cam, pad, pts, np.asarray(pad.ids)[vis], normal_prior, config=config)
+    return measure(cam, pad, pts, ids, normal_prior, config=config)
