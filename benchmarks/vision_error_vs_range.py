@@ -5,8 +5,8 @@ rendered images -> detect -> measure. Prints a table per pipeline and, with --ou
 
     python benchmarks/vision_error_vs_range.py [--trials 200] [--image-trials 20] [--out FILE.json]
 
-Set-up: 640x480 camera, f = 550 px, camera 10 cm off the body origin and tilted 10 deg; pad = 2x2 grid of
-25 cm DICT_4X4_50 markers, 5 cm gaps (55 cm wide, 16 corners); pad tilted up to 30 deg from the line of
+Set-up: 640x480 camera, f = 550 px, camera 10 cm off the body origin and tilted 10 deg; pad (default) =
+2x2 grid of 25 cm DICT_4X4_50 markers, 5 cm gaps (55 cm wide, 16 corners; --grid/--marker/--gap); pad tilted up to 30 deg from the line of
 sight, seen within 15 deg of the optical axis, random yaw. A normal prior is the true normal rotated by
 20 deg about a random axis (the observer's prediction), given in the "prior" columns.
 """
@@ -54,9 +54,9 @@ def perturb(n: np.ndarray, rng: np.random.Generator, angle_deg: float) -> np.nda
     return _rot(a, np.deg2rad(angle_deg)) @ n
 
 
-def run(ranges, trials, image, pixel_noise, seed, img_noise=2.0, blur=0.8):
+def run(ranges, trials, image, pixel_noise, seed, img_noise=2.0, blur=0.8, grid=2, marker=0.25, gap=0.05):
     cam = V.Camera.default(R_BC=_rot([1, 0, 0], np.deg2rad(10)), p_BC=np.array([0.1, 0.0, 0.05]))
-    pad = V.Pad.aruco_grid(2, 2, 0.25, 0.05)
+    pad = V.Pad.aruco_grid(grid, grid, marker, gap)
     rows = []
     for r in ranges:
         rng = np.random.default_rng([seed, int(r * 1000)])
@@ -101,10 +101,44 @@ def run(ranges, trials, image, pixel_noise, seed, img_noise=2.0, blur=0.8):
                          bearing_rate=nbear / trials,
                          bearing_err_deg_median=stats(eb)[0], bearing_err_deg_p90=stats(eb)[1],
                          normal_rate=n_ok / trials, normal_err_deg_median=stats(en)[0],
-                         normal_err_deg_p90=stats(en)[1], wrong_branch=wrong,
+                         normal_err_deg_p90=stats(en)[1], wrong_branch=int(wrong),
                          normal_rate_prior=n_okp / trials, normal_err_deg_median_prior=stats(enp)[0],
-                         normal_err_deg_p90_prior=stats(enp)[1], wrong_branch_prior=wrongp))
+                         normal_err_deg_p90_prior=stats(enp)[1], wrong_branch_prior=int(wrongp)))
     return rows
+
+
+def ambiguity_study(seed: int = 3, noise: float = 0.5, trials: int = 300) -> dict:
+    """Wrong-branch decisions without a prior, single 30 cm marker (n = 4), tilts up to 60 deg: a plain
+    ratio test e1 >= 2 e0 against the default F-test with the 0.3 px floor."""
+    cam = V.Camera.default(R_BC=_rot([1, 0, 0], np.deg2rad(10)), p_BC=np.array([0.1, 0.0, 0.05]))
+    pad = V.Pad.aruco_grid(1, 1, 0.3, 0.0)
+    rng = np.random.default_rng(seed)
+    plain = [0, 0]
+    default = [0, 0]
+    poses = distinct = 0
+    for r in (1, 2, 3, 5, 7, 10, 15):
+        for _ in range(trials):
+            R, xi = random_pose(cam, rng, r, max_tilt=60.0)
+            _, n_true = V.true_bearing_normal(cam, R, xi)
+            uv, vis = V.project(cam, pad, R, xi)
+            pts = uv[vis] + rng.normal(0.0, noise, size=(int(vis.sum()), 2))
+            m = V.measure(cam, pad, pts, pad.ids[vis])
+            poses += 1
+            q = m.quality
+            if q.branch_angle_rad is None or q.branch_angle_rad < np.deg2rad(1):
+                continue
+            distinct += 1
+            c0, c1 = m.normal_candidates  # best reprojection first
+            best_is_true = angle_between(c0, n_true) < angle_between(c1, n_true)
+            e0, e1 = sorted([q.reprojection_error_px, q.reprojection_error_alt_px])
+            if e1 >= 2 * e0:
+                plain[0] += 1
+                plain[1] += not best_is_true
+            if q.decided_by == "reprojection":
+                default[0] += 1
+                default[1] += not best_is_true
+    return dict(poses=poses, distinct_branches=distinct, plain_ratio2_decided=plain[0], plain_ratio2_wrong=plain[1],
+                default_decided=default[0], default_wrong=default[1], noise_px=noise)
 
 
 def show(title, rows):
@@ -129,21 +163,34 @@ def main(argv=None) -> None:
     ap.add_argument("--image-trials", type=int, default=20, help="poses per range, rendered images (0: skip)")
     ap.add_argument("--pixel-noise", type=float, default=0.5, help="px, projected points")
     ap.add_argument("--seed", type=int, default=7)
+    ap.add_argument("--grid", type=int, default=2, help="pad = grid x grid markers")
+    ap.add_argument("--marker", type=float, default=0.25, help="marker side (m)")
+    ap.add_argument("--gap", type=float, default=0.05, help="gap between markers (m)")
+    ap.add_argument("--ambiguity-study", action="store_true",
+                    help="also count wrong-branch decisions of a plain ratio test vs the default (single marker)")
     ap.add_argument("--out", help="write the results as JSON")
     a = ap.parse_args(argv)
     ranges = [1, 2, 3, 5, 7, 10, 15, 20, 30]
     t0 = time.time()
-    pts = run(ranges, a.trials, False, a.pixel_noise, a.seed)
+    pad_kw = dict(grid=a.grid, marker=a.marker, gap=a.gap)
+    pts = run(ranges, a.trials, False, a.pixel_noise, a.seed, **pad_kw)
     show(f"projected landmarks + {a.pixel_noise} px noise, {a.trials} poses per range", pts)
     img = []
     if a.image_trials > 0:
-        img = run(ranges, a.image_trials, True, 0.0, a.seed)
+        t1 = time.time()
+        img = run(ranges, a.image_trials, True, 0.0, a.seed, **pad_kw)
+        per_frame = (time.time() - t1) / (a.image_trials * len(ranges))
         show(f"rendered 640x480 images (blur 0.8 px, noise 2 grey levels) -> detect (OpenCV) -> measure, "
-             f"{a.image_trials} poses per range", img)
+             f"{a.image_trials} poses per range ({1000 * per_frame:.0f} ms per frame incl. render)", img)
+    study = None
+    if a.ambiguity_study:
+        study = ambiguity_study()
+        print("ambiguity, single marker, 0.5 px, no prior:", study)
     print(f"({time.time() - t0:.1f} s)")
     if a.out:
         with open(a.out, "w") as fh:
-            json.dump(dict(setup=__doc__, pixel_noise_px=a.pixel_noise, seed=a.seed, points=pts, images=img), fh,
+            json.dump(dict(setup=__doc__, pad=pad_kw, pixel_noise_px=a.pixel_noise, seed=a.seed, points=pts, images=img,
+                           ambiguity_study=study), fh,
                       indent=1)
 
 

@@ -266,3 +266,14 @@ def test_rotation_between_antipodal_axes(a):
     Q = rotation_between(a, -a)
     np.testing.assert_allclose(Q @ a, -a, atol=1e-12, rtol=0)
     assert_rotation(Q)
+
+
+@pytest.mark.xfail(strict=True, reason="log_so3 divides by sin(t) = 0 for an exact half turn before overwriting "
+                                       "the result (lie.py:78-79): RuntimeWarnings on valid input")
+def test_log_at_exactly_pi_emits_no_warning():
+    import warnings
+
+    R = np.diag([1.0, -1.0, -1.0])  # rotation by pi about x
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        log_so3(R)

@@ -75,7 +75,7 @@ def log_so3(R: ArrayLike) -> Array:
     cos_t = np.clip(0.5 * (np.trace(Rf, axis1=-2, axis2=-1) - 1.0), -1.0, 1.0)
     theta = np.arctan2(sin_t, cos_t)
     small = theta < _SMALL
-    scale = np.where(small, 1.0 + theta * theta / 6.0, theta / np.where(small, 1.0, sin_t))
+    scale = np.where(small, 1.0 + theta * theta / 6.0, theta / np.where(small | (sin_t == 0.0), 1.0, sin_t))
     w = scale[:, None] * s
     near_pi = cos_t < -0.99  # t > ~172 deg
     if np.any(near_pi):

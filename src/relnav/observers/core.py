@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..lie import E3, exp_so3, hat, proj, rotation_between
+from ..lie import E3, exp_so3, proj, rotation_between
 from .params import ObserverParams
 
 Array = np.ndarray
@@ -64,6 +64,11 @@ class ObserverState:
     ``normal_err`` is the last ``1 - e3^T R_hat eta`` (drives ``gamma`` in ``S(t)``; 1 before any normal).
     ``t_bearing``/``t_normal`` are the times of the last consumed bearing/normal (NaN: none yet), ``t0`` the
     time origin; they give the interval ``dt_v`` a vision sample stands for.
+    ``b_gB``/``b_gT`` (gyro) and ``b_aB``/``b_aT`` (accelerometer) are the bias estimates of both IMUs in their
+    own frames (zero unless ``estimate_bias``); ``ups`` (3x6) is the sensitivity of the attitude error to the
+    gyro-bias errors used to adapt them.  ``p_tilt`` is the variance per axis of the tilt error used by the
+    normal's gate; ``gate`` counts, per batch member, (bearing outliers, normal outliers, flipped normals,
+    consecutive bearing rejections, consecutive normal rejections).
     """
 
     t: float
@@ -73,6 +78,13 @@ class ObserverState:
     P: Array
     normal_err: Array
     t0: float
+    b_gB: Array
+    b_gT: Array
+    b_aB: Array
+    b_aT: Array
+    p_tilt: Array
+    gate: Array
+    ups: Array
     t_bearing: float = float("nan")
     t_normal: float = float("nan")
     R_init: bool = True
@@ -96,7 +108,11 @@ def initial_state(params: ObserverParams, t0: float, R0: Array | None = None, xi
     xi = np.zeros(batch_shape + (3,)) if xi0 is None else np.array(np.broadcast_to(xi0, batch_shape + (3,)), float)
     v = np.zeros(batch_shape + (3,)) if v0 is None else np.array(np.broadcast_to(v0, batch_shape + (3,)), float)
     P = np.broadcast_to(params.P0, batch_shape + (params.n, params.n)).copy()
+    z3 = np.zeros(batch_shape + (3,))
     return ObserverState(t=float(t0), R=R, xi=xi, v=v, P=P, normal_err=np.ones(batch_shape), t0=float(t0),
+                         b_gB=z3, b_gT=z3.copy(), b_aB=z3.copy(), b_aT=z3.copy(),
+                         p_tilt=np.full(batch_shape, 0.25), gate=np.zeros(batch_shape + (5,), dtype=np.int64),
+                         ups=np.zeros(batch_shape + (3, 6)),
                          R_init=R0 is not None, xi_init=xi0 is not None)
 
 
@@ -165,6 +181,9 @@ def process_noise(params: ObserverParams, h: float, s_v: Array, b: Array | None)
         Q[..., 6, 0:3] = Q[..., 0:3, 6]
         Q[..., 6, 3:6] = Q[..., 3:6, 6]
         Q[..., 6, 6] = st * h
+    if params.estimate_bias:
+        i = params.i_bias
+        Q[..., i:i + 6, i:i + 6] = params.s_ba * h * np.eye(6)
     return Q
 
 
@@ -180,6 +199,8 @@ def propagate(state: ObserverState, params: ObserverParams, t1: float, imu0: Imu
     h = float(t1) - state.t
     if h == 0.0:
         return state
+    if params.estimate_bias:
+        imu0, imu1 = (correct_imu(imu0, state), correct_imu(imu1, state))
     GBm, GB, dVB, dXB = preintegrate(h, imu0.omega_B, imu1.omega_B, imu0.a_B, imu1.a_B)
     GTm, GT, dVT, dXT = preintegrate(h, imu0.omega_T, imu1.omega_T, imu0.a_T, imu1.a_T)
     R, xi, v = state.R, state.xi, state.v
@@ -209,10 +230,36 @@ def propagate(state: ObserverState, params: ObserverParams, t1: float, imu0: Imu
         Phi[..., 0:3, 6] = _mv(GBt, _mv(Rt, dXb))
         Phi[..., 6, 6] = 1.0
         b1 = _mv(_T(R1), c1)  # A_theta[3:6, 6] = R_hat^T a_T^x e3 at the step end
+    if params.estimate_bias:
+        # accelerometer-bias columns: v_tilde_dot = ... - b_aB_tilde + R_hat^T b_aT_tilde, i.e. in the frame
+        # frozen at the step start -int Gamma_B and +R_hat^T int Gamma_T (Simpson's rule, as for dV, dX)
+        i = params.i_bias
+        I3 = np.eye(3)
+        for G_m, G_e, sign, M, col in ((GBm, GB, -1.0, None, i), (GTm, GT, 1.0, Rt, i + 3)):
+            iG = (h / 6.0) * (I3 + 4.0 * G_m + G_e)
+            iiG = (h * h / 6.0) * (I3 + 2.0 * G_m)
+            if M is not None:
+                iG, iiG = M @ iG, M @ iiG
+            Phi[..., 3:6, col:col + 3] = sign * (GBt @ iG)
+            Phi[..., 0:3, col:col + 3] = sign * (GBt @ iiG)
+        Phi[..., i:i + 6, i:i + 6] = np.eye(6)
     a_Tm = 0.5 * (imu0.a_T + imu1.a_T)
     s_v = params.s_v * _gamma(state, params, a_Tm)
     P1 = _sym(Phi @ state.P @ _T(Phi) + process_noise(params, h, s_v, b1))
-    return state.replace(t=float(t1), R=R1, xi=xi1, v=v1, P=P1)
+    p_tilt = state.p_tilt + params.gyro_noise_density ** 2 * h
+    extra = {}
+    if params.estimate_bias:
+        # sensitivity of the attitude error eps (R_tilde ~ I + eps^x, target frame) to the gyro-bias errors:
+        # eps_dot = -w_T x eps + [R_hat, -I] (b_gB_tilde, b_gT_tilde) between normals
+        G = np.concatenate([R1, np.broadcast_to(-np.eye(3), R1.shape)], axis=-1)
+        extra["ups"] = _T(GT) @ state.ups + h * G
+    return state.replace(t=float(t1), R=R1, xi=xi1, v=v1, P=P1, p_tilt=p_tilt, **extra)
+
+
+def correct_imu(imu: ImuSample, state: ObserverState) -> ImuSample:
+    """Measured rates and specific forces minus the current bias estimates."""
+    return ImuSample(imu.omega_B - state.b_gB, imu.a_B - state.b_aB, imu.omega_T - state.b_gT,
+                     imu.a_T - state.b_aT)
 
 
 # ------------------------------------------------------------------------------------------ innovation
@@ -236,6 +283,82 @@ def normal_flow(R: Array, eta: Array, k_R: float, dt: float) -> tuple[Array, Arr
     return exp_so3(scale[..., None] * axis) @ R, 1.0 - c
 
 
+def tangent_basis(y: Array) -> Array:
+    """Orthonormal basis (..., 2, 3) of the plane orthogonal to the unit vectors ``y``."""
+    a = np.where(np.abs(y[..., :1]) < 0.9, np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0]))
+    e1 = np.cross(y, a)
+    e1 /= np.linalg.norm(e1, axis=-1, keepdims=True)
+    return np.stack([e1, np.cross(y, e1)], axis=-2)
+
+
+def _where(mask: Array, a: Array, b: Array) -> Array:
+    """Per-batch-member select of two arrays with trailing dimensions."""
+    m = np.asarray(mask)
+    return np.where(m.reshape(m.shape + (1,) * (np.ndim(a) - m.ndim)), a, b)
+
+
+# gate counter slots in ObserverState.gate
+G_BEARING_OUTLIER, G_NORMAL_OUTLIER, G_NORMAL_FLIPPED, G_BEARING_RUN, G_NORMAL_RUN = range(5)
+
+
+def _count(gate: Array, rejected: Array, slot: int, run_slot: int, reason: Array | None = None) -> Array:
+    g = gate.copy()
+    g[..., slot] += rejected if reason is None else reason
+    g[..., run_slot] = np.where(rejected, g[..., run_slot] + 1, 0)
+    return g
+
+
+def normal_update(state: ObserverState, params: ObserverParams, eta: Array, dt: float) -> ObserverState:
+    """Attitude correction by one normal sample (eqs. R_observer, sigma_R), with the optional gyro-bias integral
+    terms and the optional gate.
+
+    With ``estimate_bias`` the innovation ``s = (R_hat eta) x e3`` also adapts the gyro biases through the
+    sensitivity ``Upsilon`` of the attitude error to them (an adaptive observer, docs/biases.md):
+    ``b <- b - k_bias dt Upsilon^T s`` and ``R_hat <- exp(-(Upsilon db)^x) R_hat``.  With ``gating`` the angle between ``R_hat eta`` and
+    ``e3`` is tested against its predicted variance ``p_tilt + normal_noise^2`` (chi-square, 2 dof); a rejected
+    sample whose mirror image about the predicted line of sight, or whose opposite, passes is counted as a
+    flipped normal (the planar-pose ambiguity).
+    """
+    R = state.R
+    r = _mv(R, eta)
+    s_inn = np.cross(r, E3)
+    R1, nerr = normal_flow(R, eta, params.k_R, dt)
+    f2 = np.exp(-4.0 * params.k_R * dt)  # squared contraction of the linearised error per sample
+    var = state.p_tilt + params.normal_noise ** 2
+    p_tilt = f2 * state.p_tilt + (1.0 - np.sqrt(f2)) ** 2 * params.normal_noise ** 2
+    gate = state.gate
+    accept = np.ones(state.batch_shape, dtype=bool)
+    if params.gating:
+        def nis(e: Array) -> Array:
+            rr = _mv(R, e)
+            return np.arctan2(np.linalg.norm(np.cross(rr, E3), axis=-1), rr[..., 2]) ** 2 / var
+
+        ok = nis(eta) <= params.gate_chi2
+        y = state.xi + np.asarray(params.p_BC)
+        y = y / np.maximum(np.linalg.norm(y, axis=-1, keepdims=True), 1e-12)
+        mirror = 2.0 * np.sum(y * eta, axis=-1, keepdims=True) * y - eta
+        flipped = ~ok & ((nis(mirror) <= params.gate_chi2) | (nis(-eta) <= params.gate_chi2))
+        force = ~ok & (gate[..., G_NORMAL_RUN] + 1 >= params.gate_reacquire)
+        accept = ok | force
+        rejected = ~accept
+        gate = _count(gate, rejected, G_NORMAL_OUTLIER, G_NORMAL_RUN, rejected & ~flipped)
+        gate[..., G_NORMAL_FLIPPED] += rejected & flipped
+        p_tilt = np.where(force, 0.25, p_tilt)  # re-acquired: the tilt is uncertain again
+    out = dict(R=_where(accept, R1, R), normal_err=np.where(accept, nerr, state.normal_err),
+               p_tilt=np.where(accept, p_tilt, state.p_tilt), gate=gate)
+    if params.estimate_bias:
+        ups = state.ups
+        db = -(params.k_bias * dt) * accept[..., None] * _mv(_T(ups), s_inn)
+        out["b_gB"] = state.b_gB + db[..., 0:3]
+        out["b_gT"] = state.b_gT + db[..., 3:6]
+        out["R"] = exp_so3(-_mv(ups, db)) @ out["R"]
+        # the proportional correction contracts the tilt part of eps by f = e^(-2 k_R dt)
+        Pi = proj(E3)
+        shrink = np.eye(3) - (1.0 - np.sqrt(f2)) * Pi
+        out["ups"] = _where(accept, shrink @ ups, ups)
+    return state.replace(**out)
+
+
 def bearing_update(state: ObserverState, params: ObserverParams, y: Array, dt: float) -> ObserverState:
     """Riccati correction by the bearing (eqs. sigma_pv, pv output) in discrete Kalman form.
 
@@ -243,7 +366,9 @@ def bearing_update(state: ObserverState, params: ObserverParams, y: Array, dt: f
     seconds, so its covariance is ``(D dt)^-1 I3`` and ``C P C^T + (D dt)^-1`` is invertible although ``C`` has
     rank 2.  Joseph form keeps ``P`` symmetric positive definite.  For the coupled observer the 7th component
     of the correction is the yaw angle ``sigma_theta`` applied as ``R_hat <- exp(-sigma_theta e3^x) R_hat``
-    (eq. attitude_obs_theta).
+    (eq. attitude_obs_theta); with ``estimate_bias`` the last six are the accelerometer biases.
+    With ``gating`` the innovation, which lies in the tangent plane of ``y``, is tested in a 2-D basis of that
+    plane against ``pi_y P_xixi pi_y + (D dt)^-1 pi_y`` (chi-square, 2 dof).
     """
     if dt <= 0.0:
         return state
@@ -251,19 +376,41 @@ def bearing_update(state: ObserverState, params: ObserverParams, y: Array, dt: f
     P = state.P
     Pi = proj(y)
     r_d = 1.0 / (params.D * dt)
+    z = -_mv(Pi, state.xi + np.asarray(params.p_BC))
+    gate = state.gate
+    accept = None
+    if params.gating:
+        Bt = tangent_basis(y)
+        z2 = _mv(Bt, z)
+        S2 = Bt @ P[..., 0:3, 0:3] @ _T(Bt) + r_d * np.eye(2)
+        nis = np.sum(z2 * np.linalg.solve(S2, z2[..., None])[..., 0], axis=-1)
+        ok = nis <= params.gate_chi2
+        force = ~ok & (gate[..., G_BEARING_RUN] + 1 >= params.gate_reacquire)
+        accept = ok | force
+        gate = _count(gate, ~accept, G_BEARING_OUTLIER, G_BEARING_RUN)
+        if np.any(force):  # re-acquisition: re-open the gain so a drifted estimate can be pulled back
+            P = P + force[..., None, None] * params.P0
+        if not np.any(accept):
+            return state.replace(gate=gate)
     PCt = P[..., :, 0:3] @ Pi  # P C^T, (n, 3)
     Sinn = Pi @ P[..., 0:3, 0:3] @ Pi + r_d * np.eye(3)
     K = _T(np.linalg.solve(Sinn, _T(PCt)))  # Sinn symmetric
-    z = -_mv(Pi, state.xi + np.asarray(params.p_BC))
     dx = _mv(K, z)
     KC = np.zeros(state.batch_shape + (n, n))
     KC[..., :, 0:3] = K @ Pi
     IKC = np.eye(n) - KC
     P1 = _sym(IKC @ P @ _T(IKC) + r_d * (K @ _T(K)))
-    R = state.R
+    out: dict[str, Array] = dict(xi=state.xi + dx[..., 0:3], v=state.v + dx[..., 3:6], P=P1)
     if params.coupled:
-        R = exp_so3(-dx[..., 6, None] * E3) @ R
-    return state.replace(xi=state.xi + dx[..., 0:3], v=state.v + dx[..., 3:6], P=P1, R=R)
+        out["R"] = exp_so3(-dx[..., 6, None] * E3) @ state.R
+    if params.estimate_bias:
+        i = params.i_bias
+        out["b_aB"] = state.b_aB + dx[..., i:i + 3]
+        out["b_aT"] = state.b_aT + dx[..., i + 3:i + 6]
+    if accept is not None:
+        old = dict(xi=state.xi, v=state.v, P=state.P, R=state.R, b_aB=state.b_aB, b_aT=state.b_aT)
+        out = {k: _where(accept, val, old[k]) for k, val in out.items()}
+    return state.replace(gate=gate, **out)
 
 
 def _dt_since(state: ObserverState, t_last: float, params: ObserverParams) -> float:
@@ -285,15 +432,13 @@ def fuse_vision(state: ObserverState, params: ObserverParams, bearing: Array | N
         eta = np.asarray(normal, dtype=float)
         if not s.R_init:
             s = s.replace(R=np.broadcast_to(rotation_between(eta, E3), s.R.shape).copy(), R_init=True)
-        R1, nerr = normal_flow(s.R, eta, params.k_R, _dt_since(s, s.t_normal, params))
-        s = s.replace(R=R1, normal_err=np.broadcast_to(nerr, s.batch_shape).copy(), t_normal=s.t)
+        s = normal_update(s, params, eta, _dt_since(s, s.t_normal, params)).replace(t_normal=s.t)
     if bearing is not None:
         y = np.asarray(bearing, dtype=float)
         if not s.xi_init:
             xi = params.init_range * y - np.asarray(params.p_BC)
             s = s.replace(xi=np.broadcast_to(xi, s.xi.shape).copy(), xi_init=True)
-        s = bearing_update(s, params, y, _dt_since(s, s.t_bearing, params))
-        s = s.replace(t_bearing=s.t)
+        s = bearing_update(s, params, y, _dt_since(s, s.t_bearing, params)).replace(t_bearing=s.t)
     return s
 
 

@@ -12,6 +12,7 @@ from typing import Callable
 
 import numpy as np
 
+from ..errors import InputError
 from .core import ImuSample, ObserverState, fuse_vision, initial_state, propagate
 from .params import ObserverParams
 
@@ -26,6 +27,63 @@ class Timeline:
     imu: Array  # (K, 4, 3): omega_B, a_B, omega_T, a_T
     vis: Array  # (K,) int
     is_imu: Array  # (K,) bool: an IMU sample time (recorded in the output)
+
+
+def _check_directions(x: Array | None, name: str, n: int) -> Array | None:
+    """NaN rows are 'no measurement'; others must be within 10% of unit length (then normalised)."""
+    if x is None:
+        return None
+    x = np.array(x, dtype=float)
+    if x.shape[:1] != (n,) or x.shape[-1] != 3:
+        raise InputError(f"expected shape ({n}, ..., 3), got {x.shape}", where=name)
+    if np.any(np.isinf(x)):
+        raise InputError("infinite value", where=name)
+    nrm = np.linalg.norm(x, axis=-1, keepdims=True)
+    ok = np.isfinite(nrm)
+    bad = ok & (np.abs(nrm - 1.0) > 0.1)
+    if np.any(bad):
+        i = int(np.nonzero(bad.reshape(n, -1).any(axis=1))[0][0])
+        raise InputError(f"sample {i} has length {float(nrm.reshape(n, -1)[i].max()):.3g}, not within 10% of 1",
+                         where=name)
+    return np.where(ok, x / np.where(ok, nrm, 1.0), np.nan)
+
+
+def validate_streams(params: ObserverParams, t_imu: Array, imu: tuple[Array, ...], t_vis: Array | None,
+                     bearing: Array | None, normal: Array | None) -> tuple[Array, tuple[Array, ...], Array | None,
+                                                                            Array | None, Array | None]:
+    """The checks of the streaming classes, on whole arrays: shapes, finite IMU values, strictly increasing
+    times, IMU gaps at most ``max_imu_gap``, vision times inside the IMU span, directions near unit length."""
+    t = np.asarray(t_imu, dtype=float)
+    if t.ndim != 1 or len(t) < 1:
+        raise InputError(f"IMU times must be a 1-D array, got shape {t.shape}", where="t")
+    if not np.all(np.isfinite(t)):
+        raise InputError("non-finite IMU time", where="t")
+    dt = np.diff(t)
+    if np.any(dt <= 0):
+        i = int(np.nonzero(dt <= 0)[0][0]) + 1
+        raise InputError(f"IMU time {t[i]!r} at sample {i} is not after the previous one", where="t")
+    if np.any(dt > params.max_imu_gap):
+        i = int(np.nonzero(dt > params.max_imu_gap)[0][0]) + 1
+        raise InputError(f"IMU gap of {dt[i - 1]:.3g} s before sample {i} exceeds max_imu_gap", where="t")
+    out = []
+    for name, x in zip(("omega_B", "a_B", "omega_T", "a_T"), imu):
+        a = np.asarray(x, dtype=float)
+        if a.shape != (len(t), 3):
+            raise InputError(f"expected shape ({len(t)}, 3), got {a.shape}", where=name)
+        if not np.all(np.isfinite(a)):
+            raise InputError(f"non-finite value at sample {int(np.nonzero(~np.isfinite(a))[0][0])}", where=name)
+        out.append(a)
+    if t_vis is not None:
+        t_vis = np.asarray(t_vis, dtype=float)
+        if t_vis.ndim != 1 or not np.all(np.isfinite(t_vis)):
+            raise InputError("vision times must be a finite 1-D array", where="t_vis")
+        if np.any(np.diff(t_vis) <= 0):
+            raise InputError("vision times must be strictly increasing", where="t_vis")
+        if len(t_vis) and (t_vis[0] < t[0] or t_vis[-1] > t[-1]):
+            raise InputError("vision times outside the span of the IMU samples", where="t_vis")
+        bearing = _check_directions(bearing, "bearing", len(t_vis))
+        normal = _check_directions(normal, "normal", len(t_vis))
+    return t, tuple(out), t_vis, bearing, normal
 
 
 def build_timeline(t_imu: Array, omega_B: Array, a_B: Array, omega_T: Array, a_T: Array,
@@ -70,10 +128,12 @@ def run_offline(params: ObserverParams, t_imu: Array, omega_B: Array, a_B: Array
                 callback: Callable[[int, ObserverState], None] | None = None) -> History:
     """Run the observer of ``params`` over the streams; record the estimate at every ``record_every``-th IMU time.
 
-    ``bearing``/``normal`` are (M, 3) or, per batch member, (M, *batch_shape, 3); a row with a non-finite
-    value (in any batch member) is no measurement.  Initial values may carry the batch shape.
+    ``bearing``/``normal`` are (M, 3) or, per batch member, (M, *batch_shape, 3); a row with a NaN (in any
+    batch member) is no measurement.  Inputs are validated as by the streaming classes (InputError).  Initial values may carry the batch shape.
     """
-    tl = build_timeline(t_imu, omega_B, a_B, omega_T, a_T, t_vis)
+    t_imu, imu, t_vis, bearing, normal = validate_streams(params, t_imu, (omega_B, a_B, omega_T, a_T), t_vis,
+                                                          bearing, normal)
+    tl = build_timeline(t_imu, *imu, t_vis)
     state = initial_state(params, tl.t[0], R0, xi0, v0, batch_shape)
     ok_b = ok_n = None
     if bearing is not None:

@@ -47,10 +47,28 @@ class ObserverParams:
     max_imu_gap: float = 0.5
     #: camera centre in the body frame (lever arm) [m]; output equation pi_y (xi + p_BC) = 0
     p_BC: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    #: estimate IMU biases (docs/biases.md): gyro biases by integral terms of the attitude filter, accelerometer
+    #: biases as 6 extra states of the Riccati observer
+    estimate_bias: bool = False
+    #: adaptation gain of the gyro-bias estimates (docs/biases.md) [1/s]
+    k_bias: float = 5.0
+    #: initial covariance and random-walk density of the accelerometer-bias states [(m/s^2)^2, (m/s^2)^2/s]
+    p0_ba: float = 0.05
+    s_ba: float = 1e-6
+    #: outlier gating of vision innovations (chi-square test with 2 degrees of freedom in the tangent plane)
+    gating: bool = False
+    #: chi-square threshold (2 dof): 13.8 is the 99.9% quantile
+    gate_chi2: float = 13.8
+    #: after this many consecutive rejections a sample is accepted anyway (re-acquisition; P is re-opened)
+    gate_reacquire: int = 20
+    #: angular noise of the normal per tangent axis [rad], for its gate
+    normal_noise: float = 0.02
+    #: gyro noise density of both IMUs together [rad/s/sqrt(Hz)]: growth of the tilt variance for the gate
+    gyro_noise_density: float = 0.005
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
-            if f.name in ("coupled", "gamma_rule", "p_BC"):
+            if f.name in ("coupled", "gamma_rule", "p_BC", "estimate_bias", "gating"):
                 continue
             val = getattr(self, f.name)
             if not isinstance(val, (int, float)) or isinstance(val, bool) or not np.isfinite(val):
@@ -59,19 +77,30 @@ class ObserverParams:
         for name in positive:
             if getattr(self, name) <= 0:
                 raise InputError(f"must be > 0, got {getattr(self, name)!r}", where=name)
-        for name in ("s_xi", "s_v", "s_theta", "gamma_floor"):
+        for name in ("s_xi", "s_v", "s_theta", "gamma_floor", "k_bias", "p0_ba", "s_ba",
+                     "gate_chi2", "normal_noise", "gyro_noise_density"):
             if getattr(self, name) < 0:
                 raise InputError(f"must be >= 0, got {getattr(self, name)!r}", where=name)
         object.__setattr__(self, "p_BC", tuple(float(x) for x in _vec3(self.p_BC, "p_BC")))
+        if not isinstance(self.gate_reacquire, int) or isinstance(self.gate_reacquire, bool) \
+                or self.gate_reacquire < 1:
+            raise InputError(f"must be an integer >= 1, got {self.gate_reacquire!r}", where="gate_reacquire")
 
     @property
     def n(self) -> int:
-        """Dimension of the Riccati state: 6 for ``(xi, v)``, 7 with the yaw error ``theta``."""
-        return 7 if self.coupled else 6
+        """Dimension of the Riccati state ``(xi, v[, theta][, b_aB, b_aT])``: 6, 7 with the yaw error of the
+        coupled observer, +6 with the accelerometer biases."""
+        return 6 + int(self.coupled) + 6 * int(self.estimate_bias)
+
+    @property
+    def i_bias(self) -> int:
+        """Index of the first accelerometer-bias state (``b_aB`` then ``b_aT``)."""
+        return 6 + int(self.coupled)
 
     @property
     def P0(self) -> np.ndarray:
         d = [self.p0_xi] * 3 + [self.p0_v] * 3 + ([self.p0_theta] if self.coupled else [])
+        d += [self.p0_ba] * 6 if self.estimate_bias else []
         return np.diag(d)
 
     @classmethod

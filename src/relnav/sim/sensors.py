@@ -35,6 +35,9 @@ class ImuNoise:
     accel_density: float = 0.0
     gyro_bias: tuple[float, float, float] = (0.0, 0.0, 0.0)
     accel_bias: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    #: bias random walks [rad/s^2/sqrt(Hz)], [m/s^3/sqrt(Hz)]
+    gyro_bias_rw: float = 0.0
+    accel_bias_rw: float = 0.0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "gyro_bias", _v3(self.gyro_bias))
@@ -49,6 +52,12 @@ class SensorConfig:
     range (the paper's hierarchical measurements: the bearing is robust far away, the normal needs a clearly
     visible pad).  ``dropouts`` are ``(start, end)`` intervals [s] without any vision.
     ``bearing_noise``/``normal_noise`` are angular standard deviations per tangent axis [rad].
+    ``outlier_rate``: fraction of vision samples whose bearing and normal are replaced by random directions;
+    ``flip_rate``: fraction whose normal is replaced by its mirror image about the line of sight (the planar
+    pose ambiguity).  Timing (issue "real-world timing"): ``target_imu_rate`` (default: ``imu_rate``),
+    ``imu_jitter`` (std of time-stamp jitter of both IMUs [s]), ``target_link_delay`` (arrival delay of the
+    target IMU [s]), ``vision_latency`` (min, max) arrival delay of vision [s], ``dropout_rate`` (fraction of
+    vision samples lost at random).
     """
 
     imu_rate: float = 200.0
@@ -60,10 +69,21 @@ class SensorConfig:
     normal_noise: float = 0.0
     normal_max_range: float = float("inf")
     dropouts: tuple[tuple[float, float], ...] = ()
+    outlier_rate: float = 0.0
+    flip_rate: float = 0.0
+    target_imu_rate: float = 0.0
+    imu_jitter: float = 0.0
+    target_link_delay: float = 0.0
+    vision_latency: tuple[float, float] = (0.0, 0.0)
+    dropout_rate: float = 0.0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "p_BC", _v3(self.p_BC))
         object.__setattr__(self, "dropouts", tuple((float(a), float(b)) for a, b in self.dropouts))
+        object.__setattr__(self, "vision_latency", tuple(float(x) for x in self.vision_latency))
+        for name in ("outlier_rate", "flip_rate", "dropout_rate"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"{name} must be in [0, 1]")
         if self.imu_rate <= 0 or self.vision_rate <= 0:
             raise ValueError("rates must be positive")
 
@@ -88,6 +108,13 @@ class SimData:
     xi: Array
     v: Array
     p_BC: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    #: when the target IMU has its own clock: its sample times (then omega_T, a_T are sampled there)
+    t_T: Array | None = None
+    #: arrival times of the target IMU samples and of the vision samples (for streaming replays)
+    t_T_arrival: Array | None = None
+    t_vis_arrival: Array | None = None
+    #: index of vision samples replaced by outliers / flipped normals
+    outliers: Array | None = None
 
 
 def relative_truth(uav: Kinematics, tgt: Kinematics) -> tuple[Array, Array, Array]:
@@ -107,9 +134,16 @@ def perturb_direction(u: Array, sigma: float, rng: np.random.Generator) -> Array
     return np.einsum("nij,nj->ni", exp_so3(w), u)
 
 
+def _random_walk(n: int, density: float, rate: float, rng: np.random.Generator) -> Array:
+    if density <= 0:
+        return np.zeros((n, 3))
+    return np.cumsum(rng.normal(scale=density / np.sqrt(rate), size=(n, 3)), axis=0)
+
+
 def _imu(kin: Kinematics, noise: ImuNoise, rate: float, rng: np.random.Generator) -> tuple[Array, Array]:
-    omega = kin.omega + np.asarray(noise.gyro_bias)
-    acc = kin.specific_force + np.asarray(noise.accel_bias)
+    n = len(kin.t)
+    omega = kin.omega + np.asarray(noise.gyro_bias) + _random_walk(n, noise.gyro_bias_rw, rate, rng)
+    acc = kin.specific_force + np.asarray(noise.accel_bias) + _random_walk(n, noise.accel_bias_rw, rate, rng)
     sq = np.sqrt(rate)
     if noise.gyro_density > 0:
         omega = omega + rng.normal(scale=noise.gyro_density * sq, size=omega.shape)
@@ -129,10 +163,23 @@ def simulate(uav: BodyMotion, target: BodyMotion, duration: float, sensors: Sens
     rng = np.random.default_rng(seed)
     n = int(np.floor(duration * sensors.imu_rate + 1e-9)) + 1
     t = np.arange(n) / sensors.imu_rate
+    if sensors.imu_jitter > 0:
+        t = _jitter(t, sensors.imu_jitter, 1.0 / sensors.imu_rate, rng)
     ku, kt = uav.sample(t), target.sample(t)
     R, xi, v = relative_truth(ku, kt)
     omega_B, a_B = _imu(ku, sensors.uav_imu, sensors.imu_rate, rng)
-    omega_T, a_T = _imu(kt, sensors.target_imu, sensors.imu_rate, rng)
+    t_T = t_T_arr = None
+    own_clock = (sensors.target_imu_rate and sensors.target_imu_rate != sensors.imu_rate) \
+        or sensors.imu_jitter > 0 or sensors.target_link_delay > 0
+    if own_clock:
+        rate_T = sensors.target_imu_rate or sensors.imu_rate
+        t_T = np.arange(int(np.floor(duration * rate_T + 1e-9)) + 1) / rate_T
+        if sensors.imu_jitter > 0:
+            t_T = _jitter(t_T, sensors.imu_jitter, 1.0 / rate_T, rng)
+        omega_T, a_T = _imu(target.sample(t_T), sensors.target_imu, rate_T, rng)
+        t_T_arr = t_T + sensors.target_link_delay
+    else:
+        omega_T, a_T = _imu(kt, sensors.target_imu, sensors.imu_rate, rng)
 
     m = int(np.floor(duration * sensors.vision_rate + 1e-9)) + 1
     t_vis = np.arange(m) / sensors.vision_rate
@@ -145,10 +192,35 @@ def simulate(uav: BodyMotion, target: BodyMotion, duration: float, sensors: Sens
     rng_v = np.linalg.norm(cam, axis=-1)
     bearing = perturb_direction(cam / rng_v[:, None], sensors.bearing_noise, rng)
     normal = perturb_direction(np.swapaxes(Rv, -1, -2)[:, :, 2], sensors.normal_noise, rng)
+    bad = np.zeros(m, dtype=bool)
+    if sensors.outlier_rate > 0:
+        bad = rng.random(m) < sensors.outlier_rate
+        k = int(bad.sum())
+        rnd = rng.normal(size=(2, k, 3))
+        bearing[bad] = rnd[0] / np.linalg.norm(rnd[0], axis=-1, keepdims=True)
+        normal[bad] = rnd[1] / np.linalg.norm(rnd[1], axis=-1, keepdims=True)
+    if sensors.flip_rate > 0:
+        flip = (rng.random(m) < sensors.flip_rate) & ~bad
+        y = cam[flip] / rng_v[flip, None]
+        eta = normal[flip]
+        normal[flip] = 2.0 * np.sum(y * eta, axis=-1, keepdims=True) * y - eta
+        bad |= flip
     lost = np.zeros(m, dtype=bool)
     for a, b in sensors.dropouts:
         lost |= (t_vis >= a) & (t_vis < b)
+    if sensors.dropout_rate > 0:
+        lost |= rng.random(m) < sensors.dropout_rate
     bearing[lost] = np.nan
     normal[lost | (rng_v > sensors.normal_max_range)] = np.nan
+    lo, hi = sensors.vision_latency
+    t_vis_arr = t_vis + (rng.uniform(lo, hi, size=m) if hi > lo else lo) if (lo or hi) else None
     return SimData(t=t, omega_B=omega_B, a_B=a_B, omega_T=omega_T, a_T=a_T, t_vis=t_vis, bearing=bearing,
-                   normal=normal, R=R, xi=xi, v=v, p_BC=sensors.p_BC)
+                   normal=normal, R=R, xi=xi, v=v, p_BC=sensors.p_BC, t_T=t_T, t_T_arrival=t_T_arr,
+                   t_vis_arrival=t_vis_arr, outliers=np.nonzero(bad)[0])
+
+
+def _jitter(t: Array, std: float, period: float, rng: np.random.Generator) -> Array:
+    """Time stamps with Gaussian jitter, clipped so they stay strictly increasing."""
+    tj = t + np.clip(rng.normal(scale=std, size=t.shape), -0.45 * period, 0.45 * period)
+    tj[0] = t[0]
+    return tj

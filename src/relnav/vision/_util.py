@@ -13,6 +13,11 @@ except ImportError:  # pragma: no cover - only without relnav.errors
     class InputError(ValueError):  # type: ignore[no-redef]
         """Bad argument type or shape."""
 
+        def __init__(self, message: str, *, where: str | None = None, row: int | None = None) -> None:
+            super().__init__(message)
+            self.where = where
+            self.row = row
+
 
 _CV2: ModuleType | None = None
 

@@ -328,7 +328,8 @@ def _ippe(cam: Camera, X: np.ndarray, uv: np.ndarray, xy: np.ndarray, refine: bo
 
 
 # ---------------------------------------------------------------------------------------------- main
-def _check_inputs(cam: Camera, pad: Pad, image_points, ids, normal_prior):
+def _check_inputs(cam: Camera, pad: Pad, image_points: object, ids: object,
+                  normal_prior: object) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     if not isinstance(cam, Camera):
         raise InputError(f"cam must be a relnav.vision.Camera, got {type(cam).__name__}", where="cam")
     if not isinstance(pad, Pad):
@@ -402,6 +403,8 @@ def measure(
         arguments of the wrong type or shape.
     """
     cfg = MeasureConfig() if config is None else config
+    if not isinstance(cfg, MeasureConfig):
+        raise InputError("config must be a relnav.vision.MeasureConfig", where="config")
     uv, id_arr, prior = _check_inputs(cam, pad, image_points, ids, normal_prior)
     n_input = len(uv)
     notes: list[str] = []
@@ -447,7 +450,7 @@ def measure(
 
     base = dict(counts_kw, bearing_method=method, spread_px=spread, aspect=aspect)
 
-    def done(reason: str | None, **kw) -> VisionMeasurement:
+    def done(reason: str | None, **kw: object) -> VisionMeasurement:
         q = MeasurementQuality(**base, normal_dropped=reason, notes=tuple(notes),
                                **{k: v for k, v in kw.items() if k in MeasurementQuality.__dataclass_fields__})
         return VisionMeasurement(_ro(bearing), kw.get("normal"), q, kw.get("attitude"), kw.get("position"),
