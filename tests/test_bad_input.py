@@ -359,9 +359,10 @@ def test_input_error_is_value_error():
 # ---------------------------------------------------------------------------------------------- run_offline
 #
 # errors.py promises: "Every error a user can trigger with bad data is an InputError ... raised before any
-# state is touched".  The streaming classes keep that promise; run_offline (the driver of `relnav estimate`
-# and the Monte Carlo engine) validates nothing: the cases below currently run to completion and return
-# NaN or silently wrong estimates.
+# state is touched".  run_offline (the driver of `relnav estimate` and the Monte Carlo engine) must apply the
+# streaming classes' checks to whole arrays.  (At the start of this work it validated nothing: NaN IMU values,
+# swapped time stamps, a 5 s IMU hole and 3x-long bearings all ran to completion with NaN or garbage output;
+# fixed in offline.validate_streams while these tests were written.)
 
 
 def _offline(**over):
@@ -381,44 +382,83 @@ def test_offline_good_input_runs():
     assert np.all(np.isfinite(h.final.xi))
 
 
-OFFLINE_XFAIL = "run_offline does not validate its inputs (no InputError; see report)"
-
-
-@pytest.mark.xfail(strict=True, reason=OFFLINE_XFAIL)
 def test_offline_nan_imu_is_input_error():
     w = data().omega_B.copy()
-    w[50, 1] = np.nan  # today: the whole estimate after t = 0.25 s becomes NaN, silently
+    w[50, 1] = np.nan
     with pytest.raises(InputError):
         _offline(omega_B=w)
 
 
-@pytest.mark.xfail(strict=True, reason=OFFLINE_XFAIL)
 def test_offline_non_increasing_imu_time_is_input_error():
     t = data().t.copy()
-    t[[50, 51]] = t[[51, 50]]  # today: union1d sorts the times, the samples stay swapped, silently
+    t[[50, 51]] = t[[51, 50]]
     with pytest.raises(InputError):
         _offline(t_imu=t)
 
 
-@pytest.mark.xfail(strict=True, reason=OFFLINE_XFAIL)
 def test_offline_imu_gap_beyond_max_imu_gap_is_input_error():
     d = data()
-    t = np.r_[d.t[:100], d.t[100:] + 5.0]  # a 5 s hole: today integrated blindly (xi error ~100 m)
+    t = np.r_[d.t[:100], d.t[100:] + 5.0]  # a 5 s hole
     with pytest.raises(InputError):
         _offline(t_imu=t, t_vis=None, bearing=None, normal=None)
 
 
-@pytest.mark.xfail(strict=True, reason=OFFLINE_XFAIL)
 def test_offline_non_unit_bearing_beyond_ten_percent_is_input_error():
-    # today: used as is; proj(3 y) = I - 9 y y^T is not a projector and the estimate is garbage
+    # proj(3 y) = I - 9 y y^T is not a projector: must be refused, not used
     with pytest.raises(InputError):
         _offline(bearing=3.0 * data().bearing)
 
 
-@pytest.mark.xfail(strict=True, reason=OFFLINE_XFAIL + " (directions within 10% are not normalised)")
 def test_offline_non_unit_within_ten_percent_is_normalised():
     d = data()
     h1 = _offline(bearing=1.05 * d.bearing, normal=0.96 * d.normal)
     h0 = _offline()
     np.testing.assert_allclose(h1.final.xi, h0.final.xi, atol=1e-12)
     np.testing.assert_allclose(h1.final.R, h0.final.R, atol=1e-12)
+
+
+@pytest.mark.parametrize("case", ["inf_a_T", "short_a_B", "t_2d", "t_vis_after_imu", "t_vis_before_imu",
+                                  "t_vis_not_increasing", "bearing_rows", "normal_inf", "zero_bearing"])
+def test_offline_other_bad_input(case):
+    d = data()
+    over = {}
+    if case == "inf_a_T":
+        a = d.a_T.copy()
+        a[3, 2] = np.inf
+        over = dict(a_T=a)
+    elif case == "short_a_B":
+        over = dict(a_B=d.a_B[:-1])
+    elif case == "t_2d":
+        over = dict(t_imu=d.t[:, None])
+    elif case == "t_vis_after_imu":
+        over = dict(t_vis=d.t_vis + 0.5)
+    elif case == "t_vis_before_imu":
+        over = dict(t_vis=d.t_vis - 0.5)
+    elif case == "t_vis_not_increasing":
+        tv = d.t_vis.copy()
+        tv[[3, 4]] = tv[[4, 3]]
+        over = dict(t_vis=tv)
+    elif case == "bearing_rows":
+        over = dict(bearing=d.bearing[:-1])
+    elif case == "normal_inf":
+        n = d.normal.copy()
+        n[2, 0] = np.inf
+        over = dict(normal=n)
+    elif case == "zero_bearing":
+        b = d.bearing.copy()
+        b[5] = 0.0
+        over = dict(bearing=b)
+    with pytest.raises(InputError):
+        _offline(**over)
+
+
+def test_offline_nan_vision_rows_are_no_measurement():
+    # NaN rows stay 'no measurement' (documented): accepted, finite result, and they really were left out
+    d = data()
+    b = d.bearing.copy()
+    b[10:20] = np.nan
+    h1 = _offline(bearing=b)
+    h0 = _offline()
+    assert np.all(np.isfinite(h1.final.xi)) and np.all(np.isfinite(h1.final.P))
+    assert not np.allclose(h1.final.P, h0.final.P, atol=0, rtol=1e-12)
+    np.testing.assert_array_equal(h1.final.R, h0.final.R)  # the cascade attitude uses the normal only

@@ -268,9 +268,8 @@ def test_rotation_between_antipodal_axes(a):
     assert_rotation(Q)
 
 
-@pytest.mark.xfail(strict=True, reason="log_so3 divides by sin(t) = 0 for an exact half turn before overwriting "
-                                       "the result (lie.py:78-79): RuntimeWarnings on valid input")
 def test_log_at_exactly_pi_emits_no_warning():
+    # was a bug: sin(t) = 0 divided before the result was overwritten (RuntimeWarnings); fixed in lie.py
     import warnings
 
     R = np.diag([1.0, -1.0, -1.0])  # rotation by pi about x

@@ -119,12 +119,27 @@ def cmd_estimate(args: argparse.Namespace) -> int:
     has_n = np.isfinite(log.normal).all(axis=1)
     vis = has_b | has_n
     t1 = time.perf_counter()
-    h = run_offline(params, log.t, log.omega_B, log.a_B, log.omega_T, log.a_T, log.t[vis], log.bearing[vis],
-                    log.normal[vis], R0=R0, xi0=xi0, v0=v0)
+    if log.synchronous:
+        h = run_offline(params, log.t, log.omega_B, log.a_B, log.omega_T, log.a_T, log.t[vis], log.bearing[vis],
+                        log.normal[vis], R0=R0, xi0=xi0, v0=v0)
+        mode = "synchronous"
+    else:  # separate streams and/or late vision: the streaming observer, fed in arrival order
+        from .observers.replay import replay
+        from .observers.streaming import CascadeObserver, CoupledObserver
+
+        cls = CoupledObserver if args.observer == "coupled" else CascadeObserver
+        obs = cls(R0, xi0, v0, max_delay=args.max_delay, **gains)
+        u, g = log.has_uav, log.has_target
+        arr = None if log.t_arrival is None else np.where(np.isnan(log.t_arrival), log.t, log.t_arrival)[vis]
+        h = replay(obs, log.t[u], log.omega_B[u], log.a_B[u], log.t[g], log.omega_T[g], log.a_T[g], log.t[vis],
+                   log.bearing[vis], log.normal[vis], t_vis_arrival=arr)
+        st = obs.status
+        mode = f"asynchronous; vision rejected: {sum(st.rejected.values())} {dict(st.rejected)}"
     t_run = time.perf_counter() - t1
     write_estimates(args.output, h.t, h.R, h.xi, h.v, h.P_diag)
-    print(f"{len(log.t)} IMU rows, {int(has_b.sum())} bearings, {int(has_n.sum())} normals -> {args.output} "
-          f"(read {t_read:.2f} s, estimate {t_run:.2f} s = {len(log.t) / max(t_run, 1e-9):,.0f} samples/s)")
+    n_imu = int(np.sum(log.has_uav)) if log.has_uav is not None else len(log.t)
+    print(f"{n_imu} UAV IMU samples, {int(has_b.sum())} bearings, {int(has_n.sum())} normals ({mode}) -> "
+          f"{args.output} (read {t_read:.2f} s, estimate {t_run:.2f} s = {n_imu / max(t_run, 1e-9):,.0f} samples/s)")
     if args.truth:
         _compare_truth(args.truth, h, read_table)
     return 0
@@ -160,6 +175,18 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     sc = get(args.scenario)
     d = sc.simulate(args.seed)
     n = len(d.t)
+    if d.t_T is not None or d.t_vis_arrival is not None:  # own clocks or latency: the asynchronous layout
+        from .io import write_streams
+
+        tT = d.t if d.t_T is None else d.t_T
+        write_streams(args.output, d.t, d.omega_B, d.a_B, tT, d.omega_T, d.a_T, d.t_vis, d.bearing, d.normal,
+                      d.t_vis_arrival)
+        msg = f"{sc.name}: asynchronous log -> {args.output}"
+        if args.truth:
+            write_truth(args.truth, d.t, d.R, d.xi, d.v)
+            msg += f", truth -> {args.truth}"
+        print(msg)
+        return 0
     bearing = np.full((n, 3), np.nan)
     normal = np.full((n, 3), np.nan)
     # vision is written on the IMU row at (or nearest to) its capture time
@@ -181,6 +208,15 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
 
     for name, sc in BUILTIN.items():
         print(f"{name:16} {sc.description}")
+    return 0
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    from .bench import run_all
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    run_all(args.quick, out, only=args.only)
     return 0
 
 
@@ -220,6 +256,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--v0", help="initial v_hat x,y,z [m/s] (default: 0)")
     e.add_argument("--gain", action="append", metavar="NAME=VALUE", help="override a gain, e.g. k_R=2.5")
     e.add_argument("--truth", help="ground-truth CSV (from `relnav simulate --truth`): print errors")
+    e.add_argument("--max-delay", type=float, default=0.5, help="buffer for late samples [s] (asynchronous logs)")
     e.set_defaults(func=cmd_estimate)
 
     s = sub.add_parser("simulate", help="write the input CSV (and truth) of a scenario")
@@ -228,6 +265,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("-o", "--output", required=True)
     s.add_argument("--truth", help="also write the ground truth CSV")
     s.set_defaults(func=cmd_simulate)
+
+    b = sub.add_parser("bench", help="benchmarks: region of attraction, accuracy vs CRLB, compute, scaling")
+    b.add_argument("--quick", action="store_true", help="small sizes (minutes instead of tens of minutes)")
+    b.add_argument("--out", default="bench-out")
+    b.add_argument("--only", action="append", help="run only this benchmark (repeatable)")
+    b.set_defaults(func=cmd_bench)
 
     c = sub.add_parser("scenarios", help="list the built-in scenarios")
     c.set_defaults(func=cmd_scenarios)

@@ -1,8 +1,8 @@
 """CSV log format of ``relnav estimate`` / ``relnav simulate`` (documented in the README).
 
 Input: a header row, any column order.  Required: ``t`` and the 12 IMU columns ``omega_B_x/_y/_z``,
-``a_B_x/_y/_z``, ``omega_T_x/_y/_z``, ``a_T_x/_y/_z``.  Optional: ``bearing_x/_y/_z``, ``normal_x/_y/_z``; an
-empty or NaN cell means no measurement on that row.  Other columns are ignored.
+``a_B_x/_y/_z``, ``omega_T_x/_y/_z``, ``a_T_x/_y/_z``.  Optional: ``bearing_x/_y/_z``, ``normal_x/_y/_z``,
+``t_arrival``; an empty or NaN cell means no measurement of that kind on that row.  Other columns are ignored.
 """
 
 from __future__ import annotations
@@ -28,7 +28,11 @@ R_COLUMNS = tuple(f"R_{i}{j}" for i in (1, 2, 3) for j in (1, 2, 3))
 
 @dataclass(frozen=True)
 class Log:
-    """A parsed input log; vision arrays hold NaN rows where there is no measurement."""
+    """A parsed input log.  Arrays are per row; a row may hold any of the streams (NaN rows where absent).
+
+    ``has_uav``/``has_target`` mark the rows carrying each IMU; in a synchronous log every row has both.
+    ``t_arrival`` is the arrival time of the row's vision sample (NaN: at its capture time ``t``).
+    """
 
     t: Array
     omega_B: Array
@@ -37,6 +41,15 @@ class Log:
     a_T: Array
     bearing: Array
     normal: Array
+    has_uav: Array | None = None
+    has_target: Array | None = None
+    t_arrival: Array | None = None
+
+    @property
+    def synchronous(self) -> bool:
+        return (self.has_uav is None or bool(self.has_uav.all())) and \
+            (self.has_target is None or bool(self.has_target.all())) and \
+            (self.t_arrival is None or bool(np.isnan(self.t_arrival).all()))
 
 
 def _parse_float(cell: str, row: int, col: str) -> float:
@@ -46,13 +59,22 @@ def _parse_float(cell: str, row: int, col: str) -> float:
         raise InputError(f"not a number: {cell!r}", where=col, row=row) from None
 
 
+_GROUPS = IMU_GROUPS + VISION_GROUPS
+
+
 def read_log(path: str | Path, *, max_imu_gap: float | None = None) -> Log:
-    """Read and validate an input CSV.  Every problem is an :class:`InputError` naming the row and column."""
+    """Read and validate an input CSV.  Every problem is an :class:`InputError` naming the row and column.
+
+    Synchronous logs have both IMUs on every row (times strictly increasing).  Asynchronous logs leave the
+    cells of a stream empty on rows that belong to other streams; rows are then in non-decreasing time order
+    and each IMU stream's times strictly increase.  A vision row may carry ``t_arrival`` (when the sample
+    reached the computer; fused by replaying the buffer, see docs/streaming.md).
+    """
     path = Path(path)
     try:
         f = path.open(newline="")
     except OSError as e:
-        raise InputError(f"cannot open {path}: {e.strerror}", where=str(path)) from None
+        raise InputError(f"cannot open: {e.strerror}", where=str(path)) from None
     with f:
         reader = csv.reader(f)
         try:
@@ -65,7 +87,14 @@ def read_log(path: str | Path, *, max_imu_gap: float | None = None) -> Log:
         dup = {c for c in header if header.count(c) > 1 and c}
         if dup:
             raise InputError(f"duplicate column {sorted(dup)[0]!r}", where=str(path))
-        cols = ("t",) + IMU_COLUMNS + tuple(c for c in VISION_COLUMNS if c in header)
+        for g in VISION_GROUPS:
+            names = [f"{g}_{a}" for a in AXES]
+            present = [n in header for n in names]
+            if any(present) and not all(present):
+                raise InputError(f"column {names[present.index(False)]!r} missing while other {g} columns exist",
+                                 where=str(path))
+        cols = ("t",) + IMU_COLUMNS + tuple(c for c in VISION_COLUMNS if c in header) + \
+            (("t_arrival",) if "t_arrival" in header else ())
         idx = [header.index(c) for c in cols]
         rows: list[list[float]] = []
         rownum: list[int] = []
@@ -78,10 +107,10 @@ def read_log(path: str | Path, *, max_imu_gap: float | None = None) -> Log:
             for c, i in zip(cols, idx):
                 cell = rec[i].strip()
                 if cell == "" or cell.lower() == "nan":
-                    if c in VISION_COLUMNS:
-                        vals.append(math.nan)
-                        continue
-                    raise InputError("empty or NaN value", where=c, row=rnum)
+                    if c == "t":
+                        raise InputError("empty or NaN time", where=c, row=rnum)
+                    vals.append(math.nan)
+                    continue
                 x = _parse_float(cell, rnum, c)
                 if not math.isfinite(x):
                     raise InputError(f"non-finite value {cell!r}", where=c, row=rnum)
@@ -91,42 +120,71 @@ def read_log(path: str | Path, *, max_imu_gap: float | None = None) -> Log:
     if not rows:
         raise InputError("no data rows", where=str(path))
     data = np.asarray(rows)
+    rn = np.asarray(rownum)
     t = data[:, 0]
+    groups: dict[str, Array] = {}
+    present: dict[str, Array] = {}
+    for g in _GROUPS:
+        names = [f"{g}_{a}" for a in AXES]
+        if names[0] not in cols:
+            groups[g] = np.full((len(t), 3), np.nan)
+            present[g] = np.zeros(len(t), bool)
+            continue
+        v = data[:, [cols.index(n) for n in names]]
+        nan = np.isnan(v)
+        partly = nan.any(axis=1) & ~nan.all(axis=1)
+        if partly.any():
+            r = int(np.nonzero(partly)[0][0])
+            raise InputError(f"{g} given partly (all three cells or none)", where=names[int(np.argmax(nan[r]))],
+                             row=int(rn[r]))
+        groups[g] = v
+        present[g] = ~nan[:, 0]
+    has_uav = present["omega_B"] & present["a_B"]
+    has_tgt = present["omega_T"] & present["a_T"]
+    for g1, g2 in (("omega_B", "a_B"), ("omega_T", "a_T")):
+        odd = present[g1] != present[g2]
+        if odd.any():
+            r = int(np.nonzero(odd)[0][0])
+            g = g1 if not present[g1][r] else g2
+            raise InputError(f"{g} missing on a row with {g2 if g == g1 else g1}", where=f"{g}_x", row=int(rn[r]))
+    if not has_uav.any() or not has_tgt.any():
+        raise InputError("no IMU rows for " + ("the UAV" if not has_uav.any() else "the target"), where=str(path))
+    empty = ~(has_uav | has_tgt | present["bearing"] | present["normal"])
+    if empty.any():
+        raise InputError("row holds no measurement", where="t", row=int(rn[np.argmax(empty)]))
+    sync = bool(has_uav.all() and has_tgt.all())
     dt = np.diff(t)
-    bad = np.nonzero(dt <= 0)[0]
+    bad = np.nonzero(dt <= 0 if sync else dt < 0)[0]
     if len(bad):
         raise InputError(f"time {t[bad[0] + 1]!r} is not after the previous row's {t[bad[0]]!r}", where="t",
-                         row=rownum[int(bad[0]) + 1])
-    if max_imu_gap is not None:
-        gap = np.nonzero(dt > max_imu_gap)[0]
-        if len(gap):
-            raise InputError(f"gap of {dt[gap[0]]:.3g} s between IMU samples exceeds {max_imu_gap:g} s",
-                             where="t", row=rownum[int(gap[0]) + 1])
-    out = {g: data[:, 1 + 3 * k: 4 + 3 * k] for k, g in enumerate(IMU_GROUPS)}
-    vis = {}
+                         row=int(rn[bad[0] + 1]))
+    for mask, label in ((has_uav, "UAV"), (has_tgt, "target")):
+        ts, rs = t[mask], rn[mask]
+        d = np.diff(ts)
+        if np.any(d <= 0):
+            k = int(np.nonzero(d <= 0)[0][0]) + 1
+            raise InputError(f"{label} IMU time {ts[k]!r} repeats the previous {label} sample", where="t", row=int(rs[k]))
+        if max_imu_gap is not None and np.any(d > max_imu_gap):
+            k = int(np.nonzero(d > max_imu_gap)[0][0]) + 1
+            raise InputError(f"gap of {d[k - 1]:.3g} s between {label} IMU samples exceeds {max_imu_gap:g} s",
+                             where="t", row=int(rs[k]))
     for g in VISION_GROUPS:
-        names = [f"{g}_{a}" for a in AXES]
-        present = [n in cols for n in names]
-        if not any(present):
-            vis[g] = np.full((len(t), 3), np.nan)
-            continue
-        if not all(present):
-            raise InputError(f"column {names[present.index(False)]!r} missing while other {g} columns exist",
-                             where=str(path))
-        v = data[:, [cols.index(n) for n in names]]
-        some = np.isnan(v).any(axis=1) & ~np.isnan(v).all(axis=1)
-        if some.any():
-            r = int(np.nonzero(some)[0][0])
-            raise InputError(f"{g} given partly", where=names[int(np.argmax(np.isnan(v[r])))], row=rownum[r])
+        v = groups[g]
         n = np.linalg.norm(v, axis=1)
-        ok = ~np.isnan(n)
+        ok = present[g]
         badn = ok & (np.abs(n - 1.0) > 0.1)
         if badn.any():
             r = int(np.nonzero(badn)[0][0])
-            raise InputError(f"{g} has length {n[r]:.3g}, not within 10% of 1", where=f"{g}_x", row=rownum[r])
+            raise InputError(f"{g} has length {n[r]:.3g}, not within 10% of 1", where=f"{g}_x", row=int(rn[r]))
         v[ok] /= n[ok, None]
-        vis[g] = v
-    return Log(t=t, bearing=vis["bearing"], normal=vis["normal"], **out)
+    t_arr = data[:, cols.index("t_arrival")] if "t_arrival" in cols else None
+    if t_arr is not None:
+        early = ~np.isnan(t_arr) & (t_arr < t)
+        if early.any():
+            raise InputError("t_arrival before the capture time t", where="t_arrival", row=int(rn[np.argmax(early)]))
+    return Log(t=t, omega_B=groups["omega_B"], a_B=groups["a_B"], omega_T=groups["omega_T"], a_T=groups["a_T"],
+               bearing=groups["bearing"], normal=groups["normal"], has_uav=has_uav, has_target=has_tgt,
+               t_arrival=t_arr)
 
 
 def _write(path: str | Path, header: list[str], cols: list[Array]) -> None:
@@ -143,6 +201,31 @@ def write_log(path: str | Path, log: Log) -> None:
     with Path(path).open("w", newline="") as f:
         f.write(",".join(header) + "\n")
         for row in data:
+            f.write(",".join("" if math.isnan(x) else repr(float(x)) for x in row) + "\n")
+
+
+def write_streams(path: str | Path, t_uav: Array, omega_B: Array, a_B: Array, t_tgt: Array, omega_T: Array,
+                  a_T: Array, t_vis: Array, bearing: Array, normal: Array, t_arrival: Array | None = None) -> None:
+    """Write an asynchronous log: one row per sample of each stream, in time order (UAV, target, vision at
+    equal times), other streams' cells empty; vision rows carry ``t_arrival`` when given."""
+    nb = len(t_uav) + len(t_tgt) + len(t_vis)
+    width = 1 + 12 + 6 + 1
+    data = np.full((nb, width), np.nan)
+    kind = np.concatenate([np.zeros(len(t_uav)), np.ones(len(t_tgt)), np.full(len(t_vis), 2)])
+    data[:, 0] = np.concatenate([t_uav, t_tgt, t_vis])
+    a, b = len(t_uav), len(t_uav) + len(t_tgt)
+    data[:a, 1:4], data[:a, 4:7] = omega_B, a_B
+    data[a:b, 7:10], data[a:b, 10:13] = omega_T, a_T
+    data[b:, 13:16], data[b:, 16:19] = bearing, normal
+    if t_arrival is not None:
+        data[b:, 19] = t_arrival
+    keep = ~((kind == 2) & np.isnan(data[:, 13]) & np.isnan(data[:, 16]))  # vision rows with nothing in them
+    data, kind = data[keep], kind[keep]
+    order = np.lexsort((kind, data[:, 0]))
+    header = ["t", *IMU_COLUMNS, *VISION_COLUMNS, "t_arrival"]
+    with Path(path).open("w", newline="") as f:
+        f.write(",".join(header) + "\n")
+        for row in data[order]:
             f.write(",".join("" if math.isnan(x) else repr(float(x)) for x in row) + "\n")
 
 

@@ -22,7 +22,7 @@ import bisect
 import enum
 import math
 from dataclasses import dataclass, field
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping
 
 import numpy as np
 
@@ -187,6 +187,8 @@ class StreamingObserver:
         self._vis: dict[float, list[Array | None]] = {}
         self._rejected: dict[str, int] = {s.value: 0 for s in FusionStatus if s.rejected}
         self._target_held = False
+        #: called with each snapshot leaving the buffer (its estimate can no longer change); used by replay()
+        self.on_final: Callable[[float, ObserverState], None] | None = None
 
     # ------------------------------------------------------------------------------------ validation
     @staticmethod
@@ -359,6 +361,9 @@ class StreamingObserver:
         cut = self._snaps[-1].t - self.max_delay
         i = bisect.bisect_right([s.t for s in self._snaps], cut) - 1
         if i > 0:
+            if self.on_final is not None:
+                for snap in self._snaps[:i]:
+                    self.on_final(snap.t, snap.post)
             del self._snaps[:i]
         t_base = self._snaps[0].t
         self._uav.drop_before(t_base)
@@ -368,6 +373,12 @@ class StreamingObserver:
             for t in self._vis_t[:k]:
                 del self._vis[t]
             del self._vis_t[:k]
+
+    def flush(self) -> None:
+        """Hand every buffered snapshot to ``on_final`` (end of a log: nothing later can arrive)."""
+        if self.on_final is not None:
+            for snap in self._snaps:
+                self.on_final(snap.t, snap.post)
 
     # ---------------------------------------------------------------------------------- estimates
     def _state(self) -> ObserverState:

@@ -1,0 +1,13 @@
+"""Benchmark 'scaling' of relnav (see relnav.bench.scaling).  Usage: python benchmarks/bench_scaling.py [--quick] [--out DIR]"""
+
+import argparse
+from pathlib import Path
+
+from relnav.bench import scaling
+
+if __name__ == "__main__":
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--out", default="out/bench")
+    a = ap.parse_args()
+    scaling.run(a.quick, Path(a.out))

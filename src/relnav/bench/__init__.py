@@ -1,0 +1,39 @@
+"""Benchmark suite (issue 6): region of attraction, accuracy vs the Cramér-Rao bound, compute, scaling.
+
+Each module has ``run(quick: bool, out: pathlib.Path) -> dict`` that prints a table and writes
+``out/<name>.json`` (and a PNG where useful).  ``relnav bench [--quick] [--out DIR]`` calls :func:`run_all`.
+"""
+
+from __future__ import annotations
+
+import importlib
+import time
+from pathlib import Path
+from typing import Any, Iterable
+
+from ._common import machine_info, write_json
+
+NAMES = ("roa", "accuracy", "compute", "scaling")
+
+
+def run_all(quick: bool, out: Path | str, only: Iterable[str] | None = None) -> dict[str, Any]:
+    """Run the benchmarks named in ``only`` (default: all, in :data:`NAMES` order); write ``out/bench.json``."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    names = list(NAMES) if only is None else [n for n in ([only] if isinstance(only, str) else only)]
+    unknown = [n for n in names if n not in NAMES]
+    if unknown:
+        raise ValueError(f"unknown benchmark {unknown[0]!r}; known: {', '.join(NAMES)}")
+    res: dict[str, Any] = {"quick": quick, "machine": machine_info(), "wall_s": {}}
+    for n in names:
+        mod = importlib.import_module(f"{__name__}.{n}")
+        t0 = time.perf_counter()
+        print(f"\n=== {n} ===")
+        r = mod.run(quick, out)
+        res["wall_s"][n] = time.perf_counter() - t0
+        res[n] = {k: v for k, v in r.items() if k != "table"}
+    write_json(out, "bench", res)
+    return res
+
+
+__all__ = ["NAMES", "run_all"]

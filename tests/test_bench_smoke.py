@@ -1,0 +1,37 @@
+"""Smoke test of every benchmark with minimal sizes (the figures themselves come from `relnav bench`)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from relnav.bench import NAMES, accuracy, compute, roa, run_all, scaling
+
+
+def test_roa(tmp_path: Path) -> None:
+    r = roa.run(True, tmp_path, n=4, duration=1.0, plot=True)
+    assert set(r["cases"]) == {f"{s}/{e}" for s, e in roa.CASES}
+    assert (tmp_path / "roa.json").exists() and (tmp_path / "roa.png").exists()
+    assert all(0.0 <= c["fraction_converged"] <= 1.0 for c in r["cases"].values())
+
+
+def test_accuracy(tmp_path: Path) -> None:
+    r = accuracy.run(True, tmp_path, runs=2, duration=1.0, burn_in=0.5, scenario_names=("paper-cascade",))
+    s = r["scenarios"]["paper-cascade"]
+    assert set(s["estimators"]) == {"cascade", "coupled", "ekf"}
+    assert all(v > 0 for v in s["crlb_rms"].values())
+    assert json.loads((tmp_path / "accuracy.json").read_text())["runs"] == 2
+
+
+def test_compute(tmp_path: Path) -> None:
+    r = compute.run(True, tmp_path, n_stream=20, offline_s=0.2, mc_runs=2, mc_duration=0.2)
+    assert set(r["streaming"]) == {"CascadeObserver", "CoupledObserver", "EKF"}
+    assert r["offline"]["cli_estimate_samples_per_s"] > 0 and r["machine"]["numpy"]
+
+
+def test_scaling_and_run_all(tmp_path: Path) -> None:
+    r = scaling.run(True, tmp_path, sizes=(2, 4), duration=0.2)
+    assert len(r["points"]) >= 2 and all(p["wall_s"] > 0 for p in r["points"])
+    assert NAMES == ("roa", "accuracy", "compute", "scaling")
+    out = run_all(True, tmp_path / "all", only=[])
+    assert (tmp_path / "all" / "bench.json").exists() and out["quick"] is True
