@@ -136,13 +136,34 @@ def cmd_estimate(args: argparse.Namespace) -> int:
         st = obs.status
         mode = f"asynchronous; vision rejected: {sum(st.rejected.values())} {dict(st.rejected)}"
     t_run = time.perf_counter() - t1
-    write_estimates(args.output, h.t, h.R, h.xi, h.v, h.P_diag)
+    extra = _excitation_columns(log, h, args.excitation) if args.excitation else None
+    write_estimates(args.output, h.t, h.R, h.xi, h.v, h.P_diag, extra)
     n_imu = int(np.sum(log.has_uav)) if log.has_uav is not None else len(log.t)
     print(f"{n_imu} UAV IMU samples, {int(has_b.sum())} bearings, {int(has_n.sum())} normals ({mode}) -> "
           f"{args.output} (read {t_read:.2f} s, estimate {t_run:.2f} s = {n_imu / max(t_run, 1e-9):,.0f} samples/s)")
     if args.truth:
         _compare_truth(args.truth, h, read_table)
     return 0
+
+
+def _excitation_columns(log: Any, h: Any, window: float) -> dict[str, np.ndarray]:
+    """Excitation margins (relnav.excitation) over ``window`` s, evaluated every 0.1 s and held on the rows."""
+    from .excitation import margins
+
+    def at(mask: np.ndarray | None, x: np.ndarray) -> np.ndarray:
+        m = np.ones(len(log.t), bool) if mask is None else mask
+        return np.stack([np.interp(h.t, log.t[m], x[m, j]) for j in range(3)], axis=1)
+
+    wB, wT, aT = at(log.has_uav, log.omega_B), at(log.has_target, log.omega_T), at(log.has_target, log.a_T)
+    bearing = np.full((len(h.t), 3), np.nan)
+    ok = np.isfinite(log.bearing).all(axis=1)
+    k = np.searchsorted(h.t, log.t[ok])  # each bearing on the output row at or after its time
+    keep = k < len(h.t)
+    bearing[k[keep]] = log.bearing[ok][keep]
+    m = margins(h.t, wB, wT, aT, bearing, h.R, window=window, step=0.1)
+    cols = m.as_columns()
+    row = np.clip(np.searchsorted(m.t, h.t, side="right") - 1, 0, len(m.t) - 1)
+    return {k: np.asarray(v, float)[row] for k, v in cols.items() if k != "t"}
 
 
 def _compare_truth(path: str, h: Any, read_table: Any) -> None:
@@ -257,6 +278,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--gain", action="append", metavar="NAME=VALUE", help="override a gain, e.g. k_R=2.5")
     e.add_argument("--truth", help="ground-truth CSV (from `relnav simulate --truth`): print errors")
     e.add_argument("--max-delay", type=float, default=0.5, help="buffer for late samples [s] (asynchronous logs)")
+    e.add_argument("--excitation", type=float, metavar="WINDOW",
+                   help="add the excitation margins (PE eta, PE pv, Assumption 1) over WINDOW s as exc_* columns")
     e.set_defaults(func=cmd_estimate)
 
     s = sub.add_parser("simulate", help="write the input CSV (and truth) of a scenario")

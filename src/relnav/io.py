@@ -229,12 +229,18 @@ def write_streams(path: str | Path, t_uav: Array, omega_B: Array, a_B: Array, t_
             f.write(",".join("" if math.isnan(x) else repr(float(x)) for x in row) + "\n")
 
 
-def write_estimates(path: str | Path, t: Array, R: Array, xi: Array, v: Array, P_diag: Array) -> None:
+def write_estimates(path: str | Path, t: Array, R: Array, xi: Array, v: Array, P_diag: Array,
+                    extra: dict[str, Array] | None = None) -> None:
     """Output CSV: ``t, R_11..R_33`` (row-major), ``xi_x/_y/_z``, ``v_x/_y/_z``, then the diagonal of the
-    Riccati matrix ``P_xi_x .. P_v_z`` (and ``P_theta`` for the coupled observer)."""
-    pn = [f"P_xi_{a}" for a in AXES] + [f"P_v_{a}" for a in AXES] + (["P_theta"] if P_diag.shape[1] == 7 else [])
-    header = ["t", *R_COLUMNS, *(f"xi_{a}" for a in AXES), *(f"v_{a}" for a in AXES), *pn]
-    _write(path, header, [t, R.reshape(len(t), 9), xi, v, P_diag])
+    Riccati matrix ``P_xi_x .. P_v_z`` (``P_theta`` for the coupled observer, ``P_baB_x .. P_baT_z`` with bias
+    states), then the ``extra`` columns (e.g. the excitation margins ``exc_*``)."""
+    n = P_diag.shape[1]
+    pn = [f"P_xi_{a}" for a in AXES] + [f"P_v_{a}" for a in AXES] + (["P_theta"] if n in (7, 13) else [])
+    if n >= 12:
+        pn += [f"P_baB_{a}" for a in AXES] + [f"P_baT_{a}" for a in AXES]
+    extra = extra or {}
+    header = ["t", *R_COLUMNS, *(f"xi_{a}" for a in AXES), *(f"v_{a}" for a in AXES), *pn, *extra]
+    _write(path, header, [t, R.reshape(len(t), 9), xi, v, P_diag, *(np.asarray(c, float) for c in extra.values())])
 
 
 def write_truth(path: str | Path, t: Array, R: Array, xi: Array, v: Array) -> None:

@@ -375,8 +375,12 @@ def bearing_update(state: ObserverState, params: ObserverParams, y: Array, dt: f
     n = params.n
     P = state.P
     Pi = proj(y)
-    r_d = 1.0 / (params.D * dt)
-    z = -_mv(Pi, state.xi + np.asarray(params.p_BC))
+    cam = state.xi + np.asarray(params.p_BC)
+    if params.bearing_noise > 0:  # per-sample covariance of the position-equivalent noise
+        r_d = (np.sum(cam * cam, axis=-1) * params.bearing_noise ** 2)[..., None, None]
+    else:
+        r_d = 1.0 / (params.D * dt)
+    z = -_mv(Pi, cam)
     gate = state.gate
     accept = None
     if params.gating:
@@ -399,7 +403,7 @@ def bearing_update(state: ObserverState, params: ObserverParams, y: Array, dt: f
     KC = np.zeros(state.batch_shape + (n, n))
     KC[..., :, 0:3] = K @ Pi
     IKC = np.eye(n) - KC
-    P1 = _sym(IKC @ P @ _T(IKC) + r_d * (K @ _T(K)))
+    P1 = _sym(IKC @ P @ _T(IKC) + r_d * (K @ _T(K)))  # Joseph form
     out: dict[str, Array] = dict(xi=state.xi + dx[..., 0:3], v=state.v + dx[..., 3:6], P=P1)
     if params.coupled:
         out["R"] = exp_so3(-dx[..., 6, None] * E3) @ state.R

@@ -55,6 +55,10 @@ class ObserverParams:
     #: initial covariance and random-walk density of the accelerometer-bias states [(m/s^2)^2, (m/s^2)^2/s]
     p0_ba: float = 0.05
     s_ba: float = 1e-6
+    #: bearing noise per tangent axis [rad]; when > 0 a bearing sample is fused with the covariance
+    #: (|xi_hat + p_BC| bearing_noise)^2 I3 of its position-equivalent noise (Kalman-Bucy reading of the Riccati
+    #: observer, docs/noise.md) instead of (D dt)^-1
+    bearing_noise: float = 0.0
     #: outlier gating of vision innovations (chi-square test with 2 degrees of freedom in the tangent plane)
     gating: bool = False
     #: chi-square threshold (2 dof): 13.8 is the 99.9% quantile
@@ -78,7 +82,7 @@ class ObserverParams:
             if getattr(self, name) <= 0:
                 raise InputError(f"must be > 0, got {getattr(self, name)!r}", where=name)
         for name in ("s_xi", "s_v", "s_theta", "gamma_floor", "k_bias", "p0_ba", "s_ba",
-                     "gate_chi2", "normal_noise", "gyro_noise_density"):
+                     "gate_chi2", "normal_noise", "gyro_noise_density", "bearing_noise"):
             if getattr(self, name) < 0:
                 raise InputError(f"must be >= 0, got {getattr(self, name)!r}", where=name)
         object.__setattr__(self, "p_BC", tuple(float(x) for x in _vec3(self.p_BC, "p_BC")))

@@ -79,6 +79,9 @@ class ObserverStatus:
     buffer_span: float
     target_imu_held: bool
     valid: bool
+    #: excitation margins (``excitation_window`` given, else None) over the window ending ``max_delay`` behind
+    #: the horizon, where every sample is final; see relnav.excitation
+    excitation: Any = None
 
 
 def _time(t: Any, name: str = "t") -> float:
@@ -167,7 +170,8 @@ class StreamingObserver:
     _coupled = False
 
     def __init__(self, R0: Any = None, xi0: Any = None, v0: Any = None, *, max_delay: float = 0.5,
-                 valid_timeout: float = 2.0, target_extrapolation: str = "hold", **gain_overrides: Any) -> None:
+                 valid_timeout: float = 2.0, target_extrapolation: str = "hold",
+                 excitation_window: float | None = None, **gain_overrides: Any) -> None:
         base = ObserverParams.coupled_default if self._coupled else ObserverParams.cascade
         self.params: ObserverParams = base(**gain_overrides)
         self._R0 = None if R0 is None else self._rotation(R0)
@@ -189,6 +193,12 @@ class StreamingObserver:
         self._target_held = False
         #: called with each snapshot leaving the buffer (its estimate can no longer change); used by replay()
         self.on_final: Callable[[float, ObserverState], None] | None = None
+        self._monitor = None
+        if excitation_window is not None:
+            from ..excitation import ExcitationMonitor
+
+            self._monitor = ExcitationMonitor(window=_time(excitation_window, "excitation_window"))
+        self._monitor_t = -math.inf
 
     # ------------------------------------------------------------------------------------ validation
     @staticmethod
@@ -361,9 +371,8 @@ class StreamingObserver:
         cut = self._snaps[-1].t - self.max_delay
         i = bisect.bisect_right([s.t for s in self._snaps], cut) - 1
         if i > 0:
-            if self.on_final is not None:
-                for snap in self._snaps[:i]:
-                    self.on_final(snap.t, snap.post)
+            for snap in self._snaps[:i]:
+                self._finalise(snap)
             del self._snaps[:i]
         t_base = self._snaps[0].t
         self._uav.drop_before(t_base)
@@ -374,11 +383,20 @@ class StreamingObserver:
                 del self._vis[t]
             del self._vis_t[:k]
 
-    def flush(self) -> None:
-        """Hand every buffered snapshot to ``on_final`` (end of a log: nothing later can arrive)."""
+    def _finalise(self, snap: _Snapshot) -> None:
+        """A snapshot leaves the buffer: its estimate is final (no late sample can reach it any more)."""
         if self.on_final is not None:
-            for snap in self._snaps:
-                self.on_final(snap.t, snap.post)
+            self.on_final(snap.t, snap.post)
+        if self._monitor is not None and snap.t > self._monitor_t:
+            ev = self._vis.get(snap.t)
+            self._monitor.update(snap.t, snap.imu.omega_B, snap.imu.omega_T, snap.imu.a_T,
+                                 None if ev is None else ev[0], snap.post.R)
+            self._monitor_t = snap.t
+
+    def flush(self) -> None:
+        """Finalise every buffered snapshot (end of a log: nothing later can arrive)."""
+        for snap in self._snaps:
+            self._finalise(snap)
 
     # ---------------------------------------------------------------------------------- estimates
     def _state(self) -> ObserverState:
@@ -460,6 +478,7 @@ class StreamingObserver:
             buffer_span=(snap.t - self._snaps[0].t) if snap else 0.0,
             target_imu_held=self._target_held,
             valid=bool(snap is not None and snap.post.R_init and snap.post.xi_init and since_b <= self.valid_timeout),
+            excitation=None if self._monitor is None else self._monitor.margins,
         )
 
 
