@@ -454,6 +454,11 @@ class StreamingObserver:
             imu_prev = imu
         return Estimate(t=t, R=state.R, xi=state.xi, v=state.v, P=state.P)
 
+    @staticmethod
+    def _gate_counts(snap: _Snapshot | None) -> dict[str, int]:
+        g = snap.post.gate if snap is not None else np.zeros(5, dtype=np.int64)
+        return {"bearing_outlier": int(g[0]), "normal_outlier": int(g[1]), "normal_flipped": int(g[2])}
+
     @property
     def status(self) -> ObserverStatus:
         snap = self._snaps[-1] if self._snaps else None
@@ -470,7 +475,7 @@ class StreamingObserver:
             time_since_normal=since_n,
             n_fused_bearing=snap.n_post[0] if snap else 0,
             n_fused_normal=snap.n_post[1] if snap else 0,
-            rejected=dict(self._rejected),
+            rejected={**self._rejected, **self._gate_counts(snap)},
             buffer_snapshots=len(self._snaps),
             buffer_imu_uav=len(self._uav.t),
             buffer_imu_target=len(self._tgt.t),
