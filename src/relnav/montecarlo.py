@@ -61,17 +61,23 @@ def draw_initial(init: InitialError, R_true0: Array, runs: int, rng: np.random.G
 
 
 def error_series(R_hat: Array, xi_hat: Array, v_hat: Array, R: Array, xi: Array, v: Array) -> dict[str, Array]:
-    """The four error measures of §5 (Figs. 3-4); estimates (K, runs, ...) against truth (K, ...)."""
-    Rt = np.swapaxes(R, -1, -2)[:, None]
-    Rtil = R_hat @ Rt  # R_tilde = R_hat R^T
+    """The four error measures of §5 (Figs. 3-4); estimates (K, runs, ...) against truth (K, ...).
+
+    ``1 - e3^T R_hat eta = 2 sin^2(phi/2)`` and ``tr(I - R_hat R^T) = 4 sin^2(theta/2)`` are evaluated from the
+    angles ``phi`` (between ``R_hat eta`` and ``e3``) and ``theta`` (of ``R_hat R^T``), themselves from
+    ``atan2``: the direct formulas lose everything below ~1e-16 to cancellation.
+    """
+    Rtil = R_hat @ np.swapaxes(R, -1, -2)[:, None]  # R_tilde = R_hat R^T
+    theta = angle(Rtil)
     eta = R[:, 2, :]  # eta = R^T e3, i.e. the third row of R
+    r = np.einsum("knij,kj->kni", R_hat, eta)  # R_hat eta
+    phi = np.arctan2(np.linalg.norm(r[..., :2], axis=-1), r[..., 2])
     return {
-        "normal": 1.0 - np.einsum("knij,kj->kni", R_hat, eta)[..., 2],
-        "attitude": 3.0 - np.trace(Rtil, axis1=-2, axis2=-1),
-        # the angle itself, from atan2(|vee|, cos): arccos of the trace loses half the digits near zero
-        "attitude_deg": np.rad2deg(angle(Rtil)),
+        "normal": 2.0 * np.sin(0.5 * phi) ** 2,
+        "attitude": 4.0 * np.sin(0.5 * theta) ** 2,
         "position": np.linalg.norm(xi_hat - xi[:, None], axis=-1),
         "velocity": np.linalg.norm(v_hat - v[:, None], axis=-1),
+        "attitude_deg": np.rad2deg(theta),
     }
 
 

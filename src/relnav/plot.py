@@ -10,8 +10,8 @@ import numpy as np
 if TYPE_CHECKING:  # pragma: no cover
     from .montecarlo import MonteCarloResult
 
-#: values below this are drawn at it on the log axes (round-off of errors that converged to zero)
-LOG_FLOOR = 1e-16
+#: values below this are drawn at it on the log axes (errors that converged to round-off level)
+LOG_FLOOR = 1e-24
 
 _PANELS = (
     ("normal", r"normal error  $1 - e_3^\top \hat R \eta$", "[-]"),
@@ -50,7 +50,8 @@ def plot_errors(result: "MonteCarloResult", path: str | Path | None = None, *, t
         ax.grid(True, which="minor", alpha=0.12)
         ax.set_xlim(t[0], t[-1])
         top = max(float(np.max(hi)), 1e-12)
-        ax.set_ylim(max(LOG_FLOOR, float(np.min(med[-max(1, len(med) // 10):])) / 30.0), top * 3.0)
+        bottom = max(LOG_FLOOR, float(np.min(lo)) / 3.0, top * 1e-20)  # at most 20 decades per panel
+        ax.set_ylim(bottom, top * 3.0)
     for ax in axes[1]:
         ax.set_xlabel("time [s]")
     axes[0, 0].legend(loc="upper right", fontsize=8, frameon=False)
