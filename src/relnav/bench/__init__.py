@@ -13,7 +13,7 @@ from typing import Any, Iterable
 
 from ._common import machine_info, write_json
 
-NAMES = ("roa", "accuracy", "compute", "scaling")
+NAMES = ("roa", "accuracy", "compute", "scaling", "vision_loop")
 
 
 def run_all(quick: bool, out: Path | str, only: Iterable[str] | None = None) -> dict[str, Any]:

@@ -125,12 +125,29 @@ def run_offline(params: ObserverParams, t_imu: Array, omega_B: Array, a_B: Array
                 t_vis: Array | None = None, bearing: Array | None = None, normal: Array | None = None, *,
                 R0: Array | None = None, xi0: Array | None = None, v0: Array | None = None,
                 batch_shape: tuple[int, ...] = (), record_every: int = 1,
-                callback: Callable[[int, ObserverState], None] | None = None) -> History:
+                callback: Callable[[int, ObserverState], None] | None = None, backend: str = "auto") -> History:
     """Run the observer of ``params`` over the streams; record the estimate at every ``record_every``-th IMU time.
 
     ``bearing``/``normal`` are (M, 3) or, per batch member, (M, *batch_shape, 3); a row with a NaN (in any
     batch member) is no measurement.  Inputs are validated as by the streaming classes (InputError).  Initial values may carry the batch shape.
+
+    ``backend``: ``"numpy"`` is the reference loop over the step functions of :mod:`.core`; ``"numba"`` the
+    compiled kernel of :mod:`._fast` (same numbers to 1e-12, tested; ImportError without numba; no
+    ``callback``); ``"auto"`` (default) the kernel when numba is importable and no ``callback`` is given.
     """
+    if backend not in ("auto", "numpy", "numba"):
+        raise InputError(f"backend must be 'auto', 'numpy' or 'numba', got {backend!r}", where="backend")
+    use_fast = False
+    if backend != "numpy":
+        from . import _fast
+
+        if backend == "numba":
+            _fast.require()
+            if callback is not None:
+                raise InputError("backend 'numba' does not call a callback; use backend='numpy'", where="callback")
+            use_fast = True
+        else:
+            use_fast = _fast.available() and callback is None
     t_imu, imu, t_vis, bearing, normal = validate_streams(params, t_imu, (omega_B, a_B, omega_T, a_T), t_vis,
                                                           bearing, normal)
     tl = build_timeline(t_imu, *imu, t_vis)
@@ -144,12 +161,16 @@ def run_offline(params: ObserverParams, t_imu: Array, omega_B: Array, a_B: Array
         ok_n = np.all(np.isfinite(normal.reshape(len(normal), -1)), axis=1)
     rec_idx = np.nonzero(tl.is_imu)[0][::record_every]
     K = len(rec_idx)
+    record = np.zeros(len(tl.t), dtype=int) - 1
+    record[rec_idx] = np.arange(K)
+    if use_fast:
+        out_R, out_xi, out_v, out_P, state = _fast.run_timeline(params, tl.t, tl.imu, tl.vis, state, bearing, ok_b,
+                                                                normal, ok_n, record, K)
+        return History(t=tl.t[rec_idx], R=out_R, xi=out_xi, v=out_v, P_diag=out_P, final=state)
     out_R = np.empty((K,) + batch_shape + (3, 3))
     out_xi = np.empty((K,) + batch_shape + (3,))
     out_v = np.empty_like(out_xi)
     out_P = np.empty((K,) + batch_shape + (params.n,))
-    record = np.zeros(len(tl.t), dtype=int) - 1
-    record[rec_idx] = np.arange(K)
     imu_prev = _imu_at(tl, 0)
     for k in range(len(tl.t)):
         imu_k = _imu_at(tl, k)

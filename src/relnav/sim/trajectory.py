@@ -92,7 +92,8 @@ def _rx(a: Array) -> Array:
 class BodyMotion:
     """Position ``p0 + v0 t + circle + per-axis sinusoids`` and attitude ``Rz(yaw) Ry(pitch) Rx(roll)``.
 
-    The circle lies in the horizontal plane: ``radius (cos(rate t + phase), sin(rate t + phase), 0)``.
+    The circle lies in the horizontal plane: ``r(t) (cos(rate t + phase), sin(rate t + phase), 0)`` with
+    ``r(t) = circle_radius + circle_radius_rate t`` (a spiral when the rate is non-zero).
     With ``yaw_follows_velocity`` the yaw is the heading of the horizontal velocity plus ``yaw.offset``
     (a vehicle flying or driving forwards); otherwise ``yaw`` is the given signal.
     """
@@ -102,6 +103,8 @@ class BodyMotion:
     circle_radius: float = 0.0
     circle_rate: float = 0.0
     circle_phase: float = 0.0
+    #: d(radius)/dt [m/s]: a spiral (e.g. an approach closing in on the pad)
+    circle_radius_rate: float = 0.0
     osc_x: Signal = field(default_factory=Signal)
     osc_y: Signal = field(default_factory=Signal)
     osc_z: Signal = field(default_factory=Signal)
@@ -121,12 +124,15 @@ class BodyMotion:
         p = np.asarray(self.p0)[None, :] + np.asarray(self.v0)[None, :] * t[:, None]
         v = np.broadcast_to(np.asarray(self.v0), p.shape).copy()
         acc = np.zeros_like(p)
-        if self.circle_radius:
-            r, w = self.circle_radius, self.circle_rate
+        if self.circle_radius or self.circle_radius_rate:
+            w, rd = self.circle_rate, self.circle_radius_rate
+            r = (self.circle_radius + rd * t)[:, None]
             a = w * t + self.circle_phase
-            p += r * np.stack([np.cos(a), np.sin(a), 0 * a], -1)
-            v += r * w * np.stack([-np.sin(a), np.cos(a), 0 * a], -1)
-            acc += -r * w * w * np.stack([np.cos(a), np.sin(a), 0 * a], -1)
+            u = np.stack([np.cos(a), np.sin(a), 0 * a], -1)  # radial
+            n = np.stack([-np.sin(a), np.cos(a), 0 * a], -1)  # tangential
+            p += r * u
+            v += rd * u + r * w * n
+            acc += 2.0 * rd * w * n - r * w * w * u
         for k, sig in enumerate((self.osc_x, self.osc_y, self.osc_z)):
             s, ds, dds = sig(t)
             p[:, k] += s

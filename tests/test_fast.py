@@ -1,0 +1,205 @@
+"""The compiled kernel (relnav.observers._fast, ``run_offline(backend="numba")``) against the numpy reference
+(``backend="numpy"``): every recorded estimate, P diagonal and the whole final ObserverState (biases, gate
+counters, p_tilt, ups, t_bearing/t_normal, R_init/xi_init) agree to 1e-12 relative to the magnitude of the
+quantity, on 5 s paper scenarios.
+
+Measured (numpy 2.4.6, numba 0.68.1, x86-64): largest difference 2e-13 relative (often ~1e-14); gate counters
+identical.  The bound is 1e-12 (the contract of issue 6).  Differences come only from the order of floating-point
+operations (numpy's products go through BLAS, its solves through LAPACK); the observers contract errors, so
+they do not grow with the horizon on these scenarios.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import numpy as np
+import pytest
+
+from relnav.errors import InputError
+from relnav.lie import exp_so3
+from relnav.observers.offline import run_offline
+from relnav.sim import scenarios
+from relnav.sim.sensors import ImuNoise, SensorConfig
+
+numba = pytest.importorskip("numba")
+from relnav.observers import _fast  # noqa: E402
+
+TOL = 1e-12
+DUR = 5.0
+
+
+@functools.lru_cache(maxsize=None)
+def _sim(name: str, gains: tuple = (), seed: int = 0, **sensors):
+    sc = scenarios.get(name)
+    sens = dataclasses.replace(sc.sensors, **sensors) if sensors else sc.sensors
+    sc = dataclasses.replace(sc, duration=DUR, sensors=sens, gains={**sc.gains, **dict(gains)})
+    return sc.params(), sc.simulate(seed)
+
+
+def _initial(d, runs=None, seed=1):
+    """A 40-100 deg attitude error and a few metres / m/s of position and velocity error (like §5)."""
+    rng = np.random.default_rng(seed)
+    m = 1 if runs is None else runs
+    u = rng.normal(size=(m, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    R0 = exp_so3(u * np.deg2rad(rng.uniform(40, 100, m))[:, None]) @ d.R[0]
+    xi0 = d.xi[0] + rng.normal(scale=3.0, size=(m, 3))
+    v0 = d.v[0] + rng.normal(scale=1.0, size=(m, 3))
+    if runs is None:
+        return R0[0], xi0[0], v0[0]
+    return R0, xi0, v0
+
+
+def _close(a, b, what):
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    assert a.shape == b.shape, what
+    assert np.array_equal(np.isnan(a), np.isnan(b)), what
+    scale = max(1.0, float(np.nanmax(np.abs(a)))) if a.size else 1.0
+    err = float(np.nanmax(np.abs(a - b))) if a.size else 0.0
+    assert err <= TOL * scale, f"{what}: max difference {err:.3g} (scale {scale:.3g})"
+    return err / scale
+
+
+def _compare(params, d, **kw):
+    args = (params, d.t, d.omega_B, d.a_B, d.omega_T, d.a_T, d.t_vis, kw.pop("bearing", d.bearing),
+            kw.pop("normal", d.normal))
+    ref = run_offline(*args, backend="numpy", **kw)
+    fast = run_offline(*args, backend="numba", **kw)
+    np.testing.assert_array_equal(ref.t, fast.t)
+    worst = 0.0
+    for name in ("R", "xi", "v", "P_diag"):
+        worst = max(worst, _close(getattr(ref, name), getattr(fast, name), name))
+    fr, ff = ref.final, fast.final
+    for f in dataclasses.fields(fr):
+        a, b = getattr(fr, f.name), getattr(ff, f.name)
+        if f.name == "gate":
+            np.testing.assert_array_equal(a, b)
+            assert a.shape == b.shape
+        elif isinstance(a, (bool, np.bool_)):
+            assert a == b, f.name
+        elif isinstance(a, float):
+            assert (a == b) or (np.isnan(a) and np.isnan(b)), (f.name, a, b)
+        else:
+            worst = max(worst, _close(a, b, f"final.{f.name}"))
+    return ref, fast, worst
+
+
+@pytest.mark.parametrize("name", ["paper-cascade", "paper-coupled"])
+def test_paper_scenarios_given_initial_values(name):
+    p, d = _sim(name)
+    R0, xi0, v0 = _initial(d)
+    _compare(p, d, R0=R0, xi0=xi0, v0=v0)
+
+
+@pytest.mark.parametrize("name", ["paper-cascade", "paper-coupled"])
+def test_initialisation_from_measurements(name):
+    p, d = _sim(name)
+    ref, fast, _ = _compare(p, d)
+    assert fast.final.R_init and fast.final.xi_init
+    _compare(p, d, v0=np.array([0.3, -0.2, 0.1]))  # only v0 given
+
+
+@pytest.mark.parametrize("name", ["paper-cascade", "paper-coupled"])
+def test_vision_off_the_imu_grid_and_lever_arm(name):
+    p, d = _sim(name, vision_rate=30.0, p_BC=(0.1, -0.05, 0.08))
+    assert p.p_BC == (0.1, -0.05, 0.08)
+    assert not np.all(np.isin(d.t_vis, d.t))  # vision times between IMU samples: interpolated IMU
+    R0, xi0, v0 = _initial(d)
+    _compare(p, d, R0=R0, xi0=xi0, v0=v0, record_every=7)
+    _compare(p, d)  # initialisation with the lever arm
+
+
+@pytest.mark.parametrize("name", ["paper-cascade", "paper-coupled"])
+def test_estimate_bias(name):
+    imu_b = ImuNoise(gyro_bias=(0.01, -0.02, 0.015), accel_bias=(0.05, -0.03, 0.02))
+    imu_t = ImuNoise(gyro_bias=(-0.01, 0.005, 0.02), accel_bias=(-0.02, 0.04, -0.01))
+    p, d = _sim(name, (("estimate_bias", True),), uav_imu=imu_b, target_imu=imu_t)
+    assert p.n == (13 if p.coupled else 12)
+    R0, xi0, v0 = _initial(d)
+    ref, fast, _ = _compare(p, d, R0=R0, xi0=xi0, v0=v0)
+    assert np.any(ref.final.b_gB != 0) and np.any(ref.final.b_aT != 0)
+
+
+@pytest.mark.parametrize("name", ["paper-cascade", "paper-coupled"])
+def test_gating_with_outliers_and_flips(name):
+    p, d = _sim(name, (("gating", True), ("gate_reacquire", 3)), outlier_rate=0.1, flip_rate=0.05,
+                bearing_noise=0.003, normal_noise=0.01)
+    R0, xi0, v0 = _initial(d)
+    ref, fast, _ = _compare(p, d, R0=R0, xi0=xi0, v0=v0)
+    g = fast.final.gate
+    assert g[0] > 0 and g[1] > 0  # bearing and normal outliers were rejected
+    # default re-acquisition count; a large initial error makes the gates force samples in
+    p2 = dataclasses.replace(p, gate_reacquire=20)
+    _compare(p2, d, R0=R0, xi0=xi0, v0=v0)
+    _compare(p2, d)
+
+
+@pytest.mark.parametrize("name", ["paper-cascade", "paper-coupled"])
+def test_bearing_noise_and_no_gamma_rule(name):
+    p, d = _sim(name, (("bearing_noise", 0.005), ("gating", True)), bearing_noise=0.005, normal_noise=0.01)
+    R0, xi0, v0 = _initial(d)
+    _compare(p, d, R0=R0, xi0=xi0, v0=v0)
+    _compare(dataclasses.replace(p, gamma_rule=False, bearing_noise=0.0, gating=False), d, R0=R0, xi0=xi0, v0=v0)
+
+
+def test_missing_measurements():
+    """NaN rows (no bearing / no normal), normal only close to the pad, a dropout."""
+    p, d = _sim("paper-cascade", normal_max_range=6.0, dropouts=((1.0, 1.7),))
+    b = d.bearing.copy()
+    b[::5] = np.nan  # some samples with a normal only
+    R0, xi0, v0 = _initial(d)
+    _compare(p, d, R0=R0, xi0=xi0, v0=v0, bearing=b)
+    _compare(p, d, bearing=b)
+    _compare(p, d, R0=R0, xi0=xi0, v0=v0, normal=None)
+    _compare(p, d, R0=R0, xi0=xi0, v0=v0, bearing=None)
+    _compare(p, d.__class__(**{**d.__dict__, "t_vis": None}), R0=R0, xi0=xi0, v0=v0, bearing=None, normal=None)
+
+
+@pytest.mark.parametrize("name", ["paper-cascade", "paper-coupled"])
+def test_batch_of_initial_conditions(name):
+    p, d = _sim(name, (("gating", True), ("estimate_bias", True)), outlier_rate=0.05)
+    R0, xi0, v0 = _initial(d, runs=5)
+    ref, fast, _ = _compare(p, d, R0=R0, xi0=xi0, v0=v0, batch_shape=(5,), record_every=10)
+    assert fast.R.shape == (len(fast.t), 5, 3, 3) and fast.final.gate.shape == (5, 5)
+    # per-member vision (one noise realisation per run) and a 2-D batch shape
+    rng = np.random.default_rng(3)
+    b = d.bearing[:, None, :] + 0.002 * rng.normal(size=(len(d.t_vis), 6, 3))
+    b /= np.linalg.norm(b, axis=-1, keepdims=True)
+    R6 = np.concatenate([R0, R0[:1]]).reshape(2, 3, 3, 3)
+    _compare(p, d, R0=R6, xi0=xi0[0], v0=v0[0], batch_shape=(2, 3), bearing=b.reshape(-1, 2, 3, 3))
+    _compare(p, d, batch_shape=(2, 3), bearing=b.reshape(-1, 2, 3, 3))  # initialised per member
+
+
+def test_serial_and_parallel_kernels_bit_identical():
+    p, d = _sim("paper-coupled", (("gating", True),), outlier_rate=0.05)
+    R0, xi0, v0 = _initial(d, runs=5)
+    from relnav.observers.core import initial_state
+    from relnav.observers.offline import build_timeline
+
+    tl = build_timeline(d.t, d.omega_B, d.a_B, d.omega_T, d.a_T, d.t_vis)
+    st = initial_state(p, tl.t[0], R0, xi0, v0, (5,))
+    rec = np.where(tl.is_imu, np.cumsum(tl.is_imu) - 1, -1)
+    ok = np.ones(len(d.t_vis), bool)
+    out = [_fast.run_timeline(p, tl.t, tl.imu, tl.vis, st, d.bearing, ok, d.normal, ok, rec, int(tl.is_imu.sum()),
+                              parallel=par) for par in (False, True)]
+    for a, b in zip(out[0][:4], out[1][:4]):
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(out[0][4].P, out[1][4].P)
+    np.testing.assert_array_equal(out[0][4].gate, out[1][4].gate)
+
+
+def test_backend_argument():
+    p, d = _sim("paper-cascade")
+    args = (p, d.t[:50], d.omega_B[:50], d.a_B[:50], d.omega_T[:50], d.a_T[:50])
+    with pytest.raises(InputError):
+        run_offline(*args, backend="fortran")
+    with pytest.raises(InputError):
+        run_offline(*args, backend="numba", callback=lambda k, s: None)
+    seen = []
+    run_offline(*args, callback=lambda k, s: seen.append(k))  # auto with a callback: the reference loop
+    assert seen == list(range(50))
+    h_auto = run_offline(*args)
+    h_fast = run_offline(*args, backend="numba")
+    np.testing.assert_array_equal(h_auto.xi, h_fast.xi)
