@@ -19,6 +19,21 @@ E3: Array = np.array([0.0, 0.0, 1.0])
 _SMALL = 1e-4
 
 
+def mv(M: Array, v: Array) -> Array:
+    """Batched matrix-vector product ``M @ v`` over leading axes."""
+    return (M @ v[..., None])[..., 0]
+
+
+def transpose(M: Array) -> Array:
+    """Transpose of the last two axes."""
+    return np.swapaxes(M, -1, -2)
+
+
+def sym(P: Array) -> Array:
+    """Symmetric part ``(P + P^T)/2`` (applied after every covariance operation)."""
+    return 0.5 * (P + transpose(P))
+
+
 def hat(w: ArrayLike) -> Array:
     """Skew-symmetric matrix ``w^x`` with ``hat(w) @ v = w x v``; shape (..., 3) -> (..., 3, 3)."""
     w = np.asarray(w, dtype=float)

@@ -28,7 +28,7 @@ from typing import Any, Callable
 import numpy as np
 
 from ..errors import InputError
-from ..lie import E3, exp_so3, hat, rotation_between
+from ..lie import E3, exp_so3, hat, mv, rotation_between, sym, transpose
 from ..observers.core import ImuSample, preintegrate
 
 Array = np.ndarray
@@ -42,16 +42,7 @@ VISION_FLOOR = 1e-3  # rad per tangent axis
 _UNIFORM_SO3_VAR = (math.pi ** 2 / 3.0 + 2.0) / 3.0
 
 
-def _mv(M: Array, v: Array) -> Array:
-    return (M @ v[..., None])[..., 0]
-
-
-def _T(M: Array) -> Array:
-    return np.swapaxes(M, -1, -2)
-
-
-def _sym(P: Array) -> Array:
-    return 0.5 * (P + _T(P))
+_mv, _T, _sym = mv, transpose, sym  # short local names for the many products below
 
 
 # ------------------------------------------------------------------------------------------ parameters

@@ -19,23 +19,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..lie import E3, exp_so3, proj, rotation_between
+from ..lie import E3, exp_so3, mv, proj, rotation_between, sym, transpose
 from .params import ObserverParams
 
 Array = np.ndarray
 
 
-def _mv(M: Array, v: Array) -> Array:
-    """Batched matrix-vector product."""
-    return (M @ v[..., None])[..., 0]
-
-
-def _T(M: Array) -> Array:
-    return np.swapaxes(M, -1, -2)
-
-
-def _sym(P: Array) -> Array:
-    return 0.5 * (P + _T(P))
+_mv, _T, _sym = mv, transpose, sym  # short local names for the many products below
 
 
 @dataclass(frozen=True)
