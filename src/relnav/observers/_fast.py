@@ -717,7 +717,7 @@ def _run_serial(ip, fp, P0d, t, imu, vis, bear, has_b, nrm, has_n, record, R_a, 
 def _run_parallel(ip, fp, P0d, t, imu, vis, bear, has_b, nrm, has_n, record, R_a, xi_a, v_a, P_a, nerr_a,
                   bgB_a, bgT_a, baB_a, baT_a, pt_a, gate_a, ups_a, meta, out_R, out_xi, out_v, out_P):  # noqa: ANN
     for b in prange(R_a.shape[0]):
-        _member(b, ip, fp, P0d, t, imu, vis, bear, has_b, nrm, has_n, record, R_a, xi_a, v_a, P_a, nerr_a,
+        _member(np.int64(b), ip, fp, P0d, t, imu, vis, bear, has_b, nrm, has_n, record, R_a, xi_a, v_a, P_a, nerr_a,
                 bgB_a, bgT_a, baB_a, baT_a, pt_a, gate_a, ups_a, meta, out_R, out_xi, out_v, out_P)
 
 
