@@ -172,22 +172,41 @@ def test_batch_of_initial_conditions(name):
     _compare(p, d, batch_shape=(2, 3), bearing=b.reshape(-1, 2, 3, 3))  # initialised per member
 
 
-def test_serial_and_parallel_kernels_bit_identical():
-    p, d = _sim("paper-coupled", (("gating", True),), outlier_rate=0.05)
-    R0, xi0, v0 = _initial(d, runs=5)
-    from relnav.observers.core import initial_state
-    from relnav.observers.offline import build_timeline
+_PARALLEL_CHECK = """
+import sys
+sys.path.insert(0, {tests!r})
+import numpy as np
+import test_fast as T
+from relnav.observers import _fast
+from relnav.observers.core import initial_state
+from relnav.observers.offline import build_timeline
 
-    tl = build_timeline(d.t, d.omega_B, d.a_B, d.omega_T, d.a_T, d.t_vis)
-    st = initial_state(p, tl.t[0], R0, xi0, v0, (5,))
-    rec = np.where(tl.is_imu, np.cumsum(tl.is_imu) - 1, -1)
-    ok = np.ones(len(d.t_vis), bool)
-    out = [_fast.run_timeline(p, tl.t, tl.imu, tl.vis, st, d.bearing, ok, d.normal, ok, rec, int(tl.is_imu.sum()),
-                              parallel=par) for par in (False, True)]
-    for a, b in zip(out[0][:4], out[1][:4]):
-        np.testing.assert_array_equal(a, b)
-    np.testing.assert_array_equal(out[0][4].P, out[1][4].P)
-    np.testing.assert_array_equal(out[0][4].gate, out[1][4].gate)
+p, d = T._sim("paper-coupled", (("gating", True),), outlier_rate=0.05)
+R0, xi0, v0 = T._initial(d, runs=5)
+tl = build_timeline(d.t, d.omega_B, d.a_B, d.omega_T, d.a_T, d.t_vis)
+st = initial_state(p, tl.t[0], R0, xi0, v0, (5,))
+rec = np.where(tl.is_imu, np.cumsum(tl.is_imu) - 1, -1)
+ok = np.ones(len(d.t_vis), bool)
+out = [_fast.run_timeline(p, tl.t, tl.imu, tl.vis, st, d.bearing, ok, d.normal, ok, rec, int(tl.is_imu.sum()),
+                          parallel=par) for par in (False, True)]
+for a, b in zip(out[0][:4], out[1][:4]):
+    np.testing.assert_array_equal(a, b)
+np.testing.assert_array_equal(out[0][4].P, out[1][4].P)
+np.testing.assert_array_equal(out[0][4].gate, out[1][4].gate)
+print("bit-identical")
+"""
+
+
+def test_serial_and_parallel_kernels_bit_identical():
+    """The prange kernel gives the serial kernel's numbers bit for bit.  Run in a subprocess: after a parallel
+    kernel (OpenMP threading layer) this process could no longer fork the Monte Carlo process pool."""
+    import os
+    import subprocess
+    import sys
+
+    code = _PARALLEL_CHECK.format(tests=os.path.dirname(os.path.abspath(__file__)))
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0 and "bit-identical" in r.stdout, r.stdout + r.stderr
 
 
 def test_backend_argument():

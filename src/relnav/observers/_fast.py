@@ -53,10 +53,12 @@ def require() -> None:
 
 
 # ------------------------------------------------------------------------------------------ small algebra
-# All helpers write into preallocated outputs; an output never aliases an input.
+# All helpers write into preallocated outputs; an output never aliases an input.  The helpers of the
+# propagation are inlined at numba level (inline="always"): calls that pass arrays cost reference counting,
+# and inlining halves the run time of the kernel (at twice the compile time, cached on disk).
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy", inline="always")
 def _exp_so3(w0: float, w1: float, w2: float, small: float, out: Array) -> None:
     """``exp(w^x)`` as relnav.lie.exp_so3: ``I + a W + b W W`` with the same series below ``small``."""
     theta = math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
@@ -88,14 +90,14 @@ def _exp_so3(w0: float, w1: float, w2: float, small: float, out: Array) -> None:
     out[2, 2] = 1.0 + b * ww22
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy", inline="always")
 def _mm3(A: Array, B: Array, out: Array) -> None:
     for i in range(3):
         for j in range(3):
             out[i, j] = A[i, 0] * B[0, j] + A[i, 1] * B[1, j] + A[i, 2] * B[2, j]
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy", inline="always")
 def _mtm3(A: Array, B: Array, out: Array) -> None:
     """``A^T B``."""
     for i in range(3):
@@ -103,27 +105,27 @@ def _mtm3(A: Array, B: Array, out: Array) -> None:
             out[i, j] = A[0, i] * B[0, j] + A[1, i] * B[1, j] + A[2, i] * B[2, j]
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy", inline="always")
 def _mv3(A: Array, x: Array, out: Array) -> None:
     for i in range(3):
         out[i] = A[i, 0] * x[0] + A[i, 1] * x[1] + A[i, 2] * x[2]
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy", inline="always")
 def _mtv3(A: Array, x: Array, out: Array) -> None:
     """``A^T x``."""
     for i in range(3):
         out[i] = A[0, i] * x[0] + A[1, i] * x[1] + A[2, i] * x[2]
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy", inline="always")
 def _copy3x3(src: Array, dst: Array) -> None:
     for i in range(3):
         for j in range(3):
             dst[i, j] = src[i, j]
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _solve(A: Array, m: int, X: Array, p: int) -> None:
     """Solve ``A Z = X`` in place (``X`` (m, p) becomes ``Z``; ``A`` (m, m) is overwritten by its LU factors),
     Gaussian elimination with partial pivoting (the algorithm of LAPACK's gesv)."""
@@ -159,7 +161,7 @@ def _solve(A: Array, m: int, X: Array, p: int) -> None:
             X[j, c] = s / A[j, j]
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy", inline="always")
 def _magnus_exp(h: float, p: Array, q: Array, small: float, out: Array) -> None:
     """``exp_so3(magnus_rotvec(h, p, q))``: ``h (p + q)/2 + h^2/12 (p x q)``."""
     hh = 0.5 * h
@@ -170,7 +172,7 @@ def _magnus_exp(h: float, p: Array, q: Array, small: float, out: Array) -> None:
     _exp_so3(hh * (p[0] + q[0]) + c * x0, hh * (p[1] + q[1]) + c * x1, hh * (p[2] + q[2]) + c * x2, small, out)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy", inline="always")
 def _preintegrate(h: float, w0: Array, w1: Array, a0: Array, a1: Array, small: float, wm: Array, am: Array,
                   tmp: Array, tmp2: Array, Gm: Array, G: Array, dV: Array, dX: Array) -> None:
     """core.preintegrate: ``G_mid, G, dV, dX`` (Simpson's rule)."""
@@ -188,24 +190,62 @@ def _preintegrate(h: float, w0: Array, w1: Array, a0: Array, a1: Array, small: f
         dX[i] = c2 * (a0[i] + 2.0 * tmp[i])
 
 
-@njit(cache=True)
-def _phi_p_phit(Phi: Array, P: Array, n: int, T: Array, out: Array) -> None:
-    """``out = Phi P Phi^T`` (``T`` is n x n scratch)."""
+@njit(cache=True, error_model="numpy")
+def _abat(A: Array, P: Array, n: int, T: Array, out: Array) -> None:
+    """``out = A P A^T`` for dense n x n ``A`` (``T`` is n x n scratch)."""
     for i in range(n):
         for j in range(n):
             s = 0.0
             for k in range(n):
-                s += Phi[i, k] * P[k, j]
+                s += A[i, k] * P[k, j]
             T[i, j] = s
     for i in range(n):
         for j in range(n):
             s = 0.0
             for k in range(n):
-                s += T[i, k] * Phi[j, k]
+                s += T[i, k] * A[j, k]
             out[i, j] = s
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy", inline="always")
+def _phi_p_phit(Phi: Array, P: Array, n: int, T: Array, out: Array) -> None:
+    """``out = Phi P Phi^T`` for the transition matrix of :func:`core.propagate`: rows 0-2 of ``Phi`` are full,
+    rows 3-5 zero in columns 0-2, rows 6.. identity rows.  The skipped terms are exact zeros and the others are
+    summed in the order of the dense product, so the result is that of :func:`_abat`, bit for bit (unrolled
+    fixed-length sums: twice as fast)."""
+    for i in range(3):
+        for j in range(n):
+            s = (Phi[i, 0] * P[0, j] + Phi[i, 1] * P[1, j] + Phi[i, 2] * P[2, j] + Phi[i, 3] * P[3, j]
+                 + Phi[i, 4] * P[4, j] + Phi[i, 5] * P[5, j])
+            for k in range(6, n):
+                s += Phi[i, k] * P[k, j]
+            T[i, j] = s
+    for i in range(3, 6):
+        for j in range(n):
+            s = Phi[i, 3] * P[3, j] + Phi[i, 4] * P[4, j] + Phi[i, 5] * P[5, j]
+            for k in range(6, n):
+                s += Phi[i, k] * P[k, j]
+            T[i, j] = s
+    for i in range(6, n):
+        for j in range(n):
+            T[i, j] = P[i, j]
+    for i in range(n):
+        for j in range(3):
+            s = (T[i, 0] * Phi[j, 0] + T[i, 1] * Phi[j, 1] + T[i, 2] * Phi[j, 2] + T[i, 3] * Phi[j, 3]
+                 + T[i, 4] * Phi[j, 4] + T[i, 5] * Phi[j, 5])
+            for k in range(6, n):
+                s += T[i, k] * Phi[j, k]
+            out[i, j] = s
+        for j in range(3, 6):
+            s = T[i, 3] * Phi[j, 3] + T[i, 4] * Phi[j, 4] + T[i, 5] * Phi[j, 5]
+            for k in range(6, n):
+                s += T[i, k] * Phi[j, k]
+            out[i, j] = s
+        for j in range(6, n):
+            out[i, j] = T[i, j]
+
+
+@njit(cache=True, error_model="numpy")
 def _dt_since(t: float, t_last: float, t0: float, max_dt: float) -> float:
     ref = t0 if math.isnan(t_last) else t_last
     d = t - ref
@@ -216,7 +256,7 @@ def _dt_since(t: float, t_last: float, t0: float, max_dt: float) -> float:
     return d
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _tilt_nis(R: Array, e0: float, e1: float, e2: float, var: float) -> float:
     """``atan2(|(R e) x e3|, (R e)_3)^2 / var`` (the normal's gate statistic)."""
     r0 = R[0, 0] * e0 + R[0, 1] * e1 + R[0, 2] * e2
@@ -234,7 +274,7 @@ I_COUPLED, I_GAMMA, I_BIAS, I_GATING, I_REACQ, I_N, I_IB, I_RINIT, I_XIINIT = ra
  F_CHI2, F_NNOISE, F_GND, F_SMALL, F_T0, F_TB, F_TN) = range(21)
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _member(b: int, ip: Array, fp: Array, P0d: Array, t: Array, imu: Array, vis: Array, bear: Array,
             has_b: Array, nrm: Array, has_n: Array, record: Array, R_a: Array, xi_a: Array, v_a: Array,
             P_a: Array, nerr_a: Array, bgB_a: Array, bgT_a: Array, baB_a: Array, baT_a: Array, pt_a: Array,
@@ -665,7 +705,7 @@ def _member(b: int, ip: Array, fp: Array, P0d: Array, t: Array, imu: Array, vis:
                             for j in range(3):
                                 IKC[i, j] = IKC[i, j] - (KT[0, i] * Pi[0, j] + KT[1, i] * Pi[1, j]
                                                          + KT[2, i] * Pi[2, j])
-                        _phi_p_phit(IKC, P, n, Tn, Pn)
+                        _abat(IKC, P, n, Tn, Pn)
                         for i in range(n):
                             for j in range(n):
                                 Pn[i, j] += r_d * (KT[0, i] * KT[0, j] + KT[1, i] * KT[1, j] + KT[2, i] * KT[2, j])
@@ -705,7 +745,7 @@ def _member(b: int, ip: Array, fp: Array, P0d: Array, t: Array, imu: Array, vis:
     meta[b, 4] = 1.0 if xi_init else 0.0
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def _run_serial(ip, fp, P0d, t, imu, vis, bear, has_b, nrm, has_n, record, R_a, xi_a, v_a, P_a, nerr_a,
                 bgB_a, bgT_a, baB_a, baT_a, pt_a, gate_a, ups_a, meta, out_R, out_xi, out_v, out_P):  # noqa: ANN
     for b in range(R_a.shape[0]):
@@ -713,7 +753,7 @@ def _run_serial(ip, fp, P0d, t, imu, vis, bear, has_b, nrm, has_n, record, R_a, 
                 bgB_a, bgT_a, baB_a, baT_a, pt_a, gate_a, ups_a, meta, out_R, out_xi, out_v, out_P)
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, parallel=True, error_model="numpy")
 def _run_parallel(ip, fp, P0d, t, imu, vis, bear, has_b, nrm, has_n, record, R_a, xi_a, v_a, P_a, nerr_a,
                   bgB_a, bgT_a, baB_a, baT_a, pt_a, gate_a, ups_a, meta, out_R, out_xi, out_v, out_P):  # noqa: ANN
     for b in prange(R_a.shape[0]):
@@ -732,8 +772,13 @@ def _pack(params: ObserverParams, t0: float, t_bearing: float, t_normal: float, 
                    params.init_range, params.max_vision_dt, *params.p_BC, params.k_bias, params.s_ba,
                    params.bearing_noise, params.gate_chi2, params.normal_noise, params.gyro_noise_density,
                    _SMALL, t0, t_bearing, t_normal], dtype=np.float64)
-    P0d = np.ascontiguousarray(np.diagonal(params.P0), dtype=np.float64)
+    P0d = np.array(np.diagonal(params.P0), dtype=np.float64)
     return ip, fp, P0d
+
+
+def _carr(a: Any, dtype: Any) -> Array:
+    """C-contiguous, writeable array of ``dtype`` (one compiled signature: numba types read-only arrays apart)."""
+    return np.require(a, dtype=dtype, requirements=["C", "W"])
 
 
 def _directions(x: Array | None, ok: Array | None, M: int, batch_shape: tuple[int, ...]) -> tuple[Array, Array]:
@@ -745,16 +790,22 @@ def _directions(x: Array | None, ok: Array | None, M: int, batch_shape: tuple[in
         d = x[:, None, :]
     else:
         d = np.broadcast_to(x, (len(x),) + batch_shape + (3,)).reshape(len(x), -1, 3)
-    return np.ascontiguousarray(d, dtype=np.float64), np.ascontiguousarray(ok, dtype=np.bool_)
+    return _carr(d, np.float64), _carr(ok, np.bool_)
 
 
 def run_timeline(params: ObserverParams, t: Array, imu: Array, vis: Array, state: Any, bearing: Array | None,
                  ok_b: Array | None, normal: Array | None, ok_n: Array | None, record: Array, K: int,
-                 parallel: bool | None = None) -> tuple[Array, Array, Array, Array, Any]:
+                 parallel: bool = False) -> tuple[Array, Array, Array, Array, Any]:
     """Run the compiled kernel over a merged time line from ``state`` (an :class:`ObserverState` at ``t[0]``).
 
     ``record[k]`` is the output slot of event ``k`` (-1: not recorded), ``K`` the number of slots.  Returns
     ``(R, xi, v, P_diag, final_state)`` with the shapes of :func:`run_offline`'s History.
+
+    ``parallel=True`` spreads the batch members over numba's threads (``prange``; bit-identical to the serial
+    loop, tested).  It is off by default and not used by :func:`run_offline`: with numba's default OpenMP
+    threading layer a process that has run a parallel kernel can no longer ``fork`` safely, which breaks the
+    process pool of :mod:`relnav.montecarlo` ("fork() called from a process already using GNU OpenMP");
+    the Monte Carlo engine parallelises over processes instead.
     """
     require()
 
@@ -763,7 +814,7 @@ def run_timeline(params: ObserverParams, t: Array, imu: Array, vis: Array, state
     n = params.n
 
     def flat(a: Array, tail: tuple[int, ...], dtype: Any = np.float64) -> Array:
-        return np.ascontiguousarray(np.broadcast_to(a, batch_shape + tail).reshape((B,) + tail), dtype=dtype).copy()
+        return np.array(np.broadcast_to(a, batch_shape + tail).reshape((B,) + tail), dtype=dtype, order="C")
 
     R_a = flat(state.R, (3, 3))
     xi_a = flat(state.xi, (3,))
@@ -783,12 +834,10 @@ def run_timeline(params: ObserverParams, t: Array, imu: Array, vis: Array, state
     out_xi = np.empty((K, B, 3))
     out_v = np.empty((K, B, 3))
     out_P = np.empty((K, B, n))
-    t = np.ascontiguousarray(t, dtype=np.float64)
-    imu = np.ascontiguousarray(imu, dtype=np.float64)
-    vis = np.ascontiguousarray(vis, dtype=np.int64)
-    record = np.ascontiguousarray(record, dtype=np.int64)
-    if parallel is None:
-        parallel = B > 1 and numba.config.NUMBA_NUM_THREADS > 1
+    t = _carr(t, np.float64)
+    imu = _carr(imu, np.float64)
+    vis = _carr(vis, np.int64)
+    record = _carr(record, np.int64)
     kern = _run_parallel if parallel else _run_serial
     kern(ip, fp, P0d, t, imu, vis, bear, hb, nrm, hn, record, R_a, xi_a, v_a, P_a, nerr_a, bgB_a, bgT_a, baB_a,
          baT_a, pt_a, gate_a, ups_a, meta, out_R, out_xi, out_v, out_P)

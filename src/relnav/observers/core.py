@@ -357,28 +357,48 @@ def bearing_update(state: ObserverState, params: ObserverParams, y: Array, dt: f
     rank 2.  Joseph form keeps ``P`` symmetric positive definite.  For the coupled observer the 7th component
     of the correction is the yaw angle ``sigma_theta`` applied as ``R_hat <- exp(-sigma_theta e3^x) R_hat``
     (eq. attitude_obs_theta); with ``estimate_bias`` the last six are the accelerometer biases.
-    With ``gating`` the innovation, which lies in the tangent plane of ``y``, is tested in a 2-D basis of that
-    plane against ``pi_y P_xixi pi_y + (D dt)^-1 pi_y`` (chi-square, 2 dof).
+    With ``bearing_noise > 0`` (a declared sensor noise) and the measured bearing within ``linearize_deg`` of
+    the predicted one ``y_hat``, the output is linearised at the prediction instead: ``C = [pi_yhat, 0]``,
+    innovation ``|xi_hat + p_BC| pi_yhat y``, covariance ``(|xi_hat + p_BC| bearing_noise)^2``.  With noisy
+    bearings the pseudo-linear form correlates ``C`` with the noise, and each update shortens the range estimate
+    by ~``|xi| sigma^2 / 2`` (a known bias of pseudo-linear bearing estimators); the paper's form is kept away
+    from convergence, where it is the globally convergent LTV observer.
+    With ``gating`` the innovation, which lies in the tangent plane, is tested in a 2-D basis of that plane
+    against ``pi P_xixi pi + (|xi_hat + p_BC| sigma)^2`` (chi-square, 2 dof) with ``sigma = bearing_noise`` or,
+    when that is 0, ``gate_bearing_noise``: the gate uses the sensor's noise, not the gain ``D``.  A bearing
+    pointing away from the predicted camera position (``y . (xi_hat + p_BC) <= 0``, to which ``pi_y`` is blind)
+    is rejected too.
     """
     if dt <= 0.0:
         return state
     n = params.n
     P = state.P
-    Pi = proj(y)
     cam = state.xi + np.asarray(params.p_BC)
+    rng2 = np.sum(cam * cam, axis=-1)
+    Pi = proj(y)
+    z = -_mv(Pi, cam)
+    y_plane = y  # the innovation lies in the plane orthogonal to this
     if params.bearing_noise > 0:  # per-sample covariance of the position-equivalent noise
-        r_d = (np.sum(cam * cam, axis=-1) * params.bearing_noise ** 2)[..., None, None]
+        r_d = (rng2 * params.bearing_noise ** 2)[..., None, None]
+        y_hat = cam / np.sqrt(np.maximum(rng2, 1e-300))[..., None]
+        near = np.sum(y * y_hat, axis=-1) > np.cos(np.deg2rad(params.linearize_deg))
+        if np.any(near):
+            Pi_hat = proj(y_hat)
+            z_hat = np.sqrt(rng2)[..., None] * _mv(Pi_hat, y)
+            Pi = _where(near, Pi_hat, np.broadcast_to(Pi, Pi_hat.shape))
+            z = _where(near, z_hat, np.broadcast_to(z, z_hat.shape))
+            y_plane = _where(near, y_hat, np.broadcast_to(y, y_hat.shape))
     else:
         r_d = 1.0 / (params.D * dt)
-    z = -_mv(Pi, cam)
     gate = state.gate
     accept = None
     if params.gating:
-        Bt = tangent_basis(y)
+        Bt = tangent_basis(y_plane)
         z2 = _mv(Bt, z)
-        S2 = Bt @ P[..., 0:3, 0:3] @ _T(Bt) + r_d * np.eye(2)
+        sigma = params.bearing_noise if params.bearing_noise > 0 else params.gate_bearing_noise
+        S2 = Bt @ P[..., 0:3, 0:3] @ _T(Bt) + (rng2 * sigma ** 2)[..., None, None] * np.eye(2)
         nis = np.sum(z2 * np.linalg.solve(S2, z2[..., None])[..., 0], axis=-1)
-        ok = nis <= params.gate_chi2
+        ok = (nis <= params.gate_chi2) & (np.sum(y * cam, axis=-1) > 0.0)
         force = ~ok & (gate[..., G_BEARING_RUN] + 1 >= params.gate_reacquire)
         accept = ok | force
         gate = _count(gate, ~accept, G_BEARING_OUTLIER, G_BEARING_RUN)

@@ -59,12 +59,16 @@ class ObserverParams:
     #: (|xi_hat + p_BC| bearing_noise)^2 I3 of its position-equivalent noise (Kalman-Bucy reading of the Riccati
     #: observer, docs/noise.md) instead of (D dt)^-1
     bearing_noise: float = 0.0
+    #: with bearing_noise > 0: linearise the bearing output at the prediction when within this angle [deg]
+    linearize_deg: float = 10.0
     #: outlier gating of vision innovations (chi-square test with 2 degrees of freedom in the tangent plane)
     gating: bool = False
     #: chi-square threshold (2 dof): 13.8 is the 99.9% quantile
     gate_chi2: float = 13.8
     #: after this many consecutive rejections a sample is accepted anyway (re-acquisition; P is re-opened)
     gate_reacquire: int = 20
+    #: angular noise of the bearing per tangent axis [rad] assumed by its gate when bearing_noise is 0
+    gate_bearing_noise: float = 0.01
     #: angular noise of the normal per tangent axis [rad], for its gate
     normal_noise: float = 0.02
     #: gyro noise density of both IMUs together [rad/s/sqrt(Hz)]: growth of the tilt variance for the gate
@@ -82,7 +86,8 @@ class ObserverParams:
             if getattr(self, name) <= 0:
                 raise InputError(f"must be > 0, got {getattr(self, name)!r}", where=name)
         for name in ("s_xi", "s_v", "s_theta", "gamma_floor", "k_bias", "p0_ba", "s_ba",
-                     "gate_chi2", "normal_noise", "gyro_noise_density", "bearing_noise"):
+                     "gate_chi2", "normal_noise", "gyro_noise_density", "bearing_noise",
+                     "linearize_deg", "gate_bearing_noise"):
             if getattr(self, name) < 0:
                 raise InputError(f"must be >= 0, got {getattr(self, name)!r}", where=name)
         object.__setattr__(self, "p_BC", tuple(float(x) for x in _vec3(self.p_BC, "p_BC")))

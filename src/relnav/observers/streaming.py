@@ -13,12 +13,15 @@ Time model (docs/streaming.md):
   last sample, or linearly, ``target_extrapolation``), without changing the state.
 * If the target stream falls more than ``max_delay`` behind the UAV (radio loss), the horizon follows the UAV
   ``max_delay`` behind with the target IMU held, so memory stays bounded; target samples that then arrive
-  behind the horizon are rejected as stale.
+  behind the horizon are rejected as stale.  While held, the unknown target acceleration and rate enter the
+  Riccati process noise (``held_accel_density`` [m/s^2/sqrt(Hz)], ``held_rate_density`` [rad/s/sqrt(Hz)] for the
+  coupled yaw state), so ``P`` grows and the bearings pull the estimate back when the link resumes.
 """
 
 from __future__ import annotations
 
 import bisect
+import dataclasses
 import enum
 import math
 from dataclasses import dataclass, field
@@ -171,9 +174,14 @@ class StreamingObserver:
 
     def __init__(self, R0: Any = None, xi0: Any = None, v0: Any = None, *, max_delay: float = 0.5,
                  valid_timeout: float = 2.0, target_extrapolation: str = "hold",
-                 excitation_window: float | None = None, **gain_overrides: Any) -> None:
+                 excitation_window: float | None = None, held_accel_density: float = 2.0,
+                 held_rate_density: float = 0.5, **gain_overrides: Any) -> None:
         base = ObserverParams.coupled_default if self._coupled else ObserverParams.cascade
         self.params: ObserverParams = base(**gain_overrides)
+        # while the target IMU is held (link lost) its unknown acceleration and rate enter as process noise
+        self._params_held = dataclasses.replace(
+            self.params, gamma_rule=False, s_v=self.params.s_v + held_accel_density ** 2,
+            s_xi=self.params.s_xi + 0.01, s_theta=self.params.s_theta + held_rate_density ** 2)
         self._R0 = None if R0 is None else self._rotation(R0)
         self._xi0 = None if xi0 is None else _vec(xi0, "xi0")
         self._v0 = None if v0 is None else _vec(v0, "v0")
@@ -248,10 +256,18 @@ class StreamingObserver:
     def add_imu_target(self, t: float, omega_T: Any, a_T: Any) -> FusionStatus:
         """A target IMU sample (strictly increasing times), possibly late by up to ``max_delay``."""
         t = _time(t)
-        if self._snaps and t <= self._snaps[-1].t and self._target_held:
-            self._rejected[FusionStatus.REJECTED_STALE.value] += 1
-            return FusionStatus.REJECTED_STALE
-        w, f = self._check_imu(self._tgt, t, ("omega_T", "a_T"), omega_T, a_T, "target")
+        if self._target_held and self._snaps:
+            # the link was lost and the horizon went on with the target IMU held: samples behind it are stale;
+            # a newer one resumes the stream from a held sample at the horizon (no gap check across the loss)
+            w, f = _vec(omega_T, "omega_T"), _vec(a_T, "a_T")
+            horizon = self._snaps[-1].t
+            if t <= horizon:
+                return self._reject(FusionStatus.REJECTED_STALE)
+            if horizon > self._tgt.t[-1]:
+                held_w, held_f = self._tgt.at(horizon)
+                self._append(self._tgt, horizon, held_w, held_f)
+        else:
+            w, f = self._check_imu(self._tgt, t, ("omega_T", "a_T"), omega_T, a_T, "target")
         self._append(self._tgt, t, w, f)
         self._target_held = False
         self._advance()
@@ -356,7 +372,10 @@ class StreamingObserver:
         for t in sorted(times):
             prev = self._snaps[-1]
             imu = self._imu_at(t)
-            pre = propagate(prev.post, self.params, t, prev.imu, imu)
+            # beyond the last target sample (link lost, target IMU held) the target's motion is unknown:
+            # propagate with the inflated process noise of params_held so that P says so
+            prm = self.params if t <= self._tgt.t[-1] else self._params_held
+            pre = propagate(prev.post, prm, t, prev.imu, imu)
             self._process(t, pre, imu, prev.n_post)
         self._check_finite()
         self._prune()
