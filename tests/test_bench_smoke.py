@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import pytest
+
 from relnav.bench import NAMES, accuracy, compute, roa, run_all, scaling
 
 
@@ -32,6 +34,16 @@ def test_compute(tmp_path: Path) -> None:
 def test_scaling_and_run_all(tmp_path: Path) -> None:
     r = scaling.run(True, tmp_path, sizes=(2, 4), duration=0.2)
     assert len(r["points"]) >= 2 and all(p["wall_s"] > 0 for p in r["points"])
-    assert NAMES == ("roa", "accuracy", "compute", "scaling")
+    assert set(NAMES) == {"roa", "accuracy", "compute", "scaling", "vision_loop"}
     out = run_all(True, tmp_path / "all", only=[])
     assert (tmp_path / "all" / "bench.json").exists() and out["quick"] is True
+
+
+def test_vision_loop(tmp_path: Path) -> None:
+    pytest.importorskip("cv2")
+    from relnav.bench import vision_loop
+
+    r = vision_loop.run(True, tmp_path, runs=1, duration=4.0)
+    assert r["by_range"] and (tmp_path / "vision_loop.json").exists()
+    # the descent covers 20 m -> ~18 m in 4 s: the bearing is seen there, the normal hardly ever
+    assert all(0.0 <= row["bearing_available"] <= 1.0 for row in r["by_range"])

@@ -3,8 +3,8 @@
 counters, p_tilt, ups, t_bearing/t_normal, R_init/xi_init) agree to 1e-12 relative to the magnitude of the
 quantity, on 5 s paper scenarios.
 
-Measured (numpy 2.4.6, numba 0.68.1, x86-64): largest difference 2e-13 relative (often ~1e-14); gate counters
-identical.  The bound is 1e-12 (the contract of issue 6).  Differences come only from the order of floating-point
+Measured (numpy 2.4.6, numba 0.68.1, x86-64): largest difference 7e-14 relative (bearing_noise > 0; ~1e-14
+elsewhere), 5e-14 over a 60 s, 1 kHz run; gate counters identical.  The bound is 1e-12 (the contract of issue 6).  Differences come only from the order of floating-point
 operations (numpy's products go through BLAS, its solves through LAPACK); the observers contract errors, so
 they do not grow with the horizon on these scenarios.
 """
@@ -222,3 +222,14 @@ def test_backend_argument():
     h_auto = run_offline(*args)
     h_fast = run_offline(*args, backend="numba")
     np.testing.assert_array_equal(h_auto.xi, h_fast.xi)
+
+
+def test_unknown_option_falls_back_to_the_reference(monkeypatch):
+    """An ObserverParams field the kernel does not know (added to the reference later): "auto" runs the
+    reference, "numba" refuses."""
+    p, d = _sim("paper-cascade")
+    args = (p, d.t[:200], d.omega_B[:200], d.a_B[:200], d.omega_T[:200], d.a_T[:200])
+    monkeypatch.setattr(_fast, "KNOWN_FIELDS", _fast.KNOWN_FIELDS - {"gate_bearing_noise"})
+    with pytest.raises(InputError, match="gate_bearing_noise"):
+        run_offline(*args, backend="numba")
+    np.testing.assert_array_equal(run_offline(*args).P_diag, run_offline(*args, backend="numpy").P_diag)

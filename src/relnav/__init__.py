@@ -9,7 +9,20 @@ from .errors import ConfigError, InputError, RelnavError
 from .observers import (CascadeObserver, CoupledObserver, Estimate, FusionStatus, ObserverParams,
                         ObserverState, ObserverStatus, run_offline)
 
+from . import excitation  # numpy only
+from .excitation import ExcitationMonitor, ExcitationThresholds
+
 __version__ = "0.1.0"
 
-__all__ = ["CascadeObserver", "ConfigError", "CoupledObserver", "Estimate", "FusionStatus", "InputError",
+
+def __getattr__(name: str) -> object:
+    # heavier subpackages on first use: relnav.vision (OpenCV), relnav.baselines, relnav.montecarlo
+    if name in ("vision", "baselines", "montecarlo", "sim"):
+        import importlib
+
+        return importlib.import_module(f".{name}", __name__)
+    raise AttributeError(f"module 'relnav' has no attribute {name!r}")
+
+__all__ = ["CascadeObserver", "ConfigError", "CoupledObserver", "Estimate", "ExcitationMonitor",
+           "ExcitationThresholds", "FusionStatus", "InputError",
            "ObserverParams", "ObserverState", "ObserverStatus", "RelnavError", "run_offline", "__version__"]

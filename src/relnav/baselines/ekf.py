@@ -30,6 +30,7 @@ import numpy as np
 from ..errors import InputError
 from ..lie import E3, exp_so3, hat, mv, rotation_between, sym, transpose
 from ..observers.core import ImuSample, preintegrate
+from ..observers.offline import build_timeline
 
 Array = np.ndarray
 
@@ -426,30 +427,11 @@ class EKFHistory:
 
 
 def timeline(t_imu: Array, imu: Array, t_vis: Array | None) -> tuple[Array, Array, Array, Array]:
-    """Union of IMU and vision times with the IMU (first-order hold) there.
-
-    ``imu`` is (N, 4, ..., 3) (omega_B, a_B, omega_T, a_T, optionally per batch member).  Returns
-    ``(t_all, imu_all, vis_index, is_imu)``; ``vis_index`` is -1 where there is no vision sample.
-    """
-    t_imu = np.asarray(t_imu, dtype=float)
-    if t_vis is None or len(t_vis) == 0:
-        return t_imu, imu, np.full(len(t_imu), -1), np.ones(len(t_imu), bool)
-    t_vis = np.asarray(t_vis, dtype=float)
-    t_all = np.union1d(t_imu, t_vis)
-    n = len(t_imu)
-    i = np.clip(np.searchsorted(t_imu, t_all, side="right") - 1, 0, max(n - 2, 0))
-    on_imu = t_imu[np.minimum(np.searchsorted(t_imu, t_all), n - 1)] == t_all
-    if n >= 2:
-        u = np.clip((t_all - t_imu[i]) / (t_imu[i + 1] - t_imu[i]), 0.0, 1.0)
-        u = u.reshape((-1,) + (1,) * (imu.ndim - 1))
-        imu_all = imu[i] + u * (imu[i + 1] - imu[i])
-        pos = np.searchsorted(t_imu, t_all[on_imu])
-        imu_all[on_imu] = imu[pos]  # exact samples where they exist
-    else:
-        imu_all = np.broadcast_to(imu[:1], (len(t_all),) + imu.shape[1:]).copy()
-    vis = np.full(len(t_all), -1)
-    vis[np.searchsorted(t_all, t_vis)] = np.arange(len(t_vis))
-    return t_all, imu_all, vis, on_imu
+    """Union of IMU and vision times with the IMU (first-order hold) there: the observers' time line
+    (:func:`relnav.observers.offline.build_timeline`).  ``imu`` is (N, 4, ..., 3) (omega_B, a_B, omega_T, a_T,
+    optionally per batch member).  Returns ``(t_all, imu_all, vis_index, is_imu)``."""
+    tl = build_timeline(t_imu, imu[:, 0], imu[:, 1], imu[:, 2], imu[:, 3], t_vis)
+    return tl.t, tl.imu, tl.vis, tl.is_imu
 
 
 def drive(init: Any, propagate_fn: Callable[..., Any], fuse_fn: Callable[..., Any], t_imu: Array, omega_B: Array,

@@ -55,11 +55,12 @@ def _vision(cam: Any, pad: Any, d: Any, image: bool, rng: np.random.Generator) -
     return b, n
 
 
-def run(quick: bool, out: Path, *, runs: int | None = None, seed: int = 11) -> dict[str, Any]:
+def run(quick: bool, out: Path, *, runs: int | None = None, duration: float | None = None,
+        seed: int = 11) -> dict[str, Any]:
     from ..vision import Camera, Pad
 
     M = runs or (2 if quick else 8)
-    T = 20.0 if quick else 40.0
+    T = duration or (20.0 if quick else 40.0)
     vision_rate = 10.0
     cam = Camera.default(R_BC=R_BC, p_BC=np.array(P_BC))
     pad = Pad.aruco_grid(2, 2, 0.4, 0.1)

@@ -46,6 +46,27 @@ def available() -> bool:
     return numba is not None
 
 
+#: the ObserverParams fields the kernel implements.  A field added to ObserverParams later is a behaviour the
+#: kernel does not know: "auto" then falls back to the reference and "numba" refuses (see :func:`unsupported`).
+KNOWN_FIELDS = frozenset({
+    "coupled", "k_R", "D", "p0_xi", "p0_v", "p0_theta", "s_xi", "s_v", "s_theta", "gamma_rule", "gamma_floor",
+    "init_range", "max_vision_dt", "max_imu_gap", "p_BC", "estimate_bias", "k_bias", "p0_ba", "s_ba",
+    "bearing_noise", "linearize_deg", "gating", "gate_chi2", "gate_reacquire", "gate_bearing_noise",
+    "normal_noise", "gyro_noise_density"})
+
+
+def unsupported(params: ObserverParams, callback: Any = None) -> str | None:
+    """Why the kernel cannot run this configuration (None: it can)."""
+    if callback is not None:
+        return "the compiled kernel does not call a callback"
+    import dataclasses
+
+    unknown = sorted({f.name for f in dataclasses.fields(params)} - KNOWN_FIELDS)
+    if unknown:
+        return f"the compiled kernel does not implement the option(s) {', '.join(unknown)}"
+    return None
+
+
 def require() -> None:
     """Raise the ImportError of numba if it is missing."""
     if numba is None:
@@ -271,7 +292,7 @@ def _tilt_nis(R: Array, e0: float, e1: float, e2: float, var: float) -> float:
 # integer options (ip) and float parameters (fp) layout, filled by _pack
 I_COUPLED, I_GAMMA, I_BIAS, I_GATING, I_REACQ, I_N, I_IB, I_RINIT, I_XIINIT = range(9)
 (F_KR, F_D, F_SXI, F_SV, F_STH, F_GFLOOR, F_INITR, F_MAXDT, F_PBC0, F_PBC1, F_PBC2, F_KBIAS, F_SBA, F_BNOISE,
- F_CHI2, F_NNOISE, F_GND, F_SMALL, F_T0, F_TB, F_TN) = range(21)
+ F_CHI2, F_NNOISE, F_GND, F_SMALL, F_T0, F_TB, F_TN, F_COSLIN, F_GBNOISE) = range(23)
 
 
 @njit(cache=True, error_model="numpy")
@@ -304,6 +325,8 @@ def _member(b: int, ip: Array, fp: Array, P0d: Array, t: Array, imu: Array, vis:
     s_ba = fp[F_SBA]
     bnoise = fp[F_BNOISE]
     chi2 = fp[F_CHI2]
+    cos_lin = fp[F_COSLIN]
+    gbnoise = fp[F_GBNOISE]
     nnoise = fp[F_NNOISE]
     gnd = fp[F_GND]
     small = fp[F_SMALL]
@@ -359,6 +382,7 @@ def _member(b: int, ip: Array, fp: Array, P0d: Array, t: Array, imu: Array, vis:
     ups1 = np.empty((3, 6))
     eta = np.empty(3)
     y = np.empty(3)
+    yp = np.empty(3)
     Pi = np.empty((3, 3))
     cam = np.empty(3)
     z = np.empty(3)
@@ -639,20 +663,37 @@ def _member(b: int, ip: Array, fp: Array, P0d: Array, t: Array, imu: Array, vis:
                     cam[0] = xi[0] + pbc0
                     cam[1] = xi[1] + pbc1
                     cam[2] = xi[2] + pbc2
-                    if bnoise > 0:
-                        r_d = (cam[0] * cam[0] + cam[1] * cam[1] + cam[2] * cam[2]) * bnoise ** 2
-                    else:
-                        r_d = 1.0 / (D * dt)
+                    rng2 = cam[0] * cam[0] + cam[1] * cam[1] + cam[2] * cam[2]
                     _mv3(Pi, cam, z)
                     for i in range(3):
                         z[i] = -z[i]
+                        yp[i] = y[i]  # the innovation lies in the plane orthogonal to yp
+                    if bnoise > 0:
+                        r_d = rng2 * bnoise ** 2
+                        rr = math.sqrt(rng2 if rng2 > 1e-300 else 1e-300)
+                        yh0 = cam[0] / rr
+                        yh1 = cam[1] / rr
+                        yh2 = cam[2] / rr
+                        if y[0] * yh0 + y[1] * yh1 + y[2] * yh2 > cos_lin:  # linearise at the prediction
+                            yp[0] = yh0
+                            yp[1] = yh1
+                            yp[2] = yh2
+                            for i in range(3):
+                                for j in range(3):
+                                    Pi[i, j] = (1.0 if i == j else 0.0) - yp[i] * yp[j]
+                            _mv3(Pi, y, tv1)
+                            sr = math.sqrt(rng2)
+                            for i in range(3):
+                                z[i] = sr * tv1[i]
+                    else:
+                        r_d = 1.0 / (D * dt)
                     accept = True
                     if gating:
-                        # tangent_basis(y)
-                        if abs(y[0]) < 0.9:  # cross(y, e1)
-                            e0, e1_, e2 = 0.0, y[2], -y[1]
-                        else:  # cross(y, e2)
-                            e0, e1_, e2 = -y[2], 0.0, y[0]
+                        # tangent_basis(yp)
+                        if abs(yp[0]) < 0.9:  # cross(yp, e1)
+                            e0, e1_, e2 = 0.0, yp[2], -yp[1]
+                        else:  # cross(yp, e2)
+                            e0, e1_, e2 = -yp[2], 0.0, yp[0]
                         ne = math.sqrt(e0 * e0 + e1_ * e1_ + e2 * e2)
                         e0 /= ne
                         e1_ /= ne
@@ -660,9 +701,11 @@ def _member(b: int, ip: Array, fp: Array, P0d: Array, t: Array, imu: Array, vis:
                         Bt[0, 0] = e0
                         Bt[0, 1] = e1_
                         Bt[0, 2] = e2
-                        Bt[1, 0] = y[1] * e2 - y[2] * e1_
-                        Bt[1, 1] = y[2] * e0 - y[0] * e2
-                        Bt[1, 2] = y[0] * e1_ - y[1] * e0
+                        Bt[1, 0] = yp[1] * e2 - yp[2] * e1_
+                        Bt[1, 1] = yp[2] * e0 - yp[0] * e2
+                        Bt[1, 2] = yp[0] * e1_ - yp[1] * e0
+                        sig = bnoise if bnoise > 0 else gbnoise
+                        r_g = rng2 * sig ** 2
                         for i in range(2):
                             z2[i, 0] = Bt[i, 0] * z[0] + Bt[i, 1] * z[1] + Bt[i, 2] * z[2]
                             for j in range(3):
@@ -670,12 +713,12 @@ def _member(b: int, ip: Array, fp: Array, P0d: Array, t: Array, imu: Array, vis:
                         for i in range(2):
                             for j in range(2):
                                 S2[i, j] = (M1[i, 0] * Bt[j, 0] + M1[i, 1] * Bt[j, 1] + M1[i, 2] * Bt[j, 2]
-                                            + (r_d if i == j else 0.0))
+                                            + r_g * (1.0 if i == j else 0.0))
                         zz0 = z2[0, 0]
                         zz1 = z2[1, 0]
                         _solve(S2, 2, z2, 1)
                         nis = zz0 * z2[0, 0] + zz1 * z2[1, 0]
-                        ok = nis <= chi2
+                        ok = nis <= chi2 and y[0] * cam[0] + y[1] * cam[1] + y[2] * cam[2] > 0.0
                         force = (not ok) and (gate[3] + 1 >= reacq)
                         accept = ok or force
                         if not accept:
@@ -771,7 +814,8 @@ def _pack(params: ObserverParams, t0: float, t_bearing: float, t_normal: float, 
     fp = np.array([params.k_R, params.D, params.s_xi, params.s_v, params.s_theta, params.gamma_floor,
                    params.init_range, params.max_vision_dt, *params.p_BC, params.k_bias, params.s_ba,
                    params.bearing_noise, params.gate_chi2, params.normal_noise, params.gyro_noise_density,
-                   _SMALL, t0, t_bearing, t_normal], dtype=np.float64)
+                   _SMALL, t0, t_bearing, t_normal, np.cos(np.deg2rad(params.linearize_deg)),
+                   params.gate_bearing_noise], dtype=np.float64)
     P0d = np.array(np.diagonal(params.P0), dtype=np.float64)
     return ip, fp, P0d
 
@@ -856,4 +900,4 @@ def run_timeline(params: ObserverParams, t: Array, imu: Array, vis: Array, state
             out_v.reshape((K,) + batch_shape + (3,)), out_P.reshape((K,) + batch_shape + (n,)), final)
 
 
-__all__ = ["available", "require", "run_timeline"]
+__all__ = ["KNOWN_FIELDS", "available", "require", "run_timeline", "unsupported"]

@@ -96,9 +96,14 @@ def build_timeline(t_imu: Array, omega_B: Array, a_B: Array, omega_T: Array, a_T
     t_all = np.union1d(t_imu, t_vis)
     pos = np.searchsorted(t_imu, t_all)
     on_imu = (pos < len(t_imu)) & (t_imu[np.minimum(pos, len(t_imu) - 1)] == t_all)
-    flat = imu.reshape(len(t_imu), 12)
-    interp = np.stack([np.interp(t_all, t_imu, flat[:, j]) for j in range(12)], axis=1).reshape(-1, 4, 3)
+    interp = np.empty((len(t_all),) + imu.shape[1:])
     interp[on_imu] = imu[pos[on_imu]]  # exact samples where they exist
+    off = np.nonzero(~on_imu)[0]  # vision times between IMU samples: first-order hold
+    if len(off):
+        i1 = pos[off]
+        i0 = i1 - 1
+        u = ((t_all[off] - t_imu[i0]) / (t_imu[i1] - t_imu[i0]))[:, None, None]
+        interp[off] = imu[i0] + u * (imu[i1] - imu[i0])
     vis = np.full(len(t_all), -1)
     vis[np.searchsorted(t_all, t_vis)] = np.arange(len(t_vis))
     return Timeline(t_all, interp, vis, on_imu)
@@ -141,13 +146,14 @@ def run_offline(params: ObserverParams, t_imu: Array, omega_B: Array, a_B: Array
     if backend != "numpy":
         from . import _fast
 
+        why = _fast.unsupported(params, callback)
         if backend == "numba":
             _fast.require()
-            if callback is not None:
-                raise InputError("backend 'numba' does not call a callback; use backend='numpy'", where="callback")
+            if why is not None:
+                raise InputError(f"backend 'numba': {why}; use backend='numpy'", where="backend")
             use_fast = True
         else:
-            use_fast = _fast.available() and callback is None
+            use_fast = _fast.available() and why is None
     t_imu, imu, t_vis, bearing, normal = validate_streams(params, t_imu, (omega_B, a_B, omega_T, a_T), t_vis,
                                                           bearing, normal)
     tl = build_timeline(t_imu, *imu, t_vis)
