@@ -62,15 +62,28 @@ def _parse_float(cell: str, row: int, col: str) -> float:
 _GROUPS = IMU_GROUPS + VISION_GROUPS
 
 
-def read_log(path: str | Path, *, max_imu_gap: float | None = None) -> Log:
-    """Read and validate an input CSV.  Every problem is an :class:`InputError` naming the row and column.
+def _check_header(header: list[str], path: Path) -> None:
+    missing = [c for c in ("t",) + IMU_COLUMNS if c not in header]
+    if missing:
+        raise InputError(f"missing column {missing[0]!r}", where=str(path))
+    dup = {c for c in header if header.count(c) > 1 and c}
+    if dup:
+        raise InputError(f"duplicate column {sorted(dup)[0]!r}", where=str(path))
+    for g in VISION_GROUPS:
+        names = [f"{g}_{a}" for a in AXES]
+        present = [n in header for n in names]
+        if any(present) and not all(present):
+            raise InputError(f"column {names[present.index(False)]!r} missing while other {g} columns exist",
+                             where=str(path))
 
-    Synchronous logs have both IMUs on every row (times strictly increasing).  Asynchronous logs leave the
-    cells of a stream empty on rows that belong to other streams; rows are then in non-decreasing time order
-    and each IMU stream's times strictly increase.  A vision row may carry ``t_arrival`` (when the sample
-    reached the computer; fused by replaying the buffer, see docs/streaming.md).
-    """
-    path = Path(path)
+
+def _columns(header: list[str]) -> tuple[str, ...]:
+    return ("t",) + IMU_COLUMNS + tuple(c for c in VISION_COLUMNS if c in header) + \
+        (("t_arrival",) if "t_arrival" in header else ())
+
+
+def _read_rows(path: Path) -> tuple[list[list[float]], list[int], tuple[str, ...]]:
+    """The checking reader: every cell parsed on its own, errors name the row and column."""
     try:
         f = path.open(newline="")
     except OSError as e:
@@ -81,20 +94,8 @@ def read_log(path: str | Path, *, max_imu_gap: float | None = None) -> Log:
             header = [h.strip() for h in next(reader)]
         except StopIteration:
             raise InputError("empty file (no header)", where=str(path)) from None
-        missing = [c for c in ("t",) + IMU_COLUMNS if c not in header]
-        if missing:
-            raise InputError(f"missing column {missing[0]!r}", where=str(path))
-        dup = {c for c in header if header.count(c) > 1 and c}
-        if dup:
-            raise InputError(f"duplicate column {sorted(dup)[0]!r}", where=str(path))
-        for g in VISION_GROUPS:
-            names = [f"{g}_{a}" for a in AXES]
-            present = [n in header for n in names]
-            if any(present) and not all(present):
-                raise InputError(f"column {names[present.index(False)]!r} missing while other {g} columns exist",
-                                 where=str(path))
-        cols = ("t",) + IMU_COLUMNS + tuple(c for c in VISION_COLUMNS if c in header) + \
-            (("t_arrival",) if "t_arrival" in header else ())
+        _check_header(header, path)
+        cols = _columns(header)
         idx = [header.index(c) for c in cols]
         rows: list[list[float]] = []
         rownum: list[int] = []
@@ -117,9 +118,63 @@ def read_log(path: str | Path, *, max_imu_gap: float | None = None) -> Log:
                 vals.append(x)
             rows.append(vals)
             rownum.append(rnum)
+    return rows, rownum, cols
+
+
+def _read_numeric_fast(path: Path) -> tuple[list[str], Array] | None:
+    """All cells as floats with pandas' C parser (empty cells -> NaN); None when pandas is missing or any cell
+    is not a number, so that the exact row/column message comes from the checking reader."""
+    try:
+        import pandas as pd
+    except ImportError:
+        return None
+    try:
+        df = pd.read_csv(path, dtype=np.float64, skip_blank_lines=True)
+    except (ValueError, pd.errors.ParserError, pd.errors.EmptyDataError):
+        return None
+    header = [str(c).strip() for c in df.columns]
+    if any(h.startswith("Unnamed") or "." in h for h in header):  # duplicates or empty names: let the slow path say
+        return None
+    return header, df.to_numpy()
+
+
+def read_log(path: str | Path, *, max_imu_gap: float | None = None) -> Log:
+    """Read and validate an input CSV (see :func:`_read_log`); pandas' parser is used when available and every
+    error is reported by the checking reader, with its row and column."""
+    path = Path(path)
+    fast = _read_numeric_fast(path) if path.is_file() else None
+    if fast is not None:
+        header, table = fast
+        try:
+            return _read_log(path, max_imu_gap=max_imu_gap, parsed=(header, table))
+        except InputError:
+            pass  # re-read with the checking reader for the exact row number
+    return _read_log(path, max_imu_gap=max_imu_gap)
+
+
+def _read_log(path: str | Path, *, max_imu_gap: float | None = None,
+              parsed: tuple[list[str], Array] | None = None) -> Log:
+    """Read and validate an input CSV.  Every problem is an :class:`InputError` naming the row and column.
+
+    Synchronous logs have both IMUs on every row (times strictly increasing).  Asynchronous logs leave the
+    cells of a stream empty on rows that belong to other streams; rows are then in non-decreasing time order
+    and each IMU stream's times strictly increase.  A vision row may carry ``t_arrival`` (when the sample
+    reached the computer; fused by replaying the buffer, see docs/streaming.md).
+    """
+    path = Path(path)
+    if parsed is not None:
+        header, table = parsed
+        _check_header(header, path)
+        cols = _columns(header)
+        data = table[:, [header.index(c) for c in cols]] if len(table) else np.zeros((0, len(cols)))
+        if len(data) and (np.isnan(data[:, 0]).any() or not np.isfinite(data[~np.isnan(data)]).all()):
+            raise InputError("non-finite cell", where=str(path))  # the checking reader names it
+        rows, rownum = list(data), list(range(2, len(data) + 2))
+    else:
+        rows, rownum, cols = _read_rows(path)
     if not rows:
         raise InputError("no data rows", where=str(path))
-    data = np.asarray(rows)
+    data = np.asarray(rows, dtype=float)
     rn = np.asarray(rownum)
     t = data[:, 0]
     groups: dict[str, Array] = {}
@@ -188,7 +243,12 @@ def read_log(path: str | Path, *, max_imu_gap: float | None = None) -> Log:
 
 
 def _write(path: str | Path, header: list[str], cols: list[Array]) -> None:
+    """CSV (17 significant digits: exact round trip), or a compressed ``.npz`` of the same columns when the
+    name ends in ``.npz`` (about 20x faster for long logs)."""
     data = np.column_stack(cols)
+    if str(path).endswith(".npz"):
+        np.savez_compressed(path, **{h: data[:, j] for j, h in enumerate(header)})
+        return
     with Path(path).open("w", newline="") as f:
         f.write(",".join(header) + "\n")
         np.savetxt(f, data, delimiter=",", fmt="%.17g")
