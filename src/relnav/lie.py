@@ -7,6 +7,8 @@ angles in ``[0, pi]``.  Every function accepts arrays of shape ``(..., 3)`` or `
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -32,6 +34,18 @@ def transpose(M: Array) -> Array:
 def sym(P: Array) -> Array:
     """Symmetric part ``(P + P^T)/2`` (applied after every covariance operation)."""
     return 0.5 * (P + transpose(P))
+
+
+def cross(a: Array, b: Array) -> Array:
+    """``a x b`` over the last axis (same arithmetic as ``np.cross``, which is several times slower on small
+    arrays because of its axis handling)."""
+    if a.ndim == 1 and b.ndim == 1:  # one pair: plain floats are ~10x faster than array operations
+        a0, a1, a2 = a.tolist()
+        b0, b1, b2 = b.tolist()
+        return np.array([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0])
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
 
 
 def hat(w: ArrayLike) -> Array:
@@ -65,9 +79,27 @@ def _rodrigues_coeffs(theta: Array) -> tuple[Array, Array]:
     return a, b
 
 
+def _exp_one(w0: float, w1: float, w2: float) -> Array:
+    """:func:`exp_so3` of one vector with plain floats (the streaming observers' hot path), ``I + a W + b W W``
+    written out term by term (the same arithmetic as the compiled kernel in relnav.observers._fast)."""
+    theta = math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
+    t2 = theta * theta
+    if theta < _SMALL:
+        a, b = 1.0 - t2 / 6.0, 0.5 - t2 / 24.0
+    else:
+        a, b = math.sin(theta) / theta, (1.0 - math.cos(theta)) / (theta * theta)
+    return np.array([
+        [1.0 + b * (-w2 * w2 - w1 * w1), a * -w2 + b * (w1 * w0), a * w1 + b * (w2 * w0)],
+        [a * w2 + b * (w0 * w1), 1.0 + b * (-w2 * w2 - w0 * w0), a * -w0 + b * (w2 * w1)],
+        [a * -w1 + b * (w0 * w2), a * w0 + b * (w1 * w2), 1.0 + b * (-w1 * w1 - w0 * w0)],
+    ])
+
+
 def exp_so3(w: ArrayLike) -> Array:
     """Rotation matrix ``exp(w^x)`` by Rodrigues' formula (paper eq. rodrigues_formula)."""
     w = np.asarray(w, dtype=float)
+    if w.shape == (3,):
+        return _exp_one(*w.tolist())
     theta = np.linalg.norm(w, axis=-1)
     a, b = _rodrigues_coeffs(theta)
     W = hat(w)

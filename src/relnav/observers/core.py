@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..lie import E3, exp_so3, mv, proj, rotation_between, sym, transpose
+from ..lie import E3, cross, exp_so3, mv, proj, rotation_between, sym, transpose
 from .params import ObserverParams
 
 Array = np.ndarray
@@ -114,7 +114,7 @@ def magnus_rotvec(h: float, w0: Array, w1: Array) -> Array:
 
     4th-order Magnus expansion: ``h (w0 + w1)/2 + h^2/12 (w0 x w1)`` (local error O(h^5)).
     """
-    return 0.5 * h * (w0 + w1) + (h * h / 12.0) * np.cross(w0, w1)
+    return 0.5 * h * (w0 + w1) + (h * h / 12.0) * cross(w0, w1)
 
 
 def preintegrate(h: float, w0: Array, w1: Array, a0: Array, a1: Array) -> tuple[Array, Array, Array, Array]:
@@ -210,9 +210,9 @@ def propagate(state: ObserverState, params: ObserverParams, t1: float, imu0: Imu
     b1 = None
     if params.coupled:
         # theta column: int Gamma_B R_hat^T (a_T x e3) = R_hat^T int Gamma_T (a_T x e3), by Simpson's rule.
-        c0 = np.cross(imu0.a_T, E3)
-        cm = np.cross(0.5 * (imu0.a_T + imu1.a_T), E3)
-        c1 = np.cross(imu1.a_T, E3)
+        c0 = cross(imu0.a_T, E3)
+        cm = cross(0.5 * (imu0.a_T + imu1.a_T), E3)
+        c1 = cross(imu1.a_T, E3)
         Gcm = _mv(GTm, cm)
         dB = (h / 6.0) * (c0 + 4.0 * Gcm + _mv(GT, c1))
         dXb = (h * h / 6.0) * (c0 + 2.0 * Gcm)
@@ -265,7 +265,7 @@ def normal_flow(R: Array, eta: Array, k_R: float, dt: float) -> tuple[Array, Arr
     """
     r = _mv(R, eta)
     c = r[..., 2]
-    axis = np.cross(r, E3)
+    axis = cross(r, E3)
     s = np.linalg.norm(axis, axis=-1)
     th0 = np.arctan2(s, c)
     th1 = 2.0 * np.arctan(np.tan(0.5 * th0) * np.exp(-2.0 * k_R * dt))
@@ -276,9 +276,9 @@ def normal_flow(R: Array, eta: Array, k_R: float, dt: float) -> tuple[Array, Arr
 def tangent_basis(y: Array) -> Array:
     """Orthonormal basis (..., 2, 3) of the plane orthogonal to the unit vectors ``y``."""
     a = np.where(np.abs(y[..., :1]) < 0.9, np.array([1.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0]))
-    e1 = np.cross(y, a)
+    e1 = cross(y, a)
     e1 /= np.linalg.norm(e1, axis=-1, keepdims=True)
-    return np.stack([e1, np.cross(y, e1)], axis=-2)
+    return np.stack([e1, cross(y, e1)], axis=-2)
 
 
 def _where(mask: Array, a: Array, b: Array) -> Array:
@@ -311,7 +311,7 @@ def normal_update(state: ObserverState, params: ObserverParams, eta: Array, dt: 
     """
     R = state.R
     r = _mv(R, eta)
-    s_inn = np.cross(r, E3)
+    s_inn = cross(r, E3)
     R1, nerr = normal_flow(R, eta, params.k_R, dt)
     f2 = np.exp(-4.0 * params.k_R * dt)  # squared contraction of the linearised error per sample
     var = state.p_tilt + params.normal_noise ** 2
@@ -321,7 +321,7 @@ def normal_update(state: ObserverState, params: ObserverParams, eta: Array, dt: 
     if params.gating:
         def nis(e: Array) -> Array:
             rr = _mv(R, e)
-            return np.arctan2(np.linalg.norm(np.cross(rr, E3), axis=-1), rr[..., 2]) ** 2 / var
+            return np.arctan2(np.linalg.norm(cross(rr, E3), axis=-1), rr[..., 2]) ** 2 / var
 
         ok = nis(eta) <= params.gate_chi2
         y = state.xi + np.asarray(params.p_BC)
