@@ -72,6 +72,13 @@ def _offline(duration: float) -> dict[str, Any]:
     res: dict[str, Any] = {"log_duration_s": duration, "imu_rate_hz": 1000.0, "vision_rate_hz": 50.0,
                            "imu_samples": n}
     args = (d.t, d.omega_B, d.a_B, d.omega_T, d.a_T, d.t_vis, d.bearing, d.normal)
+    # warm-up: load (or compile) the numba kernels outside the timed runs; the one-off cost is reported apart
+    short = (d.t[:101], d.omega_B[:101], d.a_B[:101], d.omega_T[:101], d.a_T[:101], d.t_vis[:2], d.bearing[:2],
+             d.normal[:2])
+    with Timer() as tw:
+        run_offline(sc.params(), *short, R0=d.R[0], xi0=d.xi[0])
+        run_offline(ObserverParams_coupled(), *short, R0=d.R[0], xi0=d.xi[0])
+    res["kernel_load_or_compile_s"] = tw.dt
     with Timer() as tc:
         run_offline(sc.params(), *args, R0=d.R[0], xi0=d.xi[0])
     with Timer() as tk:
