@@ -41,6 +41,16 @@ def test_percentile_bands_on_a_hand_made_example() -> None:
     assert np.allclose(lo, [2.0, 2.0]) and np.allclose(med, [20.0, 20.0]) and np.allclose(hi, [38.0, 38.0])
 
 
+def test_convergence_percentiles_count_runs_that_never_converged() -> None:
+    from relnav.montecarlo import percentiles
+
+    # 4 runs, 2 never converged: they count as +inf, so the median is not reached (None), p5 is interpolated
+    # between the two converged ones (1 + 0.15 * (2 - 1)), not a percentile of the converged runs only
+    p5, p50, p95 = percentiles(np.array([1.0, 2.0, np.nan, np.nan]))
+    assert p5 == pytest.approx(1.15) and p50 is None and p95 is None
+    assert percentiles(np.array([3.0, 1.0, 2.0])) == pytest.approx([1.1, 2.0, 2.9])
+
+
 def test_convergence_time_definition() -> None:
     t = np.arange(6.0)
     ok = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0], [1, 1, 0], [1, 1, 1]], dtype=bool)

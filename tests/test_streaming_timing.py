@@ -365,6 +365,8 @@ def test_estimate_at_ahead_of_horizon_equals_propagation(extrap):
         ref.add_imu(d.t[k], d.omega_B[k], d.a_B[k], wT1 + u * (wT1 - wT0), aT1 + u * (aT1 - aT0))
     R, xi, v, P = ref.R, ref.xi, ref.v, ref.P
     assert ref.status.t_horizon == t_q
-    err = max(np.abs(est.R - R).max(), np.abs(est.xi - xi).max(), np.abs(est.v - v).max(),
-              np.abs(est.P - P).max())
+    err = max(np.abs(est.R - R).max(), np.abs(est.xi - xi).max(), np.abs(est.v - v).max())
     assert err < 1e-12, err
+    # beyond the last target sample the prediction does not know the target's motion: its P includes the
+    # held-target process noise, so it is no smaller than the P of feeding the extrapolated samples as data
+    assert np.linalg.eigvalsh(est.P - P).min() > -1e-12

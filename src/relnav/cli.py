@@ -50,19 +50,33 @@ def _rotation_arg(text: str) -> np.ndarray:
 
 
 def _gain_args(items: Sequence[str]) -> dict[str, Any]:
+    """``NAME=VALUE`` pairs converted to the type of the ObserverParams field (bool, int, float, or x,y,z)."""
+    import dataclasses
+
+    from .observers.params import ObserverParams
+
+    defaults = {f.name: f.default for f in dataclasses.fields(ObserverParams)}
     out: dict[str, Any] = {}
     for it in items:
         if "=" not in it:
             raise InputError(f"expected NAME=VALUE, got {it!r}", where="--gain")
-        k, v = it.split("=", 1)
-        k = k.strip()
-        if v.strip().lower() in ("true", "false"):
-            out[k] = v.strip().lower() == "true"
-            continue
+        k, v = (x.strip() for x in it.split("=", 1))
+        if k not in defaults:
+            raise InputError(f"unknown gain {k!r}; known: {', '.join(sorted(defaults))}", where="--gain")
+        d = defaults[k]
         try:
-            out[k] = float(v)
+            if isinstance(d, bool):
+                if v.lower() not in ("true", "false", "1", "0"):
+                    raise ValueError
+                out[k] = v.lower() in ("true", "1")
+            elif isinstance(d, int):
+                out[k] = int(v)
+            elif isinstance(d, tuple):
+                out[k] = tuple(_floats(v, (len(d),), f"--gain {k}"))
+            else:
+                out[k] = float(v)
         except ValueError:
-            raise InputError(f"{k}: expected a number, got {v!r}", where="--gain") from None
+            raise InputError(f"{k}: expected a value like {d!r}, got {v!r}", where="--gain") from None
     return out
 
 
@@ -181,6 +195,8 @@ def _compare_truth(path: str, h: Any, read_table: Any) -> None:
     idx = np.searchsorted(t, h.t)
     ok = (idx < len(t)) & (t[np.minimum(idx, len(t) - 1)] == h.t)
     k = np.nonzero(ok)[0]
+    if len(k) == 0:
+        raise InputError("no output time matches a time of the truth file", where=path)
     att = np.rad2deg(angle(h.R[k] @ np.swapaxes(R[idx[k]], -1, -2)))
     pos = np.linalg.norm(h.xi[k] - xi[idx[k]], axis=1)
     vel = np.linalg.norm(h.v[k] - v[idx[k]], axis=1)
@@ -211,7 +227,9 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     bearing = np.full((n, 3), np.nan)
     normal = np.full((n, 3), np.nan)
     # vision is written on the IMU row at (or nearest to) its capture time
-    rows = np.clip(np.rint(d.t_vis * sc.sensors.imu_rate).astype(int), 0, n - 1)
+    rows = np.clip(np.searchsorted(d.t, d.t_vis), 0, n - 1)
+    prev = np.clip(rows - 1, 0, n - 1)
+    rows = np.where(np.abs(d.t[prev] - d.t_vis) < np.abs(d.t[rows] - d.t_vis), prev, rows)
     bearing[rows] = d.bearing
     normal[rows] = d.normal
     write_log(args.output, Log(t=d.t, omega_B=d.omega_B, a_B=d.a_B, omega_T=d.omega_T, a_T=d.a_T,
@@ -305,7 +323,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
-    except (RelnavError, ValueError) as e:
+    except (RelnavError, ValueError, ArithmeticError) as e:
         msg = " ".join(str(e).split())
         print(f"relnav: error: {msg}", file=sys.stderr)
         return EXIT_USAGE

@@ -129,7 +129,9 @@ def _read_numeric_fast(path: Path) -> tuple[list[str], Array] | None:
     except ImportError:
         return None
     try:
-        df = pd.read_csv(path, dtype=np.float64, skip_blank_lines=True)
+        # only the tokens the checking reader accepts mean "missing" (pandas would also take NA, null, None...)
+        df = pd.read_csv(path, dtype=np.float64, skip_blank_lines=True, keep_default_na=False,
+                         na_values=["", "nan", "NaN", "NAN", "nAn"])
     except (ValueError, pd.errors.ParserError, pd.errors.EmptyDataError):
         return None
     header = [str(c).strip() for c in df.columns]

@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from .errors import InputError
 from .lie import angle
 from .observers.offline import run_offline
 from .sim.scenarios import InitialError, Scenario
@@ -97,9 +98,14 @@ def convergence_time(t: Array, ok: Array) -> Array:
     return out
 
 
-def percentiles(x: Array, q: tuple[float, ...] = (5, 50, 95), axis: int = -1) -> Array:
-    """Percentiles by linear interpolation (numpy's default), NaN-aware (NaN = not converged, ignored)."""
-    return np.nanpercentile(x, q, axis=axis) if np.any(np.isfinite(x)) else np.full((len(q),), np.nan)
+def percentiles(x: Array, q: tuple[float, ...] = (5, 50, 95)) -> list[float | None]:
+    """Percentiles over all runs by linear interpolation (numpy's default).  NaN (a run that never converged)
+    counts as +infinity, so a percentile above the converged fraction is ``None`` (not reached), never a
+    percentile of the converged runs only."""
+    x = np.where(np.isnan(x), np.inf, np.asarray(x, dtype=float))
+    with np.errstate(invalid="ignore"):
+        p = np.percentile(x, q)
+    return [float(v) if np.isfinite(v) else None for v in p]
 
 
 @dataclass(frozen=True)
@@ -139,7 +145,7 @@ class MonteCarloResult:
 
     def summary(self) -> dict[str, Any]:
         ct = self.convergence_time
-        fin = {k: percentiles(v[-1]).tolist() for k, v in self.errors.items()}
+        fin = {k: percentiles(v[-1]) for k, v in self.errors.items()}
         return {
             "scenario": self.scenario.name,
             "observer": self.scenario.observer,
@@ -147,7 +153,7 @@ class MonteCarloResult:
             "seed": self.seed,
             "duration_s": float(self.t[-1]),
             "final_error_p5_p50_p95": fin,
-            "convergence_time_p5_p50_p95_s": percentiles(ct).tolist(),
+            "convergence_time_p5_p50_p95_s": percentiles(ct),
             "fraction_converged": float(np.mean(np.isfinite(ct))),
             "convergence_criterion": f"attitude < {CONVERGED_DEG} deg and position < {CONVERGED_M} m until the end",
             "wall_time_s": self.wall_time,
@@ -214,6 +220,8 @@ def run_montecarlo(scenario: Scenario, runs: int | None = None, seed: int | None
     ``scenario.initial`` with the same seed; errors are recorded at ``record_rate`` Hz.
     """
     runs = scenario.runs if runs is None else int(runs)
+    if runs < 1:
+        raise InputError(f"runs must be >= 1, got {runs}", where="runs")
     seed = scenario.seed if seed is None else int(seed)
     t_start = time.perf_counter()
     data = scenario.simulate(seed)
@@ -266,5 +274,5 @@ def format_summary(s: dict[str, Any]) -> str:
 
 def _fmt(x: float) -> str:
     if x is None or (isinstance(x, float) and math.isnan(x)):
-        return "n/a"
+        return "not conv."
     return f"{x:.3g}" if abs(x) >= 1e-3 or x == 0 else f"{x:.2e}"

@@ -669,7 +669,7 @@ def _member(b: int, ip: Array, fp: Array, P0d: Array, t: Array, imu: Array, vis:
                         z[i] = -z[i]
                         yp[i] = y[i]  # the innovation lies in the plane orthogonal to yp
                     if bnoise > 0:
-                        r_d = rng2 * bnoise ** 2
+                        r_d = (rng2 if rng2 > 1e-6 else 1e-6) * bnoise ** 2
                         rr = math.sqrt(rng2 if rng2 > 1e-300 else 1e-300)
                         yh0 = cam[0] / rr
                         yh1 = cam[1] / rr

@@ -379,7 +379,7 @@ def bearing_update(state: ObserverState, params: ObserverParams, y: Array, dt: f
     z = -_mv(Pi, cam)
     y_plane = y  # the innovation lies in the plane orthogonal to this
     if params.bearing_noise > 0:  # per-sample covariance of the position-equivalent noise
-        r_d = (rng2 * params.bearing_noise ** 2)[..., None, None]
+        r_d = (np.maximum(rng2, 1e-6) * params.bearing_noise ** 2)[..., None, None]  # floor: camera at the pad
         y_hat = cam / np.sqrt(np.maximum(rng2, 1e-300))[..., None]
         near = np.sum(y * y_hat, axis=-1) > np.cos(np.deg2rad(params.linearize_deg))
         if np.any(near):

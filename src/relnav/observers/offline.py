@@ -15,6 +15,7 @@ import numpy as np
 from ..errors import InputError
 from .core import ImuSample, ObserverState, fuse_vision, initial_state, propagate
 from .params import ObserverParams
+from .streaming import MAX_RATE, MAX_SPECIFIC_FORCE
 
 Array = np.ndarray
 
@@ -72,6 +73,10 @@ def validate_streams(params: ObserverParams, t_imu: Array, imu: tuple[Array, ...
             raise InputError(f"expected shape ({len(t)}, 3), got {a.shape}", where=name)
         if not np.all(np.isfinite(a)):
             raise InputError(f"non-finite value at sample {int(np.nonzero(~np.isfinite(a))[0][0])}", where=name)
+        bound = MAX_RATE if name.startswith("omega") else MAX_SPECIFIC_FORCE
+        if np.abs(a).max() > bound:
+            raise InputError(f"value beyond the plausible +-{bound:g} at sample "
+                             f"{int(np.nonzero(np.abs(a).max(axis=1) > bound)[0][0])}", where=name)
         out.append(a)
     if t_vis is not None:
         t_vis = np.asarray(t_vis, dtype=float)

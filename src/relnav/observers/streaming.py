@@ -109,6 +109,19 @@ def _vec(x: Any, name: str) -> Array:
     return a
 
 
+#: IMU readings beyond these are not physical for a UAV or a platform (a sensor fault or a unit error)
+MAX_RATE = 1e3  # rad/s
+MAX_SPECIFIC_FORCE = 1e4  # m/s^2
+
+
+def imu_vec(x: Any, name: str, bound: float) -> Array:
+    """An IMU reading: finite, shape (3,), each component within +-bound (else InputError)."""
+    a = _vec(x, name)
+    if np.abs(a).max() > bound:
+        raise InputError(f"value {a.tolist()} beyond the plausible +-{bound:g}", where=name)
+    return a
+
+
 def unit_vector(x: Any, name: str) -> Array:
     """Validate a direction: finite, shape (3,), length within 10% of 1 (then normalised), else InputError."""
     a = _vec(x, name)
@@ -223,8 +236,8 @@ class StreamingObserver:
 
     def _check_imu(self, stream: _Stream, t: float, names: tuple[str, str], omega: Any, a: Any,
                    label: str) -> tuple[Array, Array]:
-        w = _vec(omega, names[0])
-        f = _vec(a, names[1])
+        w = imu_vec(omega, names[0], MAX_RATE)
+        f = imu_vec(a, names[1], MAX_SPECIFIC_FORCE)
         if stream.t:
             last = stream.t[-1]
             if t <= last:
@@ -259,7 +272,7 @@ class StreamingObserver:
         if self._target_held and self._snaps:
             # the link was lost and the horizon went on with the target IMU held: samples behind it are stale;
             # a newer one resumes the stream from a held sample at the horizon (no gap check across the loss)
-            w, f = _vec(omega_T, "omega_T"), _vec(a_T, "a_T")
+            w, f = imu_vec(omega_T, "omega_T", MAX_RATE), imu_vec(a_T, "a_T", MAX_SPECIFIC_FORCE)
             horizon = self._snaps[-1].t
             if t <= horizon:
                 return self._reject(FusionStatus.REJECTED_STALE)
@@ -348,6 +361,17 @@ class StreamingObserver:
 
     def _advance(self) -> None:
         if not self._uav.t or not self._tgt.t:
+            # one stream has not started yet: keep only the last max_delay of the other one and of vision
+            for st in (self._uav, self._tgt):
+                if st.t:
+                    st.drop_before(st.t[-1] - self.max_delay)
+            if self._vis_t:
+                newest = max(self._uav.t[-1] if self._uav.t else -math.inf,
+                             self._tgt.t[-1] if self._tgt.t else -math.inf)
+                k = bisect.bisect_left(self._vis_t, newest - self.max_delay)
+                for t in self._vis_t[:k]:
+                    del self._vis[t]
+                del self._vis_t[:k]
             return
         if not self._snaps:
             t0 = max(self._uav.t[0], self._tgt.t[0])
@@ -469,7 +493,8 @@ class StreamingObserver:
             else:
                 wT, fT = self._tgt.at(tk)
             imu = ImuSample(wB, fB, wT, fT)
-            state = propagate(state, self.params, tk, imu_prev, imu)
+            prm = self.params if tk <= self._tgt.t[-1] else self._params_held
+            state = propagate(state, prm, tk, imu_prev, imu)
             imu_prev = imu
         return Estimate(t=t, R=state.R, xi=state.xi, v=state.v, P=state.P)
 
