@@ -175,3 +175,30 @@ def test_asynchronous_log(tmp_path: Path) -> None:
     assert np.array_equal(tru[k, 0], est[:, 0])
     # started at the truth, the estimate stays there (first-order hold of a 100 Hz target IMU: a few mm)
     assert np.max(np.linalg.norm(est[:, 10:13] - tru[k, 10:13], axis=1)) < 0.02
+
+
+def test_typed_gains_and_truth_mismatch(simulated: tuple[Path, Path], tmp_path: Path) -> None:
+    src, truth = simulated
+    header, rows = _rows(src)
+    small = _write(tmp_path / "small.csv", header, rows[:200])
+    out = tmp_path / "o.csv"
+    assert main(["estimate", str(small), "-o", str(out), "--gain", "gate_reacquire=5", "--gain", "gating=true",
+                 "--gain", "p_BC=0.1,0,0.05", "--gain", "k_R=3"]) == 0
+    th, tt = read_table(truth)
+    shifted = tmp_path / "shifted.csv"
+    np.savetxt(shifted, np.column_stack([tt[:, 0] + 1e-7, tt[:, 1:]]), delimiter=",", header=",".join(th),
+               comments="")
+    code, _, err = run("estimate", str(small), "-o", str(out), "--truth", str(shifted))
+    assert code == 2 and "no output time matches" in err and "Traceback" not in err
+    code, _, err = run("reproduce", "--runs", "0", "--no-plot", "--out", str(tmp_path))
+    assert code == 2 and "runs must be >= 1" in err
+
+
+def test_missing_value_tokens_do_not_depend_on_pandas(simulated: tuple[Path, Path], tmp_path: Path) -> None:
+    src, _ = simulated
+    header, rows = _rows(src)
+    rows = [list(r) for r in rows[:50]]
+    i = next(k for k, r in enumerate(rows) if r[header.index("bearing_x")])
+    rows[i][header.index("bearing_x")] = "NA"  # not a missing-value token of relnav's format
+    code, _, err = run("estimate", str(_write(tmp_path / "na.csv", header, rows)), "-o", str(tmp_path / "o.csv"))
+    assert code == 2 and f"row {i + 2}, column bearing_x" in err

@@ -370,3 +370,27 @@ def test_estimate_at_ahead_of_horizon_equals_propagation(extrap):
     # beyond the last target sample the prediction does not know the target's motion: its P includes the
     # held-target process noise, so it is no smaller than the P of feeding the extrapolated samples as data
     assert np.linalg.eigvalsh(est.P - P).min() > -1e-12
+
+
+def test_memory_bounded_before_the_second_stream_starts():
+    d = _scenario(duration=30.0).simulate(0)
+    obs = CascadeObserver(d.R[0], d.xi[0], d.v[0])
+    vis = {float(t): j for j, t in enumerate(d.t_vis)}
+    for k, t in enumerate(d.t):  # UAV IMU and vision only: the target IMU never arrives
+        obs.add_imu_uav(t, d.omega_B[k], d.a_B[k])
+        j = vis.get(float(t))
+        if j is not None:
+            obs.add_vision(t, d.bearing[j], d.normal[j])
+    st = obs.status
+    assert st.buffer_imu_uav <= 0.5 * 200 + 2 and st.buffer_vision <= 0.5 * 50 + 2
+
+
+def test_implausible_imu_values_are_input_errors():
+    obs = CascadeObserver()
+    obs.add_imu(0.0, [0, 0, 0.5], [0, 0, -9.81], [0, 0, 0], [0, 0, -9.81])
+    before = _frozen(obs)
+    with pytest.raises(InputError):
+        obs.add_imu(0.005, [0, 0, 0.5], [1e300, 0, -9.81], [0, 0, 0], [0, 0, -9.81])
+    with pytest.raises(InputError):
+        obs.add_imu_target(0.005, [2e3, 0, 0], [0, 0, -9.81])
+    _assert_untouched(obs, before)
