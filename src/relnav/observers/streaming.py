@@ -517,8 +517,9 @@ class StreamingObserver:
             t_latest_target=self._tgt.t[-1] if self._tgt.t else math.nan,
             time_since_bearing=since_b,
             time_since_normal=since_n,
-            n_fused_bearing=snap.n_post[0] if snap else 0,
-            n_fused_normal=snap.n_post[1] if snap else 0,
+            # samples consumed minus those the outlier gate rejected
+            n_fused_bearing=int(snap.n_post[0] - snap.post.gate[0]) if snap else 0,
+            n_fused_normal=int(snap.n_post[1] - snap.post.gate[1] - snap.post.gate[2]) if snap else 0,
             rejected={**self._rejected, **self._gate_counts(snap)},
             buffer_snapshots=len(self._snaps),
             buffer_imu_uav=len(self._uav.t),
