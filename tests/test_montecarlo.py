@@ -132,3 +132,12 @@ def test_builtin_scenarios_are_physically_consistent() -> None:
         d = sc.simulate()
         assert d.omega_B.shape == d.a_B.shape == (len(d.t), 3)
         assert np.allclose(np.linalg.norm(d.bearing, axis=1), 1.0)
+
+
+def test_example_scenario_files_load() -> None:
+    from relnav.sim.scenarios import load_toml
+
+    root = Path(__file__).resolve().parents[1] / "examples"
+    for p in sorted(root.glob("*.toml")):
+        sc = load_toml(p)
+        assert sc.runs >= 1 and sc.duration > 0
