@@ -175,6 +175,12 @@ def test_asynchronous_log(tmp_path: Path) -> None:
     assert np.array_equal(tru[k, 0], est[:, 0])
     # started at the truth, the estimate stays there (first-order hold of a 100 Hz target IMU: a few mm)
     assert np.max(np.linalg.norm(est[:, 10:13] - tru[k, 10:13], axis=1)) < 0.02
+    # the default merged offline run equals the streaming observer fed in arrival order (late vision replayed)
+    assert main(["estimate", str(src), "-o", str(tmp_path / "s.csv"), "--R0", R0, "--xi0", xi0, "--v0", v0,
+                 "--streaming"]) == 0
+    _, est_s = read_table(tmp_path / "s.csv")
+    assert est_s.shape == est.shape and np.array_equal(est_s[:, 0], est[:, 0])
+    assert np.abs(est_s[:, 1:16] - est[:, 1:16]).max() < 1e-9
 
 
 def test_typed_gains_and_truth_mismatch(simulated: tuple[Path, Path], tmp_path: Path) -> None:

@@ -137,7 +137,27 @@ def cmd_estimate(args: argparse.Namespace) -> int:
         h = run_offline(params, log.t, log.omega_B, log.a_B, log.omega_T, log.a_T, log.t[vis], log.bearing[vis],
                         log.normal[vis], R0=R0, xi0=xi0, v0=v0)
         mode = "synchronous"
-    else:  # separate streams and/or late vision: the streaming observer, fed in arrival order
+    elif not args.streaming:
+        # separate streams: merged onto the union of their times (the streaming observers' time line), then the
+        # offline driver.  Late vision is fused at its capture time either way; a sample arriving more than
+        # --max-delay after its capture is rejected, as the streaming observer would.
+        from .observers.offline import merge_streams
+
+        u, g = log.has_uav, log.has_target
+        tm, wB, aB, wT, aT, is_uav = merge_streams(log.t[u], log.omega_B[u], log.a_B[u], log.t[g], log.omega_T[g],
+                                                   log.a_T[g])
+        tv, bv, nv = log.t[vis], log.bearing[vis], log.normal[vis]
+        keep = (tv >= tm[0]) & (tv <= tm[-1])
+        n_late = 0
+        if log.t_arrival is not None:
+            late = np.nan_to_num(log.t_arrival[vis] - tv, nan=0.0) > args.max_delay
+            n_late = int(np.sum(late & keep))
+            keep &= ~late
+        h = run_offline(params, tm, wB, aB, wT, aT, tv[keep], bv[keep], nv[keep], R0=R0, xi0=xi0, v0=v0)
+        h = type(h)(t=h.t[is_uav], R=h.R[is_uav], xi=h.xi[is_uav], v=h.v[is_uav], P_diag=h.P_diag[is_uav],
+                    final=h.final)  # rows at the UAV's own sample times
+        mode = f"asynchronous streams merged; vision later than --max-delay rejected: {n_late}"
+    else:  # --streaming: the streaming observer fed in arrival order, exactly as on the vehicle
         from .observers.replay import replay
         from .observers.streaming import CascadeObserver, CoupledObserver
 
@@ -148,7 +168,7 @@ def cmd_estimate(args: argparse.Namespace) -> int:
         h = replay(obs, log.t[u], log.omega_B[u], log.a_B[u], log.t[g], log.omega_T[g], log.a_T[g], log.t[vis],
                    log.bearing[vis], log.normal[vis], t_vis_arrival=arr)
         st = obs.status
-        mode = f"asynchronous; vision rejected: {sum(st.rejected.values())} {dict(st.rejected)}"
+        mode = f"asynchronous, streaming replay; vision rejected: {sum(st.rejected.values())} {dict(st.rejected)}"
     t_run = time.perf_counter() - t1
     extra = _excitation_columns(log, h, args.excitation) if args.excitation else None
     write_estimates(args.output, h.t, h.R, h.xi, h.v, h.P_diag, extra)
@@ -296,6 +316,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--gain", action="append", metavar="NAME=VALUE", help="override a gain, e.g. k_R=2.5")
     e.add_argument("--truth", help="ground-truth CSV (from `relnav simulate --truth`): print errors")
     e.add_argument("--max-delay", type=float, default=0.5, help="buffer for late samples [s] (asynchronous logs)")
+    e.add_argument("--streaming", action="store_true",
+                   help="asynchronous logs: run the streaming observer in arrival order (as on the vehicle: "
+                        "exact, ~1000x slower than the default merged offline run)")
     e.add_argument("--excitation", type=float, metavar="WINDOW",
                    help="add the excitation margins (PE eta, PE pv, Assumption 1) over WINDOW s as exc_* columns")
     e.set_defaults(func=cmd_estimate)

@@ -91,6 +91,30 @@ def validate_streams(params: ObserverParams, t_imu: Array, imu: tuple[Array, ...
     return t, tuple(out), t_vis, bearing, normal
 
 
+def merge_streams(t_uav: Array, omega_B: Array, a_B: Array, t_tgt: Array, omega_T: Array,
+                  a_T: Array) -> tuple[Array, Array, Array, Array, Array, Array]:
+    """Two IMU streams on their own clocks -> one synchronous stream on the union of their times, each stream
+    a first-order hold between its own samples (what the streaming observers do), over the span where both are
+    known.  Returns ``(t, omega_B, a_B, omega_T, a_T, is_uav)``; ``is_uav`` marks the UAV's own sample times."""
+    t_uav, t_tgt = np.asarray(t_uav, float), np.asarray(t_tgt, float)
+    lo, hi = max(t_uav[0], t_tgt[0]), min(t_uav[-1], t_tgt[-1])
+    if hi < lo:
+        raise InputError("the UAV and target IMU streams do not overlap in time", where="t")
+    t = np.union1d(t_uav, t_tgt)
+    t = t[(t >= lo) & (t <= hi)]
+
+    def hold(ts: Array, x: Array) -> Array:
+        x = np.asarray(x, float)
+        i = np.clip(np.searchsorted(ts, t, side="right") - 1, 0, len(ts) - 1)
+        j = np.minimum(i + 1, len(ts) - 1)
+        exact = ts[i] == t
+        u = np.where(exact | (j == i), 0.0, (t - ts[i]) / np.where(j == i, 1.0, ts[j] - ts[i]))[:, None]
+        return np.where(exact[:, None], x[i], x[i] + u * (x[j] - x[i]))
+
+    is_uav = np.isin(t, t_uav)
+    return t, hold(t_uav, omega_B), hold(t_uav, a_B), hold(t_tgt, omega_T), hold(t_tgt, a_T), is_uav
+
+
 def build_timeline(t_imu: Array, omega_B: Array, a_B: Array, omega_T: Array, a_T: Array,
                    t_vis: Array | None) -> Timeline:
     t_imu = np.asarray(t_imu, dtype=float)
