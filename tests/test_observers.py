@@ -366,13 +366,13 @@ def test_convergence_speed_independent_of_vision_rate(kind):
                          else ("yaw", ObserverParams.coupled_default(), 25.0))
     w = 70 * DEG * np.array([1.0, -1.0, 0.5]) / 1.5
     res = {}
-    for rate in (10.0, 30.0, 200.0):
+    for rate in (10.0, 30.0, 200.0, 1000.0):  # 1 kHz vision lies between the 200 Hz IMU samples
         d = sim(target, T, rate)
         h, _ = run(params, d, exp_so3(w), XI0, V0)
         res[rate] = _milestones(h, d)
     ref = np.array(res[200.0])
     rate_tol = 0.10 if kind == "cascade" else 0.15
-    for rate in (10.0, 30.0):
+    for rate in (10.0, 30.0, 1000.0):
         got = np.array(res[rate])
         rel = np.abs(got / ref - 1.0)
         assert np.all(rel[:3] < 0.10), (rate, got, ref)
