@@ -406,8 +406,8 @@ class StreamingObserver:
 
     def _check_finite(self) -> None:
         s = self._snaps[-1].post
-        if not (np.all(np.isfinite(s.R)) and np.all(np.isfinite(s.xi)) and np.all(np.isfinite(s.v))
-                and np.all(np.isfinite(s.P))):
+        # one sum per array: NaN or inf anywhere makes it non-finite (cheaper than isfinite().all() on the hot path)
+        if not math.isfinite(float(s.R.sum()) + float(s.xi.sum()) + float(s.v.sum()) + float(s.P.sum())):
             raise FloatingPointError(f"observer state became non-finite at t={s.t}")
 
     def _prune(self) -> None:
