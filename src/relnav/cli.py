@@ -226,7 +226,7 @@ def _compare_truth(path: str, h: Any, read_table: Any) -> None:
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
-    from .io import Log, write_log, write_truth
+    from .io import Log, write_log
     from .sim.scenarios import get
 
     sc = get(args.scenario)
@@ -238,12 +238,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         tT = d.t if d.t_T is None else d.t_T
         write_streams(args.output, d.t, d.omega_B, d.a_B, tT, d.omega_T, d.a_T, d.t_vis, d.bearing, d.normal,
                       d.t_vis_arrival)
-        msg = f"{sc.name}: asynchronous log -> {args.output}"
-        if args.truth:
-            write_truth(args.truth, d.t, d.R, d.xi, d.v)
-            msg += f", truth -> {args.truth}"
-        print(msg)
-        return 0
+        return _simulated(f"{sc.name}: asynchronous log -> {args.output}", args, d)
     bearing = np.full((n, 3), np.nan)
     normal = np.full((n, 3), np.nan)
     # vision is written on the IMU row at (or nearest to) its capture time
@@ -254,7 +249,13 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     normal[rows] = d.normal
     write_log(args.output, Log(t=d.t, omega_B=d.omega_B, a_B=d.a_B, omega_T=d.omega_T, a_T=d.a_T,
                                bearing=bearing, normal=normal))
-    msg = f"{sc.name}: {n} rows -> {args.output}"
+    return _simulated(f"{sc.name}: {n} rows -> {args.output}", args, d)
+
+
+def _simulated(msg: str, args: argparse.Namespace, d: Any) -> int:
+    """Write the truth file if asked and report what was written."""
+    from .io import write_truth
+
     if args.truth:
         write_truth(args.truth, d.t, d.R, d.xi, d.v)
         msg += f", truth -> {args.truth}"

@@ -30,7 +30,7 @@ import numpy as np
 from ..errors import InputError
 from ..lie import E3, exp_so3, hat, mv, rotation_between, sym, transpose
 from ..observers.core import ImuSample, preintegrate
-from ..observers.offline import build_timeline
+from ..observers.offline import build_timeline, present_rows
 
 Array = np.ndarray
 
@@ -446,13 +446,8 @@ def drive(init: Any, propagate_fn: Callable[..., Any], fuse_fn: Callable[..., An
     """
     imu = np.stack([np.asarray(x, float) for x in np.broadcast_arrays(omega_B, a_B, omega_T, a_T)], axis=1)
     t_all, imu_all, vis, is_imu = timeline(t_imu, imu, t_vis)
-    ok_b = ok_n = None
-    if bearing is not None:
-        bearing = np.asarray(bearing, dtype=float)
-        ok_b = np.all(np.isfinite(bearing.reshape(len(bearing), -1)), axis=1)
-    if normal is not None:
-        normal = np.asarray(normal, dtype=float)
-        ok_n = np.all(np.isfinite(normal.reshape(len(normal), -1)), axis=1)
+    bearing, ok_b = present_rows(bearing)
+    normal, ok_n = present_rows(normal)
     rec_idx = np.nonzero(is_imu)[0][::record_every]
     K = len(rec_idx)
     out_R = np.empty((K,) + batch_shape + (3, 3))

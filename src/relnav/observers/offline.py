@@ -115,6 +115,14 @@ def merge_streams(t_uav: Array, omega_B: Array, a_B: Array, t_tgt: Array, omega_
     return t, hold(t_uav, omega_B), hold(t_uav, a_B), hold(t_tgt, omega_T), hold(t_tgt, a_T), is_uav
 
 
+def present_rows(x: Array | None) -> tuple[Array | None, Array | None]:
+    """Vision samples as floats and the mask of rows that hold a measurement (finite in every batch member)."""
+    if x is None:
+        return None, None
+    x = np.asarray(x, dtype=float)
+    return x, np.all(np.isfinite(x.reshape(len(x), -1)), axis=1)
+
+
 def build_timeline(t_imu: Array, omega_B: Array, a_B: Array, omega_T: Array, a_T: Array,
                    t_vis: Array | None) -> Timeline:
     t_imu = np.asarray(t_imu, dtype=float)
@@ -187,13 +195,8 @@ def run_offline(params: ObserverParams, t_imu: Array, omega_B: Array, a_B: Array
                                                           bearing, normal)
     tl = build_timeline(t_imu, *imu, t_vis)
     state = initial_state(params, tl.t[0], R0, xi0, v0, batch_shape)
-    ok_b = ok_n = None
-    if bearing is not None:
-        bearing = np.asarray(bearing, dtype=float)
-        ok_b = np.all(np.isfinite(bearing.reshape(len(bearing), -1)), axis=1)
-    if normal is not None:
-        normal = np.asarray(normal, dtype=float)
-        ok_n = np.all(np.isfinite(normal.reshape(len(normal), -1)), axis=1)
+    bearing, ok_b = present_rows(bearing)
+    normal, ok_n = present_rows(normal)
     rec_idx = np.nonzero(tl.is_imu)[0][::record_every]
     K = len(rec_idx)
     record = np.zeros(len(tl.t), dtype=int) - 1

@@ -180,6 +180,10 @@ class _Snapshot:
     n_post: tuple[int, int]
 
 
+def _snap_time(s: _Snapshot) -> float:
+    return s.t
+
+
 class StreamingObserver:
     """Common streaming layer of :class:`CascadeObserver` and :class:`CoupledObserver`."""
 
@@ -318,7 +322,7 @@ class StreamingObserver:
             self._advance()
             return FusionStatus.FUSED if self._snaps and t <= self._snaps[-1].t else FusionStatus.QUEUED
         # late: restart from the last snapshot before t (or from the state before the vision at t)
-        i = bisect.bisect_right([s.t for s in self._snaps], t) - 1
+        i = bisect.bisect_right(self._snaps, t, key=_snap_time) - 1
         snap = self._snaps[i]
         if snap.t == t:  # re-fuse everything at t from the state before it
             del self._snaps[i:]
@@ -412,7 +416,7 @@ class StreamingObserver:
 
     def _prune(self) -> None:
         cut = self._snaps[-1].t - self.max_delay
-        i = bisect.bisect_right([s.t for s in self._snaps], cut) - 1
+        i = bisect.bisect_right(self._snaps, cut, key=_snap_time) - 1
         if i > 0:
             for snap in self._snaps[:i]:
                 self._finalise(snap)
