@@ -24,6 +24,7 @@ from relnav.observers.replay import replay
 from relnav.sim import scenarios
 from relnav.sim.noise import preset
 from relnav.sim.sensors import ImuNoise, SensorConfig
+from relnav.tuning import tuned_gains
 
 DEG = math.pi / 180.0
 DATA = Path(__file__).parent / "data" / "repoimu" / "repoIMU.csv"
@@ -223,6 +224,67 @@ def test_noise_aware_bearing_does_not_collapse_the_range():
                         v0=v0, batch_shape=(M,), record_every=200)
         pos = np.linalg.norm(h.xi[-1] - d.xi[::200][len(h.t) - 1], axis=-1)
         assert pos.max() < 1.0, (kw, pos)
+
+
+def _one_bearing_update(compensate: bool, sigma: float, M: int, seed: int):
+    """One pseudo-linear bearing update of M states sitting at the true position, each with its own noisy
+    bearing of the true direction: the range change along the true bearing, per member."""
+    from relnav.observers import core
+
+    rng = np.random.default_rng(seed)
+    p = ObserverParams.cascade(bearing_noise=sigma, linearize_deg=0.0, D=100.0, bearing_bias_compensation=compensate)
+    xi = np.array([2.0, -1.0, 6.0])
+    yb = xi / np.linalg.norm(xi)
+    e1 = np.cross(yb, [1.0, 0.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(yb, e1)
+    n = rng.normal(scale=sigma, size=(M, 2))
+    y = yb + n[:, :1] * e1 + n[:, 1:] * e2
+    y /= np.linalg.norm(y, axis=1, keepdims=True)
+    st = core.initial_state(p, 0.0, np.eye(3), xi, np.zeros(3), batch_shape=(M,))
+    out = core.bearing_update(st, p, y, 1.0 / 30.0)
+    return (out.xi - xi) @ yb
+
+
+@pytest.mark.parametrize("sigma", [0.005, 0.02])
+def test_pseudo_linear_bias_compensation_removes_the_range_pull(sigma):
+    """Bias-compensated pseudo-linear update (core.bearing_update): at the true position, with P0 = 2 I (range
+    uncertain), E[pi_y] xi = tr(Sigma) xi makes the plain update pull the range in on average; compensated, the
+    mean range change is zero within 4 standard errors of the M-sample mean (the residual bias is O(sigma^4))."""
+    M = 40000
+    plain = _one_bearing_update(False, sigma, M, 3)
+    comp = _one_bearing_update(True, sigma, M, 3)
+    se = comp.std() / math.sqrt(M)
+    assert plain.mean() < -8 * plain.std() / math.sqrt(M)  # the shortening is real and resolved by this M
+    assert abs(comp.mean()) < 4 * se, (plain.mean(), comp.mean(), se)
+    assert abs(comp.mean()) < 0.1 * abs(plain.mean())
+
+
+def _long_cascade(tuned: bool, seed: int, duration: float):
+    sc = _scenario(duration=duration, uav_imu=preset("consumer", G_B, A_B), target_imu=preset("consumer", G_T, A_T),
+                   bearing_noise=0.005, normal_noise=0.005)
+    d = sc.simulate(seed)
+    kw = (tuned_gains("cascade", gyro_noise=0.014 * DEG, accel_noise=175e-6 * 9.81, bearing_noise=0.005,
+                      normal_noise=0.005, vision_rate=sc.sensors.vision_rate) if tuned else {})
+    h = _run(d, ObserverParams.cascade(estimate_bias=True, **kw), d.R[0], d.xi[0] + np.array([1.0, -1.0, 0.5]),
+             d.v[0], every=20)
+    _, pos = _errors(h, d, 20)
+    return h.t, pos
+
+
+def test_long_run_range_holds_with_the_compensated_bearing():
+    """Issue 11 item 6 on paper-cascade (10 minutes, consumer IMUs with turn-on biases and random walks, bias
+    estimation on): the (range, radial accelerometer bias) mode is unobservable on the steady circle, so any bias
+    of the bearing update moves the range along it.  With the paper's gains (noise undeclared, no compensation)
+    the range shrinks (measured seed 0: 0.80 m in minute 1 -> 4.10 m in minute 10, |xi| 6.4 -> 2.2 m); with
+    ``tuned_gains`` (declared noise: compensated pseudo-linear output) it holds (0.36 -> 0.33 m; seeds 0-3:
+    0.15-0.5 m in every minute)."""
+    t, pos = _long_cascade(True, 0, 600.0)
+    first, last = (t >= 60) & (t < 120), t >= 540
+    rms = lambda m: float(np.sqrt(np.mean(pos[m] ** 2)))  # noqa: E731
+    assert rms(last) < 0.6 and rms(last) < 1.5 * rms(first) + 0.1, (rms(first), rms(last))
+    t, pos = _long_cascade(False, 0, 600.0)
+    assert rms(last) > 2.0  # the paper's uncompensated form: the drift this guards against (measured 4.1 m)
 
 
 # ------------------------------------------------------------------------------------------- outliers

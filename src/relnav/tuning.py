@@ -16,7 +16,8 @@ reading of the Riccati observer) and the attitude gain is the steady-state Kalma
 * the bearing enters with its declared per-sample noise (``bearing_noise``: covariance ``(|xi_hat| sigma)^2``);
 * the coupled observer's yaw state is a random walk of density ``q`` (``s_theta``), at least ``S_THETA_MIN``;
 * the cascade observer has no yaw state: its yaw is learnt only through the tilt loop, so its ``k_R`` is kept at
-  within ``CASCADE_K_R`` and its velocity noise counts the yaw error too (``CASCADE_YAW_FACTOR``, measured).
+  within ``CASCADE_K_R`` and its velocity noise counts the yaw error too (``CASCADE_YAW_FACTOR``, measured); it
+  keeps the bias-compensated pseudo-linear bearing output with gain ``CASCADE_D`` (long runs, see there).
 
 The gates and the tilt variance ``p_tilt`` get the same noise figures.
 """
@@ -47,8 +48,16 @@ NOMINAL_RANGE = 5.0
 #: (bound 0.44 deg); its k_R is the Kalman one clipped to this range
 CASCADE_K_R = (0.5, 1.0)
 #: the cascade's attitude error in the velocity model is tilt *and* yaw (which it cannot estimate in the Riccati
-#: part): its velocity noise counts this many times the tilt variance (measured: position NEES in its 95 % band)
-CASCADE_YAW_FACTOR = 5.0
+#: part): its velocity noise counts this many times the tilt variance (measured with CASCADE_D: position NEES
+#: 2.7 in its 95 % band 2.0-4.2 on the quick accuracy benchmark; 3.9 with 1, 1.3 with 5)
+CASCADE_YAW_FACTOR = 2.0
+#: the cascade keeps the pseudo-linear bearing output everywhere (``linearize_deg = 0``) with the bias
+#: compensation, and this gain ``D``: on 10-minute runs with accelerometer-bias estimation the output linearised
+#: at the prediction lets the range drift outwards along the unobservable (range, radial accelerometer bias) mode
+#: of a steady circle (paper-cascade: 6.4 -> 11.6 m), the compensated pseudo-linear form holds it (0.2-0.4 m,
+#: docs/real-sensors.md); with a larger D the pseudo-linear bias outgrows its first-order compensation (measured
+#: on the same runs: 0.33 m at D = 100, 0.46 m at 200, 0.77 m at 400, collapse to the pad at 2000 and above)
+CASCADE_D = 100.0
 
 
 def _positive(x: Any, name: str) -> float:
@@ -94,6 +103,8 @@ def tuned_gains(observer: str, *, gyro_noise: float, accel_noise: float, bearing
         bearing_noise=s_b, gate_bearing_noise=s_b, normal_noise=s_n, gyro_noise_density=math.sqrt(q))
     if observer == "coupled":
         out["s_theta"] = max(q, S_THETA_MIN)
+    else:
+        out.update(linearize_deg=0.0, D=CASCADE_D)
     return out
 
 

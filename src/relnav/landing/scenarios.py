@@ -214,8 +214,15 @@ def tuned_landing_gains(observer: str, sensors: "LandingSensors | None" = None) 
 
     sn = sensors if sensors is not None else LandingSensors()
     imu = PRESETS[sn.uav_imu]
-    return tuned_gains(observer, gyro_noise=imu.gyro_density, accel_noise=imu.accel_density,
-                       bearing_noise=sn.bearing_noise, normal_noise=sn.normal_noise, vision_rate=sn.vision_rate)
+    out = tuned_gains(observer, gyro_noise=imu.gyro_density, accel_noise=imu.accel_density,
+                      bearing_noise=sn.bearing_noise, normal_noise=sn.normal_noise, vision_rate=sn.vision_rate)
+    # a landing measures the range (the pad pose), which observes the (range, accelerometer bias) mode that the
+    # cascade's compensated pseudo-linear output guards on long runs; here the output linearised near convergence
+    # is the more accurate (ship-ss4, 20 runs, seed 0: 100 % success, position p50 0.13 m; 85 % and 0.22 m with
+    # the pseudo-linear output and the frames' range-scaled covariances)
+    out.pop("linearize_deg", None)
+    out.pop("D", None)
+    return out
 #: EKF noise figures inflated (same rule for every scenario) to cover the unmodelled biases, lever-arm
 #: residuals and late vision; with the white-noise densities alone it diverges in the loop
 EKF_TUNING: dict[str, Any] = {"gyro_B": 0.005, "gyro_T": 0.005, "accel_B": 0.2, "accel_T": 0.2,

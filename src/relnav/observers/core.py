@@ -430,6 +430,11 @@ def gyro_bias_update(state: ObserverState, params: ObserverParams, s_inn: Array,
                 ups=_where(accept, shrink @ ups, ups), P_bg=_where(accept, P1, P))
 
 
+#: the pseudo-linear bias compensation of :func:`bearing_update` applies within this angle of the predicted
+#: bearing [deg]
+COMPENSATE_DEG = 10.0
+
+
 def bearing_update(state: ObserverState, params: ObserverParams, y: Array, dt: float,
                    bearing_cov: Array | None = None) -> ObserverState:
     """Riccati correction by the bearing (eqs. sigma_pv, pv output) in discrete Kalman form.
@@ -452,6 +457,9 @@ def bearing_update(state: ObserverState, params: ObserverParams, y: Array, dt: f
     when that is 0, ``gate_bearing_noise``: the gate uses the sensor's noise, not the gain ``D``.  A bearing
     pointing away from the predicted camera position (``y . (xi_hat + p_BC) <= 0``, to which ``pi_y`` is blind)
     is rejected too.
+    With ``bearing_bias_compensation`` and a known bearing noise (``bearing_noise`` > 0, or the frame's
+    ``bearing_cov``) the pseudo-linear form's first-order range-shortening bias is added back to the correction
+    (a bias-compensated pseudo-linear Kalman update; ``P`` is unchanged): see the comment in the code.
     With a per-frame ``bearing_cov`` (3x3, rank 2, in the tangent plane of ``y``, rad^2) the measurement covariance
     is ``|xi_hat + p_BC|^2 (bearing_cov + tr(bearing_cov)/2 y y^T)`` in the Riccati update and in the gate (the
     ``y y^T`` term only makes it invertible: ``pi_y`` is blind along ``y``, so it does not change the update).
@@ -465,6 +473,7 @@ def bearing_update(state: ObserverState, params: ObserverParams, y: Array, dt: f
     Pi = proj(y)
     z = -_mv(Pi, cam)
     y_plane = y  # the innovation lies in the plane orthogonal to this
+    pseudo_linear = np.ones(state.batch_shape, bool)  # where the output is pi_y (not linearised at y_hat)
     if params.bearing_noise > 0:  # per-sample covariance of the position-equivalent noise, near convergence
         y_hat = cam / np.sqrt(np.maximum(rng2, 1e-300))[..., None]
         near = np.sum(y * y_hat, axis=-1) > np.cos(np.deg2rad(params.linearize_deg))
@@ -477,6 +486,7 @@ def bearing_update(state: ObserverState, params: ObserverParams, y: Array, dt: f
             Pi = _where(near, Pi_hat, np.broadcast_to(Pi, Pi_hat.shape))
             z = _where(near, z_hat, np.broadcast_to(z, z_hat.shape))
             y_plane = _where(near, y_hat, np.broadcast_to(y, y_hat.shape))
+            pseudo_linear = ~near
     else:
         r_d = 1.0 / (params.D * dt)
     sigma = params.bearing_noise if params.bearing_noise > 0 else params.gate_bearing_noise
@@ -507,6 +517,23 @@ def bearing_update(state: ObserverState, params: ObserverParams, y: Array, dt: f
     Sinn = Pi @ P[..., 0:3, 0:3] @ Pi + Rm
     K = _T(np.linalg.solve(Sinn, _T(PCt)))  # Sinn symmetric
     dx = _mv(K, z)
+    tr_noise = 0.0
+    if params.bearing_bias_compensation:
+        tr_noise = float(np.trace(bearing_cov)) if bearing_cov is not None else 2.0 * params.bearing_noise ** 2
+    if tr_noise > 0:
+        # bias-compensated pseudo-linear form: for y = (y_true + n)/|.| with tangent noise n ~ (0, Sigma_y),
+        # E[pi_y] xi = tr(Sigma_y) (y y^T) xi to first order, so each update pulls the range in by
+        # K E[pi_y] xi ~ sbar tr(Sigma_y) P[:, :3] y (y . xi) (sbar: the mean tangent eigenvalue of S^-1); adding it
+        # back makes the correction unbiased to first order.  Along an unobservable mode (e.g. range against the
+        # UAV's accelerometer bias on a steady circle) nothing else balances this pull (docs/biases.md).  Only
+        # near convergence (COMPENSATE_DEG), where the first-order analysis holds and the bias matters; far away
+        # the paper's form is kept as it is (measured: 2 of 1200 tuned-gain ROA draws lost otherwise)
+        ySy = np.einsum("...i,...ij,...j->...", y, Sinn, y)
+        sbar = 2.0 / (np.trace(Sinn, axis1=-2, axis2=-1) - ySy)
+        yc = np.sum(y * cam, axis=-1)
+        near = yc > math.cos(math.radians(COMPENSATE_DEG)) * np.sqrt(np.maximum(rng2, 1e-300))
+        c = np.where(pseudo_linear & near, sbar * tr_noise * yc, 0.0)
+        dx = dx + c[..., None] * _mv(P[..., :, 0:3], np.broadcast_to(y, cam.shape))
     KC = np.zeros(state.batch_shape + (n, n))
     KC[..., :, 0:3] = K @ Pi
     IKC = np.eye(n) - KC

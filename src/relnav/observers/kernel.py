@@ -412,7 +412,8 @@ def _bearing_nis(s, p, w, rng2):  # noqa: ANN001, ANN202
 
 @njit(cache=True, error_model="numpy")
 def _bearing_output(s, p, w, dt):  # noqa: ANN001, ANN202
-    """Output matrix ``w.Pi``, innovation ``w.z``, plane normal ``w.yp``, covariance r_d (core.bearing_update)."""
+    """Output matrix ``w.Pi``, innovation ``w.z``, plane normal ``w.yp``; returns ``|cam|^2``, the covariance r_d
+    and whether the output was linearised at the prediction (core.bearing_update)."""
     y, Pi, cam, z, yp = w.y, w.Pi, w.cam, w.z, w.yp
     for i in range(3):
         for j in range(3):
@@ -437,25 +438,40 @@ def _bearing_output(s, p, w, dt):  # noqa: ANN001, ANN202
             sr = math.sqrt(rng2)
             for i in range(3):
                 z[i] = sr * w.tv1[i]
-    return rng2, r_d
+            return rng2, r_d, True
+    return rng2, r_d, False
 
 
 @njit(cache=True, error_model="numpy")
-def _kalman_correct(s, p, w):  # noqa: ANN001, ANN202
+def _kalman_correct(s, p, w, tr_noise):  # noqa: ANN001, ANN202
     """Kalman gain, Joseph-form covariance (measurement covariance ``w.Rm``) and the state correction
-    (core.bearing_update)."""
+    (core.bearing_update); ``tr_noise`` > 0: the trace of the bearing's noise covariance, whose range-shortening
+    bias is removed from the correction (pseudo-linear form)."""
     n, P, Pi, KT, Sinn, dx, IKC, Pn, z, Rm = p._n, s.P, w.Pi, w.KT, w.Sinn, w.dx, w.IKC, w.Pn, w.z, w.Rm
     mm3(Pi, P, w.M1)  # Pi P33 (reads P[0:3, 0:3])
     mm3(w.M1, Pi, Sinn)
     for i in range(3):
         for j in range(3):
             Sinn[i, j] += Rm[i, j]
+    comp = 0.0
+    if tr_noise > 0:  # before the solve, which factorises Sinn in place
+        y, cam = w.y, w.cam
+        ySy = 0.0
+        for i in range(3):
+            for j in range(3):
+                ySy += y[i] * Sinn[i, j] * y[j]
+        comp = 2.0 / (Sinn[0, 0] + Sinn[1, 1] + Sinn[2, 2] - ySy) * tr_noise * (y[0] * cam[0] + y[1] * cam[1]
+                                                                              + y[2] * cam[2])
     for i in range(3):  # K^T = Sinn^-1 Pi P[:3, :]
         for j in range(n):
             KT[i, j] = P[j, 0] * Pi[0, i] + P[j, 1] * Pi[1, i] + P[j, 2] * Pi[2, i]
     solve(Sinn, 3, KT, n)
     for i in range(n):
         dx[i] = KT[0, i] * z[0] + KT[1, i] * z[1] + KT[2, i] * z[2]
+    if tr_noise > 0:  # + sbar tr(Sigma_y) (y . cam) P[:, :3] y (core.bearing_update)
+        y = w.y
+        for i in range(n):
+            dx[i] += comp * (P[i, 0] * y[0] + P[i, 1] * y[1] + P[i, 2] * y[2])
     for i in range(n):  # I - [K Pi, 0]
         for j in range(n):
             IKC[i, j] = 1.0 if i == j else 0.0
@@ -513,6 +529,10 @@ def _bearing_covariances(p, w, rng2, r_d, bc):  # noqa: ANN001, ANN202
             Rg[i, j] = rng2 * sig ** 2 if i == j else 0.0
 
 
+#: the pseudo-linear bias compensation applies within this angle of the predicted bearing (core.COMPENSATE_DEG)
+COS_COMPENSATE = math.cos(math.radians(10.0))
+
+
 @njit(cache=True, error_model="numpy")
 def bearing_update(s, p, y, dt, w, bc):  # noqa: ANN001, ANN201
     """Riccati correction by the bearing ``y`` standing for ``dt`` seconds (:func:`.core.bearing_update`: eqs.
@@ -522,7 +542,7 @@ def bearing_update(s, p, y, dt, w, bc):  # noqa: ANN001, ANN201
         return
     for i in range(3):
         w.y[i] = y[i]
-    rng2, r_d = _bearing_output(s, p, w, dt)
+    rng2, r_d, linearised = _bearing_output(s, p, w, dt)
     _bearing_covariances(p, w, rng2, r_d, bc)
     nis = _bearing_nis(s, p, w, rng2)
     s.nis_bearing = nis
@@ -538,7 +558,19 @@ def bearing_update(s, p, y, dt, w, bc):  # noqa: ANN001, ANN201
         if force:  # re-acquisition: re-open the gain so a drifted estimate can be pulled back
             for i in range(p._n):
                 s.P[i, i] = s.P[i, i] + p._P0[i]
-    _kalman_correct(s, p, w)
+    near = y[0] * w.cam[0] + y[1] * w.cam[1] + y[2] * w.cam[2] > COS_COMPENSATE * math.sqrt(max(rng2, 1e-300))
+    _kalman_correct(s, p, w, _bias_trace(p, bc) if near and not linearised else 0.0)
+
+
+@njit(cache=True, error_model="numpy")
+def _bias_trace(p, bc):  # noqa: ANN001, ANN202
+    """``tr(Sigma_y)`` for the pseudo-linear bias compensation, 0 where it does not apply (core.bearing_update):
+    compensation off or the bearing noise not declared."""
+    if not p.bearing_bias_compensation:
+        return 0.0
+    if bc[0, 0] == bc[0, 0]:
+        return bc[0, 0] + bc[1, 1] + bc[2, 2]
+    return 2.0 * p.bearing_noise * p.bearing_noise
 
 
 @njit(cache=True, error_model="numpy")

@@ -74,6 +74,10 @@ class ObserverParams:
     bearing_noise: float = 0.0
     #: with bearing_noise > 0: linearise the bearing output at the prediction when within this angle [deg]
     linearize_deg: float = 10.0
+    #: remove the pseudo-linear output's range-shortening bias (E[pi_y] xi = tr(Sigma_y) xi for a noisy bearing)
+    #: from each update where the bearing noise is known (``bearing_noise`` > 0 or a frame's ``bearing_cov``):
+    #: the bias-compensated pseudo-linear Kalman form (core.bearing_update)
+    bearing_bias_compensation: bool = True
     #: outlier gating of vision innovations (chi-square test with 2 degrees of freedom in the tangent plane)
     gating: bool = False
     #: chi-square threshold (2 dof): 13.8 is the 99.9% quantile
@@ -94,7 +98,7 @@ class ObserverParams:
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
-            if f.name in ("coupled", "gamma_rule", "p_BC", "estimate_bias", "gating"):
+            if f.name in ("coupled", "gamma_rule", "p_BC", "estimate_bias", "gating", "bearing_bias_compensation"):
                 continue
             val = getattr(self, f.name)
             if isinstance(val, (bool, np.bool_)) or not isinstance(val, numbers.Real):
@@ -123,7 +127,7 @@ class ObserverParams:
         if self.max_imu_gap > MAX_IMU_GAP:
             raise InputError(f"must be <= {MAX_IMU_GAP:g} s (longer gaps cannot be integrated: the IMUs are "
                              f"the model), got {self.max_imu_gap!r}", where="max_imu_gap")
-        for name in ("coupled", "gamma_rule", "estimate_bias", "gating"):
+        for name in ("coupled", "gamma_rule", "estimate_bias", "gating", "bearing_bias_compensation"):
             val = getattr(self, name)
             if not isinstance(val, (bool, np.bool_)):
                 raise InputError(f"must be True or False, got {val!r}"[:80], where=name)

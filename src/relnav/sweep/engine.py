@@ -241,10 +241,25 @@ def _run_dask(todo: list[Task], args: Callable[[Task], tuple[Any, ...]], finish:
     own = not isinstance(scheduler, Client)
     client, cluster = connect(workers, scheduler) if own else (scheduler, None)
     futures: dict[Any, Task] = {}
+    queue = iter(todo)
+
+    def submit() -> Any:
+        t = next(queue, None)
+        if t is None:
+            return None
+        fut = client.submit(run_task, *args(t), key=f"relnav-sweep-{digest}-{t.id}", pure=False)
+        futures[fut] = t
+        return fut
+
+    # a bounded window of tasks in flight, refilled as tasks finish: a sweep of 10^5 tasks neither holds 10^5
+    # futures on the scheduler nor their arguments in memory; wide enough for workers that join later
+    window = max(16, 4 * sum(client.nthreads().values()))
     try:
-        for t in todo:
-            futures[client.submit(run_task, *args(t), key=f"relnav-sweep-{digest}-{t.id}", pure=False)] = t
-        for fut in as_completed(list(futures)):
+        pending = as_completed([f for f in (submit() for _ in range(window)) if f is not None])
+        for fut in pending:
+            nxt = submit()
+            if nxt is not None:
+                pending.add(nxt)
             task = futures[fut]
             try:
                 cols = fut.result()

@@ -1,0 +1,99 @@
+"""Issue 11 item 6 -- 10-minute noisy runs with IMU biases, bias estimation on.
+
+Every built-in scenario and ``examples/ship_deck.toml``, each with its own observer, consumer IMU presets on both
+vehicles (noise densities and bias random walks of ``relnav.sim.noise``) with turn-on biases of 0.3-0.5 deg/s and
+0.05 m/s^2 per axis, vision noise 0.005 rad (0.01 rad normal on the ship deck), started at the true attitude with
+(1, -1, 0.5) m position error.  Two gain sets: the paper's §5 gains and ``relnav.tuned_gains`` for those sensors.
+Printed: RMSE of the tilt, the yaw and the position over minute 2 (60-120 s, after a convergence allowance) and
+the last minute, and the yaw drift (slope of the yaw error over the second half, deg/min).
+
+    python benchmarks/long_runs.py [--duration 600] [--seeds 0 1] [--out docs/bench/long_runs.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+
+from relnav.observers.offline import run_offline
+from relnav.observers.params import ObserverParams
+from relnav.sim import scenarios
+from relnav.sim.noise import preset
+from relnav.tuning import tuned_gains
+
+DEG = math.pi / 180.0
+ROOT = Path(__file__).resolve().parents[1]
+GB, GT = (0.3 * DEG, -0.4 * DEG, 0.4 * DEG), (-0.5 * DEG, 0.3 * DEG, 0.5 * DEG)
+AB, AT = (0.05, -0.05, 0.05), (-0.05, 0.05, 0.05)
+EVERY = 20
+
+
+def _tilt_yaw(R_hat: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Tilt and yaw (about the platform axis e3) of the error rotation ``R_hat R^T`` [deg] (swing-twist)."""
+    E = R_hat @ np.swapaxes(R, -1, -2)
+    tilt = np.degrees(np.arccos(np.clip(E[..., 2, 2], -1.0, 1.0)))
+    # twist about e3: the angle of the quaternion part along e3
+    w = 0.5 * np.sqrt(np.maximum(1.0 + E[..., 0, 0] + E[..., 1, 1] + E[..., 2, 2], 0.0))
+    z = (E[..., 1, 0] - E[..., 0, 1]) / np.maximum(4.0 * w, 1e-12)
+    yaw = np.degrees(2.0 * np.arctan2(z, w))
+    return tilt, (yaw + 180.0) % 360.0 - 180.0
+
+
+def one(name: str, gains: str, seed: int, duration: float) -> dict[str, object]:
+    base = scenarios.get(str(ROOT / "examples" / "ship_deck.toml") if name == "ship-deck" else name)
+    normal_noise = 0.01 if name == "ship-deck" else 0.005
+    sens = dataclasses.replace(base.sensors, uav_imu=preset("consumer", GB, AB), target_imu=preset("consumer", GT, AT),
+                               bearing_noise=0.005, normal_noise=normal_noise, outlier_rate=0.0, flip_rate=0.0,
+                               dropouts=())
+    sc = dataclasses.replace(base, duration=duration, sensors=sens)
+    d = sc.simulate(seed)
+    obs = sc.observer
+    kw: dict[str, object] = dict(p_BC=sens.p_BC, estimate_bias=True)
+    if gains == "tuned":
+        kw.update(tuned_gains(obs, gyro_noise=sens.uav_imu.gyro_density, accel_noise=sens.uav_imu.accel_density,
+                              bearing_noise=0.005, normal_noise=normal_noise, vision_rate=sens.vision_rate))
+    p = (ObserverParams.coupled_default if obs == "coupled" else ObserverParams.cascade)(**kw)
+    t0 = time.perf_counter()
+    h = run_offline(p, d.t, d.omega_B, d.a_B, d.omega_T, d.a_T, d.t_vis, d.bearing, d.normal, R0=d.R[0],
+                    xi0=d.xi[0] + np.array([1.0, -1.0, 0.5]), v0=d.v[0], record_every=EVERY)
+    wall = time.perf_counter() - t0
+    R, xi = d.R[::EVERY][: len(h.t)], d.xi[::EVERY][: len(h.t)]
+    tilt, yaw = _tilt_yaw(h.R, R)
+    pos = np.linalg.norm(h.xi - xi, axis=-1)
+    m2, last = (h.t >= 60) & (h.t < 120), h.t >= duration - 60
+    rms = lambda x, m: float(np.sqrt(np.mean(x[m] ** 2)))  # noqa: E731
+    half = h.t >= duration / 2
+    drift = float(np.polyfit(h.t[half] / 60.0, np.unwrap(np.radians(yaw[half])), 1)[0] / DEG)
+    return {"scenario": name, "observer": obs, "gains": gains, "seed": seed,
+            "tilt_deg": [rms(tilt, m2), rms(tilt, last)], "yaw_deg": [rms(yaw, m2), rms(yaw, last)],
+            "position_m": [rms(pos, m2), rms(pos, last)], "yaw_drift_deg_per_min": drift, "wall_s": wall}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python benchmarks/long_runs.py")
+    ap.add_argument("--duration", type=float, default=600.0)
+    ap.add_argument("--seeds", type=int, nargs="+", default=[0])
+    ap.add_argument("--out", type=Path)
+    a = ap.parse_args(argv)
+    names = [n for n in scenarios.BUILTIN] + ["ship-deck"]
+    rows = [one(n, g, s, a.duration) for n in names for g in ("paper", "tuned") for s in a.seeds]
+    print(f"{'scenario':<16}{'observer':<9}{'gains':<7}{'seed':>5}  {'tilt [deg]':>14}{'yaw [deg]':>16}"
+          f"{'position [m]':>16}{'yaw drift':>11}")
+    for r in rows:
+        f = lambda k: f"{r[k][0]:.2f} -> {r[k][1]:.2f}"  # noqa: E731
+        print(f"{r['scenario']:<16}{r['observer']:<9}{r['gains']:<7}{r['seed']:>5}  {f('tilt_deg'):>14}"
+              f"{f('yaw_deg'):>16}{f('position_m'):>16}{r['yaw_drift_deg_per_min']:>8.2f}/min")
+    if a.out:
+        a.out.parent.mkdir(parents=True, exist_ok=True)
+        a.out.write_text(json.dumps({"benchmark": "long_runs", "duration_s": a.duration, "rows": rows}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
