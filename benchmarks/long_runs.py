@@ -1,6 +1,7 @@
 """Issue 11 item 6 -- 10-minute noisy runs with IMU biases, bias estimation on.
 
-Every built-in scenario and ``examples/ship_deck.toml``, each with its own observer, consumer IMU presets on both
+Every built-in scenario and ``examples/ship_deck.toml`` (the paper's two with their own observer, the others with
+both), consumer IMU presets on both
 vehicles (noise densities and bias random walks of ``relnav.sim.noise``) with turn-on biases of 0.3-0.5 deg/s and
 0.05 m/s^2 per axis, vision noise 0.005 rad (0.01 rad normal on the ship deck), started at the true attitude with
 (1, -1, 0.5) m position error.  Two gain sets: the paper's §5 gains and ``relnav.tuned_gains`` for those sensors.
@@ -45,7 +46,7 @@ def _tilt_yaw(R_hat: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     return tilt, (yaw + 180.0) % 360.0 - 180.0
 
 
-def one(name: str, gains: str, seed: int, duration: float) -> dict[str, object]:
+def one(name: str, gains: str, seed: int, duration: float, observer: str | None = None) -> dict[str, object]:
     base = scenarios.get(str(ROOT / "examples" / "ship_deck.toml") if name == "ship-deck" else name)
     normal_noise = 0.01 if name == "ship-deck" else 0.005
     sens = dataclasses.replace(base.sensors, uav_imu=preset("consumer", GB, AB), target_imu=preset("consumer", GT, AT),
@@ -53,7 +54,7 @@ def one(name: str, gains: str, seed: int, duration: float) -> dict[str, object]:
                                dropouts=())
     sc = dataclasses.replace(base, duration=duration, sensors=sens)
     d = sc.simulate(seed)
-    obs = sc.observer
+    obs = observer or sc.observer
     kw: dict[str, object] = dict(p_BC=sens.p_BC, estimate_bias=True)
     if gains == "tuned":
         kw.update(tuned_gains(obs, gyro_noise=sens.uav_imu.gyro_density, accel_noise=sens.uav_imu.accel_density,
@@ -81,8 +82,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", type=int, nargs="+", default=[0])
     ap.add_argument("--out", type=Path)
     a = ap.parse_args(argv)
-    names = [n for n in scenarios.BUILTIN] + ["ship-deck"]
-    rows = [one(n, g, s, a.duration) for n in names for g in ("paper", "tuned") for s in a.seeds]
+    # each scenario with its own observer; the two without one of the paper's (level-static, the ship deck) with both
+    cases = [("paper-cascade", "cascade"), ("paper-coupled", "coupled"), ("level-static", "cascade"),
+             ("level-static", "coupled"), ("ship-deck", "cascade"), ("ship-deck", "coupled")]
+    cases += [(n, scenarios.get(n).observer) for n in scenarios.BUILTIN if n not in {c[0] for c in cases}]
+    rows = [one(n, g, s, a.duration, o) for n, o in cases for g in ("paper", "tuned") for s in a.seeds]
     print(f"{'scenario':<16}{'observer':<9}{'gains':<7}{'seed':>5}  {'tilt [deg]':>14}{'yaw [deg]':>16}"
           f"{'position [m]':>16}{'yaw drift':>11}")
     for r in rows:

@@ -77,7 +77,7 @@ def test_bias_acceptance_attitude():
     print(f"\n[issue5 bias acceptance, mean over 55-60 s] estimate_bias=True: att {att_on:.3f} deg, pos {pos_on:.3f} m;"
           f" False: att {att_off:.3f} deg, pos {pos_off:.3f} m; b_gB {np.round(f.b_gB / DEG, 3)} deg/s "
           f"b_gT {np.round(f.b_gT / DEG, 3)} deg/s b_aB {np.round(f.b_aB, 3)} b_aT {np.round(f.b_aT, 3)} m/s^2")
-    # measured: 0.087 deg with (0.224 before issue 11), 0.728 deg without (seed 0); position 1.13 m with,
+    # measured: 0.087 deg with (0.224 before issue 11), 0.728 deg without (seed 0); position 1.16 m with,
     # 0.41 m without (xfail below)
     assert att_on < 0.5
     assert att_on < 0.6 * att_off
@@ -88,12 +88,14 @@ def test_bias_acceptance_attitude():
     assert abs(f.b_aB[0] - A_B[0]) < 0.05 and abs(f.b_aB[2] - A_B[2]) < 0.05
 
 
-@pytest.mark.xfail(strict=True, reason="issue 5 asks for < 10 cm; re-measured after issue 11 (covariance-weighted "
-                   "gyro biases): 1.13 m (0.41 m with estimate_bias=False; attitude 0.09 deg against 0.73). On "
+@pytest.mark.xfail(strict=True, reason="issue 5 asks for < 10 cm; re-measured after issue 11: 1.16 m with the "
+                   "paper's gains (0.41 m with estimate_bias=False; attitude 0.10 deg against 0.73) and 0.32 m with "
+                   "tuned_gains (bias-compensated bearing update; 0.08-0.32 m over seeds 0-3). On "
                    "paper-cascade the relative specific force a_B - R^T a_T is constant in the UAV frame (steady "
                    "circle, platform fixed in space), so a constant b_aB along it trades against the range: "
                    "(xi, v, b_aB) -> (l xi, l v, b_aB + (l-1) a_rel) leaves the bearings unchanged; the body-y "
-                   "(radial) component of b_aB is unobservable and the estimate settles at +0.07 vs the true -0.1")
+                   "(radial) component of b_aB is unobservable: the paper's form pulls it to +0.08, the compensated "
+                   "one leaves it at -0.04 (true -0.1); 10 cm would need that bias known")
 def test_bias_acceptance_position_10cm():
     _, pos_on, _ = _acceptance(True)
     assert pos_on < 0.10
