@@ -179,6 +179,56 @@ def test_toml_scenario_and_errors(tmp_path: Path) -> None:
 # -------------------------------------------------------------------------------------- landings
 
 
+# ------------------------------------------------------------------------------------------ guidance
+
+
+def _controller_at(pos: np.ndarray, phase: str, params: GuidanceParams | None = None) -> "Controller":
+    from relnav.landing.guidance import Controller
+
+    c = Controller(params or GuidanceParams(), mass=1.5, max_tilt_deg=35.0, control_dt=0.02)
+    c.target_imu(0.01, np.array([0.0, 0.0, -GRAVITY]))
+    c.phase, c.ref, c.ref_v = phase, pos.copy(), np.zeros(3)
+    return c
+
+
+@pytest.mark.parametrize("phase", ["approach", "hover"])
+def test_pad_out_of_view_holds_and_climbs(phase: str) -> None:
+    """With no bearing for longer than lost_timeout while approaching or hovering, the reference keeps its
+    horizontal position and climbs at climb_rate to search_height (it does not fly on a dead-reckoned estimate);
+    once the pad is seen again the approach resumes."""
+    from relnav.landing.guidance import Feedback
+
+    g = GuidanceParams()
+    pos = np.array([3.0, -2.0, -4.0])
+    c = _controller_at(pos, phase)
+    for k in range(400):  # 8 s, longer than the climb takes
+        c.update(Feedback(t=0.02 * k, R=np.eye(3), xi=pos, v=ZERO, valid=True,
+                          time_since_bearing=g.lost_timeout + 0.1), np.eye(3))
+    assert np.allclose(c.ref[:2], pos[:2]) and c.ref[2] == pytest.approx(-g.search_height)
+    assert c.wave_offs == 0
+    c.update(Feedback(t=8.0, R=np.eye(3), xi=pos, v=ZERO, valid=True, time_since_bearing=0.0), np.eye(3))
+    assert not np.allclose(c.ref, [pos[0], pos[1], -g.search_height])  # moving again
+
+
+def test_feedforward_ignores_an_invalid_relative_attitude() -> None:
+    """Before the estimate is valid the gravity feed-forward does not go through R_hat (an unconverged relative
+    attitude would tilt it); once valid it does (f_L = a_rel + Q_hat R_hat^T a_T)."""
+    from relnav.landing.guidance import Feedback
+    from relnav.lie import rot_x
+
+    pos = np.array([5.0, 0.0, -6.0])
+    R_bad = rot_x(math.radians(20.0))  # 20 deg of relative-attitude error
+    fs = {}
+    for valid in (False, True):
+        # approaching so slowly that the PID term vanishes: what is left is the feed-forward
+        c = _controller_at(pos, "approach", GuidanceParams(approach_speed=1e-9))
+        c.update(Feedback(t=0.0, R=R_bad, xi=pos, v=ZERO, valid=valid, time_since_bearing=0.0), np.eye(3))
+        fs[valid] = c.f_L.copy()
+    tilt = {k: math.degrees(math.atan2(math.hypot(f[0], f[1]), -f[2])) for k, f in fs.items()}
+    assert tilt[False] < 0.5  # at its reference: no 20 deg feed-forward tilt
+    assert tilt[True] > 15.0
+
+
 def test_short_landing_truth_feedback_is_deterministic() -> None:
     sc = _short()
     a = run_landing(sc, "truth", seed=5)

@@ -10,7 +10,8 @@ Control law.  A PID on the relative position gives the relative acceleration ``a
 required specific force in the body frame follows from ``Q_B^T (v_dot_B - v_dot_T) = f_B - R^T a_T``
 (eqs. dyn_v: gravity cancels): ``f_B = Q_hat_B^T a_rel + R_hat^T a_T``, so gravity and the deck's heave enter
 through the *estimated relative attitude and the platform IMU* -- the relnav estimate -- while the onboard
-filter only rotates the small ``a_rel``.  The tilt limit is applied in ``{L}``.  An inner attitude loop at the
+filter only rotates the small ``a_rel``.  Until the estimate is ``valid`` (before the first normals its relative
+attitude can be tens of degrees off) the feed-forward is gravity along the onboard filter's vertical instead.  The tilt limit is applied in ``{L}``.  An inner attitude loop at the
 IMU rate turns ``-e3`` of the body towards ``f`` (body-rate command ``k_att e3 x d``), with heading aligned
 with the deck's (from ``Q_hat_B R_hat^T``); the collective thrust is ``m f . (-e3)``.
 
@@ -20,10 +21,12 @@ hold at ``align_height`` until centred within ``align_tolerance`` for ``align_ho
 committed: the pad leaves the camera's near range here) -> touchdown; ``waveoff`` (climb back to the hover
 point, then ``hover``) when, while descending or aligning, the estimate is not ``valid``, no bearing came for
 ``lost_timeout`` s, the lateral error from the reference exceeds ``lateral_gate + lateral_gate_slope * height``
-or the alignment times out.
+or the alignment times out.  With no bearing for ``lost_timeout`` s while approaching or hovering the vehicle
+searches: it holds the horizontal reference and climbs towards ``search_height`` (a larger camera footprint)
+instead of flying on a dead-reckoned estimate, and resumes when the pad is seen again.
 
-Range fusion (issue "logs/vision") does not exist yet: the final descent relies on the observer's own range
-(bearing + IMU, kept observable by the deck's and the vehicle's motion); the controller needs nothing else.
+The final descent uses the observer's range, from bearings and the IMUs (kept observable by the circling
+reference) and, where the pad pose measures it, from ``add_vision(..., range=)``.
 """
 
 from __future__ import annotations
@@ -69,6 +72,9 @@ class GuidanceParams:
     #: the cone closes at this height [m] (the last part of the descent is straight, to centre the vehicle)
     spiral_end_height: float = 0.6
     climb_rate: float = 1.0
+    #: with the pad out of view while approaching or hovering the reference climbs to this height above the pad
+    #: [m] (a larger camera footprint) and holds its horizontal position until the pad is seen again
+    search_height: float = 8.0
     lost_timeout: float = 0.6
     lateral_gate: float = 0.4
     lateral_gate_slope: float = 0.2
@@ -85,7 +91,7 @@ class GuidanceParams:
     target_accel_cutoff: float = 2.0
 
     def __post_init__(self) -> None:
-        for name in ("hover_height", "approach_speed", "descent_rate", "final_rate", "hover_tolerance",
+        for name in ("hover_height", "approach_speed", "descent_rate", "final_rate", "hover_tolerance", "search_height",
                      "climb_rate", "lost_timeout", "omega_n", "zeta", "max_accel", "k_att", "target_accel_cutoff"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"guidance.{name} must be > 0")
@@ -164,7 +170,18 @@ class Controller:
         if self.phase == "wait":
             self.ref, self.ref_v = pos.copy(), np.zeros(3)
             self._set("approach", t)
-        if self.phase == "approach":
+        lost = not fb.valid or fb.time_since_bearing > p.lost_timeout
+        searching = self.phase in ("approach", "hover") and fb.time_since_bearing > p.lost_timeout
+        if searching:
+            # pad out of view: a dead-reckoned estimate is no basis for flying on (measured on ship-ss4: flying on
+            # lost the pad in 9 of 100 runs, the estimate then drifting tens of metres).  Hold the horizontal
+            # reference (the PID brakes there) and climb towards search_height, where the camera's footprint is
+            # larger, until the pad is seen again
+            z = max(self.ref[2] - p.climb_rate * self.dt, -p.search_height)
+            self.ref_v = np.array([0.0, 0.0, (z - self.ref[2]) / self.dt])
+            self.ref = np.array([self.ref[0], self.ref[1], z])
+            self.in_tol_since = None
+        elif self.phase == "approach":
             d = hover - self.ref
             step = min(np.linalg.norm(d), p.approach_speed * self.dt)
             self.ref_v = d / max(np.linalg.norm(d), 1e-9) * (step / self.dt)
@@ -172,6 +189,11 @@ class Controller:
             if np.linalg.norm(hover - self.ref) < 1e-6:
                 self.ref_v = np.zeros(3)
                 self._set("hover", t)
+        elif self.phase == "hover" and not np.allclose(self.ref, hover):  # back from a search: return to hover
+            d = hover - self.ref
+            step = min(np.linalg.norm(d), p.climb_rate * self.dt)
+            self.ref_v = d / max(np.linalg.norm(d), 1e-9) * (step / self.dt)
+            self.ref = self.ref + self.ref_v * self.dt
         elif self.phase == "hover":
             self.ref, self.ref_v = hover, np.zeros(3)
             ok = fb.valid and fb.time_since_bearing < p.lost_timeout \
@@ -193,7 +215,6 @@ class Controller:
                 self.ref, self.ref_v = np.array([0.0, 0.0, -p.align_height]), np.zeros(3)
             sp = self._with_spiral(t, self.ref)[0]
             lateral = float(np.hypot(pos[0] - sp[0], pos[1] - sp[1]))
-            lost = not fb.valid or fb.time_since_bearing > p.lost_timeout
             abort = lost or lateral > p.lateral_gate + p.lateral_gate_slope * self.height
             if self.phase == "align":
                 if lateral < p.align_tolerance and not lost:
@@ -233,7 +254,10 @@ class Controller:
         if n > p.max_accel:
             a_rel *= p.max_accel / n
         # required specific force (eqs. dyn_v): f_B = Q_hat^T a_rel + R_hat^T a_T, expressed in L
-        f_L = a_rel + Q_T @ self.a_T_f
+        # until the estimate is valid its relative attitude may be tens of degrees off (no normal yet), and a
+        # tilted R_hat^T a_T would push the vehicle sideways at g sin(error): feed forward gravity along the
+        # onboard filter's vertical instead (the deck's heave acceleration is then left to the PID)
+        f_L = a_rel + (Q_T @ self.a_T_f if fb.valid else np.array([0.0, 0.0, -float(np.linalg.norm(self.a_T_f))]))
         # tilt limit in L: the specific force points up (-z); keep its horizontal part within tan(tilt) |f_z|
         fz = min(f_L[2], -0.2 * GRAVITY)
         h = math.hypot(f_L[0], f_L[1])
