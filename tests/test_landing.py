@@ -250,6 +250,20 @@ def test_short_landing_relnav_in_the_loop() -> None:
     assert np.any(s["bearing_seen"]) and np.any(s["normal_seen"])
 
 
+def test_short_landing_with_rendered_images() -> None:
+    """--images: every capture is rendered and goes through detect + measure (pad layout Pad.landing(1.5)); the
+    measured bearings agree with the truth and the vehicle lands on them (truth feedback keeps the test short
+    and deterministic; the observer runs alongside on the image measurements)."""
+    pytest.importorskip("cv2")
+    sc = dataclasses.replace(_short(), sensors=dataclasses.replace(_short().sensors, vision_rate=10.0))
+    r = run_landing(sc, "relnav", seed=1, images=True, truth_feedback=True)
+    assert r.touched_down and r.success, r.metrics()
+    s = r.series
+    assert s["bearing_seen"].mean() > 0.5 and s["normal_seen"].mean() > 0.3
+    err = s["pos_err"][np.isfinite(s["pos_err"])]
+    assert err[-1] < 0.5  # the observer on image measurements tracked the truth to touchdown
+
+
 def test_campaign_summary_keys_and_worker_independence(tmp_path: Path) -> None:
     sc = _short()
     r1 = run_campaign(sc, "truth", runs=2, seed=4, workers=1, record=False)

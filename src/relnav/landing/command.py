@@ -29,6 +29,9 @@ def register(sub: Any) -> None:
     p.add_argument("--out", default="land-out", help="output directory")
     p.add_argument("--workers", type=int, default=None, help="worker processes (default: min(2, CPUs))")
     p.add_argument("--animate", action="store_true", help="also write DIR/landing.gif of the first run")
+    p.add_argument("--images", action="store_true",
+                   help="rendered camera images of the landing pad layout through relnav.vision.detect/measure "
+                        "instead of the synthetic field-of-view model (needs the vision extra; ~10x slower)")
     p.add_argument("--no-plot", action="store_true", help="skip the figures")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_land)
@@ -57,8 +60,13 @@ def cmd_land(args: argparse.Namespace) -> int:
     from .montecarlo import format_summary, run_campaign
 
     workers = args.workers if args.workers is not None else min(2, os.cpu_count() or 1)
+    if args.images:
+        try:
+            import cv2  # noqa: F401
+        except ImportError:
+            raise InputError("needs OpenCV: pip install 'relnav[vision]'", where="--images") from None
     res = run_campaign(sc, args.estimator, runs=args.runs, seed=args.seed, workers=workers,
-                       progress=not args.quiet)
+                       progress=not args.quiet, images=args.images)
     summary = res.summary()
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     print(format_summary(summary))

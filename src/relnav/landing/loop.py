@@ -86,12 +86,29 @@ def _in_view(d_B: Array, axis_B: Array, cos_fov: float) -> bool:
     return n > 0 and float(d_B @ axis_B) >= cos_fov * n
 
 
+def _image_camera(sn: Any) -> tuple[Any, Any]:
+    """The camera and pad of ``images=True``: a 640x480 pinhole whose shorter half-side spans the scenario's
+    ``fov_half_deg`` (f = 240 px / tan(fov), 201 px for 50 deg: the synthetic model's cone fits in the image)
+    looking along the body z axis tilted forward by ``camera_tilt_deg``, at ``p_BC``; ``Pad.landing(pad_size)``."""
+    from ..lie import rot_y
+    from ..vision import Camera, Pad
+
+    down = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])  # camera x = body y, z = body z
+    R_BC = rot_y(math.radians(sn.camera_tilt_deg)) @ down
+    f = 240.0 / math.tan(math.radians(sn.fov_half_deg))
+    return Camera.default(f=f, R_BC=R_BC, p_BC=np.asarray(sn.p_BC, float)), Pad.landing(sn.pad_size)
+
+
 def run_landing(scenario: LandingScenario, estimator: str = "relnav", seed: Any = 0, run: int = 0,
-                record: bool = True, truth_feedback: bool = False) -> LandingResult:
+                record: bool = True, truth_feedback: bool = False, images: bool = False) -> LandingResult:
     """Fly one landing.  ``seed``: an int or a :class:`numpy.random.SeedSequence` (the run's own).
 
     ``truth_feedback``: fly on the truth while ``estimator`` runs alongside and is recorded (open-loop
-    evaluation of the estimator on the closed-loop trajectory)."""
+    evaluation of the estimator on the closed-loop trajectory).  ``images``: each capture is a rendered image
+    of ``Pad.landing(pad_size)`` (motion blur of a 5 ms exposure, rolling shutter) through
+    :func:`relnav.vision.detect` and :func:`relnav.vision.measure` (normal prior: the estimate's normal, 5 deg;
+    the range from the pad pose with ``range_noise``) instead of the synthetic field-of-view model (needs the
+    ``vision`` extra)."""
     from ..sim.noise import preset
     from .estimators import ESTIMATORS, EKFEstimator, StreamingEstimator, TruthEstimator, ekf_sensors
 
@@ -188,6 +205,10 @@ def run_landing(scenario: LandingScenario, estimator: str = "relnav", seed: Any 
     half = 0.5 * sn.pad_size
     corner_sets = [[np.array([x, y, 0.0]) for x in (-a, a) for y in (-a, a)]
                    for a in (half, 0.5 * sn.inner_marker) if a > 0]
+    if images:
+        from ..vision import vision_from_pose
+
+        cam_model, pad_model = _image_camera(sn)
     gear = [np.asarray(g) for g in veh.gear]
     half_len, half_wid = 0.5 * sc.deck.deck_size[0], 0.5 * sc.deck.deck_size[1]
 
@@ -250,7 +271,23 @@ def run_landing(scenario: LandingScenario, estimator: str = "relnav", seed: Any 
             cap_next += 1
             cam = xi + p_BC  # pad centre -> camera, B
             rng_c = math.sqrt(float(cam @ cam))
-            if not cap_lost[j] and sn.min_range <= rng_c <= sn.max_range and _in_view(-cam, cam_axis, cos_fov):
+            if images and not cap_lost[j]:
+                fb_now = shadow_fb if shadow is not est else last_fb
+                prior = None if fb_now is None else fb_now.R.T[:, 2]  # the estimate's normal (B)
+                m = vision_from_pose(cam_model, pad_model, R, xi, rng=cap_rng, image=True, normal_prior=prior,
+                                     normal_prior_sigma=math.radians(5.0) if prior is not None else None,
+                                     render_options=dict(v=v, omega_B=s.omega, omega_T=deck.omega[k],
+                                                         exposure=0.005, line_time=30e-6, max_subframes=4))
+                if m.bearing is not None:
+                    r_meas = r_sig = None
+                    if m.normal is not None and m.position is not None and sn.range_noise > 0:
+                        r_meas = float(np.linalg.norm(m.position + p_BC))
+                        r_sig = sn.range_noise * r_meas
+                    bseen, nseen = True, m.normal is not None
+                    vis_queue.append((t + float(cap_lat[j]), t, m.bearing, m.normal, r_meas, r_sig))
+            elif images:
+                pass
+            elif not cap_lost[j] and sn.min_range <= rng_c <= sn.max_range and _in_view(-cam, cam_axis, cos_fov):
                 y = perturb_direction((cam / rng_c)[None], sn.bearing_noise, cap_rng)[0]
                 eta = None
                 if rng_c <= sn.normal_max_range:

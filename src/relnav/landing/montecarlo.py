@@ -54,6 +54,7 @@ class CampaignResult:
             "scenario": self.scenario.name,
             "estimator": self.estimator,
             "observer": observer,
+            "vision": "rendered images (detect + measure)" if self.extra.get("images") else "synthetic",
             "success_rate": sum(r.success for r in rs) / len(rs),
             "touchdown_rate": len(td) / len(rs),
             "touchdown": {k: _pct([getattr(r, k) for r in td]) for k in TOUCHDOWN_KEYS},
@@ -83,22 +84,23 @@ def _jsonable(d: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def _one(args: tuple[LandingScenario, str, np.random.SeedSequence, int, bool]) -> LandingResult:
-    sc, est, ss, i, record = args
-    return run_landing(sc, est, ss, run=i, record=record)
+def _one(args: tuple[LandingScenario, str, np.random.SeedSequence, int, bool, bool]) -> LandingResult:
+    sc, est, ss, i, record, images = args
+    return run_landing(sc, est, ss, run=i, record=record, images=images)
 
 
 def run_campaign(scenario: LandingScenario, estimator: str = "relnav", runs: int | None = None,
                  seed: int | None = None, workers: int = 1, record: bool = True,
-                 progress: Callable[[int, int], None] | bool | None = None) -> CampaignResult:
+                 progress: Callable[[int, int], None] | bool | None = None, images: bool = False) -> CampaignResult:
     """Fly ``runs`` landings (default: the scenario's) in ``workers`` processes; ``progress``: True for a tqdm
-    bar (if tqdm is installed), or a callback ``(done, total)``."""
+    bar (if tqdm is installed), or a callback ``(done, total)``; ``images``: rendered images in the loop
+    (:func:`.loop.run_landing`)."""
     runs = scenario.runs if runs is None else int(runs)
     seed = scenario.seed if seed is None else int(seed)
     if runs < 1:
         raise ValueError("runs must be >= 1")
     children = np.random.SeedSequence(seed).spawn(runs)
-    jobs = [(scenario, estimator, children[i], i, record) for i in range(runs)]
+    jobs = [(scenario, estimator, children[i], i, record, images) for i in range(runs)]
     bar = None
     cb: Callable[[int, int], None] | None = progress if callable(progress) else None
     if progress is True:
@@ -133,7 +135,7 @@ def run_campaign(scenario: LandingScenario, estimator: str = "relnav", runs: int
         if bar is not None:
             bar.close()
     return CampaignResult(scenario=scenario, estimator=estimator, seed=seed, results=tuple(results),
-                          wall_time_s=time.perf_counter() - t0, workers=workers)
+                          wall_time_s=time.perf_counter() - t0, workers=workers, extra={"images": images})
 
 
 def format_summary(s: dict[str, Any]) -> str:
