@@ -4,7 +4,8 @@ Every built-in scenario and ``examples/ship_deck.toml`` (the paper's two with th
 both), consumer IMU presets on both
 vehicles (noise densities and bias random walks of ``relnav.sim.noise``) with turn-on biases of 0.3-0.5 deg/s and
 0.05 m/s^2 per axis, vision noise 0.005 rad (0.01 rad normal on the ship deck), started at the true attitude with
-(1, -1, 0.5) m position error.  Two gain sets: the paper's §5 gains and ``relnav.tuned_gains`` for those sensors.
+(1, -1, 0.5) m position error.  Three gain sets: the paper's §5 gains; the same with the bearing noise declared
+(``bearing_noise``, ``linearize_deg = 0``: the bias-compensated pseudo-linear update); ``relnav.tuned_gains``.
 Printed: RMSE of the tilt, the yaw and the position over minute 2 (60-120 s, after a convergence allowance) and
 the last minute, and the yaw drift (slope of the yaw error over the second half, deg/min).
 
@@ -56,7 +57,9 @@ def one(name: str, gains: str, seed: int, duration: float, observer: str | None 
     d = sc.simulate(seed)
     obs = observer or sc.observer
     kw: dict[str, object] = dict(p_BC=sens.p_BC, estimate_bias=True)
-    if gains == "tuned":
+    if gains == "declared":  # the paper's gains, the bearing noise declared: the compensated pseudo-linear update
+        kw.update(bearing_noise=0.005, linearize_deg=0.0)
+    elif gains == "tuned":
         kw.update(tuned_gains(obs, gyro_noise=sens.uav_imu.gyro_density, accel_noise=sens.uav_imu.accel_density,
                               bearing_noise=0.005, normal_noise=normal_noise, vision_rate=sens.vision_rate))
     p = (ObserverParams.coupled_default if obs == "coupled" else ObserverParams.cascade)(**kw)
@@ -86,12 +89,12 @@ def main(argv: list[str] | None = None) -> int:
     cases = [("paper-cascade", "cascade"), ("paper-coupled", "coupled"), ("level-static", "cascade"),
              ("level-static", "coupled"), ("ship-deck", "cascade"), ("ship-deck", "coupled")]
     cases += [(n, scenarios.get(n).observer) for n in scenarios.BUILTIN if n not in {c[0] for c in cases}]
-    rows = [one(n, g, s, a.duration, o) for n, o in cases for g in ("paper", "tuned") for s in a.seeds]
-    print(f"{'scenario':<16}{'observer':<9}{'gains':<7}{'seed':>5}  {'tilt [deg]':>14}{'yaw [deg]':>16}"
+    rows = [one(n, g, s, a.duration, o) for n, o in cases for g in ("paper", "declared", "tuned") for s in a.seeds]
+    print(f"{'scenario':<16}{'observer':<9}{'gains':<9}{'seed':>5}  {'tilt [deg]':>14}{'yaw [deg]':>16}"
           f"{'position [m]':>16}{'yaw drift':>11}")
     for r in rows:
         f = lambda k: f"{r[k][0]:.2f} -> {r[k][1]:.2f}"  # noqa: E731
-        print(f"{r['scenario']:<16}{r['observer']:<9}{r['gains']:<7}{r['seed']:>5}  {f('tilt_deg'):>14}"
+        print(f"{r['scenario']:<16}{r['observer']:<9}{r['gains']:<9}{r['seed']:>5}  {f('tilt_deg'):>14}"
               f"{f('yaw_deg'):>16}{f('position_m'):>16}{r['yaw_drift_deg_per_min']:>8.2f}/min")
     if a.out:
         a.out.parent.mkdir(parents=True, exist_ok=True)
