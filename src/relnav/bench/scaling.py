@@ -23,7 +23,7 @@ def _warm(sc: Any) -> None:
     run_batch(sc, 0, range(2))
 
 
-def sweep_scaling(out: Path, *, tasks: int = 100, chunk: int = 100, duration: float = 5.0,
+def sweep_scaling(out: Path, *, tasks: int = 100, chunk: int = 100, duration: float = 20.0,
                   workers: tuple[int, ...] = (1, 2)) -> dict[str, Any]:
     """Per-run cost of the sweep engine against the batch kernel, and the speed-up of more local workers."""
     import numpy as np
