@@ -9,6 +9,7 @@ import math
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -182,7 +183,7 @@ def test_toml_scenario_and_errors(tmp_path: Path) -> None:
 # ------------------------------------------------------------------------------------------ guidance
 
 
-def _controller_at(pos: np.ndarray, phase: str, params: GuidanceParams | None = None) -> "Controller":
+def _controller_at(pos: np.ndarray, phase: str, params: GuidanceParams | None = None) -> Any:
     from relnav.landing.guidance import Controller
 
     c = Controller(params or GuidanceParams(), mass=1.5, max_tilt_deg=35.0, control_dt=0.02)

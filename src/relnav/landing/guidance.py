@@ -11,8 +11,8 @@ required specific force in the body frame follows from ``Q_B^T (v_dot_B - v_dot_
 (eqs. dyn_v: gravity cancels): ``f_B = Q_hat_B^T a_rel + R_hat^T a_T``, so gravity and the deck's heave enter
 through the *estimated relative attitude and the platform IMU* -- the relnav estimate -- while the onboard
 filter only rotates the small ``a_rel``.  Until the estimate is ``valid`` (before the first normals its relative
-attitude can be tens of degrees off) the feed-forward is gravity along the onboard filter's vertical instead.  The tilt limit is applied in ``{L}``.  An inner attitude loop at the
-IMU rate turns ``-e3`` of the body towards ``f`` (body-rate command ``k_att e3 x d``), with heading aligned
+attitude can be tens of degrees off) the feed-forward is gravity along the onboard filter's vertical instead.
+The tilt limit is applied in ``{L}``.  An inner attitude loop at the IMU rate turns ``-e3`` of the body towards ``f`` (body-rate command ``k_att e3 x d``), with heading aligned
 with the deck's (from ``Q_hat_B R_hat^T``); the collective thrust is ``m f . (-e3)``.
 
 Phases: ``approach`` -> ``hover`` (estimate valid, error within ``hover_tolerance`` for ``hover_hold`` s) ->
@@ -91,8 +91,8 @@ class GuidanceParams:
     target_accel_cutoff: float = 2.0
 
     def __post_init__(self) -> None:
-        for name in ("hover_height", "approach_speed", "descent_rate", "final_rate", "hover_tolerance", "search_height",
-                     "climb_rate", "lost_timeout", "omega_n", "zeta", "max_accel", "k_att", "target_accel_cutoff"):
+        for name in ("hover_height", "approach_speed", "descent_rate", "final_rate", "hover_tolerance",
+                     "search_height", "climb_rate", "lost_timeout", "omega_n", "zeta", "max_accel", "k_att", "target_accel_cutoff"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"guidance.{name} must be > 0")
         if not 0 < self.align_height < self.hover_height:

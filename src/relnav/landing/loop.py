@@ -99,6 +99,26 @@ def _image_camera(sn: Any) -> tuple[Any, Any]:
     return Camera.default(f=f, R_BC=R_BC, p_BC=np.asarray(sn.p_BC, float)), Pad.landing(sn.pad_size)
 
 
+def _image_capture(cam: Any, pad: Any, R: Array, xi: Array, v: Array, omega_B: Array, omega_T: Array,
+                   prior: Array | None, rng: np.random.Generator, range_noise: float, p_BC: Array
+                   ) -> tuple[Array, Array | None, float | None, float | None] | None:
+    """One rendered capture through detect + measure: ``(bearing, normal, range, range_sigma)`` or None when the
+    pad is not found; ``prior`` is the estimate's normal (B), weighed at 5 deg; 5 ms exposure, rolling shutter."""
+    from ..vision import vision_from_pose
+
+    m = vision_from_pose(cam, pad, R, xi, rng=rng, image=True, normal_prior=prior,
+                         normal_prior_sigma=math.radians(5.0) if prior is not None else None,
+                         render_options=dict(v=v, omega_B=omega_B, omega_T=omega_T, exposure=0.005,
+                                             line_time=30e-6, max_subframes=4))
+    if m.bearing is None:
+        return None
+    r_meas = r_sig = None
+    if m.normal is not None and m.position is not None and range_noise > 0:  # the pad pose's range
+        r_meas = float(np.linalg.norm(m.position + p_BC))
+        r_sig = range_noise * r_meas
+    return m.bearing, m.normal, r_meas, r_sig
+
+
 def run_landing(scenario: LandingScenario, estimator: str = "relnav", seed: Any = 0, run: int = 0,
                 record: bool = True, truth_feedback: bool = False, images: bool = False) -> LandingResult:
     """Fly one landing.  ``seed``: an int or a :class:`numpy.random.SeedSequence` (the run's own).
@@ -206,8 +226,6 @@ def run_landing(scenario: LandingScenario, estimator: str = "relnav", seed: Any 
     corner_sets = [[np.array([x, y, 0.0]) for x in (-a, a) for y in (-a, a)]
                    for a in (half, 0.5 * sn.inner_marker) if a > 0]
     if images:
-        from ..vision import vision_from_pose
-
         cam_model, pad_model = _image_camera(sn)
     gear = [np.asarray(g) for g in veh.gear]
     half_len, half_wid = 0.5 * sc.deck.deck_size[0], 0.5 * sc.deck.deck_size[1]
@@ -271,22 +289,14 @@ def run_landing(scenario: LandingScenario, estimator: str = "relnav", seed: Any 
             cap_next += 1
             cam = xi + p_BC  # pad centre -> camera, B
             rng_c = math.sqrt(float(cam @ cam))
-            if images and not cap_lost[j]:
+            if images:
                 fb_now = shadow_fb if shadow is not est else last_fb
-                prior = None if fb_now is None else fb_now.R.T[:, 2]  # the estimate's normal (B)
-                m = vision_from_pose(cam_model, pad_model, R, xi, rng=cap_rng, image=True, normal_prior=prior,
-                                     normal_prior_sigma=math.radians(5.0) if prior is not None else None,
-                                     render_options=dict(v=v, omega_B=s.omega, omega_T=deck.omega[k],
-                                                         exposure=0.005, line_time=30e-6, max_subframes=4))
-                if m.bearing is not None:
-                    r_meas = r_sig = None
-                    if m.normal is not None and m.position is not None and sn.range_noise > 0:
-                        r_meas = float(np.linalg.norm(m.position + p_BC))
-                        r_sig = sn.range_noise * r_meas
-                    bseen, nseen = True, m.normal is not None
-                    vis_queue.append((t + float(cap_lat[j]), t, m.bearing, m.normal, r_meas, r_sig))
-            elif images:
-                pass
+                got = None if cap_lost[j] else _image_capture(
+                    cam_model, pad_model, R, xi, v, s.omega, deck.omega[k],
+                    None if fb_now is None else fb_now.R.T[:, 2], cap_rng, sn.range_noise, p_BC)
+                if got is not None:
+                    bseen, nseen = True, got[1] is not None
+                    vis_queue.append((t + float(cap_lat[j]), t) + got)
             elif not cap_lost[j] and sn.min_range <= rng_c <= sn.max_range and _in_view(-cam, cam_axis, cos_fov):
                 y = perturb_direction((cam / rng_c)[None], sn.bearing_noise, cap_rng)[0]
                 eta = None

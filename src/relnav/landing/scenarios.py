@@ -219,7 +219,7 @@ def tuned_landing_gains(observer: str, sensors: "LandingSensors | None" = None) 
     # a landing measures the range (the pad pose), which observes the (range, accelerometer bias) mode that the
     # cascade's compensated pseudo-linear output guards on long runs; here the output linearised near convergence
     # is the more accurate (ship-ss4, 20 runs, seed 0: 100 % success, position p50 0.13 m; 85 % and 0.22 m with
-    # the pseudo-linear output and the frames' range-scaled covariances)
+    # the compensated pseudo-linear output)
     out.pop("linearize_deg", None)
     out.pop("D", None)
     return out

@@ -30,7 +30,7 @@ from numba import njit
 
 from .algebra_nb import (abat, copy3x3, dt_since, exp_so3, mm3, mtm3, mtv3, mv3, phi_p_phit, preintegrate, solve,
                          tilt_nis)
-from .core import NMAX
+from .core import COMPENSATE_DEG, NMAX
 
 Array = np.ndarray
 
@@ -530,7 +530,7 @@ def _bearing_covariances(p, w, rng2, r_d, bc):  # noqa: ANN001, ANN202
 
 
 #: the pseudo-linear bias compensation applies within this angle of the predicted bearing (core.COMPENSATE_DEG)
-COS_COMPENSATE = math.cos(math.radians(10.0))
+COS_COMPENSATE = math.cos(math.radians(COMPENSATE_DEG))
 
 
 @njit(cache=True, error_model="numpy")
