@@ -61,10 +61,10 @@ def cmd_land(args: argparse.Namespace) -> int:
 
     workers = args.workers if args.workers is not None else min(2, os.cpu_count() or 1)
     if args.images:
-        try:
-            import cv2  # noqa: F401
-        except ImportError:
-            raise InputError("needs OpenCV: pip install 'relnav[vision]'", where="--images") from None
+        import importlib.util
+
+        if importlib.util.find_spec("cv2") is None:
+            raise InputError("needs OpenCV: pip install 'relnav[vision]'", where="--images")
     res = run_campaign(sc, args.estimator, runs=args.runs, seed=args.seed, workers=workers,
                        progress=not args.quiet, images=args.images)
     summary = res.summary()

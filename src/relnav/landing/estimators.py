@@ -29,7 +29,8 @@ class Estimator:
     def add_target(self, t: float, omega: Array, acc: Array) -> None: ...
 
     def add_vision(self, t: float, bearing: Array | None, normal: Array | None, range_m: float | None = None,
-                   range_sigma: float | None = None) -> None: ...
+                   range_sigma: float | None = None, bearing_cov: Array | None = None,
+                   normal_cov: Array | None = None) -> None: ...
 
     def estimate(self, t: float) -> tuple[Array, Array, Array, bool] | None:  # pragma: no cover
         raise NotImplementedError
@@ -54,8 +55,11 @@ class StreamingEstimator(Estimator):
         self.obs.add_imu_target(t, omega, acc)
 
     def add_vision(self, t: float, bearing: Array | None, normal: Array | None, range_m: float | None = None,
-                   range_sigma: float | None = None) -> None:
-        self.obs.add_vision(t, bearing, normal, range=range_m, range_sigma=range_sigma)
+                   range_sigma: float | None = None, bearing_cov: Array | None = None,
+                   normal_cov: Array | None = None) -> None:
+        self.obs.add_vision(t, bearing, normal, range=range_m, range_sigma=range_sigma,
+                            bearing_cov=None if bearing is None else bearing_cov,
+                            normal_cov=None if normal is None else normal_cov)
 
     def estimate(self, t: float) -> tuple[Array, Array, Array, bool] | None:
         st = self.obs.status
@@ -98,8 +102,10 @@ class EKFEstimator(Estimator):
             self._pending.clear()
 
     def add_vision(self, t: float, bearing: Array | None, normal: Array | None, range_m: float | None = None,
-                   range_sigma: float | None = None) -> None:
-        # the baseline EKF has no range measurement model: a range is ignored (bearing and normal only)
+                   range_sigma: float | None = None, bearing_cov: Array | None = None,
+                   normal_cov: Array | None = None) -> None:
+        # the baseline EKF has no range measurement model and fixed vision noise: a range and the frame's
+        # covariances are ignored (bearing and normal only)
         if self._tgt is None or t > self._t_uav:
             return
         self.ekf.add_vision(t, bearing, normal)

@@ -101,9 +101,11 @@ def _image_camera(sn: Any) -> tuple[Any, Any]:
 
 def _image_capture(cam: Any, pad: Any, R: Array, xi: Array, v: Array, omega_B: Array, omega_T: Array,
                    prior: Array | None, rng: np.random.Generator, range_noise: float, p_BC: Array
-                   ) -> tuple[Array, Array | None, float | None, float | None] | None:
-    """One rendered capture through detect + measure: ``(bearing, normal, range, range_sigma)`` or None when the
-    pad is not found; ``prior`` is the estimate's normal (B), weighed at 5 deg; 5 ms exposure, rolling shutter."""
+                   ) -> tuple[Any, ...] | None:
+    """One rendered capture through detect + measure: ``(bearing, normal, range, range_sigma, bearing_cov,
+    normal_cov)`` or None when the pad is not found; ``prior`` is the estimate's normal (B), weighed at 5 deg;
+    5 ms exposure, rolling shutter.  The frame's covariances go to the observers (gates, Riccati update, the
+    normal's gain), so an uncertain frame neither trips the gate nor the ``valid`` status."""
     from ..vision import vision_from_pose
 
     m = vision_from_pose(cam, pad, R, xi, rng=rng, image=True, normal_prior=prior,
@@ -116,7 +118,7 @@ def _image_capture(cam: Any, pad: Any, R: Array, xi: Array, v: Array, omega_B: A
     if m.normal is not None and m.position is not None and range_noise > 0:  # the pad pose's range
         r_meas = float(np.linalg.norm(m.position + p_BC))
         r_sig = range_noise * r_meas
-    return m.bearing, m.normal, r_meas, r_sig
+    return m.bearing, m.normal, r_meas, r_sig, m.bearing_cov, m.normal_cov
 
 
 def run_landing(scenario: LandingScenario, estimator: str = "relnav", seed: Any = 0, run: int = 0,
@@ -231,7 +233,7 @@ def run_landing(scenario: LandingScenario, estimator: str = "relnav", seed: Any 
     half_len, half_wid = 0.5 * sc.deck.deck_size[0], 0.5 * sc.deck.deck_size[1]
 
     # queues of samples in flight: (arrival, kind, payload)
-    vis_queue: list[tuple[float, float, Array | None, Array | None]] = []
+    vis_queue: list[tuple[Any, ...]] = []
     t_last_bearing = -math.inf  # capture time of the last pad detection that reached the computer
     iT = 0
     acc_w, acc_a = np.zeros(3), np.zeros(3)
@@ -312,13 +314,13 @@ def run_landing(scenario: LandingScenario, estimator: str = "relnav", seed: Any 
                     r_sig = sn.range_noise * rng_c
                     r_meas = max(rng_c + r_sig * float(cap_rng.standard_normal()), 1e-3)
                 bseen = True
-                vis_queue.append((t + float(cap_lat[j]), t, y, eta, r_meas, r_sig))
+                vis_queue.append((t + float(cap_lat[j]), t, y, eta, r_meas, r_sig, None, None))
         # --- vision arrivals (in arrival order)
         if vis_queue:
             vis_queue.sort(key=lambda e: e[0])
             while vis_queue and vis_queue[0][0] <= t + 1e-12:
-                _, tc, y, eta, r_meas, r_sig = vis_queue.pop(0)
-                shadow.add_vision(tc, y, eta, r_meas, r_sig)
+                _, tc, y, eta, r_meas, r_sig, bcov, ncov = vis_queue.pop(0)
+                shadow.add_vision(tc, y, eta, r_meas, r_sig, bcov, ncov)
                 t_last_bearing = max(t_last_bearing, tc)
         # --- outer loop
         if k % ctrl_dec == 0:
