@@ -94,3 +94,29 @@ def test_monte_carlo_nees_within_99_percent_band(pad_name, ranges):
     for vals in (nb, nn):
         lo, hi = band(len(vals))
         assert lo <= np.mean(vals) <= hi, (np.mean(vals), lo, hi, len(vals))
+
+
+def test_range_sigma_is_consistent():
+    """The pose's camera-to-pad range and its first-order sigma (``VisionMeasurement.range``/``range_sigma``):
+    with the corner noise known (0.5 px), the mean NEES (1 dof) of the range over random poses lies in its 99 %
+    band (in rendered images at 5-11 m it is 3-4: blur and rolling shutter are outside the corner model)."""
+    pad = V.Pad.landing()
+    cfg = V.MeasureConfig(pixel_sigma=0.5, pixel_sigma_dof=np.inf)
+    rng = np.random.default_rng(5)
+    vals = []
+    for _ in range(300):
+        R, xi = pose(CAM, rng.uniform(1.5, 5.0), rng.uniform(10.0, 40.0), rng)
+        uv, vis = V.project(CAM, pad, R, xi)
+        if vis.sum() < 4:
+            continue
+        pts = uv[vis] + rng.normal(0, 0.5, size=(int(vis.sum()), 2))
+        m = V.measure(CAM, pad, pts, pad.ids[vis], config=cfg)
+        if m.normal is None:
+            assert m.range is None and m.range_sigma is None
+            continue
+        true = float(np.linalg.norm(xi + CAM.p_BC))
+        assert m.range == pytest.approx(float(np.linalg.norm(m.position + CAM.p_BC)), rel=1e-12)
+        vals.append(((m.range - true) / m.range_sigma) ** 2)
+    assert len(vals) >= 200
+    lo, hi = band(len(vals), dof=1)
+    assert lo <= np.mean(vals) <= hi, (np.mean(vals), lo, hi, len(vals))

@@ -115,9 +115,12 @@ def _image_capture(cam: Any, pad: Any, R: Array, xi: Array, v: Array, omega_B: A
     if m.bearing is None:
         return None
     r_meas = r_sig = None
-    if m.normal is not None and m.position is not None and range_noise > 0:  # the pad pose's range
-        r_meas = float(np.linalg.norm(m.position + p_BC))
-        r_sig = range_noise * r_meas
+    if m.normal is not None and m.range is not None and range_noise > 0:  # the pad pose's range
+        # the pose's first-order sigma, doubled: measured on these renders (Pad.landing(1.5), f = 201 px) its
+        # NEES is 1.1 at 2 m but 3.1-4.4 at 5-11 m (blur and rolling shutter are not in the corner-noise
+        # model); at least the scenario's relative figure
+        r_meas = m.range
+        r_sig = max(range_noise * r_meas, 2.0 * (m.range_sigma or 0.0))
     return m.bearing, m.normal, r_meas, r_sig, m.bearing_cov, m.normal_cov
 
 

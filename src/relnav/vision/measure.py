@@ -228,6 +228,11 @@ class VisionMeasurement:
     normal_candidates: tuple[np.ndarray, ...] = field(default=())
     bearing_cov: np.ndarray | None = None
     normal_cov: np.ndarray | None = None
+    #: camera-to-pad-centre distance of the chosen pose [m] and its first-order standard deviation (from the
+    #: pose Jacobian and the corner noise, widened by the other branch's distance like the covariances); given
+    #: with ``normal``
+    range: float | None = None
+    range_sigma: float | None = None
 
 
 # ---------------------------------------------------------------------------------------------- helpers
@@ -707,7 +712,8 @@ def measure(
         bc = None if bearing_cov is None else _tangent_cov(bearing_cov)
         nc = kw.get("normal_cov")
         return VisionMeasurement(_ro(bearing), kw.get("normal"), q, kw.get("attitude"), kw.get("position"),
-                                 kw.get("cands", ()), bc, None if nc is None else _tangent_cov(nc))
+                                 kw.get("cands", ()), bc, None if nc is None else _tangent_cov(nc),
+                                 kw.get("range"), kw.get("range_sigma"))
 
     # ---- normal: gates, then the ambiguity
     if n < 4:
@@ -757,4 +763,13 @@ def measure(
             normal_cov = mix(normal_cov, normal, other.normal_B)
     R_BT = cam.R_BC @ b.R_CT  # maps T-vectors to B, i.e. R^T
     xi = -(cam.R_BC @ b.t) - cam.p_BC
-    return done(None, normal=_ro(normal), attitude=_ro(R_BT.T), position=_ro(xi), normal_cov=normal_cov, **info)
+    rng = float(np.linalg.norm(b.t))
+    rng_sigma = None
+    if Cb is not None:
+        u = b.t / rng
+        var = float(u @ Cb[3:, 3:] @ u)
+        if other is not None:  # second moment of the two-branch mixture, as for the directions
+            var += p_other * (float(np.linalg.norm(other.t)) - rng) ** 2
+        rng_sigma = math.sqrt(max(var, 0.0))
+    return done(None, normal=_ro(normal), attitude=_ro(R_BT.T), position=_ro(xi), normal_cov=normal_cov,
+                range=rng, range_sigma=rng_sigma, **info)
