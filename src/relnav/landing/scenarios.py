@@ -17,6 +17,8 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import ConfigError
+from ..sim.scenarios import build_from_table as _build
+from ..sim.scenarios import convert_value as _convert
 from ..sim.trajectory import Signal
 from .deck import DeckMotion, Vibration
 from .guidance import GuidanceParams
@@ -334,7 +336,6 @@ def scenario_from_dict(raw: dict[str, Any], default_name: str = "custom") -> Lan
     for k, v in gains.items():
         if k not in hints:
             raise ConfigError(f"unknown key (known: {', '.join(sorted(hints))})", where=f"gains.{k}")
-        _convert(hints[k], v, f"gains.{k}")
     merged["gains"] = {k: _convert(hints[k], v, f"gains.{k}") for k, v in gains.items()}
     ekf = merged.get("ekf", {})
     if not isinstance(ekf, dict):
@@ -365,61 +366,6 @@ def _merge(a: dict[str, Any], b: dict[str, Any]) -> dict[str, Any]:
         out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) \
             and k not in ("gains", "ekf", "observer_options") else v
     return out
-
-
-def _build(cls: type, data: Any, path: str) -> Any:
-    if not isinstance(data, dict):
-        raise ConfigError(f"must be a table, got {type(data).__name__}", where=path or "scenario")
-    hints = typing.get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls)}
-    kw = {}
-    for k, v in data.items():
-        key = f"{path}.{k}" if path else k
-        if k not in names:
-            raise ConfigError(f"unknown key (known: {', '.join(sorted(names))})", where=key)
-        kw[k] = v if k in ("gains", "ekf", "observer_options") and cls is LandingScenario else _convert(hints[k], v, key)
-    try:
-        return cls(**kw)
-    except ConfigError:
-        raise
-    except (TypeError, ValueError) as e:
-        raise ConfigError(str(e), where=path or "scenario") from None
-
-
-def _convert(tp: Any, v: Any, key: str) -> Any:
-    origin = typing.get_origin(tp)
-    if dataclasses.is_dataclass(tp):
-        return _build(tp, v, key)
-    if tp is bool:
-        if not isinstance(v, bool):
-            raise ConfigError(f"expected true/false, got {v!r}", where=key)
-        return v
-    if tp is float:
-        if isinstance(v, bool) or not isinstance(v, (int, float, str)):
-            raise ConfigError(f"expected a number, got {v!r}", where=key)
-        if isinstance(v, str) and v.lower() not in ("inf", "+inf", "-inf"):
-            raise ConfigError(f"expected a number, got {v!r}", where=key)
-        return float(v)
-    if tp is int:
-        if isinstance(v, bool) or not isinstance(v, int):
-            raise ConfigError(f"expected an integer, got {v!r}", where=key)
-        return v
-    if tp is str:
-        if not isinstance(v, str):
-            raise ConfigError(f"expected a string, got {v!r}", where=key)
-        return v
-    if origin is tuple:
-        args = typing.get_args(tp)
-        if not isinstance(v, (list, tuple)):
-            raise ConfigError(f"expected a list, got {v!r}", where=key)
-        if len(args) == 2 and args[1] is Ellipsis:
-            return tuple(_convert(args[0], x, f"{key}[{i}]") for i, x in enumerate(v))
-        if len(v) != len(args):
-            raise ConfigError(f"expected {len(args)} values, got {len(v)}", where=key)
-        return tuple(_convert(a, x, f"{key}[{i}]") for i, (a, x) in enumerate(zip(args, v)))
-    if origin is dict or tp is dict or origin is typing.Union or tp is Any:
-        return v
-    raise ConfigError(f"unsupported type {tp!r}", where=key)  # pragma: no cover
 
 
 __all__ = ["BUILTIN", "InitialCondition", "LandingScenario", "LandingSensors", "get_scenario", "load_toml",

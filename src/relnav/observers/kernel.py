@@ -558,8 +558,11 @@ def bearing_update(s, p, y, dt, w, bc):  # noqa: ANN001, ANN201
         if force:  # re-acquisition: re-open the gain so a drifted estimate can be pulled back
             for i in range(p._n):
                 s.P[i, i] = s.P[i, i] + p._P0[i]
-    near = y[0] * w.cam[0] + y[1] * w.cam[1] + y[2] * w.cam[2] > COS_COMPENSATE * math.sqrt(max(rng2, 1e-300))
-    _kalman_correct(s, p, w, _bias_trace(p, bc) if near and not linearised else 0.0)
+    tr_noise = 0.0 if linearised else _bias_trace(p, bc)
+    if tr_noise > 0 and not (y[0] * w.cam[0] + y[1] * w.cam[1] + y[2] * w.cam[2]
+                             > COS_COMPENSATE * math.sqrt(max(rng2, 1e-300))):
+        tr_noise = 0.0  # far from the prediction: the paper's form as it is
+    _kalman_correct(s, p, w, tr_noise)
 
 
 @njit(cache=True, error_model="numpy")

@@ -193,7 +193,7 @@ def scenario_from_dict(raw: dict[str, Any], default_name: str = "custom") -> Sce
     if "gains" in merged:
         _check_gains(merged["gains"])
     try:
-        return _build(Scenario, merged, "")
+        return build_from_table(Scenario, merged, "")
     except ConfigError:
         raise
     except (TypeError, ValueError) as e:
@@ -249,7 +249,7 @@ def _check_gains(gains: Any) -> None:
     for k, v in gains.items():
         if k not in hints:
             raise ConfigError(f"unknown key (known: {', '.join(sorted(hints))})", where=f"gains.{k}")
-        _convert(hints[k], v, f"gains.{k}")
+        convert_value(hints[k], v, f"gains.{k}")
 
 
 def _from_preset(v: dict[str, Any], key: str) -> dict[str, Any]:
@@ -264,7 +264,9 @@ def _from_preset(v: dict[str, Any], key: str) -> dict[str, Any]:
     return {**_to_plain(preset(name, turn_on=True)), **v}
 
 
-def _build(cls: type, data: Any, path: str) -> Any:
+def build_from_table(cls: type, data: Any, path: str) -> Any:
+    """The frozen dataclass ``cls`` from a TOML table ``data`` (at ``path``, for the messages): unknown keys and
+    wrongly typed values are a one-line :class:`ConfigError` naming the key (also used by ``relnav.landing``)."""
     if not isinstance(data, dict):
         raise ConfigError(f"must be a table, got {type(data).__name__}", where=path or "scenario")
     hints = typing.get_type_hints(cls)
@@ -274,7 +276,7 @@ def _build(cls: type, data: Any, path: str) -> Any:
         key = f"{path}.{k}" if path else k
         if k not in names:
             raise ConfigError(f"unknown key (known: {', '.join(sorted(names))})", where=key)
-        kw[k] = _convert(hints[k], v, key)
+        kw[k] = convert_value(hints[k], v, key)
     try:
         return cls(**kw)
     except ConfigError:
@@ -283,12 +285,14 @@ def _build(cls: type, data: Any, path: str) -> Any:
         raise ConfigError(str(e), where=path or "scenario") from None
 
 
-def _convert(tp: Any, v: Any, key: str) -> Any:
+def convert_value(tp: Any, v: Any, key: str) -> Any:
+    """``v`` checked and converted to the annotation ``tp`` (numbers, booleans, strings, tuples, tables, nested
+    dataclasses; an IMU table may name a ``preset``); anything else passes through."""
     origin = typing.get_origin(tp)
     if tp is ImuNoise and isinstance(v, dict) and "preset" in v:
         v = _from_preset(v, key)
     if dataclasses.is_dataclass(tp):
-        return _build(tp, v, key)
+        return build_from_table(tp, v, key)
     if tp is bool:
         if not isinstance(v, bool):
             raise ConfigError(f"expected true/false, got {v!r}", where=key)
@@ -313,10 +317,10 @@ def _convert(tp: Any, v: Any, key: str) -> Any:
         if not isinstance(v, (list, tuple)):
             raise ConfigError(f"expected a list, got {v!r}", where=key)
         if len(args) == 2 and args[1] is Ellipsis:
-            return tuple(_convert(args[0], x, f"{key}[{i}]") for i, x in enumerate(v))
+            return tuple(convert_value(args[0], x, f"{key}[{i}]") for i, x in enumerate(v))
         if len(v) != len(args):
             raise ConfigError(f"expected {len(args)} values, got {len(v)}", where=key)
-        return tuple(_convert(a, x, f"{key}[{i}]") for i, (a, x) in enumerate(zip(args, v)))
+        return tuple(convert_value(a, x, f"{key}[{i}]") for i, (a, x) in enumerate(zip(args, v)))
     if origin is dict:
         if not isinstance(v, dict):
             raise ConfigError(f"expected a table, got {v!r}", where=key)
@@ -324,5 +328,5 @@ def _convert(tp: Any, v: Any, key: str) -> Any:
     return v
 
 
-__all__ = ["BUILTIN", "ImuNoise", "InitialError", "Scenario", "SensorConfig", "get", "load_toml",
-           "scenario_from_dict", "with_overrides"]
+__all__ = ["BUILTIN", "ImuNoise", "InitialError", "Scenario", "SensorConfig", "build_from_table", "convert_value",
+           "get", "load_toml", "scenario_from_dict", "with_overrides"]
