@@ -100,8 +100,7 @@ def _image_camera(sn: Any) -> tuple[Any, Any]:
 
 
 def _image_capture(cam: Any, pad: Any, R: Array, xi: Array, v: Array, omega_B: Array, omega_T: Array,
-                   prior: Array | None, rng: np.random.Generator, range_noise: float, p_BC: Array
-                   ) -> tuple[Any, ...] | None:
+                   prior: Array | None, rng: np.random.Generator, range_noise: float) -> tuple[Any, ...] | None:
     """One rendered capture through detect + measure: ``(bearing, normal, range, range_sigma, bearing_cov,
     normal_cov)`` or None when the pad is not found; ``prior`` is the estimate's normal (B), weighed at 5 deg;
     5 ms exposure, rolling shutter.  The frame's covariances go to the observers (gates, Riccati update, the
@@ -298,7 +297,7 @@ def run_landing(scenario: LandingScenario, estimator: str = "relnav", seed: Any 
                 fb_now = shadow_fb if shadow is not est else last_fb
                 got = None if cap_lost[j] else _image_capture(
                     cam_model, pad_model, R, xi, v, s.omega, deck.omega[k],
-                    None if fb_now is None else fb_now.R.T[:, 2], cap_rng, sn.range_noise, p_BC)
+                    None if fb_now is None else fb_now.R.T[:, 2], cap_rng, sn.range_noise)
                 if got is not None:
                     bseen, nseen = True, got[1] is not None
                     vis_queue.append((t + float(cap_lat[j]), t) + got)
