@@ -7,7 +7,9 @@ vehicles (noise densities and bias random walks of ``relnav.sim.noise``) with tu
 (1, -1, 0.5) m position error.  Three gain sets: the paper's §5 gains; the same with the bearing noise declared
 (``bearing_noise``, ``linearize_deg = 0``: the bias-compensated pseudo-linear update); ``relnav.tuned_gains``.
 Printed: RMSE of the tilt, the yaw and the position over minute 2 (60-120 s, after a convergence allowance) and
-the last minute, and the yaw drift (slope of the yaw error over the second half, deg/min).
+the last minute, the yaw drift (slope of the yaw error over the second half, deg/min) and the run's relative
+yaw-rate bias over the same half (what the yaw drifts by where it is not observable and the bias is left at its
+prior).
 
     python benchmarks/long_runs.py [--duration 600] [--seeds 0 1] [--out docs/bench/long_runs.json]
 """
@@ -76,7 +78,23 @@ def one(name: str, gains: str, seed: int, duration: float, observer: str | None 
     drift = float(np.polyfit(h.t[half] / 60.0, np.unwrap(np.radians(yaw[half])), 1)[0] / DEG)
     return {"scenario": name, "observer": obs, "gains": gains, "seed": seed,
             "tilt_deg": [rms(tilt, m2), rms(tilt, last)], "yaw_deg": [rms(yaw, m2), rms(yaw, last)],
-            "position_m": [rms(pos, m2), rms(pos, last)], "yaw_drift_deg_per_min": drift, "wall_s": wall}
+            "position_m": [rms(pos, m2), rms(pos, last)], "yaw_drift_deg_per_min": drift,
+            "true_yaw_rate_bias_deg_per_min": _yaw_rate_bias(sc, d, seed), "wall_s": wall}
+
+
+def _yaw_rate_bias(sc: scenarios.Scenario, d: object, seed: int) -> float:
+    """The run's relative yaw-rate bias ``e3^T (R b_gB - b_gT)`` (the combination the normal cannot see on a still
+    level platform), mean over the second half [deg/min]: what an estimator that leaves it at its prior drifts by.
+    The biases (turn-on plus random walk) are the measured rates minus those of the same run without IMU errors,
+    averaged over 300 s, so the white noise is below 0.01 deg/min."""
+    clean_imu = dataclasses.replace(sc.sensors.uav_imu, gyro_density=0.0, accel_density=0.0, gyro_bias=(0.0, 0.0, 0.0),
+                                    accel_bias=(0.0, 0.0, 0.0), gyro_bias_rw=0.0, accel_bias_rw=0.0)
+    clean = dataclasses.replace(sc, sensors=dataclasses.replace(sc.sensors, uav_imu=clean_imu, target_imu=clean_imu))
+    d0 = clean.simulate(seed)
+    half = d.t >= d.t[-1] / 2
+    eta_B = d.R[half][:, 2, :]  # R^T e3 = third row of R
+    b_B, b_T = d.omega_B[half] - d0.omega_B[half], d.omega_T[half] - d0.omega_T[half]
+    return float(np.mean(np.einsum("ki,ki->k", eta_B, b_B) - b_T[:, 2]) * 60.0 / DEG)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -91,11 +109,12 @@ def main(argv: list[str] | None = None) -> int:
     cases += [(n, scenarios.get(n).observer) for n in scenarios.BUILTIN if n not in {c[0] for c in cases}]
     rows = [one(n, g, s, a.duration, o) for n, o in cases for g in ("paper", "declared", "tuned") for s in a.seeds]
     print(f"{'scenario':<16}{'observer':<9}{'gains':<9}{'seed':>5}  {'tilt [deg]':>14}{'yaw [deg]':>16}"
-          f"{'position [m]':>16}{'yaw drift':>11}")
+          f"{'position [m]':>16}{'yaw drift':>11}{'bias':>11}")
     for r in rows:
         f = lambda k: f"{r[k][0]:.2f} -> {r[k][1]:.2f}"  # noqa: E731
         print(f"{r['scenario']:<16}{r['observer']:<9}{r['gains']:<9}{r['seed']:>5}  {f('tilt_deg'):>14}"
-              f"{f('yaw_deg'):>16}{f('position_m'):>16}{r['yaw_drift_deg_per_min']:>8.2f}/min")
+              f"{f('yaw_deg'):>16}{f('position_m'):>16}{r['yaw_drift_deg_per_min']:>8.2f}/min"
+              f"{r['true_yaw_rate_bias_deg_per_min']:>7.2f}/min")
     if a.out:
         a.out.parent.mkdir(parents=True, exist_ok=True)
         a.out.write_text(json.dumps({"benchmark": "long_runs", "duration_s": a.duration, "rows": rows}, indent=1))

@@ -77,7 +77,8 @@ def test_bias_acceptance_attitude():
     print(f"\n[issue5 bias acceptance, mean over 55-60 s] estimate_bias=True: att {att_on:.3f} deg, pos {pos_on:.3f} m;"
           f" False: att {att_off:.3f} deg, pos {pos_off:.3f} m; b_gB {np.round(f.b_gB / DEG, 3)} deg/s "
           f"b_gT {np.round(f.b_gT / DEG, 3)} deg/s b_aB {np.round(f.b_aB, 3)} b_aT {np.round(f.b_aT, 3)} m/s^2")
-    # measured: 0.087 deg with (0.224 before issue 11), 0.728 deg without (seed 0); position 1.16 m with,
+    # measured: 0.096 deg with (0.087 before the shrunk transport, 0.224 before issue 11), 0.728 deg without
+    # (seed 0); position 1.16 m with,
     # 0.41 m without (xfail below)
     assert att_on < 0.5
     assert att_on < 0.6 * att_off
@@ -287,6 +288,47 @@ def test_long_run_range_holds_with_the_compensated_bearing():
     assert rms(last) < 0.6 and rms(last) < 1.5 * rms(first) + 0.1, (rms(first), rms(last))
     t, pos = _long_cascade(False, 0, 600.0)
     assert rms(last) > 2.0  # the paper's uncompensated form: the drift this guards against (measured 4.1 m)
+
+
+def _level_static_yaw(shrink: bool, seed: int) -> tuple[float, float, float]:
+    """level-static, 300 s, gyro noise and constant turn-on biases (no random walk, so the truth is a constant
+    rate): (slope of the yaw error over 60-300 s, the run's relative yaw-rate bias e3^T(R b_gB - b_gT) there
+    [deg/min], the estimate of that combination at the end [deg/s])."""
+    g_b, g_t = (0.3 * DEG, -0.4 * DEG, 0.4 * DEG), (-0.5 * DEG, 0.3 * DEG, 0.5 * DEG)
+
+    def imu(b):
+        return ImuNoise(gyro_density=0.014 * DEG, accel_density=175e-6 * 9.81, gyro_bias=b)
+
+    sc = _scenario("level-static", duration=300.0, uav_imu=imu(g_b), target_imu=imu(g_t), bearing_noise=0.005,
+                   normal_noise=0.005)
+    d = sc.simulate(seed)
+    h = _run(d, ObserverParams.cascade(estimate_bias=True, ups_transport_shrink=shrink), d.R[0], d.xi[0], d.v[0],
+             every=20)
+    R = d.R[::20][: len(h.t)]
+    E = h.R @ np.swapaxes(R, -1, -2)
+    yaw = np.arctan2(E[:, 1, 0] - E[:, 0, 1], E[:, 0, 0] + E[:, 1, 1])  # twist about e3 (the tilt is < 0.2 deg)
+    m = h.t >= 60.0
+    slope = np.polyfit(h.t[m] / 60.0, np.unwrap(yaw[m]), 1)[0] / DEG
+    eta = R[:, 2, :]  # R^T e3
+    true = float(np.mean(eta[m] @ np.array(g_b) - g_t[2])) * 60.0 / DEG
+    est = float(eta[-1] @ np.asarray(h.final.b_gB) - np.asarray(h.final.b_gT)[2]) / DEG
+    return slope, true, est
+
+
+def test_unobservable_yaw_rate_bias_stays_at_its_prior():
+    """Issue 11 items 1 and 6: on a level platform at rest the relative yaw-rate bias ``e3^T (R b_gB - b_gT)`` is
+    not observable from the normal (docs/biases.md), so the estimator must leave it at its prior and the yaw must
+    drift at exactly that bias (-6 deg/min here).  The transport of Upsilon by the *estimated* platform rate (whose
+    tilt part is the target's unobservable gyro-bias error, ~0.3 deg/s here) used to make it look observable;
+    with the shrunk transport (``ups_transport_shrink``) the estimate stays within 0.02 deg/s of zero (measured
+    seeds 0-3: 0.001-0.005) and the yaw drift within 1 deg/min of the bias (0.0-0.5).  Without it the estimate
+    wanders (measured 0.01-0.08 deg/s, drift errors up to 5 deg/min)."""
+    for seed in (0, 1, 2):
+        slope, true, est = _level_static_yaw(True, seed)
+        assert abs(est) < 0.02, (seed, est)
+        assert abs(slope - true) < 1.0, (seed, slope, true)
+    slope, true, est = _level_static_yaw(False, 0)
+    assert abs(est) > 0.04 and abs(slope - true) > 2.0, (est, slope, true)  # the channel this guards against
 
 
 # ------------------------------------------------------------------------------------------- outliers

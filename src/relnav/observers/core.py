@@ -268,11 +268,33 @@ def propagate(state: ObserverState, params: ObserverParams, t1: float, imu0: Imu
         # sensitivity of the attitude error eps (R_tilde ~ I + eps^x, target frame) to the gyro-bias errors:
         # eps_dot = -w_T x eps + [R_hat, -I] (b_gB_tilde, b_gT_tilde) between normals
         G = np.concatenate([R1, np.broadcast_to(-np.eye(3), R1.shape)], axis=-1)
-        ups = _T(GT) @ state.ups + h * G
+        G_ups = transport_rotation(h, imu0.omega_T, imu1.omega_T, params) if params.ups_transport_shrink else GT
+        ups = _T(G_ups) @ state.ups + h * G
         ups[..., 2, :] *= np.exp(-params.ups_leak * h)  # bounded yaw row (docs/biases.md)
         extra["ups"] = ups
         extra.update(gyro_bias_model(state, params, h))
     return state.replace(t=float(t1), R=R1, xi=xi1, v=v1, P=P1, p_tilt=p_tilt, **extra)
+
+
+def transport_rotation(h: float, omega0: Array, omega1: Array, params: ObserverParams) -> Array:
+    """Rotation that transports the sensitivity ``Upsilon`` over ``h`` (``eps_dot = -w_T x eps``): the platform's
+    mid-step rate (bias-corrected) with its tilt part shrunk by ``c = |w_xy|^2 / (|w_xy|^2 + p0_bg)``.
+
+    The transport is what makes the relative yaw-rate bias observable from the normal (a platform that rolls or
+    pitches turns a yaw error into a tilt error, eq. PE eta).  The rate it uses is the *estimated* one, whose error
+    is the target's gyro-bias error: its tilt part is not observable (only ``R b_gB - b_gT`` is), so it stays at
+    the prior's size ``sqrt(p0_bg)``, persistently.  Transported with it, the yaw row of ``Upsilon`` leaks into
+    the tilt rows and the normal then "observes" a yaw-rate bias that a still platform does not reveal (measured
+    on level-static with tuned gains: the target yaw-rate bias learnt at -0.7 deg/s against +0.5, the yaw drifting
+    at up to 69 deg/min).  A rate well above the bias prior passes (``c -> 1``; a ship deck rolling at 3 deg/s:
+    0.90), one of the bias's size counts half, a still platform's none; the yaw part (about ``e3``, which only
+    rotates the tilt rows among themselves) is kept.  Shrinking the regressor is the Bayesian (Wiener) estimate of
+    the true rate's tilt part under a prior of that size: the adaptation then uses only excitation it can trust,
+    which is the dead-zone idea of robust adaptive control in a smooth form (docs/biases.md)."""
+    w = 0.5 * (omega0 + omega1)
+    q2 = w[..., 0] ** 2 + w[..., 1] ** 2
+    c = q2 / (q2 + params.p0_bg)
+    return exp_so3(h * np.stack([c * w[..., 0], c * w[..., 1], w[..., 2]], axis=-1))
 
 
 def gyro_bias_model(state: ObserverState, params: ObserverParams, h: float) -> dict[str, Array]:

@@ -226,6 +226,14 @@ def propagate(s, p, t1, imu0, imu1, w):  # noqa: ANN001, ANN201
     s.p_tilt = s.p_tilt + p.gyro_noise_density ** 2 * h
     if p.estimate_bias:  # sensitivity of the attitude error to the gyro-bias errors
         GT, ups, ups1 = w.GT, s.ups, w.ups1
+        if p.ups_transport_shrink:  # tilt part of the platform rate shrunk (core.transport_rotation)
+            wx = 0.5 * (u0[2, 0] + u1[2, 0])
+            wy = 0.5 * (u0[2, 1] + u1[2, 1])
+            wz = 0.5 * (u0[2, 2] + u1[2, 2])
+            q2 = wx * wx + wy * wy
+            c = q2 / (q2 + p.p0_bg)
+            exp_so3(h * c * wx, h * c * wy, h * wz, small, w.M1)
+            GT = w.M1
         for i in range(3):
             for j in range(6):
                 ups1[i, j] = GT[0, i] * ups[0, j] + GT[1, i] * ups[1, j] + GT[2, i] * ups[2, j]

@@ -65,6 +65,10 @@ class ObserverParams:
     #: leakage rate of the yaw row of the sensitivity ``Upsilon`` [1/s]: bounds it (by ~2/ups_leak s) where the
     #: yaw-rate bias is unobservable (docs/biases.md)
     ups_leak: float = 0.05
+    #: transport ``Upsilon`` with the platform rate's tilt part shrunk by ``|w_xy|^2 / (|w_xy|^2 + p0_bg)``: a
+    #: tilt rotation below the gyro-bias prior is indistinguishable from a bias error and must not make the
+    #: relative yaw-rate bias look observable (docs/biases.md)
+    ups_transport_shrink: bool = True
     #: initial covariance and random-walk density of the accelerometer-bias states [(m/s^2)^2, (m/s^2)^2/s]
     p0_ba: float = 0.05
     s_ba: float = 1e-6
@@ -98,7 +102,7 @@ class ObserverParams:
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
-            if f.name in ("coupled", "gamma_rule", "p_BC", "estimate_bias", "gating", "bearing_bias_compensation"):
+            if f.name in ("coupled", "gamma_rule", "p_BC", "estimate_bias", "gating", "bearing_bias_compensation", "ups_transport_shrink"):
                 continue
             val = getattr(self, f.name)
             if isinstance(val, (bool, np.bool_)) or not isinstance(val, numbers.Real):
@@ -127,7 +131,7 @@ class ObserverParams:
         if self.max_imu_gap > MAX_IMU_GAP:
             raise InputError(f"must be <= {MAX_IMU_GAP:g} s (longer gaps cannot be integrated: the IMUs are "
                              f"the model), got {self.max_imu_gap!r}", where="max_imu_gap")
-        for name in ("coupled", "gamma_rule", "estimate_bias", "gating", "bearing_bias_compensation"):
+        for name in ("coupled", "gamma_rule", "estimate_bias", "gating", "bearing_bias_compensation", "ups_transport_shrink"):
             val = getattr(self, name)
             if not isinstance(val, (bool, np.bool_)):
                 raise InputError(f"must be True or False, got {val!r}"[:80], where=name)
