@@ -303,12 +303,19 @@ def _centre_ray_similarity(XY: np.ndarray, xy: np.ndarray) -> np.ndarray:
 
 def _shape(points: np.ndarray) -> tuple[float, float]:
     """RMS radius and aspect (sqrt(l_min / l_max)) of a 2-D point cloud."""
+    n = len(points)
+    if n == 0:
+        return 0.0, 0.0
     c = points - points.mean(axis=0)
-    spread = float(np.sqrt(np.mean(np.sum(c**2, axis=1))))
-    if len(points) < 2 or spread == 0.0:
+    # second moments in closed form (a 2x2 eigvalsh costs more in call overhead than the whole cloud)
+    sxx, syy, sxy = float(c[:, 0] @ c[:, 0]) / n, float(c[:, 1] @ c[:, 1]) / n, float(c[:, 0] @ c[:, 1]) / n
+    tr = sxx + syy
+    spread = math.sqrt(tr)
+    if n < 2 or spread == 0.0:
         return spread, 0.0
-    ev = np.linalg.eigvalsh(c.T @ c / len(points))
-    return spread, float(np.sqrt(max(ev[0], 0.0) / ev[1])) if ev[1] > 0 else 0.0
+    half_gap = math.hypot(0.5 * (sxx - syy), sxy)
+    l_max, l_min = 0.5 * tr + half_gap, 0.5 * tr - half_gap
+    return spread, math.sqrt(max(l_min, 0.0) / l_max) if l_max > 0 else 0.0
 
 
 def _pose_from_homography(H: np.ndarray, XY: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -335,7 +342,14 @@ class _Branch:
 
 
 def _residuals(cam: Camera, R_CT: np.ndarray, t: np.ndarray, X: np.ndarray, uv: np.ndarray) -> np.ndarray:
-    proj, front = cam.project_camera_points(X @ R_CT.T + t)
+    X_C = X @ R_CT.T + t
+    if cam.distortion is None and np.all(X_C[:, 2] > 1e-9):  # the usual case, without the masks
+        K = cam.K
+        x, y = X_C[:, 0] / X_C[:, 2], X_C[:, 1] / X_C[:, 2]
+        du = K[0, 0] * x + K[0, 1] * y + K[0, 2] - uv[:, 0]
+        dv = K[1, 1] * y + K[1, 2] - uv[:, 1]
+        return du * du + dv * dv
+    proj, front = cam.project_camera_points(X_C)
     sq = np.full(len(X), np.inf)
     sq[front] = np.sum((proj[front] - uv[front]) ** 2, axis=1)
     return sq
@@ -481,12 +495,12 @@ def _pose_cov(cam: Camera, R_CT: np.ndarray, t: np.ndarray, X: np.ndarray, sigma
     J = np.concatenate([Jp @ H, Jp], axis=2).reshape(2 * n, 6)
     A = J.T @ J
     try:
-        ev = np.linalg.eigvalsh(A)
-        if not ev[0] > 1e-12 * ev[-1]:
-            return None
-        C = np.linalg.inv(A) * sigma * sigma
+        ev, V = np.linalg.eigh(A)  # one decomposition: the conditioning test and the inverse
     except np.linalg.LinAlgError:
         return None
+    if not ev[0] > 1e-12 * ev[-1]:
+        return None
+    C = (V / ev) @ V.T * (sigma * sigma)
     return 0.5 * (C + C.T)
 
 

@@ -102,6 +102,8 @@ class Pad:
     plate: tuple[float, float, float, float] | None = None
     marker_sizes: tuple[float, ...] = ()
     _index: dict[int, int] = field(init=False, repr=False, compare=False, default_factory=dict)
+    #: ids sorted, and the row of each: :meth:`lookup` by binary search (per frame, without a Python loop)
+    _sorted: tuple[np.ndarray, np.ndarray] = field(init=False, repr=False, compare=False, default=None)  # type: ignore[assignment]
 
     def __post_init__(self) -> None:
         try:
@@ -154,6 +156,8 @@ class Pad:
                 raise InputError("plate must be (x_min, y_min, x_max, y_max)", where="plate")
             object.__setattr__(self, "plate", pl)
         object.__setattr__(self, "_index", {int(i): n for n, i in enumerate(ids)})
+        order = np.argsort(ids, kind="stable")
+        object.__setattr__(self, "_sorted", (ids[order], order.astype(np.int64)))
 
     # ------------------------------------------------------------------ constructors
     @classmethod
@@ -314,7 +318,14 @@ class Pad:
 
     def lookup(self, ids: np.ndarray) -> np.ndarray:
         """Row index in :attr:`points_T` of each id (-1 for an id not on the pad)."""
-        return np.array([self._index.get(int(i), -1) for i in np.asarray(ids).ravel()], dtype=np.int64)
+        q = np.asarray(ids).ravel()
+        if q.size == 0:
+            return np.zeros(0, dtype=np.int64)
+        if not np.issubdtype(q.dtype, np.integer):
+            return np.array([self._index.get(int(i), -1) for i in q], dtype=np.int64)
+        keys, rows = self._sorted
+        k = np.minimum(np.searchsorted(keys, q), len(keys) - 1)
+        return np.where(keys[k] == q, rows[k], -1)
 
     def marker_side(self, marker_id: int) -> float:
         """Side (m) of marker ``marker_id``."""
