@@ -65,16 +65,23 @@ MOTION = dict(v=np.array([1.0, 0.0, 0.3]), omega_B=np.array([0.0, 0.3, 0.0]), ex
 STATIC_LOOK = dict(shot_noise=0.1)
 
 
-def frame(cam, pad, rng, r, motion: dict | None, prior_deg: float = 5.0, look: dict | None = None):
+def frame(cam, pad, rng, r, motion: dict | None, prior_deg: float = 5.0, look: dict | None = None,
+          correct: bool = False):
+    """One rendered frame through detect + measure; ``correct``: pass the (true) motion to ``measure`` for its
+    rolling-shutter correction (the motion as an observer would know it, without its estimation error)."""
     R, xi = random_pose(cam, rng, r)
     b, eta = V.true_bearing_normal(cam, R, xi)
     opts = dict(STATIC_LOOK if look is None else look, **(motion or {}))
     img = V.render(cam, pad, R, xi, blur_sigma=0.7, noise_std=2.0, rng=rng, **opts)
     prior = perturb(eta, rng, prior_deg)
+    cm = None
+    if correct and motion:
+        cm = V.CameraMotion(v=motion.get("v", (0.0, 0.0, 0.0)), omega_B=motion.get("omega_B", (0.0, 0.0, 0.0)),
+                            omega_T=motion.get("omega_T", (0.0, 0.0, 0.0)), line_time=motion.get("line_time", 0.0))
     c0, t0 = time.process_time(), time.perf_counter()
     pts, ids = V.detect(img, pad)
     c1, t1 = time.process_time(), time.perf_counter()
-    m = V.measure(cam, pad, pts, ids, prior, normal_prior_sigma=np.deg2rad(5.0))
+    m = V.measure(cam, pad, pts, ids, prior, normal_prior_sigma=np.deg2rad(5.0), motion=cm)
     c2, t2 = time.process_time(), time.perf_counter()
     return m, b, eta, (t1 - t0, t2 - t1, c1 - c0, c2 - c1)
 
@@ -141,16 +148,16 @@ def run_speed(trials: int, seed: int) -> dict:
     cam, pad = camera(), V.Pad.landing()
     out: dict = {"trials": trials, "seed": seed, "exposure_s": 0.008, "rows": []}
     print("\nshutter | range | speed m/s | blur px | bearing ok, p50 / p95 | normal ok, p50 / p95")
-    for shutter, lt in (("global", 0.0), ("rolling", 30e-6)):
+    for shutter, lt, correct in (("global", 0.0, False), ("rolling", 30e-6, False), ("rolling, corrected", 30e-6, True)):
         for r in (3.0, 10.0):
             for speed in (0.0, 1.0, 2.0, 4.0, 8.0):
                 rng = np.random.default_rng(seed)
                 motion = dict(v=np.array([speed, 0.0, 0.0]), exposure=0.008, line_time=lt, max_subframes=16)
-                s = summarise([frame(cam, pad, rng, r, motion) for _ in range(trials)])
+                s = summarise([frame(cam, pad, rng, r, motion, correct=correct) for _ in range(trials)])
                 blur_px = 550.0 * speed * 0.008 / r
                 s.update(shutter=shutter, line_time_s=lt, range_m=r, speed_mps=speed, blur_px=blur_px)
                 out["rows"].append(s)
-                print(f"  {shutter:7s} | {r:4.0f} | {speed:4.1f} | {blur_px:5.1f} | {100 * s['bearing_available']:5.1f}% "
+                print(f"  {shutter:18s} | {r:4.0f} | {speed:4.1f} | {blur_px:5.1f} | {100 * s['bearing_available']:5.1f}% "
                       f"{fmt(s['bearing_err_deg']):>15} | {100 * s['normal_available']:5.1f}% "
                       f"{fmt(s['normal_err_deg']):>15}")
     return out

@@ -99,18 +99,27 @@ def _image_camera(sn: Any) -> tuple[Any, Any]:
     return Camera.default(f=f, R_BC=R_BC, p_BC=np.asarray(sn.p_BC, float)), Pad.landing(sn.pad_size)
 
 
+#: the rendered camera's read-out: 5 ms exposure, 30 us between rows (a 480-row sensor read in 14 ms)
+IMAGE_EXPOSURE, IMAGE_LINE_TIME = 0.005, 30e-6
+
+
 def _image_capture(cam: Any, pad: Any, R: Array, xi: Array, v: Array, omega_B: Array, omega_T: Array,
-                   prior: Array | None, rng: np.random.Generator, range_noise: float) -> tuple[Any, ...] | None:
+                   prior: Array | None, rng: np.random.Generator, range_noise: float,
+                   onboard: tuple[Array, Array, Array] | None = None) -> tuple[Any, ...] | None:
     """One rendered capture through detect + measure: ``(bearing, normal, range, range_sigma, bearing_cov,
     normal_cov)`` or None when the pad is not found; ``prior`` is the estimate's normal (B), weighed at 5 deg;
-    5 ms exposure, rolling shutter.  The frame's covariances go to the observers (gates, Riccati update, the
-    normal's gain), so an uncertain frame neither trips the gate nor the ``valid`` status."""
-    from ..vision import vision_from_pose
+    5 ms exposure, rolling shutter, rendered with the true motion ``(v, omega_B, omega_T)``.  ``onboard``: the
+    motion as known on board (estimated ``v``, measured gyro rates) for the rolling-shutter correction of
+    :func:`relnav.vision.measure` (None: uncorrected).  The frame's covariances go to the observers (gates,
+    Riccati update, the normal's gain), so an uncertain frame neither trips the gate nor the ``valid`` status."""
+    from ..vision import CameraMotion, vision_from_pose
 
+    motion = None if onboard is None else CameraMotion(v=onboard[0], omega_B=onboard[1], omega_T=onboard[2],
+                                                      line_time=IMAGE_LINE_TIME)
     m = vision_from_pose(cam, pad, R, xi, rng=rng, image=True, normal_prior=prior,
                          normal_prior_sigma=math.radians(5.0) if prior is not None else None,
-                         render_options=dict(v=v, omega_B=omega_B, omega_T=omega_T, exposure=0.005,
-                                             line_time=30e-6, max_subframes=4))
+                         render_options=dict(v=v, omega_B=omega_B, omega_T=omega_T, exposure=IMAGE_EXPOSURE,
+                                             line_time=IMAGE_LINE_TIME, max_subframes=4), motion=motion)
     if m.bearing is None:
         return None
     r_meas = r_sig = None
@@ -297,7 +306,8 @@ def run_landing(scenario: LandingScenario, estimator: str = "relnav", seed: Any 
                 fb_now = shadow_fb if shadow is not est else last_fb
                 got = None if cap_lost[j] else _image_capture(
                     cam_model, pad_model, R, xi, v, s.omega, deck.omega[k],
-                    None if fb_now is None else fb_now.R.T[:, 2], cap_rng, sn.range_noise)
+                    None if fb_now is None else fb_now.R.T[:, 2], cap_rng, sn.range_noise,
+                    None if fb_now is None or not fb_now.valid else (fb_now.v, w_m, wT_meas[k]))
                 if got is not None:
                     bseen, nseen = True, got[1] is not None
                     vis_queue.append((t + float(cap_lat[j]), t) + got)

@@ -10,7 +10,7 @@ OpenCV (``pip install 'relnav[vision]'``) is imported lazily, on first use.
 
 from .camera import Camera
 from .detect import BACKENDS, MarkerDetection, detect, detect_markers
-from .measure import MeasureConfig, MeasurementQuality, VisionMeasurement, measure
+from .measure import CameraMotion, MeasureConfig, MeasurementQuality, VisionMeasurement, measure
 from .pad import Pad, corner_id, dictionary_bits
 from .render import render
 from .synth import pad_in_camera, project, true_bearing_normal, vision_from_pose
@@ -18,6 +18,7 @@ from .synth import pad_in_camera, project, true_bearing_normal, vision_from_pose
 __all__ = [
     "BACKENDS",
     "Camera",
+    "CameraMotion",
     "MarkerDetection",
     "MeasureConfig",
     "MeasurementQuality",

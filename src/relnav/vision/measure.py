@@ -28,6 +28,7 @@ Method, by number of usable landmarks ``n`` (finite pixels, known distinct ids):
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
@@ -37,7 +38,7 @@ from ._util import InputError, angle_between, cv2, unit
 from .camera import Camera
 from .pad import Pad
 
-__all__ = ["MeasureConfig", "MeasurementQuality", "VisionMeasurement", "measure"]
+__all__ = ["CameraMotion", "MeasureConfig", "MeasurementQuality", "VisionMeasurement", "measure"]
 
 # reasons, as they appear in MeasurementQuality.normal_dropped / bearing_dropped
 NO_POINTS = "no_valid_points"
@@ -140,6 +141,54 @@ class MeasureConfig:
 
 
 @dataclass(frozen=True)
+class CameraMotion:
+    """The relative motion during a frame's read-out, for the rolling-shutter correction of :func:`measure`.
+
+    The same quantities as the observers' and :func:`relnav.vision.render`'s (eqs. R_dynamics, dyn_p):
+    ``R(tau) = exp(-tau omega_T^) R exp(tau omega_B^)``, ``xi(tau) = xi + tau (v - omega_B x xi)``, constant over
+    the frame.
+
+    Attributes
+    ----------
+    v:
+        Relative velocity in B (m/s): the observers' ``v`` (``xi_dot = -omega_B x xi + v``).
+    omega_B, omega_T:
+        Angular velocities of the UAV (in B) and of the pad (in T), rad/s: the (bias-corrected) gyro rates.
+    line_time:
+        Delay between the starts of consecutive image rows (s); 0 is a global shutter (nothing to correct).
+    ref_row:
+        Row whose exposure middle is the frame's timestamp; ``None``: the middle row ``(h - 1) / 2``, the
+        convention of :func:`relnav.vision.render`. Row ``r`` is exposed around ``(r - ref_row) line_time``.
+    """
+
+    v: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    omega_B: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    omega_T: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    line_time: float = 0.0
+    ref_row: float | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("v", "omega_B", "omega_T"):
+            try:
+                a = np.array(getattr(self, name), dtype=np.float64)
+            except (TypeError, ValueError, OverflowError) as exc:
+                raise InputError(f"{name} must be a 3-vector", where=name) from exc
+            if a.shape != (3,) or not np.all(np.isfinite(a)):
+                raise InputError(f"{name} must be a finite 3-vector", where=name)
+            object.__setattr__(self, name, tuple(float(x) for x in a))
+        if not (_nonneg(self.line_time) and math.isfinite(float(self.line_time))):
+            raise InputError("line_time must be a finite number >= 0 (s)", where="line_time")
+        if self.ref_row is not None and not (isinstance(self.ref_row, (int, float, np.integer, np.floating))
+                                             and not isinstance(self.ref_row, bool) and math.isfinite(self.ref_row)):
+            raise InputError("ref_row must be a finite row index or None", where="ref_row")
+
+    @property
+    def moving(self) -> bool:
+        """True when a rolling shutter sees any motion (something to correct)."""
+        return self.line_time > 0 and any(x != 0.0 for x in self.v + self.omega_B + self.omega_T)
+
+
+@dataclass(frozen=True)
 class MeasurementQuality:
     """What :func:`measure` used and why it dropped what it dropped.
 
@@ -166,6 +215,7 @@ class MeasurementQuality:
     prior_angle_rad: angle between the chosen normal and ``normal_prior``.
     n_markers: markers with at least one used corner (marker pads).
     rejected_markers: marker ids rejected by the RANSAC across markers (inconsistent with the others).
+    rolling_shutter_shift_px: with ``motion``, the largest correction applied to a corner (px); None without.
     normal_dropped: why ``normal`` is None (None if it is given).
     bearing_dropped: why ``bearing`` is None (None if it is given).
     notes: free-form remarks (e.g. ``"opencv: ..."``).
@@ -191,6 +241,7 @@ class MeasurementQuality:
     prior_angle_rad: float | None = None
     n_markers: int = 0
     rejected_markers: tuple[int, ...] = ()
+    rolling_shutter_shift_px: float | None = None
     normal_dropped: str | None = None
     bearing_dropped: str | None = None
     notes: tuple[str, ...] = ()
@@ -591,6 +642,7 @@ def measure(
     *,
     normal_prior_sigma: float | None = None,
     config: MeasureConfig | None = None,
+    motion: CameraMotion | None = None,
 ) -> VisionMeasurement:
     """Bearing and normal (body frame) with their covariances, from pixel coordinates of pad landmarks.
 
@@ -611,6 +663,12 @@ def measure(
         default ``config.prior_sigma``.
     config:
         Thresholds and noise model (:class:`MeasureConfig`).
+    motion:
+        The relative motion during the read-out (:class:`CameraMotion`): with a rolling shutter each row sees
+        the pad at its own time. The corners are moved to where they would be at the frame's reference time
+        (row ``ref_row``) along the image motion predicted from a first pose fit, and the pose refitted. The
+        result then refers to the reference row's time (``quality.rolling_shutter_shift_px``: the largest
+        correction). Markers that the skew made disagree are no longer rejected by the RANSAC.
 
     Returns
     -------
@@ -621,7 +679,77 @@ def measure(
     cfg = MeasureConfig() if config is None else config
     if not isinstance(cfg, MeasureConfig):
         raise InputError("config must be a relnav.vision.MeasureConfig", where="config")
+    if motion is not None and not isinstance(motion, CameraMotion):
+        raise InputError("motion must be a relnav.vision.CameraMotion", where="motion")
     uv, id_arr, prior, prior_sigma = _check_inputs(cam, pad, image_points, ids, normal_prior, normal_prior_sigma)
+    sink: list[tuple[np.ndarray, np.ndarray]] = []
+    m = _measure(cam, pad, uv, id_arr, prior, prior_sigma, cfg, sink)
+    if motion is None or not motion.moving:
+        return m
+    shift = 0.0
+    for _ in range(ROLLING_SHUTTER_ITERATIONS):
+        if not sink:  # no pose (too few points): nothing to predict the image motion from
+            break
+        R_CT, t = sink[-1]
+        uv_c, shift = _rolling_shutter_correct(cam, pad, uv, id_arr, R_CT, t, motion)
+        sink = []
+        m = _measure(cam, pad, uv_c, id_arr, prior, prior_sigma, cfg, sink)
+    return dataclasses.replace(m, quality=dataclasses.replace(m.quality, rolling_shutter_shift_px=shift))
+
+
+#: pose refits of the rolling-shutter correction.  The image motion is predicted from the previous (at first, skewed)
+#: fit, so the error contracts geometrically: on exact rolling-shutter pixels (2 m, 1.5 m/s, 0.8 rad/s) the normal
+#: is off by 0.2-0.9 deg uncorrected, 3-4e-3 deg after one refit, 2e-5 after two, 1e-7 after three; on renders
+#: (1.5 m, 2 m/s, 1 rad/s, corner noise) one refit gives p50 0.18 / p95 0.34 deg and a second changes nothing
+ROLLING_SHUTTER_ITERATIONS = 1
+
+
+def _exp_batch(w: np.ndarray) -> np.ndarray:
+    """Rodrigues' formula for (N, 3) rotation vectors -> (N, 3, 3)."""
+    th = np.linalg.norm(w, axis=1)
+    small = th < 1e-12
+    k = w / np.where(small, 1.0, th)[:, None]
+    K = np.zeros((len(w), 3, 3))
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
+    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = k[:, 2], -k[:, 1], k[:, 0]
+    s, c = np.where(small, 0.0, np.sin(th)), np.where(small, 1.0, np.cos(th))
+    return np.eye(3) + s[:, None, None] * K + (1.0 - c)[:, None, None] * (K @ K)
+
+
+def _rolling_shutter_correct(cam: Camera, pad: Pad, uv: np.ndarray, id_arr: np.ndarray, R_CT: np.ndarray,
+                             t: np.ndarray, motion: CameraMotion) -> tuple[np.ndarray, float]:
+    """``uv`` moved to the reference row's time: ``uv - (pi(X_C(tau_i)) - pi(X_C(0)))`` for each landmark ``i`` of
+    the pad, with ``tau_i = (v_i - ref_row) line_time`` and the pose ``(R_CT, t)`` propagated as in
+    :class:`CameraMotion`; rows that are not pad landmarks (or not finite) are left as they are."""
+    rows = pad.lookup(id_arr) if len(uv) else np.zeros(0, dtype=np.int64)
+    ok = (rows >= 0) & np.all(np.isfinite(uv), axis=1)
+    out = uv.copy()
+    if not np.any(ok):
+        return out, 0.0
+    h = cam.size[1]
+    ref = (h - 1) / 2.0 if motion.ref_row is None else float(motion.ref_row)
+    tau = (uv[ok, 1] - ref) * motion.line_time
+    X = pad.points_T[rows[ok]]
+    R = (cam.R_BC @ R_CT).T  # B -> T
+    xi = -(cam.R_BC @ t) - cam.p_BC
+    v, wB, wT = (np.asarray(x) for x in (motion.v, motion.omega_B, motion.omega_T))
+    R_tau = _exp_batch(-tau[:, None] * wT) @ R @ _exp_batch(tau[:, None] * wB)  # (N, 3, 3)
+    xi_tau = xi + tau[:, None] * (v - np.cross(wB, xi))
+    # X_C = R_BC^T (R^T X_T - xi - p_BC), at each landmark's own time and at the reference time
+    Xb = np.einsum("nji,nj->ni", R_tau, X) - xi_tau - cam.p_BC
+    X_tau = Xb @ cam.R_BC
+    X_0 = X @ R_CT.T + t
+    u_tau, f1 = cam.project_camera_points(X_tau)
+    u_0, f0 = cam.project_camera_points(X_0)
+    d = np.where((f0 & f1)[:, None], u_tau - u_0, 0.0)
+    out[ok] = uv[ok] - d
+    return out, float(np.max(np.linalg.norm(d, axis=1)))
+
+
+def _measure(cam: Camera, pad: Pad, uv: np.ndarray, id_arr: np.ndarray, prior: np.ndarray | None,
+             prior_sigma: float | None, cfg: MeasureConfig, sink: list) -> VisionMeasurement:
+    """:func:`measure` on checked inputs; appends the chosen (or best valid) branch's pose ``(R_CT, t)`` to
+    ``sink`` when there is one."""
     sig_p = cfg.prior_sigma if prior_sigma is None else prior_sigma
     n_input = len(uv)
     notes: list[str] = []
@@ -692,6 +820,8 @@ def measure(
             probs = _softmax(loglik + _log_prior(th, sig_p, float(cfg.prior_outlier_probability)))
     choice = int(np.argmax(probs))
     b = valid[choice] if valid else None
+    if b is not None:
+        sink.append((b.R_CT, b.t))
     Cb = _pose_cov(cam, b.R_CT, b.t, X, sigma) if b is not None else None
     other = valid[1 - choice] if len(valid) > 1 else None
     p_other = float(probs[1 - choice]) if other is not None else 0.0

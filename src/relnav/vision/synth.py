@@ -9,7 +9,7 @@ import numpy as np
 from ._util import InputError, as_matrix, as_rotation
 from .camera import Camera
 from .detect import detect
-from .measure import MeasureConfig, VisionMeasurement, measure
+from .measure import CameraMotion, MeasureConfig, VisionMeasurement, measure
 from .pad import Pad
 from .render import render
 
@@ -64,6 +64,7 @@ def vision_from_pose(
     image_noise: float = 2.0,
     backend: str = "opencv",
     render_options: dict[str, Any] | None = None,
+    motion: CameraMotion | None = None,
 ) -> VisionMeasurement:
     """A vision measurement at relative pose ``(R, xi)``, for the simulator.
 
@@ -76,8 +77,8 @@ def vision_from_pose(
 
     ``render_options`` go to :func:`relnav.vision.render` (motion: ``v``, ``omega_B``, ``omega_T``,
     ``exposure``, ``line_time``; lighting: ``shot_noise``, ``gradient``, ``vignetting``).
-    ``normal_prior`` (the observer's predicted normal, body frame), ``normal_prior_sigma`` and ``config``
-    go to :func:`measure`.
+    ``normal_prior`` (the observer's predicted normal, body frame), ``normal_prior_sigma``, ``config`` and
+    ``motion`` (the motion as known on board, for the rolling-shutter correction) go to :func:`measure`.
     ``rng`` (a seeded :class:`numpy.random.Generator`) is required whenever noise is requested.
     """
     if pixel_noise < 0 or image_noise < 0 or blur_sigma < 0:
@@ -93,4 +94,5 @@ def vision_from_pose(
         pts, ids = uv[vis], np.asarray(pad.ids)[vis]
     if pixel_noise > 0 and len(pts):
         pts = pts + rng.normal(0.0, pixel_noise, size=pts.shape)
-    return measure(cam, pad, pts, ids, normal_prior, normal_prior_sigma=normal_prior_sigma, config=config)
+    return measure(cam, pad, pts, ids, normal_prior, normal_prior_sigma=normal_prior_sigma, config=config,
+                   motion=motion)
