@@ -245,24 +245,35 @@ def run_timing(trials: int, seed: int) -> dict:
         ph = img
         h, w = img.shape
         pcam = V.Camera.default(f=0.9 * w, size=(w, h))  # no calibration known: a plausible pinhole
-        for backend, fast in (("opencv", False), ("opencv", True), ("apriltag", False), ("apriltag", True)):
-            ts, cs, n_tags = [], [], 0
+        for backend, fast, threads in (("opencv", False, 1), ("opencv", True, 1), ("apriltag", False, 1),
+                                       ("apriltag", True, 1), ("opencv", False, 2)):
+            cv2.setNumThreads(threads)  # 2: OpenCV runs the adaptive-threshold windows in parallel
+            ts, cs, td, tm, n_tags = [], [], [], [], 0
             for _ in range(max(3, trials // 20)):
                 c0, t0 = time.process_time(), time.perf_counter()
                 dets = V.detect_markers(ph, "DICT_APRILTAG_36h11", backend=backend, fast=fast)
+                t1 = time.perf_counter()
                 for d in dets:
                     V.measure(pcam, one, d.corners, np.arange(4))
                 ts.append(time.perf_counter() - t0)
                 cs.append(time.process_time() - c0)
+                td.append(t1 - t0)
+                tm.append((time.perf_counter() - t1) / max(len(dets), 1))
                 n_tags = len(dets)
-            row = {"photo": p.name, "size": [w, h], "backend": backend, "fast": fast, "tags": n_tags,
+            row = {"photo": p.name, "size": [w, h], "backend": backend, "fast": fast, "opencv_threads": threads,
+                   "tags": n_tags,
                    "reference_tags": _photo_reference_count(p.with_suffix(".txt")) if p.with_suffix(".txt").exists() else None,
+                   "wall_detect_ms_median": 1e3 * statistics.median(td),
+                   "wall_measure_per_tag_ms_median": 1e3 * statistics.median(tm),
                    "wall_detect_plus_measure_ms_median": 1e3 * statistics.median(ts),
                    "cpu_detect_plus_measure_ms_median": 1e3 * statistics.median(cs)}
             out["photos"].append(row)
-            print(f"  photo {p.name} {w}x{h}, {backend}{' fast' if fast else ''}: {n_tags} tags, detect + measure every tag: CPU "
+            print(f"  photo {p.name} {w}x{h}, {backend}{' fast' if fast else ''}, {threads} thread(s): {n_tags} tags, "
+                  f"detect {row['wall_detect_ms_median']:.2f} ms + {row['wall_measure_per_tag_ms_median']:.2f} ms "
+                  f"per tag; detect + measure every tag: CPU "
                   f"{row['cpu_detect_plus_measure_ms_median']:.2f} ms median, wall "
                   f"{row['wall_detect_plus_measure_ms_median']:.2f} ms")
+    cv2.setNumThreads(1)
     return out
 
 
