@@ -287,7 +287,7 @@ def transport_rotation(h: float, omega0: Array, omega1: Array, params: ObserverP
     the tilt rows and the normal then "observes" a yaw-rate bias that a still platform does not reveal (measured
     on level-static with tuned gains: the target yaw-rate bias learnt at -0.7 deg/s against +0.5, the yaw drifting
     at up to 69 deg/min).  A rate well above the bias prior passes (``c -> 1``; a ship deck rolling at 3 deg/s:
-    0.90), one of the bias's size counts half, a still platform's none; the yaw part (about ``e3``, which only
+    0.90), one of the bias's size counts half, a still platform's residual (~0.3 deg/s) 0.08; the yaw part (about ``e3``, which only
     rotates the tilt rows among themselves) is kept.  Shrinking the regressor is the Bayesian (Wiener) estimate of
     the true rate's tilt part under a prior of that size: the adaptation then uses only excitation it can trust,
     which is the dead-zone idea of robust adaptive control in a smooth form (docs/biases.md)."""

@@ -23,6 +23,10 @@ def _vec3(x: Any, name: str) -> np.ndarray:
 MAX_IMU_GAP = 10.0
 
 
+#: the boolean fields of ObserverParams
+_FLAGS = ("coupled", "gamma_rule", "estimate_bias", "gating", "bearing_bias_compensation", "ups_transport_shrink")
+
+
 @dataclass(frozen=True)
 class ObserverParams:
     """Gains of the cascade (§4.1-4.3) and coupled (§4.4) observers, continuous-time.
@@ -102,7 +106,7 @@ class ObserverParams:
 
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
-            if f.name in ("coupled", "gamma_rule", "p_BC", "estimate_bias", "gating", "bearing_bias_compensation", "ups_transport_shrink"):
+            if f.name in ("p_BC",) + _FLAGS:
                 continue
             val = getattr(self, f.name)
             if isinstance(val, (bool, np.bool_)) or not isinstance(val, numbers.Real):
@@ -131,7 +135,7 @@ class ObserverParams:
         if self.max_imu_gap > MAX_IMU_GAP:
             raise InputError(f"must be <= {MAX_IMU_GAP:g} s (longer gaps cannot be integrated: the IMUs are "
                              f"the model), got {self.max_imu_gap!r}", where="max_imu_gap")
-        for name in ("coupled", "gamma_rule", "estimate_bias", "gating", "bearing_bias_compensation", "ups_transport_shrink"):
+        for name in _FLAGS:
             val = getattr(self, name)
             if not isinstance(val, (bool, np.bool_)):
                 raise InputError(f"must be True or False, got {val!r}"[:80], where=name)
