@@ -128,12 +128,13 @@ def run_range(trials: int, seed: int, size: float = 1.0) -> dict:
     cam, pad = camera(), V.Pad.landing(size)
     ranges = (0.6, 1.0, 1.5, 2.0, 3.0, 5.0, 7.0, 10.0, 14.0, 20.0)
     out: dict = {"trials": trials, "seed": seed, "pad_size_m": size, "ranges": list(ranges), "static": [],
-                 "motion": []}
-    for label, motion in (("static", None), ("motion", MOTION)):
+                 "motion": [], "motion_corrected": []}
+    for label, motion, correct in (("static", None, False), ("motion", MOTION, False),
+                                   ("motion_corrected", MOTION, True)):
         rng = np.random.default_rng(seed)
         print(f"\n{label}: range | corners | bearing ok, p50 / p95 deg | normal ok, p50 / p95 deg, wrong | NEES b, n")
         for r in ranges:
-            s = summarise([frame(cam, pad, rng, r, motion) for _ in range(trials)])
+            s = summarise([frame(cam, pad, rng, r, motion, correct=correct) for _ in range(trials)])
             s["range_m"] = r
             out[label].append(s)
             nb = "-" if s["bearing_nees_mean"] is None else f"{s['bearing_nees_mean']:.2f}"
