@@ -12,6 +12,7 @@ kernel (per-member IMU and vision arrays of ``run_offline``).
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import Any
 
@@ -77,10 +78,16 @@ def run(quick: bool, out: Path, *, runs: int | None = None, duration: float | No
         after = t_rec >= burn
         with Timer() as tb:
             _, Pb = posterior_crlb(p, truth, p.P0, record_every=every)
+            # the attitude bound from the IMUs and the normals alone: the information the cascade's first stage
+            # uses (its attitude does not see the bearings), for reading its ratio
+            _, Pn = posterior_crlb(p, dataclasses.replace(truth, bearing=np.full_like(truth.bearing, np.nan)), p.P0,
+                                   record_every=every)
         bound = {
             "attitude_deg": float(np.rad2deg(np.sqrt(np.mean(np.trace(Pb[after, 0:3, 0:3], axis1=1, axis2=2))))),
             "position_m": float(np.sqrt(np.mean(np.trace(Pb[after, 3:6, 3:6], axis1=1, axis2=2)))),
             "velocity_mps": float(np.sqrt(np.mean(np.trace(Pb[after, 6:9, 6:9], axis1=1, axis2=2)))),
+            "attitude_normals_only_deg": float(np.rad2deg(np.sqrt(np.mean(np.trace(Pn[after, 0:3, 0:3], axis1=1,
+                                                                                   axis2=2))))),
         }
         sres: dict[str, Any] = {"crlb_rms": bound, "crlb_wall_s": tb.dt, "estimators": {}, "ekf_params": p.to_dict()}
         tg = dict(gyro_noise=GYRO_DENSITY, accel_noise=ACCEL_DENSITY, bearing_noise=VISION_NOISE,
@@ -108,12 +115,16 @@ def run(quick: bool, out: Path, *, runs: int | None = None, duration: float | No
                 "velocity_mps": float(np.sqrt(np.mean(np.sum(ev[after] ** 2, axis=-1)))),
             }
             ratio = {k: rmse[k] / bound[k] for k in rmse}
+            ratio["attitude_to_normals_only"] = rmse["attitude_deg"] / bound["attitude_normals_only_deg"]
             sres["estimators"][est] = {"rmse": rmse, "ratio_to_crlb": ratio, "wall_s": tm.dt}
             if est != "ekf":
                 sres["estimators"][est]["nees_position"] = _nees_position(h, ex, after, M)
             rows.append((f"{name}/{est}", rmse["attitude_deg"], ratio["attitude_deg"], rmse["position_m"],
                          ratio["position_m"], rmse["velocity_mps"], ratio["velocity_mps"]))
         rows.append((f"{name}/CRLB", bound["attitude_deg"], 1.0, bound["position_m"], 1.0, bound["velocity_mps"], 1.0))
+        rows.append((f"{name}/CRLB normals only", bound["attitude_normals_only_deg"],
+                     bound["attitude_normals_only_deg"] / bound["attitude_deg"], float("nan"), float("nan"),
+                     float("nan"), float("nan")))
         res["scenarios"][name] = sres
     txt = table(["scenario/estimator", "att RMSE [deg]", "/CRLB", "pos RMSE [m]", "/CRLB", "vel RMSE [m/s]",
                  "/CRLB"], rows,
