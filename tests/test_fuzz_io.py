@@ -90,17 +90,46 @@ cv2 = pytest.importorskip("cv2")
 @given(pts=st.lists(st.tuples(st.floats(allow_nan=True, allow_infinity=True), st.floats(allow_nan=True,
                                                                                           allow_infinity=True)),
                     min_size=0, max_size=20),
-       scale=st.sampled_from([1.0, 1e6, 1e12, 1e300]), with_ids=st.booleans())
-def test_fuzz_measure(pts, scale, with_ids):
+       scale=st.sampled_from([1.0, 1e6, 1e12, 1e300]), with_ids=st.booleans(),
+       motion=st.one_of(st.none(), st.tuples(st.floats(-50, 50), st.floats(-20, 20), st.floats(0, 1e-3))))
+def test_fuzz_measure(pts, scale, with_ids, motion):
+    """Arbitrary pixels (and, for the rolling-shutter correction, an arbitrary motion): an InputError or a
+    measurement with finite unit vectors."""
     import relnav.vision as V
 
     cam, pad = V.Camera.default(), V.Pad.aruco_grid(2, 2, 0.25, 0.05)
     uv = np.array(pts, dtype=float).reshape(-1, 2) * scale
     ids = pad.ids[:len(uv)] if with_ids and len(uv) <= len(pad.ids) else None
+    cm = None if motion is None else V.CameraMotion(v=(motion[0], 0.0, 0.5 * motion[0]), omega_B=(0.0, motion[1], 0.0),
+                                                    line_time=motion[2])
     try:
-        m = V.measure(cam, pad, uv, ids)
+        m = V.measure(cam, pad, uv, ids, motion=cm)
     except InputError:
         return
     for d in (m.bearing, m.normal):
         if d is not None:
             assert np.all(np.isfinite(d)) and abs(np.linalg.norm(d) - 1.0) < 1e-9
+
+
+@FUZZ
+@given(r=st.floats(0.3, 30.0), tilt=st.floats(0.0, 1.4), noise=st.floats(0.0, 5.0),
+       v=st.floats(-100.0, 100.0), w=st.floats(-30.0, 30.0), line=st.floats(0.0, 1e-3), seed=st.integers(0, 2**16))
+def test_fuzz_measure_rolling_shutter(r, tilt, noise, v, w, line, seed):
+    """The rolling-shutter correction on projected pad corners with any noise and any (even absurd) motion: the
+    result has finite unit vectors, and its reported shift is finite."""
+    import relnav.vision as V
+
+    cam, pad = V.Camera.default(), V.Pad.landing()
+    rng = np.random.default_rng(seed)
+    c, s = np.cos(tilt), np.sin(tilt)
+    R = np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])  # B -> T: pad tilted about x
+    xi = np.array([0.0, 0.0, -r])
+    uv, vis = V.project(cam, pad, R, xi)
+    uv = uv[vis] + rng.normal(scale=noise, size=(int(vis.sum()), 2))
+    m = V.measure(cam, pad, uv, np.asarray(pad.ids)[vis],
+                  motion=V.CameraMotion(v=(v, 0.3 * v, 0.0), omega_B=(w, 0.0, 0.5 * w), line_time=line))
+    for d in (m.bearing, m.normal):
+        if d is not None:
+            assert np.all(np.isfinite(d)) and abs(np.linalg.norm(d) - 1.0) < 1e-9
+    if m.quality.rolling_shutter_shift_px is not None:
+        assert np.isfinite(m.quality.rolling_shutter_shift_px)
