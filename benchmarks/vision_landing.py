@@ -66,9 +66,11 @@ STATIC_LOOK = dict(shot_noise=0.1)
 
 
 def frame(cam, pad, rng, r, motion: dict | None, prior_deg: float = 5.0, look: dict | None = None,
-          correct: bool = False):
+          correct: bool = False, repeats: int = 1):
     """One rendered frame through detect + measure; ``correct``: pass the (true) motion to ``measure`` for its
-    rolling-shutter correction (the motion as an observer would know it, without its estimation error)."""
+    rolling-shutter correction (the motion as an observer would know it, without its estimation error).
+    Times: wall and CPU of detect and measure right after the render (cold caches, as in a camera loop), then with
+    ``repeats > 1`` the minimum wall times over the repeats (the intrinsic cost, as ``timeit`` reports it)."""
     R, xi = random_pose(cam, rng, r)
     b, eta = V.true_bearing_normal(cam, R, xi)
     opts = dict(STATIC_LOOK if look is None else look, **(motion or {}))
@@ -83,7 +85,16 @@ def frame(cam, pad, rng, r, motion: dict | None, prior_deg: float = 5.0, look: d
     c1, t1 = time.process_time(), time.perf_counter()
     m = V.measure(cam, pad, pts, ids, prior, normal_prior_sigma=np.deg2rad(5.0), motion=cm)
     c2, t2 = time.process_time(), time.perf_counter()
-    return m, b, eta, (t1 - t0, t2 - t1, c1 - c0, c2 - c1)
+    times = [t1 - t0, t2 - t1, c1 - c0, c2 - c1]
+    best_d, best_m = times[0], times[1]
+    for _ in range(repeats - 1):
+        t0 = time.perf_counter()
+        V.detect(img, pad)
+        t1 = time.perf_counter()
+        V.measure(cam, pad, pts, ids, prior, normal_prior_sigma=np.deg2rad(5.0), motion=cm)
+        t2 = time.perf_counter()
+        best_d, best_m = min(best_d, t1 - t0), min(best_m, t2 - t1)
+    return m, b, eta, tuple(times + [best_d, best_m])
 
 
 def _nees(est, true, C):
@@ -223,8 +234,11 @@ def run_timing(trials: int, seed: int) -> dict:
     for key, look in (("rendered_640x480_landing", {}), ("rendered_640x480_landing_shot_noise", STATIC_LOOK)):
         rng = np.random.default_rng(seed)
         t = np.array([frame(cam, pad, rng, float(np.exp(rng.uniform(np.log(1.0), np.log(20.0)))), None,
-                            look=look)[3] for _ in range(trials)])
+                            look=look, repeats=5)[3] for _ in range(trials)])
         res = out[key] = {
+            "best_of_5_detect_ms_median": 1e3 * float(np.median(t[:, 4])),
+            "best_of_5_measure_ms_median": 1e3 * float(np.median(t[:, 5])),
+            "best_of_5_detect_plus_measure_ms_median": 1e3 * float(np.median(t[:, 4] + t[:, 5])),
             "wall_detect_ms_median": 1e3 * float(np.median(t[:, 0])),
             "wall_measure_ms_median": 1e3 * float(np.median(t[:, 1])),
             "wall_detect_plus_measure_ms_median": 1e3 * float(np.median(t[:, 0] + t[:, 1])),
@@ -235,7 +249,9 @@ def run_timing(trials: int, seed: int) -> dict:
         print(f"\n{key}, Pad.landing at 1-20 m (log-uniform), {trials} frames, load {out['cpu_load_1min']}: "
               f"CPU detect {res['cpu_detect_ms_median']:.2f} + measure {res['cpu_measure_ms_median']:.2f} -> "
               f"{res['cpu_detect_plus_measure_ms_median']:.2f} ms median (p90 "
-              f"{res['cpu_detect_plus_measure_ms_p90']:.2f}); wall {res['wall_detect_plus_measure_ms_median']:.2f} ms")
+              f"{res['cpu_detect_plus_measure_ms_p90']:.2f}); wall {res['wall_detect_plus_measure_ms_median']:.2f} ms; "
+              f"best of 5 per frame: {res['best_of_5_detect_ms_median']:.2f} + {res['best_of_5_measure_ms_median']:.2f}"
+              f" -> {res['best_of_5_detect_plus_measure_ms_median']:.2f} ms median")
     photos = sorted(Path("/work/shared/data/apriltag-photos").glob("*.jpg")) or \
         sorted((Path(__file__).resolve().parents[1] / "tests" / "data" / "apriltag-photos").glob("*.jpg"))
     one = V.Pad.from_markers([(0, 0.1, 0.0, 0.0)], "DICT_APRILTAG_36h11")  # every tag in them has id 0
