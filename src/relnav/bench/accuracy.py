@@ -41,6 +41,21 @@ def _run_observers(params: ObserverParams, runs: list[Any], R0: Any, xi0: Any, v
                        st["normal"], R0=R0, xi0=xi0, v0=v0, batch_shape=(len(runs),), record_every=every)
 
 
+def _nees_tilt(h: Any, runs: list[Any]) -> dict[str, float]:
+    """Mean tilt NEES at the final time over the runs (2 dof: the tilt angle squared over the observers' per-axis
+    tilt variance ``p_tilt``, which they keep for the normal's gate and do not record over time) with the
+    two-sided 95 % band of an M-run average, ``chi2(2 M) / M``."""
+    from scipy.stats import chi2
+
+    Rf = np.asarray(h.final.R)
+    Rt = np.stack([d.R[-1] for d in runs])
+    E = Rf @ np.swapaxes(Rt, -1, -2)
+    tilt = np.arccos(np.clip(E[..., 2, 2], -1.0, 1.0))
+    nees = tilt ** 2 / np.maximum(np.asarray(h.final.p_tilt), 1e-300)
+    lo, hi = chi2.ppf([0.025, 0.975], 2 * len(runs)) / len(runs)
+    return {"mean": float(np.mean(nees)), "band95_lo": float(lo), "band95_hi": float(hi)}
+
+
 def _nees_position(h: Any, ex: Any, after: Any, M: int) -> dict[str, float]:
     """Mean position NEES over runs and scored times (3 dof, from the diagonal of ``P``: the observers record
     only it) with the two-sided 95 % band of the run average at one time, ``chi2(3 M) / M``."""
@@ -119,6 +134,7 @@ def run(quick: bool, out: Path, *, runs: int | None = None, duration: float | No
             sres["estimators"][est] = {"rmse": rmse, "ratio_to_crlb": ratio, "wall_s": tm.dt}
             if est != "ekf":
                 sres["estimators"][est]["nees_position"] = _nees_position(h, ex, after, M)
+                sres["estimators"][est]["nees_tilt_final"] = _nees_tilt(h, data)
             rows.append((f"{name}/{est}", rmse["attitude_deg"], ratio["attitude_deg"], rmse["position_m"],
                          ratio["position_m"], rmse["velocity_mps"], ratio["velocity_mps"]))
         rows.append((f"{name}/CRLB", bound["attitude_deg"], 1.0, bound["position_m"], 1.0, bound["velocity_mps"], 1.0))
@@ -132,6 +148,16 @@ def run(quick: bool, out: Path, *, runs: int | None = None, duration: float | No
                       f"(gyro {NOISE_SOURCES['gyro_density_rad_s_sqrtHz']} rad/s/sqrtHz, accel "
                       f"{NOISE_SOURCES['accel_density_m_s2_sqrtHz']} m/s^2/sqrtHz, vision "
                       f"{NOISE_SOURCES['bearing_noise_rad']} rad)")
+    nees_lines = []
+    for name, sres in res["scenarios"].items():
+        for est, e in sres["estimators"].items():
+            if "nees_position" in e:
+                npos, nt = e["nees_position"], e["nees_tilt_final"]
+                nees_lines.append(f"  {name}/{est}: position {npos['mean']:.2f} (95 % band {npos['band95_lo']:.2f}-"
+                                  f"{npos['band95_hi']:.2f}), tilt at the end {nt['mean']:.2f} (band "
+                                  f"{nt['band95_lo']:.2f}-{nt['band95_hi']:.2f})")
+    txt += "\nMean NEES (position: 3 dof, diagonal of P, scored times; tilt: 2 dof, p_tilt, final time):\n" + \
+        "\n".join(nees_lines)
     print(txt)
     res["table"] = txt
     write_json(out, "accuracy", res)
