@@ -29,6 +29,9 @@ from ._common import (ACCEL_DENSITY, GYRO_DENSITY, NOISE_SOURCES, VISION_NOISE, 
 from .crlb import posterior_crlb
 
 P0_STD = (np.deg2rad(2.0), 0.2, 0.1)
+#: the tilt NEES is scored at the end of runs cut at these fractions of the duration (the tilt variance is not
+#: recorded over time)
+TILT_NEES_TIMES = (1.0 / 3.0, 0.5, 2.0 / 3.0, 5.0 / 6.0, 1.0)
 
 
 def _run_observers(params: ObserverParams, runs: list[Any], R0: Any, xi0: Any, v0: Any, every: int) -> Any:
@@ -41,19 +44,35 @@ def _run_observers(params: ObserverParams, runs: list[Any], R0: Any, xi0: Any, v
                        st["normal"], R0=R0, xi0=xi0, v0=v0, batch_shape=(len(runs),), record_every=every)
 
 
-def _nees_tilt(h: Any, runs: list[Any]) -> dict[str, float]:
-    """Mean tilt NEES at the final time over the runs (2 dof: the tilt angle squared over the observers' per-axis
-    tilt variance ``p_tilt``, which they keep for the normal's gate and do not record over time) with the
-    two-sided 95 % band of an M-run average, ``chi2(2 M) / M``."""
+def _truncate(d: Any, T: float) -> Any:
+    """The simulated run ``d`` up to time ``T`` (IMU and vision rows alike)."""
+    k, j = np.asarray(d.t) <= T + 1e-9, np.asarray(d.t_vis) <= T + 1e-9
+    return dataclasses.replace(d, t=d.t[k], omega_B=d.omega_B[k], a_B=d.a_B[k], omega_T=d.omega_T[k], a_T=d.a_T[k],
+                               R=d.R[k], xi=d.xi[k], v=d.v[k], t_vis=d.t_vis[j], bearing=d.bearing[j],
+                               normal=d.normal[j])
+
+
+def _nees_tilt(params: ObserverParams, runs: list[Any], R0: Any, xi0: Any, v0: Any, T: float,
+               times: tuple[float, ...] = TILT_NEES_TIMES) -> dict[str, Any]:
+    """Tilt NEES (2 dof: the tilt angle squared over the per-axis tilt variance ``p_tilt``, which the observers keep
+    for the normal's gate but do not record over time) at the end of runs cut at ``times`` (fractions of ``T``):
+    the mean over runs at each time, the pooled mean, and the two-sided 95 % bands of an M-run average
+    (``chi2(2 M) / M``) and of the pooled one (``chi2(2 M K) / (M K)``: the times are many tilt correlation times
+    apart)."""
     from scipy.stats import chi2
 
-    Rf = np.asarray(h.final.R)
-    Rt = np.stack([d.R[-1] for d in runs])
-    E = Rf @ np.swapaxes(Rt, -1, -2)
-    tilt = np.arccos(np.clip(E[..., 2, 2], -1.0, 1.0))
-    nees = tilt ** 2 / np.maximum(np.asarray(h.final.p_tilt), 1e-300)
-    lo, hi = chi2.ppf([0.025, 0.975], 2 * len(runs)) / len(runs)
-    return {"mean": float(np.mean(nees)), "band95_lo": float(lo), "band95_hi": float(hi)}
+    means = []
+    for f in times:
+        cut = [_truncate(d, f * T) for d in runs] if f < 1.0 else runs
+        h = _run_observers(params, cut, R0, xi0, v0, 10 ** 9)
+        E = np.asarray(h.final.R) @ np.swapaxes(np.stack([d.R[-1] for d in cut]), -1, -2)
+        tilt = np.arccos(np.clip(E[..., 2, 2], -1.0, 1.0))
+        means.append(float(np.mean(tilt ** 2 / np.maximum(np.asarray(h.final.p_tilt), 1e-300))))
+    M, K = len(runs), len(times)
+    lo, hi = chi2.ppf([0.025, 0.975], 2 * M) / M
+    plo, phi = chi2.ppf([0.025, 0.975], 2 * M * K) / (M * K)
+    return {"times_s": [f * T for f in times], "mean_at_time": means, "band95_lo": float(lo), "band95_hi": float(hi),
+            "pooled_mean": float(np.mean(means)), "pooled_band95_lo": float(plo), "pooled_band95_hi": float(phi)}
 
 
 def _nees_position(h: Any, ex: Any, after: Any, M: int) -> dict[str, float]:
@@ -134,7 +153,7 @@ def run(quick: bool, out: Path, *, runs: int | None = None, duration: float | No
             sres["estimators"][est] = {"rmse": rmse, "ratio_to_crlb": ratio, "wall_s": tm.dt}
             if est != "ekf":
                 sres["estimators"][est]["nees_position"] = _nees_position(h, ex, after, M)
-                sres["estimators"][est]["nees_tilt_final"] = _nees_tilt(h, data)
+                sres["estimators"][est]["nees_tilt"] = _nees_tilt(prm, data, R0, xi0, v0, T)
             rows.append((f"{name}/{est}", rmse["attitude_deg"], ratio["attitude_deg"], rmse["position_m"],
                          ratio["position_m"], rmse["velocity_mps"], ratio["velocity_mps"]))
         rows.append((f"{name}/CRLB", bound["attitude_deg"], 1.0, bound["position_m"], 1.0, bound["velocity_mps"], 1.0))
@@ -152,11 +171,14 @@ def run(quick: bool, out: Path, *, runs: int | None = None, duration: float | No
     for name, sres in res["scenarios"].items():
         for est, e in sres["estimators"].items():
             if "nees_position" in e:
-                npos, nt = e["nees_position"], e["nees_tilt_final"]
+                npos, nt = e["nees_position"], e["nees_tilt"]
+                each = " / ".join(f"{x:.2f}" for x in nt["mean_at_time"])
                 nees_lines.append(f"  {name}/{est}: position {npos['mean']:.2f} (95 % band {npos['band95_lo']:.2f}-"
-                                  f"{npos['band95_hi']:.2f}), tilt at the end {nt['mean']:.2f} (band "
-                                  f"{nt['band95_lo']:.2f}-{nt['band95_hi']:.2f})")
-    txt += "\nMean NEES (position: 3 dof, diagonal of P, scored times; tilt: 2 dof, p_tilt, final time):\n" + \
+                                  f"{npos['band95_hi']:.2f}); tilt {each} (band {nt['band95_lo']:.2f}-"
+                                  f"{nt['band95_hi']:.2f}), pooled {nt['pooled_mean']:.2f} (band "
+                                  f"{nt['pooled_band95_lo']:.2f}-{nt['pooled_band95_hi']:.2f})")
+    txt += ("\nMean NEES (position: 3 dof, diagonal of P, scored times; tilt: 2 dof, p_tilt, at "
+            + " / ".join(f"{f * T:.0f}" for f in TILT_NEES_TIMES) + " s):\n") + \
         "\n".join(nees_lines)
     print(txt)
     res["table"] = txt

@@ -71,8 +71,11 @@ class ObserverState:
     ``b_gB``/``b_gT`` (gyro) and ``b_aB``/``b_aT`` (accelerometer) are the bias estimates of both IMUs in their
     own frames (zero unless ``estimate_bias``); ``ups`` (3x6) is the sensitivity of the attitude error to the
     gyro-bias errors used to adapt them and ``P_bg`` (6x6) the covariance of the gyro-bias errors
-    ``(b_gB, b_gT)`` that weights the adaptation (docs/biases.md).  ``p_tilt`` is the variance per axis of the tilt error used by the
-    normal's gate; ``gate`` counts, per batch member, (bearing outliers, normal outliers, flipped normals,
+    ``(b_gB, b_gT)`` that weights the adaptation (docs/biases.md).  ``P_att`` (3x3) is the covariance of the attitude
+    error ``eps`` (target frame) of the fixed-gain attitude filter: gyro noise, the platform's rotation (which turns a
+    yaw error into a tilt error, eq. PE eta) and the normal's correction of the tilt; for the coupled observer its
+    yaw entry is the Riccati's ``P_theta theta`` after each bearing.  ``p_tilt`` is its tilt block's variance per
+    axis, ``(P_att[0, 0] + P_att[1, 1]) / 2``, used by the normal's gate and the gyro-bias adaptation; ``gate`` counts, per batch member, (bearing outliers, normal outliers, flipped normals,
     consecutive bearing rejections, consecutive normal rejections).  ``nis_bearing``/``nis_normal`` are the
     normalised innovation squares (2 dof, against the sensor noise) of the last bearing/normal update (NaN before
     any), kept for inspection as filterpy keeps its innovations.
@@ -92,6 +95,7 @@ class ObserverState:
     b_aB: Array = _f((3,))
     b_aT: Array = _f((3,))
     p_tilt: Array = _f(())
+    P_att: Array = _f((3, 3))
     gate: Array = _f((5,), "i8")
     ups: Array = _f((3, 6))
     P_bg: Array = _f((6, 6))
@@ -124,7 +128,9 @@ def initial_state(params: ObserverParams, t0: float, R0: Array | None = None, xi
     z3 = np.zeros(batch_shape + (3,))
     return ObserverState(t=float(t0), R=R, xi=xi, v=v, P=P, normal_err=np.ones(batch_shape), t0=float(t0),
                          b_gB=z3, b_gT=z3.copy(), b_aB=z3.copy(), b_aT=z3.copy(),
-                         p_tilt=np.full(batch_shape, 0.25), gate=np.zeros(batch_shape + (5,), dtype=np.int64),
+                         p_tilt=np.full(batch_shape, 0.25), P_att=np.broadcast_to(0.25 * np.eye(3),
+                                                                                  batch_shape + (3, 3)).copy(),
+                         gate=np.zeros(batch_shape + (5,), dtype=np.int64),
                          ups=np.zeros(batch_shape + (3, 6)),
                          P_bg=np.broadcast_to(params.p0_bg * np.eye(6), batch_shape + (6, 6)).copy(),
                          R_init=R0 is not None, xi_init=xi0 is not None,
@@ -262,7 +268,10 @@ def propagate(state: ObserverState, params: ObserverParams, t1: float, imu0: Imu
     a_Tm = 0.5 * (imu0.a_T + imu1.a_T)
     s_v = params.s_v * _gamma(state, params, a_Tm)
     P1 = _sym(Phi @ state.P @ _T(Phi) + process_noise(params, h, s_v, b1))
-    p_tilt = state.p_tilt + params.gyro_noise_density ** 2 * h
+    # attitude-error covariance: eps(t + h) = Gamma_T^T eps(t) + gyro noise (the transport that makes the yaw
+    # observable under PE eta also moves its variance into the tilt)
+    P_att = _sym(_T(GT) @ state.P_att @ GT) + params.gyro_noise_density ** 2 * h * np.eye(3)
+    p_tilt = tilt_variance(P_att)
     extra = {}
     if params.estimate_bias:
         # sensitivity of the attitude error eps (R_tilde ~ I + eps^x, target frame) to the gyro-bias errors:
@@ -273,7 +282,12 @@ def propagate(state: ObserverState, params: ObserverParams, t1: float, imu0: Imu
         ups[..., 2, :] *= np.exp(-params.ups_leak * h)  # bounded yaw row (docs/biases.md)
         extra["ups"] = ups
         extra.update(gyro_bias_model(state, params, h))
-    return state.replace(t=float(t1), R=R1, xi=xi1, v=v1, P=P1, p_tilt=p_tilt, **extra)
+    return state.replace(t=float(t1), R=R1, xi=xi1, v=v1, P=P1, p_tilt=p_tilt, P_att=P_att, **extra)
+
+
+def tilt_variance(P_att: Array) -> Array:
+    """Per-axis variance of the tilt error: the mean of ``P_att``'s two tangent (e1, e2) diagonal entries."""
+    return 0.5 * (P_att[..., 0, 0] + P_att[..., 1, 1])
 
 
 def transport_rotation(h: float, omega0: Array, omega1: Array, params: ObserverParams) -> Array:
@@ -397,7 +411,14 @@ def normal_update(state: ObserverState, params: ObserverParams, eta: Array, dt: 
     R1, nerr = normal_flow(R, eta, k_R, dt)
     f2 = np.exp(-4.0 * k_R * dt)  # squared contraction of the linearised error per sample
     var = state.p_tilt + nv
-    p_tilt = f2 * state.p_tilt + (1.0 - np.sqrt(f2)) ** 2 * nv
+    # the flow removes the fraction kappa of the tilt error and adds that of the normal's noise (Joseph form of the
+    # fixed gain): P <- M P M + kappa^2 nv pi_e3, M = I - kappa pi_e3; the yaw is not corrected (per axis:
+    # p_tilt <- f2 p_tilt + (1 - sqrt f2)^2 nv)
+    kappa = 1.0 - np.sqrt(f2)
+    m = np.array([1.0, 1.0, 0.0])
+    Mv = 1.0 - kappa * m
+    P_att = _sym(state.P_att * Mv[:, None] * Mv[None, :] + (kappa * kappa * nv) * np.diag(m))
+    p_tilt = tilt_variance(P_att)
     gate = state.gate
     accept = np.ones(state.batch_shape, dtype=bool)
 
@@ -417,9 +438,16 @@ def normal_update(state: ObserverState, params: ObserverParams, eta: Array, dt: 
         rejected = ~accept
         gate = _count(gate, rejected, G_NORMAL_OUTLIER, G_NORMAL_RUN, rejected & ~flipped)
         gate[..., G_NORMAL_FLIPPED] += rejected & flipped
-        p_tilt = np.where(force, 0.25, p_tilt)  # re-acquired: the tilt is uncertain again
+        # re-acquired: the tilt is uncertain again (tilt block 0.25 rad^2, uncorrelated with the yaw)
+        reset = P_att.copy()
+        reset[..., 0:2, :] = 0.0
+        reset[..., :, 0:2] = 0.0
+        reset[..., 0, 0] = reset[..., 1, 1] = 0.25
+        P_att = _where(force, reset, P_att)
+        p_tilt = np.where(force, 0.25, p_tilt)
     out = dict(R=_where(accept, R1, R), normal_err=np.where(accept, nerr, state.normal_err),
-               p_tilt=np.where(accept, p_tilt, state.p_tilt), gate=gate, nis_normal=nis_n)
+               p_tilt=np.where(accept, p_tilt, state.p_tilt), P_att=_where(accept, P_att, state.P_att), gate=gate,
+               nis_normal=nis_n)
     if params.estimate_bias:
         out.update(gyro_bias_update(state, params, s_inn, var, accept, out["R"], f2))
     return state.replace(**out)
@@ -562,8 +590,15 @@ def bearing_update(state: ObserverState, params: ObserverParams, y: Array, dt: f
     P1 = _sym(IKC @ P @ _T(IKC) + K @ Rm @ _T(K))  # Joseph form
     out: dict[str, Array] = _apply_correction(state, params, dx)
     out["P"] = P1
+    if params.coupled:  # the yaw variance is the Riccati's, and its correction is not correlated with the tilt's
+        Pa = state.P_att.copy()
+        Pa[..., 2, 0:2] = 0.0
+        Pa[..., 0:2, 2] = 0.0
+        Pa[..., 2, 2] = P1[..., 6, 6]
+        out["P_att"] = Pa
     if accept is not None:
-        old = dict(xi=state.xi, v=state.v, P=state.P, R=state.R, b_aB=state.b_aB, b_aT=state.b_aT)
+        old = dict(xi=state.xi, v=state.v, P=state.P, R=state.R, b_aB=state.b_aB, b_aT=state.b_aT,
+                   P_att=state.P_att)
         out = {k: _where(accept, val, old[k]) for k, val in out.items()}
     return state.replace(gate=gate, nis_bearing=nis, **out)
 

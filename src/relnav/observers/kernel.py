@@ -223,7 +223,18 @@ def propagate(s, p, t1, imu0, imu1, w):  # noqa: ANN001, ANN201
     for i in range(n):
         for j in range(n):
             P[i, j] = 0.5 * (Pn[i, j] + Pn[j, i])
-    s.p_tilt = s.p_tilt + p.gyro_noise_density ** 2 * h
+    # attitude-error covariance (core.propagate): P_att <- Gamma_T^T P_att Gamma_T + q h I
+    Pa, M2 = s.P_att, w.M2
+    mm3(Pa, w.GT, M2)
+    mtm3(w.GT, M2, Pa)
+    qh = p.gyro_noise_density ** 2 * h
+    for i in range(3):
+        for j in range(i + 1, 3):
+            a = 0.5 * (Pa[i, j] + Pa[j, i])
+            Pa[i, j] = a
+            Pa[j, i] = a
+        Pa[i, i] += qh
+    s.p_tilt = 0.5 * (Pa[0, 0] + Pa[1, 1])
     if p.estimate_bias:  # sensitivity of the attitude error to the gyro-bias errors
         GT, ups, ups1 = w.GT, s.ups, w.ups1
         if p.ups_transport_shrink:  # tilt part of the platform rate shrunk (core.transport_rotation)
@@ -375,17 +386,28 @@ def normal_update(s, p, eta, dt, w, nvar=math.nan):  # noqa: ANN001, ANN201
     nerr_new = 1.0 - r2
     f2 = math.exp(-4.0 * k_R * dt)
     var = s.p_tilt + nn2
-    pt_new = f2 * s.p_tilt + (1.0 - math.sqrt(f2)) ** 2 * nn2
     s.nis_normal = th0 * th0 / var
     accept = True
+    force = False
     if p.gating:
         accept, force = _normal_gate(s, p, eta, var)
-        if force:
-            pt_new = 0.25  # re-acquired: the tilt is uncertain again
     if accept:
         copy3x3(R1, R)
         s.normal_err = nerr_new
-        s.p_tilt = pt_new
+        # the flow's fixed-gain correction of the tilt block (core.normal_update): P <- M P M + kappa^2 nv pi_e3
+        Pa = s.P_att
+        kap = 1.0 - math.sqrt(f2)
+        mk = 1.0 - kap
+        for i in range(3):
+            for j in range(3):
+                Pa[i, j] *= (mk if i < 2 else 1.0) * (mk if j < 2 else 1.0)
+        Pa[0, 0] += kap * kap * nn2
+        Pa[1, 1] += kap * kap * nn2
+        if force:  # re-acquired: the tilt is uncertain again (tilt block 0.25, uncorrelated with the yaw)
+            for i in range(3):
+                Pa[0, i] = Pa[i, 0] = Pa[1, i] = Pa[i, 1] = 0.0
+            Pa[0, 0] = Pa[1, 1] = 0.25
+        s.p_tilt = 0.5 * (Pa[0, 0] + Pa[1, 1])
     if p.estimate_bias:
         _gyro_bias_adapt(s, p, w, dt, accept, f2, var)
 
@@ -571,6 +593,10 @@ def bearing_update(s, p, y, dt, w, bc):  # noqa: ANN001, ANN201
                              > COS_COMPENSATE * math.sqrt(max(rng2, 1e-300))):
         tr_noise = 0.0  # far from the prediction: the paper's form as it is
     _kalman_correct(s, p, w, tr_noise)
+    if p.coupled:  # the yaw variance is the Riccati's (core.bearing_update)
+        Pa = s.P_att
+        Pa[2, 0] = Pa[2, 1] = Pa[0, 2] = Pa[1, 2] = 0.0
+        Pa[2, 2] = s.P[6, 6]
 
 
 @njit(cache=True, error_model="numpy")
