@@ -75,8 +75,9 @@ class ObserverState:
     error ``eps`` (target frame) of the fixed-gain attitude filter: gyro noise, the platform's rotation (which turns a
     yaw error into a tilt error, eq. PE eta) and the normal's correction of the tilt; for the coupled observer its
     yaw entry is the Riccati's ``P_theta theta`` after each bearing.  ``p_tilt`` is its tilt block's variance per
-    axis, ``(P_att[0, 0] + P_att[1, 1]) / 2``, used by the normal's gate and the gyro-bias adaptation; ``gate`` counts, per batch member, (bearing outliers, normal outliers, flipped normals,
-    consecutive bearing rejections, consecutive normal rejections).  ``nis_bearing``/``nis_normal`` are the
+    axis, ``(P_att[0, 0] + P_att[1, 1]) / 2``, used by the normal's gate and the gyro-bias adaptation; ``gate``
+    counts, per batch member, (bearing outliers, normal outliers, flipped normals, consecutive bearing rejections,
+    consecutive normal rejections).  ``nis_bearing``/``nis_normal`` are the
     normalised innovation squares (2 dof, against the sensor noise) of the last bearing/normal update (NaN before
     any), kept for inspection as filterpy keeps its innovations.
 
