@@ -83,10 +83,10 @@ def _score(pair: str, observer: str, bias: bool, declared: bool = False) -> tupl
 
 
 # measured (numpy 2.4, numba 0.68): attitude deg / position m, bias off -> on
-#   16-09 cascade 1.78/0.42 -> 1.75/0.31, coupled 1.89/0.58 -> 1.76/0.50
-#   18-08 cascade 5.02/2.74 -> 1.45/1.19, coupled 4.91/3.12 -> 1.41/0.81
+#   16-09 cascade 1.78/0.42 -> 1.75/0.31, coupled 1.89/0.58 -> 1.77/0.50
+#   18-08 cascade 5.02/2.74 -> 1.45/1.19, coupled 4.91/3.12 -> 1.41/0.80
 # (before issue 11: bias on gave 32 deg / 2.7 m and 86 deg / 3.4 m for the coupled observer)
-ATT_ON_BOUND = 2.0  # the issue's target; measured at most 1.76 deg
+ATT_ON_BOUND = 2.0  # the issue's target; measured at most 1.77 deg
 POS_ON_BOUND = {"16-09": 0.45, "18-08": 1.4}  # measured 0.31 (cascade) and 1.19 m, + ~20 %; coupled below
 
 
