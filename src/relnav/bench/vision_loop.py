@@ -38,14 +38,18 @@ def scenario(duration: float) -> tuple[BodyMotion, BodyMotion]:
     return uav, target
 
 
-def _vision(cam: Any, pad: Any, d: Any, image: bool, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    from ..vision import vision_from_pose
+def _vision(cam: Any, pad: Any, d: Any, image: bool, rng: np.random.Generator
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Bearing and normal of every vision time (NaN where absent) and their frame covariances (NaN where absent)."""
+    from ..vision import CameraMotion, vision_from_pose
 
     # vision_from_pose expects the relative pose of the body, the camera mounting is in `cam`
     tv = d.t_vis
     idx = np.searchsorted(d.t, tv)
     b = np.full((len(tv), 3), np.nan)
     n = np.full((len(tv), 3), np.nan)
+    bc = np.full((len(tv), 3, 3), np.nan)
+    nc = np.full((len(tv), 3, 3), np.nan)
     for j, k in enumerate(idx):
         # the observer's normal prediction: within 5 deg of the truth (as after convergence), sigma 5 deg
         eta = d.R[k].T[:, 2]
@@ -54,14 +58,21 @@ def _vision(cam: Any, pad: Any, d: Any, image: bool, rng: np.random.Generator) -
         # images with the motion of that instant: 5 ms exposure, 30 us/row rolling shutter
         motion = dict(v=d.v[k], omega_B=d.omega_B[k], omega_T=d.omega_T[k], exposure=0.005, line_time=30e-6,
                       max_subframes=8)
+        # the rolling-shutter correction with the motion as known on board: the measured gyro rates and the
+        # relative velocity (here the truth: a converged observer's v is within a few cm/s)
+        onboard = CameraMotion(v=d.v[k], omega_B=d.omega_B[k], omega_T=d.omega_T[k], line_time=30e-6)
         m = vision_from_pose(cam, pad, d.R[k], d.xi[k], rng=rng, pixel_noise=0.0 if image else 0.5, image=image,
                              normal_prior=prior, normal_prior_sigma=np.deg2rad(5.0),
-                             render_options=motion if image else None)
+                             render_options=motion if image else None, motion=onboard if image else None)
         if m.bearing is not None:
             b[j] = m.bearing
+            if m.bearing_cov is not None:
+                bc[j] = m.bearing_cov
         if m.normal is not None:
             n[j] = m.normal
-    return b, n
+            if m.normal_cov is not None:
+                nc[j] = m.normal_cov
+    return b, n, bc, nc
 
 
 def run(quick: bool, out: Path, *, runs: int | None = None, duration: float | None = None,
@@ -86,7 +97,7 @@ def run(quick: bool, out: Path, *, runs: int | None = None, duration: float | No
         d = simulate(uav, target, T, sens, seed=seed + r)
         k = np.searchsorted(d.t, d.t_vis)
         b_true, n_true = d.bearing, d.normal
-        b_img, n_img = _vision(cam, pad, d, True, rng)
+        b_img, n_img, bc_img, nc_img = _vision(cam, pad, d, True, rng)
         rng_v = np.linalg.norm(d.xi[k] + np.asarray(P_BC), axis=1)
         eb = np.degrees(np.arccos(np.clip(np.sum(b_img * b_true, axis=1), -1, 1)))
         en = np.degrees(np.arccos(np.clip(np.sum(n_img * n_true, axis=1), -1, 1)))
@@ -104,9 +115,12 @@ def run(quick: bool, out: Path, *, runs: int | None = None, duration: float | No
         # with this deck's weak roll/pitch (eq. PE eta barely holds) a large yaw error would decay slowly
         R0 = exp_so3(rng.normal(scale=np.deg2rad(3.0), size=3)) @ d.R[0]
         xi0 = d.xi[0] + rng.normal(scale=0.5, size=3)
-        for label, bb, nn in (("images", b_img, n_img), ("ideal+noise", b_id, n_id)):
+        for label, bb, nn, cov in (("images", b_img, n_img, None), ("images+cov", b_img, n_img, (bc_img, nc_img)),
+                                   ("ideal+noise", b_id, n_id, None)):
+            # images+cov: the frames' covariances fused too (gates, Riccati update, the normal's gain)
+            kw = {} if cov is None else dict(bearing_cov=cov[0], normal_cov=cov[1])
             h = run_offline(params, d.t, d.omega_B, d.a_B, d.omega_T, d.a_T, d.t_vis, bb, nn, R0=R0, xi0=xi0,
-                            v0=np.zeros(3), record_every=20)
+                            v0=np.zeros(3), record_every=20, **kw)
             ik = np.arange(0, len(d.t), 20)
             att = np.degrees(angle(h.R[-1] @ d.R[ik[-1]].T))
             pos = float(np.linalg.norm(h.xi[-1] - d.xi[ik[-1]]))
@@ -134,7 +148,7 @@ def run(quick: bool, out: Path, *, runs: int | None = None, duration: float | No
         p95 = "-" if row["normal_err_p95_deg"] is None else f"{row['normal_err_p95_deg']:.2f} deg"
         print(f"  {lo:4.1f}-{hi:<5.1f} {row['frames']:7d} {100 * row['bearing_available']:9.0f}% {fb:>12} "
               f"{100 * row['normal_available']:9.0f}% {fn:>11} (p95 {p95})")
-    for label in ("images", "ideal+noise"):
+    for label in ("images", "images+cov", "ideal+noise"):
         a = [x["final_attitude_deg"] for x in rows if x["vision"] == label]
         p = [x["final_position_m"] for x in rows if x["vision"] == label]
         print(f"  final errors with {label:<12}: attitude median {np.median(a):.3f} deg (max {np.max(a):.3f}), "
@@ -143,6 +157,8 @@ def run(quick: bool, out: Path, *, runs: int | None = None, duration: float | No
            "pad": "Pad.landing(1.0): DICT_4X4_50, 0.54 m centre marker, 8 nested 4.5 cm, ring of 12 x 0.1 m",
            "prior": "true normal rotated up to 5 deg, normal_prior_sigma 5 deg",
            "images": "blur 0.8 px, noise 2, motion blur 5 ms exposure, rolling shutter 30 us/row", "camera": "640x480, f=550 px, looking down",
+           "rolling_shutter_correction": "measure(..., motion=CameraMotion(v, omega_B, omega_T, 30e-6)): the measured "
+                                         "gyro rates, the true relative velocity",
            "by_range": table, "runs_detail": rows, "wall_s": wall}
     write_json(out, "vision_loop", res)
     return res
