@@ -311,3 +311,31 @@ def test_cli_writes_summary(tmp_path: Path) -> None:
     s = json.loads((out / "summary.json").read_text())
     assert s["runs"] == 1 and s["scenario"] == "tiny" and s["success_rate"] == 0.0  # 3 s cannot be enough
     assert s["outcomes"] == {"time limit": 1} and s["touchdown"]["position_error_m"] is None
+
+
+def test_image_capture_corrects_the_rolling_shutter_with_the_onboard_motion() -> None:
+    """``_image_capture`` renders with the true motion and, given the on-board motion (the estimate's v, the
+    measured rates), corrects the rolling shutter: on close, fast frames (2 m, 1.5 m/s sideways, 0.6 rad/s roll)
+    the normal is nearer the truth than uncorrected in most frames and on the median (measured, 6 frames:
+    0.20-0.35 deg against 0.39-0.95 deg; f = 201 px, so the corner noise is a larger share than at 550 px)."""
+    pytest.importorskip("cv2")
+    from relnav.landing.loop import _image_camera, _image_capture
+    from relnav.vision import true_bearing_normal
+
+    sn = _short().sensors
+    cam, pad = _image_camera(sn)
+    v, wB, wT = np.array([1.5, 0.0, 0.3]), np.array([0.6, 0.0, 0.0]), np.zeros(3)
+    e0, e1 = [], []
+    for seed in range(6):
+        rng = np.random.default_rng(seed)
+        xi = np.array([0.3, -0.2, -2.0]) + rng.normal(scale=0.1, size=3)  # pad below the camera (body z down)
+        R = np.eye(3)
+        _, eta = true_bearing_normal(cam, R, xi)
+        plain = _image_capture(cam, pad, R, xi, v, wB, wT, eta, np.random.default_rng(100 + seed), 0.02)
+        fixed = _image_capture(cam, pad, R, xi, v, wB, wT, eta, np.random.default_rng(100 + seed), 0.02,
+                               onboard=(v, wB, wT))
+        assert plain is not None and fixed is not None and plain[1] is not None and fixed[1] is not None
+        e0.append(math.degrees(math.acos(min(1.0, float(plain[1] @ eta)))))
+        e1.append(math.degrees(math.acos(min(1.0, float(fixed[1] @ eta)))))
+    assert np.median(e1) < 0.5 * np.median(e0), (e0, e1)
+    assert sum(a < b for a, b in zip(e1, e0)) >= 5, (e0, e1)
