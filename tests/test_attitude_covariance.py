@@ -31,7 +31,7 @@ def test_platform_rotation_moves_yaw_variance_into_the_tilt(axis):
     tilt block receives sigma^2 (1 - (e3 . G e3)^2) in total. Stepped at 200 Hz, exact to rounding."""
     p = ObserverParams.cascade(gyro_noise_density=0.0)
     st = core.initial_state(p, 0.0, np.eye(3), np.array([0.0, 0.0, -5.0]), np.zeros(3))
-    st = st.replace(P_att=np.diag([0.0, 0.0, 0.04]), p_tilt=np.float64(0.0))
+    st = st.replace(P_att=np.diag([0.0, 0.0, 0.04]))
     w = 0.7 * axis / np.linalg.norm(axis)
     imu = _still_imu(w)
     h, n = 0.005, 300
@@ -52,7 +52,7 @@ def test_normal_flow_joseph_form():
     p = ObserverParams.cascade(normal_noise=0.01)
     st = core.initial_state(p, 0.0, np.eye(3), np.array([0.0, 0.0, -5.0]), np.zeros(3))
     P0 = np.array([[4e-4, 1e-4, 2e-4], [1e-4, 3e-4, -1e-4], [2e-4, -1e-4, 9e-4]])
-    st = st.replace(P_att=P0, p_tilt=np.float64(3.5e-4))
+    st = st.replace(P_att=P0)
     dt = 1.0 / 30.0
     out = core.normal_update(st, p, np.array([0.0, 0.0, 1.0]), dt)
     kap = 1.0 - math.exp(-2.0 * p.k_R * dt)

@@ -64,6 +64,12 @@ def _unit(rng: np.random.Generator) -> np.ndarray:
     return u / np.linalg.norm(u)
 
 
+
+def _spd3(rng: np.random.Generator, scale: float) -> np.ndarray:
+    """A random symmetric positive definite attitude-error covariance of about ``scale`` per axis."""
+    A = rng.normal(size=(3, 3))
+    return scale * (A @ A.T / 3.0 + 0.2 * np.eye(3))
+
 def _state(p: ObserverParams, rng: np.random.Generator, R_init: bool = True, xi_init: bool = True
            ) -> core.ObserverState:
     n = p.n
@@ -75,7 +81,7 @@ def _state(p: ObserverParams, rng: np.random.Generator, R_init: bool = True, xi_
     t_n = s.t - rng.uniform(0.0, 0.3) if rng.uniform() < 0.8 else float("nan")
     return s.replace(P=P, normal_err=np.array(rng.uniform(0, 2)), b_gB=rng.normal(scale=0.01, size=3),
                      b_gT=rng.normal(scale=0.01, size=3), b_aB=rng.normal(scale=0.05, size=3),
-                     b_aT=rng.normal(scale=0.05, size=3), p_tilt=np.array(rng.uniform(1e-4, 0.3)),
+                     b_aT=rng.normal(scale=0.05, size=3), P_att=_spd3(rng, rng.uniform(1e-4, 0.3)),
                      gate=rng.integers(0, 25, size=5), ups=rng.normal(scale=0.3, size=(3, 6)),
                      t_bearing=t_b, t_normal=t_n, t0=s.t - 1.0, R_init=R_init, xi_init=xi_init)
 

@@ -54,8 +54,8 @@ def _truncate(d: Any, T: float) -> Any:
 
 def _nees_tilt(params: ObserverParams, runs: list[Any], R0: Any, xi0: Any, v0: Any, T: float,
                times: tuple[float, ...] = TILT_NEES_TIMES) -> dict[str, Any]:
-    """Tilt NEES (2 dof: the tilt angle squared over the per-axis tilt variance ``p_tilt``, which the observers keep
-    for the normal's gate but do not record over time) at the end of runs cut at ``times`` (fractions of ``T``):
+    """Tilt NEES (2 dof: the tilt angle squared over the per-axis tilt variance ``p_tilt``, the tilt block of the
+    observers' ``P_att``, which they do not record over time) at the end of runs cut at ``times`` (fractions of ``T``):
     the mean over runs at each time, the pooled mean, and the two-sided 95 % bands of an M-run average
     (``chi2(2 M) / M``) and of the pooled one (``chi2(2 M K) / (M K)``: the times are many tilt correlation times
     apart)."""

@@ -74,8 +74,8 @@ class ObserverState:
     ``(b_gB, b_gT)`` that weights the adaptation (docs/biases.md).  ``P_att`` (3x3) is the covariance of the attitude
     error ``eps`` (target frame) of the fixed-gain attitude filter: gyro noise, the platform's rotation (which turns a
     yaw error into a tilt error, eq. PE eta) and the normal's correction of the tilt; for the coupled observer its
-    yaw entry is the Riccati's ``P_theta theta`` after each bearing.  ``p_tilt`` is its tilt block's variance per
-    axis, ``(P_att[0, 0] + P_att[1, 1]) / 2``, used by the normal's gate and the gyro-bias adaptation; ``gate``
+    yaw entry is the Riccati's ``P_theta theta`` after each bearing.  :attr:`p_tilt` (derived) is its tilt block's
+    variance per axis, used by the normal's gate and the gyro-bias adaptation; ``gate``
     counts, per batch member, (bearing outliers, normal outliers, flipped normals, consecutive bearing rejections,
     consecutive normal rejections).  ``nis_bearing``/``nis_normal`` are the
     normalised innovation squares (2 dof, against the sensor noise) of the last bearing/normal update (NaN before
@@ -95,7 +95,6 @@ class ObserverState:
     b_gT: Array = _f((3,))
     b_aB: Array = _f((3,))
     b_aT: Array = _f((3,))
-    p_tilt: Array = _f(())
     P_att: Array = _f((3, 3))
     gate: Array = _f((5,), "i8")
     ups: Array = _f((3, 6))
@@ -111,6 +110,11 @@ class ObserverState:
     @property
     def batch_shape(self) -> tuple[int, ...]:
         return self.xi.shape[:-1]
+
+    @property
+    def p_tilt(self) -> Array:
+        """Per-axis variance of the tilt error: the tilt block of :attr:`P_att` (:func:`tilt_variance`)."""
+        return tilt_variance(self.P_att)
 
     def replace(self, **kw: object) -> "ObserverState":
         return dataclasses.replace(self, **kw)
@@ -129,8 +133,7 @@ def initial_state(params: ObserverParams, t0: float, R0: Array | None = None, xi
     z3 = np.zeros(batch_shape + (3,))
     return ObserverState(t=float(t0), R=R, xi=xi, v=v, P=P, normal_err=np.ones(batch_shape), t0=float(t0),
                          b_gB=z3, b_gT=z3.copy(), b_aB=z3.copy(), b_aT=z3.copy(),
-                         p_tilt=np.full(batch_shape, 0.25), P_att=np.broadcast_to(0.25 * np.eye(3),
-                                                                                  batch_shape + (3, 3)).copy(),
+                         P_att=np.broadcast_to(0.25 * np.eye(3), batch_shape + (3, 3)).copy(),
                          gate=np.zeros(batch_shape + (5,), dtype=np.int64),
                          ups=np.zeros(batch_shape + (3, 6)),
                          P_bg=np.broadcast_to(params.p0_bg * np.eye(6), batch_shape + (6, 6)).copy(),
@@ -272,7 +275,6 @@ def propagate(state: ObserverState, params: ObserverParams, t1: float, imu0: Imu
     # attitude-error covariance: eps(t + h) = Gamma_T^T eps(t) + gyro noise (the transport that makes the yaw
     # observable under PE eta also moves its variance into the tilt)
     P_att = _sym(_T(GT) @ state.P_att @ GT) + params.gyro_noise_density ** 2 * h * np.eye(3)
-    p_tilt = tilt_variance(P_att)
     extra = {}
     if params.estimate_bias:
         # sensitivity of the attitude error eps (R_tilde ~ I + eps^x, target frame) to the gyro-bias errors:
@@ -283,7 +285,7 @@ def propagate(state: ObserverState, params: ObserverParams, t1: float, imu0: Imu
         ups[..., 2, :] *= np.exp(-params.ups_leak * h)  # bounded yaw row (docs/biases.md)
         extra["ups"] = ups
         extra.update(gyro_bias_model(state, params, h))
-    return state.replace(t=float(t1), R=R1, xi=xi1, v=v1, P=P1, p_tilt=p_tilt, P_att=P_att, **extra)
+    return state.replace(t=float(t1), R=R1, xi=xi1, v=v1, P=P1, P_att=P_att, **extra)
 
 
 def tilt_variance(P_att: Array) -> Array:
@@ -419,7 +421,6 @@ def normal_update(state: ObserverState, params: ObserverParams, eta: Array, dt: 
     m = np.array([1.0, 1.0, 0.0])
     Mv = 1.0 - kappa * m
     P_att = _sym(state.P_att * Mv[:, None] * Mv[None, :] + (kappa * kappa * nv) * np.diag(m))
-    p_tilt = tilt_variance(P_att)
     gate = state.gate
     accept = np.ones(state.batch_shape, dtype=bool)
 
@@ -445,10 +446,8 @@ def normal_update(state: ObserverState, params: ObserverParams, eta: Array, dt: 
         reset[..., :, 0:2] = 0.0
         reset[..., 0, 0] = reset[..., 1, 1] = 0.25
         P_att = _where(force, reset, P_att)
-        p_tilt = np.where(force, 0.25, p_tilt)
     out = dict(R=_where(accept, R1, R), normal_err=np.where(accept, nerr, state.normal_err),
-               p_tilt=np.where(accept, p_tilt, state.p_tilt), P_att=_where(accept, P_att, state.P_att), gate=gate,
-               nis_normal=nis_n)
+               P_att=_where(accept, P_att, state.P_att), gate=gate, nis_normal=nis_n)
     if params.estimate_bias:
         out.update(gyro_bias_update(state, params, s_inn, var, accept, out["R"], f2))
     return state.replace(**out)

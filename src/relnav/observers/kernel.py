@@ -234,7 +234,6 @@ def propagate(s, p, t1, imu0, imu1, w):  # noqa: ANN001, ANN201
             Pa[i, j] = a
             Pa[j, i] = a
         Pa[i, i] += qh
-    s.p_tilt = 0.5 * (Pa[0, 0] + Pa[1, 1])
     if p.estimate_bias:  # sensitivity of the attitude error to the gyro-bias errors
         GT, ups, ups1 = w.GT, s.ups, w.ups1
         if p.ups_transport_shrink:  # tilt part of the platform rate shrunk (core.transport_rotation)
@@ -385,7 +384,7 @@ def normal_update(s, p, eta, dt, w, nvar=math.nan):  # noqa: ANN001, ANN201
     mm3(M1, R, R1)  # flowed attitude
     nerr_new = 1.0 - r2
     f2 = math.exp(-4.0 * k_R * dt)
-    var = s.p_tilt + nn2
+    var = 0.5 * (s.P_att[0, 0] + s.P_att[1, 1]) + nn2  # core.ObserverState.p_tilt + the normal's noise
     s.nis_normal = th0 * th0 / var
     accept = True
     force = False
@@ -407,7 +406,6 @@ def normal_update(s, p, eta, dt, w, nvar=math.nan):  # noqa: ANN001, ANN201
             for i in range(3):
                 Pa[0, i] = Pa[i, 0] = Pa[1, i] = Pa[i, 1] = 0.0
             Pa[0, 0] = Pa[1, 1] = 0.25
-        s.p_tilt = 0.5 * (Pa[0, 0] + Pa[1, 1])
     if p.estimate_bias:
         _gyro_bias_adapt(s, p, w, dt, accept, f2, var)
 

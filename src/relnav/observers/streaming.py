@@ -31,7 +31,7 @@ import numpy as np
 
 from ..errors import InputError
 from . import kernel
-from .core import ObserverState, initial_state
+from .core import ObserverState, initial_state, tilt_variance
 from .layout import STATE_DTYPE, pack_params, pack_states, unpack_states
 from .params import ObserverParams
 from .validation import MAX_RATE, MAX_SPECIFIC_FORCE, imu_vec, real, unit_vector, vec3
@@ -308,7 +308,6 @@ class StreamingObserver:
         last = self._snaps[-1].post.copy()
         n = self.params.n
         last[0]["P"][:n, :n] += self.params.P0
-        last[0]["p_tilt"] = last[0]["p_tilt"] + 0.25
         last[0]["P_att"] = last[0]["P_att"] + 0.25 * np.eye(3)
         last[0]["t_bearing"] = last[0]["t_normal"] = math.nan
         self.flush()
@@ -804,7 +803,7 @@ class StreamingObserver:
         if r is not None:
             Pxx = r["P"][:3, :3]
             sig_p = math.sqrt(max(Pxx[0, 0], Pxx[1, 1], Pxx[2, 2]))
-            sig_t = math.sqrt(float(r["p_tilt"]))
+            sig_t = math.sqrt(float(tilt_variance(r["P_att"])))
             nis_n = float(r["nis_normal"])
             # initialised, a recent bearing, uncertainties under their bounds, and the last normal consistent
             # with the estimate (a 180-deg attitude error is a fixed point of the filter with a small p_tilt)

@@ -34,6 +34,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ..lie import exp_so3
 from ._util import InputError, angle_between, cv2, unit
 from .camera import Camera
 from .pad import Pad
@@ -704,18 +705,6 @@ def measure(
 ROLLING_SHUTTER_ITERATIONS = 1
 
 
-def _exp_batch(w: np.ndarray) -> np.ndarray:
-    """Rodrigues' formula for (N, 3) rotation vectors -> (N, 3, 3)."""
-    th = np.linalg.norm(w, axis=1)
-    small = th < 1e-12
-    k = w / np.where(small, 1.0, th)[:, None]
-    K = np.zeros((len(w), 3, 3))
-    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
-    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = k[:, 2], -k[:, 1], k[:, 0]
-    s, c = np.where(small, 0.0, np.sin(th)), np.where(small, 1.0, np.cos(th))
-    return np.eye(3) + s[:, None, None] * K + (1.0 - c)[:, None, None] * (K @ K)
-
-
 def _rolling_shutter_correct(cam: Camera, pad: Pad, uv: np.ndarray, id_arr: np.ndarray, R_CT: np.ndarray,
                              t: np.ndarray, motion: CameraMotion) -> tuple[np.ndarray, float]:
     """``uv`` moved to the reference row's time: ``uv - (pi(X_C(tau_i)) - pi(X_C(0)))`` for each landmark ``i`` of
@@ -733,7 +722,7 @@ def _rolling_shutter_correct(cam: Camera, pad: Pad, uv: np.ndarray, id_arr: np.n
     R = (cam.R_BC @ R_CT).T  # B -> T
     xi = -(cam.R_BC @ t) - cam.p_BC
     v, wB, wT = (np.asarray(x) for x in (motion.v, motion.omega_B, motion.omega_T))
-    R_tau = _exp_batch(-tau[:, None] * wT) @ R @ _exp_batch(tau[:, None] * wB)  # (N, 3, 3)
+    R_tau = exp_so3(-tau[:, None] * wT) @ R @ exp_so3(tau[:, None] * wB)  # (N, 3, 3)
     xi_tau = xi + tau[:, None] * (v - np.cross(wB, xi))
     # X_C = R_BC^T (R^T X_T - xi - p_BC), at each landmark's own time and at the reference time
     Xb = np.einsum("nji,nj->ni", R_tau, X) - xi_tau - cam.p_BC
