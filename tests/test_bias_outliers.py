@@ -77,9 +77,8 @@ def test_bias_acceptance_attitude():
     print(f"\n[issue5 bias acceptance, mean over 55-60 s] estimate_bias=True: att {att_on:.3f} deg, pos {pos_on:.3f} m;"
           f" False: att {att_off:.3f} deg, pos {pos_off:.3f} m; b_gB {np.round(f.b_gB / DEG, 3)} deg/s "
           f"b_gT {np.round(f.b_gT / DEG, 3)} deg/s b_aB {np.round(f.b_aB, 3)} b_aT {np.round(f.b_aT, 3)} m/s^2")
-    # measured: 0.096 deg with (0.087 before the shrunk transport, 0.224 before issue 11), 0.728 deg without
-    # (seed 0); position 1.16 m with,
-    # 0.41 m without (xfail below)
+    # measured: 0.101 deg with (0.087 before the shrunk transport, 0.224 before issue 11), 0.728 deg without
+    # (seed 0); position 1.11 m with, 0.41 m without (xfail below)
     assert att_on < 0.5
     assert att_on < 0.6 * att_off
     # the gyro biases are recovered to ~0.05 deg/s; b_aT and the x, z components of b_aB to ~0.02 m/s^2
@@ -89,9 +88,10 @@ def test_bias_acceptance_attitude():
     assert abs(f.b_aB[0] - A_B[0]) < 0.05 and abs(f.b_aB[2] - A_B[2]) < 0.05
 
 
-@pytest.mark.xfail(strict=True, reason="issue 5 asks for < 10 cm; re-measured after issue 11: 1.16 m with the "
-                   "paper's gains (0.41 m with estimate_bias=False; attitude 0.10 deg against 0.73) and 0.32 m with "
-                   "tuned_gains (bias-compensated bearing update; 0.08-0.32 m over seeds 0-3). On "
+@pytest.mark.xfail(strict=True, reason="issue 5 asks for < 10 cm; re-measured after issue 11: 1.11 m with the "
+                   "paper's gains (1.01-1.14 m over seeds 0-3; 0.41 m with estimate_bias=False; attitude 0.10 deg "
+                   "against 0.73) and 0.47 m with tuned_gains (bias-compensated bearing update; 0.33-0.47 m over "
+                   "seeds 0-3). On "
                    "paper-cascade the relative specific force a_B - R^T a_T is constant in the UAV frame (steady "
                    "circle, platform fixed in space), so a constant b_aB along it trades against the range: "
                    "(xi, v, b_aB) -> (l xi, l v, b_aB + (l-1) a_rel) leaves the bearings unchanged; the body-y "
@@ -290,20 +290,27 @@ def test_long_run_range_holds_with_the_compensated_bearing():
     assert rms(last) > 2.0  # the paper's uncompensated form: the drift this guards against (measured 4.1 m)
 
 
-def _level_static_yaw(shrink: bool, seed: int) -> tuple[float, float, float]:
+def _level_static_yaw(seed: int, *, shrink: bool = True, gate: bool = True, tuned: str | None = None,
+                      observer: str = "cascade") -> tuple[float, float, float]:
     """level-static, 300 s, gyro noise and constant turn-on biases (no random walk, so the truth is a constant
     rate): (slope of the yaw error over 60-300 s, the run's relative yaw-rate bias e3^T(R b_gB - b_gT) there
-    [deg/min], the estimate of that combination at the end [deg/s])."""
+    [deg/min], the estimate of that combination at the end [deg/s]).  ``tuned``: ``relnav.tuned_gains`` of that
+    observer for these sensors instead of the paper's gains."""
     g_b, g_t = (0.3 * DEG, -0.4 * DEG, 0.4 * DEG), (-0.5 * DEG, 0.3 * DEG, 0.5 * DEG)
+    g_d, a_d = 0.014 * DEG, 175e-6 * 9.81
 
     def imu(b):
-        return ImuNoise(gyro_density=0.014 * DEG, accel_density=175e-6 * 9.81, gyro_bias=b)
+        return ImuNoise(gyro_density=g_d, accel_density=a_d, gyro_bias=b)
 
     sc = _scenario("level-static", duration=300.0, uav_imu=imu(g_b), target_imu=imu(g_t), bearing_noise=0.005,
                    normal_noise=0.005)
     d = sc.simulate(seed)
-    h = _run(d, ObserverParams.cascade(estimate_bias=True, ups_transport_shrink=shrink), d.R[0], d.xi[0], d.v[0],
-             every=20)
+    kw: dict = dict(estimate_bias=True, ups_transport_shrink=shrink, bias_excitation_gate=gate)
+    if tuned:
+        kw.update(tuned_gains(tuned, gyro_noise=g_d, accel_noise=a_d, bearing_noise=0.005, normal_noise=0.005,
+                              vision_rate=sc.sensors.vision_rate))
+    make = ObserverParams.coupled_default if observer == "coupled" else ObserverParams.cascade
+    h = _run(d, make(**kw), d.R[0], d.xi[0], d.v[0], every=20)
     R = d.R[::20][: len(h.t)]
     E = h.R @ np.swapaxes(R, -1, -2)
     yaw = np.arctan2(E[:, 1, 0] - E[:, 0, 1], E[:, 0, 0] + E[:, 1, 1])  # twist about e3 (the tilt is < 0.2 deg)
@@ -320,15 +327,34 @@ def test_unobservable_yaw_rate_bias_stays_at_its_prior():
     not observable from the normal (docs/biases.md), so the estimator must leave it at its prior and the yaw must
     drift at exactly that bias (-6 deg/min here).  The transport of Upsilon by the *estimated* platform rate (whose
     tilt part is the target's unobservable gyro-bias error, ~0.3 deg/s here) used to make it look observable;
-    with the shrunk transport (``ups_transport_shrink``) the estimate stays within 0.02 deg/s of zero (measured
-    seeds 0-3: 0.001-0.005) and the yaw drift within 1 deg/min of the bias (0.0-0.5).  Without it the estimate
-    wanders (measured 0.01-0.08 deg/s, drift errors up to 5 deg/min)."""
+    with the shrunk transport (``ups_transport_shrink``) and the excitation gate (``bias_excitation_gate``) the
+    estimate stays within 0.02 deg/s of zero (measured seeds 0-3: 0.000-0.002) and the yaw drift within 1 deg/min
+    of the bias (0.00-0.16; either alone, seed 0: 0.06 with the gate, 0.21 with the shrink).  With neither the
+    estimate wanders (seed 0: 0.077 deg/s, drift 2.7 deg/min off)."""
     for seed in (0, 1, 2):
-        slope, true, est = _level_static_yaw(True, seed)
+        slope, true, est = _level_static_yaw(seed)
         assert abs(est) < 0.02, (seed, est)
         assert abs(slope - true) < 1.0, (seed, slope, true)
-    slope, true, est = _level_static_yaw(False, 0)
+    slope, true, est = _level_static_yaw(0, shrink=False, gate=False)
     assert abs(est) > 0.04 and abs(slope - true) > 2.0, (est, slope, true)  # the channel this guards against
+
+
+@pytest.mark.parametrize("observer", ["cascade", "coupled"])
+def test_excitation_gate_keeps_unobservable_yaw_rate_bias_with_tuned_gains(observer):
+    """Issue 11 items 1 and 6 with ``relnav.tuned_gains`` (a small declared normal noise, so each normal carries
+    ~16 times the paper gains' information): the spurious second-order regressors that remain with the shrunk
+    transport alone (the tilt error of ``R_hat`` in ``[R_hat, -I]``, gyro noise in the transport) are then enough
+    for the Kalman gain to move the unexcited combinations, and the yaw drifts at a rate unrelated to the bias.
+    ``bias_excitation_gate`` projects the gain off the directions the motion does not excite; the estimate then
+    stays at its prior and the yaw drifts at the run's own bias.  Measured on seeds 0-3: the estimate within
+    0.002 deg/s of zero, the drift 0.03-0.16 (cascade) and 0.15-1.25 deg/min (coupled) off the bias; without the
+    gate the estimate reaches 0.10-0.45 deg/s and the drift is 5.8-17.8 deg/min off.  Bounds: 0.02 deg/s and
+    2 deg/min; more than 3 deg/min without the gate (seed 0: 8.0 and 12.5)."""
+    slope, true, est = _level_static_yaw(0, tuned=observer, observer=observer)
+    assert abs(est) < 0.02, (est, slope, true)
+    assert abs(slope - true) < 2.0, (slope, true, est)
+    slope, true, est = _level_static_yaw(0, tuned=observer, observer=observer, gate=False)
+    assert abs(slope - true) > 3.0, (slope, true, est)  # the failure this guards against
 
 
 # ------------------------------------------------------------------------------------------- outliers

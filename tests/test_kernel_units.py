@@ -256,7 +256,8 @@ PERTURB = {"coupled": False, "k_R": 1.7, "D": 80.0, "p0_xi": 3.0, "p0_v": 1.1, "
            "s_v": 0.08, "s_theta": 0.02, "gamma_rule": False, "gamma_floor": 0.3, "init_range": 9.0,
            "max_vision_dt": 0.05, "max_imu_gap": 1e-4, "p_BC": (0.0, 0.0, 0.3), "estimate_bias": False,
            "p0_bg": 1e-3, "s_bg": 1e-4, "ups_leak": 2.0, "p0_ba": 0.3, "s_ba": 0.01, "bearing_noise": 0.01, "linearize_deg": 0.5,
-           "bearing_bias_compensation": False, "ups_transport_shrink": False,
+           "bearing_bias_compensation": False, "ups_transport_shrink": False, "bias_excitation_gate": False,
+           "bias_excitation_tau": 0.05,
            "gating": False, "gate_chi2": 3.0, "gate_reacquire": 2, "gate_bearing_noise": 0.001,
            "normal_noise": 0.002, "gyro_noise_density": 0.2, "range_sigma": 0.5, "range_gate_chi2": 0.5}
 

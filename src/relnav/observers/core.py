@@ -71,7 +71,9 @@ class ObserverState:
     ``b_gB``/``b_gT`` (gyro) and ``b_aB``/``b_aT`` (accelerometer) are the bias estimates of both IMUs in their
     own frames (zero unless ``estimate_bias``); ``ups`` (3x6) is the sensitivity of the attitude error to the
     gyro-bias errors used to adapt them and ``P_bg`` (6x6) the covariance of the gyro-bias errors
-    ``(b_gB, b_gT)`` that weights the adaptation (docs/biases.md).  ``P_att`` (3x3) is the covariance of the attitude
+    ``(b_gB, b_gT)`` that weights the adaptation (docs/biases.md); ``w_exc`` (3x3) holds the low-passed
+    bias-corrected platform rate ``w_T``, relative rate ``R_hat w_B - w_T`` and platform specific force ``a_T``
+    (all in T) that decide which gyro-bias combinations the motion excites (:func:`bias_excitation`).  ``P_att`` (3x3) is the covariance of the attitude
     error ``eps`` (target frame) of the fixed-gain attitude filter: gyro noise, the platform's rotation (which turns a
     yaw error into a tilt error, eq. PE eta) and the normal's correction of the tilt; for the coupled observer its
     yaw entry is the Riccati's ``P_theta theta`` after each bearing.  :attr:`p_tilt` (derived) is its tilt block's
@@ -99,6 +101,7 @@ class ObserverState:
     gate: Array = _f((5,), "i8")
     ups: Array = _f((3, 6))
     P_bg: Array = _f((6, 6))
+    w_exc: Array = _f((3, 3))
     t_bearing: float = _f((), default=float("nan"))
     t_normal: float = _f((), default=float("nan"))
     R_init: bool = _f((), "?", default=True)
@@ -137,6 +140,7 @@ def initial_state(params: ObserverParams, t0: float, R0: Array | None = None, xi
                          gate=np.zeros(batch_shape + (5,), dtype=np.int64),
                          ups=np.zeros(batch_shape + (3, 6)),
                          P_bg=np.broadcast_to(params.p0_bg * np.eye(6), batch_shape + (6, 6)).copy(),
+                         w_exc=np.zeros(batch_shape + (3, 3)),
                          R_init=R0 is not None, xi_init=xi0 is not None,
                          nis_bearing=np.full(batch_shape, np.nan), nis_normal=np.full(batch_shape, np.nan),
                          nis_range=np.full(batch_shape, np.nan))
@@ -285,6 +289,12 @@ def propagate(state: ObserverState, params: ObserverParams, t1: float, imu0: Imu
         ups[..., 2, :] *= np.exp(-params.ups_leak * h)  # bounded yaw row (docs/biases.md)
         extra["ups"] = ups
         extra.update(gyro_bias_model(state, params, h))
+        # low-passed rates for the excitation weights (bias_excitation): white gyro noise averages out of them
+        wT = 0.5 * (imu0.omega_T + imu1.omega_T)
+        wr = _mv(state.R, 0.5 * (imu0.omega_B + imu1.omega_B)) - wT
+        a = -np.expm1(-h / params.bias_excitation_tau)
+        aT = 0.5 * (imu0.a_T + imu1.a_T)
+        extra["w_exc"] = state.w_exc + a * (np.stack([wT, wr, aT], axis=-2) - state.w_exc)
     return state.replace(t=float(t1), R=R1, xi=xi1, v=v1, P=P1, P_att=P_att, **extra)
 
 
@@ -318,7 +328,9 @@ def gyro_bias_model(state: ObserverState, params: ObserverParams, h: float) -> d
     """Gauss-Markov model of the gyro biases over ``h``: ``b_dot = -b/tau + w``, ``tau = 2 p0_bg / s_bg``, so the
     random-walk density is ``s_bg`` and the stationary variance ``p0_bg``.  ``P_bg <- f^2 P_bg + (1 - f^2) p0_bg I``
     and ``b <- f b`` with ``f = exp(-h / tau)``: ``P_bg`` stays bounded by ``max(P_bg(0), p0_bg I)`` whatever the
-    excitation (the measurement update only decreases it)."""
+    excitation as long as the measurement update only decreases it, which the Kalman update does; the gated one
+    (``bias_excitation_gate``, a Schmidt-Kalman "consider" update) keeps the unexcited directions' variance and
+    can move some between correlated excited directions (docs/biases.md)."""
     f2 = np.exp(-h * params.s_bg / params.p0_bg)
     f = np.sqrt(f2)
     return dict(P_bg=f2 * state.P_bg + (1.0 - f2) * params.p0_bg * np.eye(6), b_gB=f * state.b_gB,
@@ -472,12 +484,58 @@ def gyro_bias_update(state: ObserverState, params: ObserverParams, s_inn: Array,
     vb = np.maximum(var, 1e-12)[..., None, None]  # floor: a noise-free normal with a converged tilt
     S = H @ P @ Ht + vb * np.eye(3)
     K = _T(np.linalg.solve(S, H @ P))  # S symmetric
+    if params.bias_excitation_gate:
+        K = excitation_projector(state.w_exc, R, params) @ K
     db = accept[..., None] * _mv(K, s_inn)
     IKH = np.eye(6) - K @ H
     P1 = _sym(IKH @ P @ _T(IKH) + vb * (K @ _T(K)))
     shrink = np.eye(3) - (1.0 - np.sqrt(f2)) * Pi  # the proportional part contracts the tilt part of eps
     return dict(b_gB=state.b_gB + db[..., 0:3], b_gT=state.b_gT + db[..., 3:6], R=exp_so3(-_mv(ups, db)) @ R,
                 ups=_where(accept, shrink @ ups, ups), P_bg=_where(accept, P1, P))
+
+
+def bias_excitation(w_exc: Array, params: ObserverParams) -> Array:
+    """Excitation weights ``(c_yaw, c_tilt_null, c_yaw_null)`` in [0, 1] of the gyro-bias directions that the
+    normal sees only through motion (docs/biases.md), from the low-passed ``w_exc`` = (platform rate ``w_T``,
+    relative rate ``w_r = R_hat w_B - w_T``, platform specific force ``a_T``, all in T).  Each is a Wiener
+    weight ``|x|^2 / (|x|^2 + var)`` with ``var`` the prior variance of the error of ``x`` (as in
+    :func:`transport_rotation`):
+
+    * ``c_yaw``: the relative yaw-rate bias ``(eta_B, -e3)``, revealed by the platform's tilt rotation ``w_T,xy``
+      (which turns a yaw error into tilt, eq. PE eta; ``var = p0_bg``) and, for the coupled observer, by the
+      platform's horizontal specific force ``a_T,xy``, from which it estimates the yaw (Assumption 1;
+      ``var = 2 p0_ba``, the accelerometer-bias prior): ``c_yaw = 1 - (1 - c_rot)(1 - c_acc)``;
+    * ``c_tilt_null``: ``(eta_B, e3)``, in the null space of ``[R_hat, -I]`` (no effect on the attitude error at
+      all while the relative attitude is still), revealed by the relative tilt rotation ``w_r,xy``;
+      ``var = 2 p0_bg``;
+    * ``c_yaw_null``: ``(R_hat^T e_k, e_k)``, k = 1, 2, the rest of that null space, revealed by the relative
+      yaw rotation ``w_r,z``; ``var = 2 p0_bg``."""
+    wT, wr, aT = w_exc[..., 0, :], w_exc[..., 1, :], w_exc[..., 2, :]
+    q = np.stack([wT[..., 0] ** 2 + wT[..., 1] ** 2, wr[..., 0] ** 2 + wr[..., 1] ** 2, wr[..., 2] ** 2], axis=-1)
+    c = q / (q + np.array([1.0, 2.0, 2.0]) * params.p0_bg)
+    if params.coupled:
+        qa = aT[..., 0] ** 2 + aT[..., 1] ** 2
+        c_acc = qa / (qa + 2.0 * params.p0_ba)
+        c[..., 0] = 1.0 - (1.0 - c[..., 0]) * (1.0 - c_acc)
+    return c
+
+
+def excitation_projector(w_exc: Array, R: Array, params: ObserverParams) -> Array:
+    """``M = I6 - sum_k (1 - c_k) d_k d_k^T`` (symmetric, 6x6) over the orthonormal directions ``d_k`` of
+    :func:`bias_excitation` (built from ``R_hat``): the gyro-bias gain ``K`` is replaced by ``M K``, so a direction
+    the motion does not excite is not adapted.  Any gain keeps the Joseph-form ``P_bg`` an honest covariance;
+    projecting the *gain* rather than ``H`` keeps an unexcited direction fixed whatever correlations ``P_bg`` has
+    built up (projecting ``H`` does not: ``K`` also acts through ``P_bg``'s cross terms)."""
+    c = bias_excitation(w_exc, params)
+    e = np.broadcast_to(np.eye(3), R.shape)  # rows e_k, batched like R
+    # (R_hat^T e_k in B, +-e_k in T) / sqrt 2; R_hat^T e_k is the k-th row of R_hat
+    dirs = [(R[..., 2, :], -e[..., 2, :], c[..., 0]), (R[..., 2, :], e[..., 2, :], c[..., 1]),
+            (R[..., 0, :], e[..., 0, :], c[..., 2]), (R[..., 1, :], e[..., 1, :], c[..., 2])]
+    M = np.broadcast_to(np.eye(6), R.shape[:-2] + (6, 6)).copy()
+    for dB, dT, ck in dirs:
+        d = np.concatenate([dB, dT], axis=-1) / np.sqrt(2.0)
+        M = M - (1.0 - ck)[..., None, None] * (d[..., :, None] * d[..., None, :])
+    return M
 
 
 #: the pseudo-linear bias compensation of :func:`bearing_update` applies within this angle of the predicted
@@ -700,7 +758,9 @@ class Biases:
     """IMU bias estimates in each IMU's own frame with their standard deviations (zeros/NaN without
     ``estimate_bias``): gyro biases ``b_gB``, ``b_gT`` [rad/s] (from ``P_bg``), accelerometer biases ``b_aB``,
     ``b_aT`` [m/s^2] (from the Riccati matrix ``P``).  ``observable_gB``/``observable_gT`` say per axis whether the
-    data have taught the estimate anything: its standard deviation is below half the prior's ``sqrt(p0_bg)``."""
+    data have taught the estimate anything: its standard deviation is below half the prior's ``sqrt(p0_bg)``.
+    ``excitation`` (``estimate_bias`` only) is :func:`bias_excitation` now: how far the motion currently excites the
+    combinations it alone reveals (0: that combination is not being adapted)."""
 
     b_gB: Array
     b_gT: Array
@@ -712,6 +772,7 @@ class Biases:
     sd_aT: Array
     observable_gB: Array
     observable_gT: Array
+    excitation: Array | None = None
 
 
 def biases_from_state(state: "ObserverState | np.void | Array", params: ObserverParams) -> Biases:
@@ -736,4 +797,4 @@ def biases_from_state(state: "ObserverState | np.void | Array", params: Observer
     sd_a = np.sqrt(np.maximum(np.diagonal(P)[i:i + 6], 0.0))
     obs = sd_g < 0.5 * np.sqrt(params.p0_bg)
     return Biases(get("b_gB"), get("b_gT"), get("b_aB"), get("b_aT"), sd_g[0:3], sd_g[3:6], sd_a[0:3], sd_a[3:6],
-                  obs[0:3], obs[3:6])
+                  obs[0:3], obs[3:6], bias_excitation(get("w_exc"), params))

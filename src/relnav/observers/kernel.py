@@ -255,6 +255,17 @@ def propagate(s, p, t1, imu0, imu1, w):  # noqa: ANN001, ANN201
         for j in range(6):
             ups[2, j] *= leak
         _gyro_bias_model(s, p, h)
+        # low-passed platform and relative rates of the excitation weights (core.propagate, core.bias_excitation)
+        a = -math.expm1(-h / p.bias_excitation_tau)
+        we = s.w_exc
+        for i in range(3):
+            wTi = 0.5 * (u0[2, i] + u1[2, i])
+            wri = -wTi
+            for k in range(3):
+                wri += R[i, k] * 0.5 * (u0[0, k] + u1[0, k])
+            we[0, i] += a * (wTi - we[0, i])
+            we[1, i] += a * (wri - we[1, i])
+            we[2, i] += a * (0.5 * (u0[3, i] + u1[3, i]) - we[2, i])
     mtv3(GB, w.X, xi)
     mtv3(GB, w.V, v)
     copy3x3(w.R1, R)
@@ -308,6 +319,38 @@ def _normal_gate(s, p, eta, var):  # noqa: ANN001, ANN202
 
 
 @njit(cache=True, error_model="numpy")
+def _excitation_project(s, p, KT, d):  # noqa: ANN001, ANN202
+    """``K <- M K`` (:func:`.core.excitation_projector`): ``K^T <- K^T - sum_k (1 - c_k) (K^T d_k) d_k^T`` over the
+    four directions ``d_k = (R_hat^T e_j, +-e_j) / sqrt 2`` with the weights of :func:`.core.bias_excitation`."""
+    we, R = s.w_exc, s.R
+    qT = we[0, 0] * we[0, 0] + we[0, 1] * we[0, 1]
+    qxy = we[1, 0] * we[1, 0] + we[1, 1] * we[1, 1]
+    qz = we[1, 2] * we[1, 2]
+    r = 1.0 / math.sqrt(2.0)
+    for k in range(4):
+        row = 2 if k < 2 else k - 2  # R_hat^T e_row is R_hat's row
+        if k == 0:
+            c, sg = qT / (qT + p.p0_bg), -1.0
+            if p.coupled:  # the coupled observer also sees the yaw through the platform's horizontal force
+                qa = we[2, 0] * we[2, 0] + we[2, 1] * we[2, 1]
+                c = 1.0 - (1.0 - c) * (1.0 - qa / (qa + 2.0 * p.p0_ba))
+        elif k == 1:
+            c, sg = qxy / (qxy + 2.0 * p.p0_bg), 1.0
+        else:
+            c, sg = qz / (qz + 2.0 * p.p0_bg), 1.0
+        for j in range(3):
+            d[j] = r * R[row, j]
+            d[3 + j] = r * sg if j == row else 0.0
+        g = 1.0 - c
+        for i in range(3):
+            acc = 0.0
+            for j in range(6):
+                acc += KT[i, j] * d[j]
+            for j in range(6):
+                KT[i, j] -= g * acc * d[j]
+
+
+@njit(cache=True, error_model="numpy")
 def _gyro_bias_adapt(s, p, w, dt, accept, f2, var):  # noqa: ANN001, ANN202
     """Covariance-weighted gyro-bias step of :func:`.core.gyro_bias_update`: ``H = -pi_e3 Ups``,
     ``K = P_bg H^T (H P_bg H^T + var I)^-1``, ``db = K s``, Joseph form, ``R <- exp(-(Ups db)^x) R``."""
@@ -330,6 +373,8 @@ def _gyro_bias_adapt(s, p, w, dt, accept, f2, var):  # noqa: ANN001, ANN202
                 acc += KT[i, k] * H[j, k]
             Sb[i, j] = acc + (vb if i == j else 0.0)
     solve(Sb, 3, KT, 6)
+    if p.bias_excitation_gate:
+        _excitation_project(s, p, KT, w.db)
     fac = 1.0 if accept else 0.0
     for j in range(6):
         db[j] = fac * (KT[0, j] * s_inn[0] + KT[1, j] * s_inn[1] + KT[2, j] * s_inn[2])

@@ -24,7 +24,8 @@ MAX_IMU_GAP = 10.0
 
 
 #: the boolean fields of ObserverParams
-_FLAGS = ("coupled", "gamma_rule", "estimate_bias", "gating", "bearing_bias_compensation", "ups_transport_shrink")
+_FLAGS = ("coupled", "gamma_rule", "estimate_bias", "gating", "bearing_bias_compensation", "ups_transport_shrink",
+          "bias_excitation_gate")
 
 
 @dataclass(frozen=True)
@@ -73,6 +74,13 @@ class ObserverParams:
     #: tilt rotation below the gyro-bias prior is indistinguishable from a bias error and must not make the
     #: relative yaw-rate bias look observable (docs/biases.md)
     ups_transport_shrink: bool = True
+    #: adapt a gyro-bias combination only as far as the motion excites it (docs/biases.md): the gain's components
+    #: along the relative yaw-rate bias (seen only through the platform's tilt rotation) and along the null space
+    #: of ``[R_hat, -I]`` (seen only through the relative rotation) are weighted by ``|w|^2 / (|w|^2 + prior)`` of
+    #: the low-passed rates that reveal them
+    bias_excitation_gate: bool = True
+    #: time constant of those low-passed rates [s]
+    bias_excitation_tau: float = 1.0
     #: initial covariance and random-walk density of the accelerometer-bias states [(m/s^2)^2, (m/s^2)^2/s]
     p0_ba: float = 0.05
     s_ba: float = 1e-6
@@ -123,7 +131,8 @@ class ObserverParams:
                 object.__setattr__(self, f.name, int(val))
             else:
                 object.__setattr__(self, f.name, fval)  # numpy scalars become plain floats
-        positive = ("k_R", "D", "p0_xi", "p0_v", "p0_theta", "init_range", "max_vision_dt", "max_imu_gap", "p0_bg")
+        positive = ("k_R", "D", "p0_xi", "p0_v", "p0_theta", "init_range", "max_vision_dt", "max_imu_gap", "p0_bg",
+                    "bias_excitation_tau")
         for name in positive:
             if getattr(self, name) <= 0:
                 raise InputError(f"must be > 0, got {getattr(self, name)!r}", where=name)

@@ -31,7 +31,7 @@ import numpy as np
 
 from ..errors import InputError
 from . import kernel
-from .core import ObserverState, initial_state, tilt_variance
+from .core import ObserverState, bias_excitation, initial_state, tilt_variance
 from .layout import STATE_DTYPE, pack_params, pack_states, unpack_states
 from .params import ObserverParams
 from .validation import MAX_RATE, MAX_SPECIFIC_FORCE, imu_vec, real, unit_vector, vec3
@@ -108,11 +108,15 @@ class Observability:
     moved enough (eq. PE pv over ``excitation_window``); ``yaw``: the coupled observer's yaw about the platform
     normal is excited (Assumption 1, or the windowed yaw Gramian above ``yaw_info_min``).  A part can be
     unobservable while its estimate is still good (a vertical final descent keeps its range estimate for a
-    while): ``valid`` is about the uncertainty, this is about the information coming in."""
+    while): ``valid`` is about the uncertainty, this is about the information coming in.  ``gyro_bias``
+    (``estimate_bias`` only): the excitation weights ``(c_yaw, c_tilt_null, c_yaw_null)`` in [0, 1] with which the
+    gyro-bias combinations that only motion reveals are being adapted (:func:`.core.bias_excitation`;
+    docs/biases.md): 0 = not observable now, left at its estimate."""
 
     tilt: bool
     range: bool | None
     yaw: bool | None
+    gyro_bias: tuple[float, float, float] | None = None
 
 
 def _time(t: Any, name: str = "t") -> float:
@@ -811,6 +815,9 @@ class StreamingObserver:
                          and sig_p <= self.valid_position_sigma and sig_t <= self.valid_tilt_sigma
                          and not (nis_n > self.params.gate_chi2))
         exc = self._margins()
+        gb = None
+        if r is not None and self.params.estimate_bias:
+            gb = tuple(float(c) for c in bias_excitation(np.asarray(r["w_exc"]), self.params))
         rng_ok = yaw_ok = None
         if exc is not None:
             rng_ok = bool(exc.pe_pv_ok)
@@ -837,7 +844,8 @@ class StreamingObserver:
             valid=valid,
             excitation=exc,
             n_vision_waited=self._n_waited,
-            observable=Observability(tilt=bool(since_n <= self.valid_timeout), range=rng_ok, yaw=yaw_ok),
+            observable=Observability(tilt=bool(since_n <= self.valid_timeout), range=rng_ok, yaw=yaw_ok,
+                                     gyro_bias=gb),
             sigma_position=sig_p,
             sigma_tilt_deg=math.degrees(sig_t),
             recoveries=self._recoveries,
