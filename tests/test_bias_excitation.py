@@ -5,11 +5,14 @@ whatever correlations ``P_bg`` carries (the Schmidt-Kalman "consider" update in 
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
 from relnav.observers import core
+from relnav.sim import scenarios
 from relnav.observers.params import ObserverParams
 
 
@@ -101,3 +104,31 @@ def test_unexcited_directions_are_neither_moved_nor_taught(seed):
         np.testing.assert_allclose(out["P_bg"], ref, rtol=1e-9, atol=1e-16)
         np.testing.assert_allclose(out["P_bg"], out["P_bg"].T, atol=1e-18)
         assert np.all(np.linalg.eigvalsh(out["P_bg"]) > 0)
+
+
+def _stream(name: str, seconds: float) -> object:
+    from relnav import CascadeObserver
+
+    sc = scenarios.get(name)
+    d = dataclasses.replace(sc, duration=seconds).simulate(0)
+    obs = CascadeObserver(estimate_bias=True, R0=d.R[0], xi0=d.xi[0], v0=d.v[0])
+    k_vis = 0
+    for k in range(len(d.t)):
+        obs.add_imu(d.t[k], d.omega_B[k], d.a_B[k], d.omega_T[k], d.a_T[k])
+        while k_vis < len(d.t_vis) and d.t_vis[k_vis] <= d.t[k]:
+            obs.add_vision(d.t_vis[k_vis], d.bearing[k_vis], d.normal[k_vis])
+            k_vis += 1
+    return obs
+
+
+def test_streaming_status_reports_the_excitation():
+    """The weights reach the user: ``status.observable.gyro_bias`` and ``biases.excitation`` agree; a level pad
+    at rest gives no yaw-rate excitation and no relative tilt rotation; the paper's rotating platform (eq. PE eta)
+    excites the yaw-rate bias."""
+    still = _stream("level-static", 8.0)
+    g = still.status.observable.gyro_bias
+    assert g is not None and len(g) == 3
+    np.testing.assert_allclose(g, still.biases.excitation, rtol=0, atol=1e-12)
+    assert g[0] < 0.05 and g[1] < 0.05, g
+    rolling = _stream("paper-cascade", 8.0)
+    assert rolling.status.observable.gyro_bias[0] > 0.5, rolling.status.observable.gyro_bias
