@@ -14,7 +14,8 @@ reading of the Riccati observer) and the attitude gain is the steady-state Kalma
   convergence, where ``gamma ~ g^2 gamma_floor`` (the §5 rule is kept: it inflates the velocity noise while the
   attitude has not converged, which large initial errors need);
 * the bearing enters with its declared per-sample noise (``bearing_noise``: covariance ``(|xi_hat| sigma)^2``);
-* the coupled observer's yaw state is a random walk of density ``q`` (``s_theta``), at least ``S_THETA_MIN``;
+* the coupled observer's yaw state is a random walk of density ``q`` (``s_theta``), at least ``S_THETA_MIN``; with
+  ``initial_yaw_unknown`` its prior is that of an unknown yaw (``P0_THETA = pi^2 / 3``);
 * the cascade observer has no yaw state: its yaw is learnt only through the tilt loop, so its ``k_R`` is kept at
   within ``CASCADE_K_R`` and its velocity noise counts the yaw error too (``CASCADE_YAW_FACTOR``, measured); it
   keeps the bias-compensated pseudo-linear bearing output with gain ``CASCADE_D`` (long runs, see there).
@@ -40,6 +41,14 @@ GAMMA_FLOOR = 1e-2
 #: with 40-100 deg initial errors: 1.6 m median final error, 11.9 m worst of 8, against 0.018 m with this floor;
 #: the accuracy benchmark's attitude RMSE rises from 0.77 to 0.80 deg)
 S_THETA_MIN = 1e-4
+#: the coupled observer's prior variance of the yaw state when the initial yaw is unknown (``initial_yaw_unknown``)
+#: [rad^2]: that of a yaw error uniform on the circle, pi^2 / 3.  With the paper's 0.1 rad^2 (18 deg) the Riccati is
+#: over-confident about a large initial yaw error and slow to remove it (noise-free region of attraction with these
+#: gains: one draw in 1200, 120 deg initial error, still 103 deg off at 60 s; all 1200 converge with this prior, and
+#: p0_theta = 1 still leaves that one).  Not the default: from a good initial attitude it is a wrong prior, and the
+#: first noisy bearings then knock the yaw off (10-minute runs with biases started at the true attitude,
+#: paper-coupled: last-minute yaw 15-25 deg instead of 3-13 deg)
+P0_THETA = math.pi ** 2 / 3.0
 #: nominal range for the gyro-noise term of ``s_xi`` (``xi_dot = -omega_B x xi + v``) [m]
 NOMINAL_RANGE = 5.0
 #: the cascade observer learns the yaw only through the platform's rotation seen by the tilt loop (eq. PE eta), and
@@ -73,12 +82,15 @@ def _positive(x: Any, name: str) -> float:
 
 
 def tuned_gains(observer: str, *, gyro_noise: float, accel_noise: float, bearing_noise: float,
-                normal_noise: float, vision_rate: float) -> dict[str, Any]:
+                normal_noise: float, vision_rate: float, initial_yaw_unknown: bool = False) -> dict[str, Any]:
     """Constructor overrides (``ObserverParams`` field -> value) of ``"cascade"`` or ``"coupled"`` for sensors of
     the given noise: ``gyro_noise`` [rad/s/sqrt(Hz)] and ``accel_noise`` [m/s^2/sqrt(Hz)] are each IMU's own
     white-noise density (the two IMUs alike), ``bearing_noise``/``normal_noise`` the per-axis angular sigma of one
     vision sample [rad], ``vision_rate`` [Hz].  Use as ``CascadeObserver(**tuned_gains("cascade", ...))`` or
     ``ObserverParams.cascade(**tuned_gains(...))``; see the module docstring for the derivation.
+    ``initial_yaw_unknown`` (coupled observer): the yaw state's prior is that of an unknown yaw, ``P0_THETA``
+    (``pi^2 / 3``), instead of the paper's 0.1 rad^2: use it when the initial relative yaw is not known (no
+    ``R0``, or an ``R0`` whose yaw is a guess).
     """
     if observer not in ("cascade", "coupled"):
         raise InputError(f"observer must be 'cascade' or 'coupled', got {observer!r}"[:120], where="observer")
@@ -87,6 +99,8 @@ def tuned_gains(observer: str, *, gyro_noise: float, accel_noise: float, bearing
     s_b = _positive(bearing_noise, "bearing_noise")
     s_n = _positive(normal_noise, "normal_noise")
     f = _positive(vision_rate, "vision_rate")
+    if not isinstance(initial_yaw_unknown, bool):
+        raise InputError("must be True or False", where="initial_yaw_unknown")
     q = 2.0 * g_d ** 2
     r = s_n ** 2 / f
     k_R = 0.5 * math.sqrt(q / r)
@@ -103,6 +117,8 @@ def tuned_gains(observer: str, *, gyro_noise: float, accel_noise: float, bearing
         bearing_noise=s_b, gate_bearing_noise=s_b, normal_noise=s_n, gyro_noise_density=math.sqrt(q))
     if observer == "coupled":
         out["s_theta"] = max(q, S_THETA_MIN)
+        if initial_yaw_unknown:
+            out["p0_theta"] = P0_THETA
     else:
         out.update(linearize_deg=0.0, D=CASCADE_D)
     return out

@@ -74,18 +74,22 @@ def _noise_fixed() -> dict[str, Any]:
             "sensors.normal_noise": VISION_NOISE}
 
 
-def tuned_fixed(observer: str, vision_rate: float) -> dict[str, Any]:
+def tuned_fixed(observer: str, vision_rate: float, yaw_prior: str = "unknown") -> dict[str, Any]:
     """``gains.*`` keys of :func:`relnav.tuning.tuned_gains` for the accuracy benchmark's noise figures (issue 11:
-    the noise-free region of attraction with the gains tuned for that noise)."""
+    the noise-free region of attraction with the gains tuned for that noise).  ``yaw_prior``: ``"unknown"``
+    (default: the draws' initial attitude is uniform on SO(3), so the observer is told its yaw is unknown,
+    ``initial_yaw_unknown=True``) or ``"paper"`` (the paper's ``p0_theta``)."""
     from ..tuning import tuned_gains
 
+    if yaw_prior not in ("unknown", "paper"):
+        raise ValueError(f"yaw_prior must be 'unknown' or 'paper', got {yaw_prior!r}")
     g = tuned_gains(observer, gyro_noise=GYRO_DENSITY, accel_noise=ACCEL_DENSITY, bearing_noise=VISION_NOISE,
-                    normal_noise=VISION_NOISE, vision_rate=vision_rate)
+                    normal_noise=VISION_NOISE, vision_rate=vision_rate, initial_yaw_unknown=yaw_prior == "unknown")
     return {f"gains.{k}": v for k, v in g.items()}
 
 
 def case_spec(scenario: str, estimator: str, draws: int, duration: float, seed: int, noise: bool = False,
-              tuned: bool = False) -> Any:
+              tuned: bool = False, yaw_prior: str = "unknown") -> Any:
     """The sweep spec of one case: ``ceil(draws / bins)`` runs in each 15-degree bin (``tuned``: the observer with
     :func:`tuned_fixed` gains; the EKF is unchanged)."""
     from ..sweep.spec import parse_spec
@@ -98,7 +102,7 @@ def case_spec(scenario: str, estimator: str, draws: int, duration: float, seed: 
     if tuned and estimator in ("cascade", "coupled"):
         from ..sim import scenarios
 
-        fixed.update(tuned_fixed(estimator, scenarios.get(scenario).sensors.vision_rate))
+        fixed.update(tuned_fixed(estimator, scenarios.get(scenario).sensors.vision_rate, yaw_prior))
     return parse_spec({"base": scenario, "runs": per_bin, "seed": seed, "duration": duration, "estimator": estimator,
                        "chunk": CHUNK, "fixed": fixed, "grid": {"initial.attitude_range_deg": edges}})
 
@@ -106,8 +110,8 @@ def case_spec(scenario: str, estimator: str, draws: int, duration: float, seed: 
 def run(quick: bool, out: Path, draws: int | None = None, scheduler: str | None = None, *,
         workers: int | None = None, n: int | None = None, ekf_draws: int | None = None,
         duration: float | None = None, seed: int = 0, plot: bool = True, noise: bool = False,
-        cases: tuple[tuple[str, str], ...] = CASES, progress: bool | None = None, tuned: bool = False
-        ) -> dict[str, Any]:
+        cases: tuple[tuple[str, str], ...] = CASES, progress: bool | None = None, tuned: bool = False,
+        yaw_prior: str = "unknown") -> dict[str, Any]:
     """Run the benchmark; ``draws`` per observer case (default 100 quick / 1200 full; ``n`` is an alias), the
     EKF cases ``ekf_draws`` (default: ``draws / 10`` when ``draws`` > 1200, else ``draws``: the numpy EKF costs
     ~10x an observer run).  ``scheduler``/``workers`` as for ``relnav sweep`` (default: a local cluster of
@@ -118,7 +122,7 @@ def run(quick: bool, out: Path, draws: int | None = None, scheduler: str | None 
     N = int(draws or n or (100 if quick else 1200))
     N_ekf = int(ekf_draws or (N // 10 if N > 1200 else N))
     T = float(duration or (30.0 if quick else 60.0))
-    specs = {f"{s}/{e}": case_spec(s, e, N_ekf if e in ("ekf", "iekf") else N, T, seed, noise, tuned)
+    specs = {f"{s}/{e}": case_spec(s, e, N_ekf if e in ("ekf", "iekf") else N, T, seed, noise, tuned, yaw_prior)
              for s, e in cases}
     total_runs = sum(sp.runs * len(sp.points) for sp in specs.values())
     sched: Any = scheduler
@@ -131,7 +135,8 @@ def run(quick: bool, out: Path, draws: int | None = None, scheduler: str | None 
     n_workers = 1 if sched == "synchronous" else len(client.scheduler_info()["workers"])
     res: dict[str, Any] = {"benchmark": "region_of_attraction", "draws": N, "ekf_draws": N_ekf, "duration_s": T,
                            "seed": seed, "bin_deg": BIN_DEG, "workers": n_workers, "machine": machine_info(),
-                           "gains": "tuned_gains for the accuracy benchmark's noise" if tuned else "paper §5",
+                           "gains": (f"tuned_gains for the accuracy benchmark's noise, yaw prior {yaw_prior}"
+                                     if tuned else "paper §5"),
                            "criterion": f"attitude < {CONVERGED_DEG} deg and position < {CONVERGED_M} m until "
                                         f"the end",
                            "noise": NOISE_SOURCES if noise else "none (the paper's noise-free §5 data)",
@@ -243,10 +248,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--case", action="append", help="scenario/estimator (repeatable; default: all)")
     ap.add_argument("--tuned", action="store_true", help="the observers with tuned_gains for the accuracy "
                                                          "benchmark's noise (still noise-free data)")
+    ap.add_argument("--yaw-prior", choices=("unknown", "paper"), default="unknown",
+                    help="with --tuned: the coupled observer told its initial yaw is unknown (p0_theta = pi^2/3, "
+                         "default: the draws are uniform on SO(3)) or the paper's p0_theta")
     a = ap.parse_args(argv)
     cases = tuple(tuple(c.split("/")) for c in a.case) if a.case else CASES  # type: ignore[misc]
     run(a.quick, Path(a.out), draws=a.draws, ekf_draws=a.ekf_draws, scheduler=a.scheduler, workers=a.workers,
-        cases=cases, tuned=a.tuned)  # type: ignore[arg-type]
+        cases=cases, tuned=a.tuned, yaw_prior=a.yaw_prior)  # type: ignore[arg-type]
     return 0
 
 
