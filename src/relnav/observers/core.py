@@ -73,10 +73,11 @@ class ObserverState:
     gyro-bias errors used to adapt them and ``P_bg`` (6x6) the covariance of the gyro-bias errors
     ``(b_gB, b_gT)`` that weights the adaptation (docs/biases.md); ``w_exc`` (3x3) holds the low-passed
     bias-corrected platform rate ``w_T``, relative rate ``R_hat w_B - w_T`` and platform specific force ``a_T``
-    (all in T) that decide which gyro-bias combinations the motion excites (:func:`bias_excitation`).  ``P_att`` (3x3) is the covariance of the attitude
-    error ``eps`` (target frame) of the fixed-gain attitude filter: gyro noise, the platform's rotation (which turns a
-    yaw error into a tilt error, eq. PE eta) and the normal's correction of the tilt; for the coupled observer its
-    yaw entry is the Riccati's ``P_theta theta`` after each bearing.  :attr:`p_tilt` (derived) is its tilt block's
+    (all in T) that decide which gyro-bias combinations the motion excites (:func:`bias_excitation`).
+    ``P_att`` (3x3) is the covariance of the attitude error ``eps`` (target frame) of the fixed-gain attitude
+    filter: gyro noise, the platform's rotation (which turns a yaw error into a tilt error, eq. PE eta) and the
+    normal's correction of the tilt; for the coupled observer its yaw entry is the Riccati's ``P_theta theta``
+    after each bearing.  :attr:`p_tilt` (derived) is its tilt block's
     variance per axis, used by the normal's gate and the gyro-bias adaptation; ``gate``
     counts, per batch member, (bearing outliers, normal outliers, flipped normals, consecutive bearing rejections,
     consecutive normal rejections).  ``nis_bearing``/``nis_normal`` are the
