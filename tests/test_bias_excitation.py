@@ -132,3 +132,20 @@ def test_streaming_status_reports_the_excitation():
     assert g[0] < 0.05 and g[1] < 0.05, g
     rolling = _stream("paper-cascade", 8.0)
     assert rolling.status.observable.gyro_bias[0] > 0.5, rolling.status.observable.gyro_bias
+
+
+@pytest.mark.parametrize("backend", ["numba", "numpy"])
+def test_recorded_excitation_columns(backend):
+    """``History.health`` carries the weights per row (the ``relnav estimate`` health columns), the same in both
+    backends and equal to ``biases_from_state`` on the final state: zero yaw-rate excitation on the level pad."""
+    from relnav.observers.offline import run_offline
+
+    d = dataclasses.replace(scenarios.get("level-static"), duration=10.0).simulate(0)
+    p = ObserverParams.cascade(estimate_bias=True)
+    h = run_offline(p, d.t, d.omega_B, d.a_B, d.omega_T, d.a_T, d.t_vis, d.bearing, d.normal, R0=d.R[0],
+                    xi0=d.xi[0], v0=d.v[0], record_every=200, record_health=True, backend=backend)
+    cols = np.stack([h.health[f"b_excitation_{k}"] for k in ("yaw", "tilt_null", "yaw_null")], axis=-1)
+    assert np.all((cols >= 0) & (cols <= 1))
+    assert np.all(cols[1:, 0] < 0.01)
+    assert h.t[-1] == h.final.t  # 2001 samples, every 200th recorded: the last row is the final state
+    np.testing.assert_allclose(cols[-1], core.biases_from_state(h.final, p).excitation, atol=1e-12)

@@ -747,7 +747,7 @@ def _record(s, p, r, b, out_R, out_xi, out_v, out_P, out_bias):  # noqa: ANN001,
         out_v[r, b, i] = s.v[i]
     for i in range(p._n):
         out_P[r, b, i] = s.P[i, i]
-    if out_bias.shape[0] > r:  # the 12 bias estimates, then their standard deviations (P_bg, P diagonals)
+    if out_bias.shape[0] > r:  # the 12 bias estimates, their standard deviations (P_bg, P diagonals), w_exc
         ib = p._i_bias
         for i in range(3):
             out_bias[r, b, i] = s.b_gB[i]
@@ -757,6 +757,9 @@ def _record(s, p, r, b, out_R, out_xi, out_v, out_P, out_bias):  # noqa: ANN001,
         for i in range(6):
             out_bias[r, b, 12 + i] = math.sqrt(max(s.P_bg[i, i], 0.0))
             out_bias[r, b, 18 + i] = math.sqrt(max(s.P[ib + i, ib + i], 0.0))
+        for i in range(3):  # the low-passed rates of the excitation weights (offline.BIAS_RECORD)
+            for j in range(3):
+                out_bias[r, b, 24 + 3 * i + j] = s.w_exc[i, j]
 
 
 @njit(cache=True, error_model="numpy")

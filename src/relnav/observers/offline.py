@@ -13,7 +13,7 @@ from typing import Callable
 import numpy as np
 
 from ..errors import InputError
-from .core import ImuSample, ObserverState, fuse_vision, initial_state, propagate
+from .core import ImuSample, ObserverState, bias_excitation, fuse_vision, initial_state, propagate
 from .params import ObserverParams
 from .validation import MAX_RATE, MAX_SPECIFIC_FORCE, real_array, unit_rows
 
@@ -158,7 +158,9 @@ class History:
     one), ``nis_bearing``/``nis_normal`` (NaN on rows without a processed sample since the previous row),
     ``fused_bearing``/``fused_normal`` (count fused since the previous row), ``rejected`` (0 none, 1 bearing
     outlier, 2 normal outlier, 3 flipped normal); with ``estimate_bias`` also ``b_gB_x`` ... ``b_aT_z`` and their
-    standard deviations ``sd_b_gB_x`` ... ``sd_b_aT_z`` (from ``P_bg`` and the Riccati ``P``).
+    standard deviations ``sd_b_gB_x`` ... ``sd_b_aT_z`` (from ``P_bg`` and the Riccati ``P``), and the excitation
+    weights of the gyro-bias update ``b_excitation_yaw`` / ``_tilt_null`` / ``_yaw_null``
+    (:func:`.core.bias_excitation`: 0 = that combination is not being adapted).
     """
 
     t: Array
@@ -170,6 +172,11 @@ class History:
     health: dict[str, Array] | None = None
     rest: object | None = None  # the rest.RestStart used to initialise the biases (run_offline(rest_start=True))
 
+
+#: columns of the per-row bias record: the 12 estimates, their 12 standard deviations, ``w_exc`` (9, row-major)
+BIAS_RECORD = 33
+#: names of core.bias_excitation's weights in History.health (``b_excitation_<name>``)
+EXCITATION_NAMES = ("yaw", "tilt_null", "yaw_null")
 
 #: codes of History.health["rejected"]
 REJECTED_CODES = {0: "", 1: "bearing_outlier", 2: "normal_outlier", 3: "normal_flipped"}
@@ -385,7 +392,7 @@ def _run_kernel(params: ObserverParams, tl: Timeline, state: ObserverState, bear
     out_R, out_xi, out_v = np.empty((K, B, 3, 3)), np.empty((K, B, 3)), np.empty((K, B, 3))
     out_P = np.empty((K, B, n))
     out_h = np.empty((K if record_health else 0, B, kernel.N_HEALTH))
-    out_bias = np.empty((K if record_health and params.estimate_bias else 0, B, 24))
+    out_bias = np.empty((K if record_health and params.estimate_bias else 0, B, BIAS_RECORD))
     imu = tl.imu if tl.imu.ndim == 3 else np.moveaxis(tl.imu.reshape(tl.imu.shape[:2] + (B, 3)), 1, 2)
     imu = np.ascontiguousarray(imu.reshape(len(tl.t), -1, 4, 3), np.float64)  # (K, 1 or B, 4, 3)
     kernel.run_timeline(S, pack_params(params), np.ascontiguousarray(tl.t, np.float64), imu, np.ascontiguousarray(tl.vis, np.int64), bear, hb,
@@ -411,7 +418,7 @@ def _run_numpy(params: ObserverParams, tl: Timeline, state: ObserverState, beari
     out_v = np.empty_like(out_xi)
     out_P = np.empty((K,) + batch_shape + (params.n,))
     out_h = np.empty(((K if record_health else 0),) + batch_shape + (N_HEALTH,))
-    out_bias = np.empty(((K if record_health and params.estimate_bias else 0),) + batch_shape + (24,))
+    out_bias = np.empty(((K if record_health and params.estimate_bias else 0),) + batch_shape + (BIAS_RECORD,))
     nan = np.full(batch_shape, np.nan)
     acc = [nan, nan, 0, 0, 0, 0, 0]  # nis_b, nis_n, fused_b, fused_n, outlier_b, outlier_n, flipped_n
     imu_prev = _imu_at(tl, 0)
@@ -449,8 +456,8 @@ def _run_numpy(params: ObserverParams, tl: Timeline, state: ObserverState, beari
                     i = params.i_bias
                     sd_a = np.sqrt(np.maximum(np.diagonal(state.P, axis1=-2, axis2=-1)[..., i:i + 6], 0.0))
                     sd_g = np.sqrt(np.maximum(np.diagonal(state.P_bg, axis1=-2, axis2=-1), 0.0))
-                    out_bias[r] = np.concatenate([state.b_gB, state.b_gT, state.b_aB, state.b_aT, sd_g, sd_a],
-                                                 axis=-1)
+                    out_bias[r] = np.concatenate([state.b_gB, state.b_gT, state.b_aB, state.b_aT, sd_g, sd_a,
+                                                  state.w_exc.reshape(batch_shape + (9,))], axis=-1)
             acc = [nan, nan, 0, 0, 0, 0, 0]
         if callback is not None:
             callback(k, state)
@@ -483,4 +490,6 @@ def _health(params: ObserverParams, t: Array, h: Array, bias: Array, batch_shape
         names = [f"b_{g}_{a}" for g in ("gB", "gT", "aB", "aT") for a in "xyz"]
         names += [f"sd_{nm}" for nm in names]
         out.update({nm: bias[..., i] for i, nm in enumerate(names)})
+        c = bias_excitation(bias[..., 24:33].reshape(bias.shape[:-1] + (3, 3)), params)
+        out.update({f"b_excitation_{nm}": c[..., j] for j, nm in enumerate(EXCITATION_NAMES)})
     return out
