@@ -257,7 +257,7 @@ PERTURB = {"coupled": False, "k_R": 1.7, "D": 80.0, "p0_xi": 3.0, "p0_v": 1.1, "
            "max_vision_dt": 0.05, "max_imu_gap": 1e-4, "p_BC": (0.0, 0.0, 0.3), "estimate_bias": False,
            "p0_bg": 1e-3, "s_bg": 1e-4, "ups_leak": 2.0, "p0_ba": 0.3, "s_ba": 0.01, "bearing_noise": 0.01, "linearize_deg": 0.5,
            "bearing_bias_compensation": False, "ups_transport_shrink": False, "bias_excitation_gate": False,
-           "bias_excitation_tau": 0.05,
+           "bias_excitation_tau": 0.05, "s_theta_adapt": 3e-3, "nis_tau": 0.3,
            "gating": False, "gate_chi2": 3.0, "gate_reacquire": 2, "gate_bearing_noise": 0.001,
            "normal_noise": 0.002, "gyro_noise_density": 0.2, "range_sigma": 0.5, "range_gate_chi2": 0.5}
 
@@ -267,7 +267,10 @@ def _bases() -> list[ObserverParams]:
     return [ObserverParams.coupled_default(bearing_noise=0.003, **common),  # declared bearing noise
             ObserverParams.coupled_default(bearing_noise=0.0, **common),  # the paper's D
             # tuned_gains("cascade"): declared noise with the compensated pseudo-linear output everywhere
-            ObserverParams.cascade(bearing_noise=0.003, linearize_deg=0.0, D=100.0, **common)]
+            ObserverParams.cascade(bearing_noise=0.003, linearize_deg=0.0, D=100.0, **common),
+            # tuned_gains("coupled") without bias estimation: the NIS-adaptive yaw noise (core.yaw_noise) acts
+            ObserverParams.coupled_default(bearing_noise=0.003, s_theta=1e-6, s_theta_adapt=2e-3,
+                                           **{**common, "estimate_bias": False})]
 
 
 def _outputs(p: ObserverParams, backend: str) -> list[np.ndarray]:

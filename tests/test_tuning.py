@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 
 from relnav.errors import InputError
@@ -54,3 +55,42 @@ def test_bad_input_is_a_typed_error(bad):
     observer = kw.pop("observer", "coupled")
     with pytest.raises(InputError):
         tuned_gains(observer, **kw)
+
+
+def test_yaw_noise_is_covariance_matching():
+    """``core.yaw_noise``: ``s_theta + s_theta_adapt * max(0, 1 - 2 / nis_lp)`` -- the model's density at a consistent
+    NIS (2 dof), the full floor before any bearing (``nis_lp`` = inf) or with bias estimation, half of it when the
+    innovations carry twice the predicted variance."""
+    from relnav.observers import core
+
+    p = ObserverParams.coupled_default(s_theta=1e-6, s_theta_adapt=1e-4)
+    s = core.initial_state(p, 0.0)
+    assert core.yaw_noise(s, p) == pytest.approx(1.01e-4)
+    for lp, want in ((2.0, 1e-6), (1.0, 1e-6), (4.0, 1e-6 + 0.5e-4), (20.0, 1e-6 + 0.9e-4)):
+        assert core.yaw_noise(s.replace(nis_lp=np.float64(lp)), p) == pytest.approx(want)
+    pb = ObserverParams.coupled_default(s_theta=1e-6, s_theta_adapt=1e-4, estimate_bias=True)
+    assert core.yaw_noise(s.replace(nis_lp=np.float64(2.0)), pb) == pytest.approx(1.01e-4)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_tuned_coupled_innovations_are_consistent(seed):
+    """With ``tuned_gains`` for the accuracy benchmark's noise the low-passed bearing NIS settles at its expected 2
+    (measured 1.6-2.1 at 20 s over seeds 0-5), so the adaptive share of the yaw noise switches off and the yaw
+    random walk is the gyros' (accuracy benchmark: position NEES 2.60 in its band, 2.51 with the fixed floor)."""
+    import dataclasses
+
+    from relnav.bench._common import ACCEL_DENSITY, GYRO_DENSITY, VISION_NOISE, realistic_sensors
+    from relnav.observers import core
+    from relnav.observers.offline import run_offline
+    from relnav.sim import scenarios
+
+    base = scenarios.get("paper-coupled")
+    sc = dataclasses.replace(base, duration=20.0, sensors=realistic_sensors(base.sensors))
+    g = tuned_gains("coupled", gyro_noise=GYRO_DENSITY, accel_noise=ACCEL_DENSITY, bearing_noise=VISION_NOISE,
+                    normal_noise=VISION_NOISE, vision_rate=sc.sensors.vision_rate)
+    p = ObserverParams.coupled_default(p_BC=sc.sensors.p_BC, **g)
+    d = sc.simulate(seed)
+    h = run_offline(p, d.t, d.omega_B, d.a_B, d.omega_T, d.a_T, d.t_vis, d.bearing, d.normal, R0=d.R[0],
+                    xi0=d.xi[0], v0=d.v[0], record_every=2000)
+    assert 1.0 < float(h.final.nis_lp) < 3.5
+    assert float(core.yaw_noise(h.final, p)) < g["s_theta"] + 0.5 * g["s_theta_adapt"]

@@ -1,4 +1,4 @@
-"""Noise-aware gains: ``relnav.tuned_gains`` (issue 11, docs/noise.md).
+"""Noise-aware gains: ``relnav.tuned_gains`` (issue 11, docs/real-sensors.md).
 
 The paper's gains (§5) are tuned for convergence speed on noise-free data.  With the sensors' noise known, the
 same observers can be tuned so that their Riccati matrix ``P`` is the covariance of the error (a Kalman-Bucy
@@ -14,8 +14,10 @@ reading of the Riccati observer) and the attitude gain is the steady-state Kalma
   convergence, where ``gamma ~ g^2 gamma_floor`` (the §5 rule is kept: it inflates the velocity noise while the
   attitude has not converged, which large initial errors need);
 * the bearing enters with its declared per-sample noise (``bearing_noise``: covariance ``(|xi_hat| sigma)^2``);
-* the coupled observer's yaw state is a random walk of density ``q`` (``s_theta``), at least ``S_THETA_MIN``; with
-  ``initial_yaw_unknown`` its prior is that of an unknown yaw (``P0_THETA = pi^2 / 3``);
+* the coupled observer's yaw state is a random walk of density ``q`` (``s_theta``), raised to ``S_THETA_MIN``
+  (``s_theta_adapt``) by the share of the bearing innovations the model does not explain (``core.yaw_noise``), and
+  always with bias estimation; with ``initial_yaw_unknown`` its prior is that of an unknown yaw
+  (``P0_THETA = pi^2 / 3``);
 * the cascade observer has no yaw state: its yaw is learnt only through the tilt loop, so its ``k_R`` is kept at
   within ``CASCADE_K_R`` and its velocity noise counts the yaw error too (``CASCADE_YAW_FACTOR``, measured); it
   keeps the bias-compensated pseudo-linear bearing output with gain ``CASCADE_D`` (long runs, see there).
@@ -36,10 +38,13 @@ G = 9.81
 #: is what lets large initial attitude errors converge); ``s_v`` is scaled so that ``s_v gamma`` is the noise
 #: density at convergence (``gamma = |a_T|^2 (1 - e3^T R_hat eta + floor) ~ g^2 floor`` there)
 GAMMA_FLOOR = 1e-2
-#: floor of the coupled observer's yaw random walk [rad^2/s]: with the gyro-noise value alone (2e-8 for
-#: 1e-4 rad/s/sqrt(Hz)) the yaw state locks before a large initial yaw error is removed (measured on paper-coupled
-#: with 40-100 deg initial errors: 1.6 m median final error, 11.9 m worst of 8, against 0.018 m with this floor;
-#: the accuracy benchmark's attitude RMSE rises from 0.77 to 0.80 deg)
+#: floor of the coupled observer's yaw random walk while the bearings disagree [rad^2/s]: with the gyro-noise value
+#: alone (2e-8 for 1e-4 rad/s/sqrt(Hz)) the yaw state locks before a large initial yaw error is removed (measured on
+#: paper-coupled with 40-100 deg initial errors: 1.6 m median final error, 11.9 m worst of 8, against 0.018 m with
+#: this floor; noise-free region of attraction 67 % instead of 100 %).  As a fixed floor it also made ``P``
+#: conservative at convergence (accuracy benchmark: position NEES 2.51, under its band 2.54-3.50, ratios
+#: 1.11 / 1.20 / 1.19); applied through the NIS (``s_theta_adapt``) it switches off there: NEES 2.60, ratios
+#: 1.06 / 1.13 / 1.14, region of attraction unchanged
 S_THETA_MIN = 1e-4
 #: the coupled observer's prior variance of the yaw state when the initial yaw is unknown (``initial_yaw_unknown``)
 #: [rad^2]: that of a yaw error uniform on the circle, pi^2 / 3.  With the paper's 0.1 rad^2 (18 deg) the Riccati is
@@ -116,7 +121,9 @@ def tuned_gains(observer: str, *, gyro_noise: float, accel_noise: float, bearing
         s_xi=q * NOMINAL_RANGE ** 2,
         bearing_noise=s_b, gate_bearing_noise=s_b, normal_noise=s_n, gyro_noise_density=math.sqrt(q))
     if observer == "coupled":
-        out["s_theta"] = max(q, S_THETA_MIN)
+        # the yaw random walk is the gyros' q; the floor only while the bearings disagree (s_theta_adapt)
+        out["s_theta"] = q
+        out["s_theta_adapt"] = max(S_THETA_MIN - q, 0.0)
         if initial_yaw_unknown:
             out["p0_theta"] = P0_THETA
     else:

@@ -110,6 +110,8 @@ class ObserverState:
     nis_range: Array | float = _f((), default=float("nan"))
     nis_bearing: Array | float = _f((), default=float("nan"))
     nis_normal: Array | float = _f((), default=float("nan"))
+    #: the bearing NIS low-passed over ``nis_tau`` (inf before any bearing): drives ``s_theta_adapt``
+    nis_lp: Array | float = _f((), default=float("inf"))
 
     @property
     def batch_shape(self) -> tuple[int, ...]:
@@ -144,7 +146,7 @@ def initial_state(params: ObserverParams, t0: float, R0: Array | None = None, xi
                          w_exc=np.zeros(batch_shape + (3, 3)),
                          R_init=R0 is not None, xi_init=xi0 is not None,
                          nis_bearing=np.full(batch_shape, np.nan), nis_normal=np.full(batch_shape, np.nan),
-                         nis_range=np.full(batch_shape, np.nan))
+                         nis_range=np.full(batch_shape, np.nan), nis_lp=np.full(batch_shape, np.inf))
 
 
 # ----------------------------------------------------------------------------------------- propagation
@@ -183,11 +185,26 @@ def _gamma(state: ObserverState, params: ObserverParams, a_T: Array) -> Array:
     return np.sum(a_T * a_T, axis=-1) * (state.normal_err + params.gamma_floor)
 
 
-def process_noise(params: ObserverParams, h: float, s_v: Array, b: Array | None) -> Array:
+def yaw_noise(state: ObserverState, params: ObserverParams) -> Array:
+    """The coupled observer's yaw random-walk density ``s_theta + s_theta_adapt * max(0, 1 - 2 / nis_lp)``: the
+    model's density plus the share of the bearing innovations' variance it does not explain (covariance
+    matching with the low-passed NIS, 2 dof; 1 before any bearing).  With ``estimate_bias`` the whole
+    ``s_theta_adapt`` always: the yaw then also drifts at the error of the relative yaw-rate bias, which the yaw
+    state does not model and which the normal does not see on a level pad (measured, 10-minute runs on
+    paper-coupled with the adaptive share: last-minute yaw 25-42 deg against 3-13 deg)."""
+    if params.estimate_bias:
+        return np.full(np.shape(state.nis_lp), params.s_theta + params.s_theta_adapt)
+    lp = np.asarray(state.nis_lp, dtype=float)
+    return params.s_theta + params.s_theta_adapt * np.maximum(0.0, 1.0 - 2.0 / np.maximum(lp, 1e-300))
+
+
+def process_noise(params: ObserverParams, h: float, s_v: Array, b: Array | None,
+                  s_theta: Array | None = None) -> Array:
     """``Q_d = int_0^h Phi(h, s) S Phi(h, s)^T ds`` for ``S = diag(s_xi I3, s_v I3[, s_theta])``.
 
     Exact for the 6-state block (the rotation in ``Phi`` cancels on isotropic blocks); for the coupled
     observer the ``theta`` column of ``Phi`` is taken with ``b`` (the column ``A[3:6, 6]``) frozen over the step.
+    ``s_theta``: the yaw density per batch member (:func:`yaw_noise`; default ``params.s_theta``).
     """
     s_v = np.asarray(s_v, dtype=float)
     batch = s_v.shape
@@ -200,15 +217,16 @@ def process_noise(params: ObserverParams, h: float, s_v: Array, b: Array | None)
     Q[..., 3:6, 0:3] = Q[..., 0:3, 3:6]
     Q[..., 3:6, 3:6] = (sv * h) * I3
     if params.coupled:
-        st = params.s_theta
+        st = np.broadcast_to(np.asarray(params.s_theta if s_theta is None else s_theta, dtype=float), batch)
+        stm, stv = st[..., None, None], st[..., None]
         assert b is not None
         bb = b[..., :, None] * b[..., None, :]
-        Q[..., 0:3, 0:3] += st * h**5 / 20.0 * bb
-        Q[..., 0:3, 3:6] += st * h**4 / 8.0 * bb
-        Q[..., 3:6, 0:3] += st * h**4 / 8.0 * bb
-        Q[..., 3:6, 3:6] += st * h**3 / 3.0 * bb
-        Q[..., 0:3, 6] = st * h**3 / 6.0 * b
-        Q[..., 3:6, 6] = st * h**2 / 2.0 * b
+        Q[..., 0:3, 0:3] += stm * h**5 / 20.0 * bb
+        Q[..., 0:3, 3:6] += stm * h**4 / 8.0 * bb
+        Q[..., 3:6, 0:3] += stm * h**4 / 8.0 * bb
+        Q[..., 3:6, 3:6] += stm * h**3 / 3.0 * bb
+        Q[..., 0:3, 6] = stv * h**3 / 6.0 * b
+        Q[..., 3:6, 6] = stv * h**2 / 2.0 * b
         Q[..., 6, 0:3] = Q[..., 0:3, 6]
         Q[..., 6, 3:6] = Q[..., 3:6, 6]
         Q[..., 6, 6] = st * h
@@ -276,7 +294,8 @@ def propagate(state: ObserverState, params: ObserverParams, t1: float, imu0: Imu
         Phi[..., i:i + 6, i:i + 6] = np.eye(6)
     a_Tm = 0.5 * (imu0.a_T + imu1.a_T)
     s_v = params.s_v * _gamma(state, params, a_Tm)
-    P1 = _sym(Phi @ state.P @ _T(Phi) + process_noise(params, h, s_v, b1))
+    st = yaw_noise(state, params) if params.coupled else None
+    P1 = _sym(Phi @ state.P @ _T(Phi) + process_noise(params, h, s_v, b1, st))
     # attitude-error covariance: eps(t + h) = Gamma_T^T eps(t) + gyro noise (the transport that makes the yaw
     # observable under PE eta also moves its variance into the tilt)
     P_att = _sym(_T(GT) @ state.P_att @ GT) + params.gyro_noise_density ** 2 * h * np.eye(3)
@@ -655,9 +674,16 @@ def bearing_update(state: ObserverState, params: ObserverParams, y: Array, dt: f
         Pa[..., 0:2, 2] = 0.0
         Pa[..., 2, 2] = P1[..., 6, 6]
         out["P_att"] = Pa
+    # the low-passed NIS of the fused bearings (yaw_noise); the first one starts it
+    lp = np.asarray(state.nis_lp, dtype=float)
+    a = -math.expm1(-dt / params.nis_tau)
+    ok = np.isfinite(nis)
+    nis_ok = np.where(ok, nis, 0.0)
+    start = np.where(np.isfinite(lp), lp, nis_ok)  # the first fused bearing starts the average
+    out["nis_lp"] = np.where(ok, start + a * (nis_ok - start), lp)
     if accept is not None:
         old = dict(xi=state.xi, v=state.v, P=state.P, R=state.R, b_aB=state.b_aB, b_aT=state.b_aT,
-                   P_att=state.P_att)
+                   P_att=state.P_att, nis_lp=state.nis_lp)
         out = {k: _where(accept, val, old[k]) for k, val in out.items()}
     return state.replace(gate=gate, nis_bearing=nis, **out)
 

@@ -118,7 +118,12 @@ def _phi_bias_columns(s, p, w, h):  # noqa: ANN001, ANN202
 @njit(cache=True, error_model="numpy")
 def _process_noise(s, p, w, h, sv):  # noqa: ANN001, ANN202
     """``Q_d`` of core.process_noise into ``w.Qm`` (built in the same order as there)."""
-    n, Qm, b1, st = p._n, w.Qm, w.b1, p.s_theta
+    n, Qm, b1 = p._n, w.Qm, w.b1
+    st = p.s_theta  # + the unexplained share of the bearing innovations (core.yaw_noise)
+    if p.estimate_bias:  # the unmodelled yaw-rate bias error: the whole share always (core.yaw_noise)
+        st += p.s_theta_adapt
+    elif p.s_theta_adapt > 0.0:
+        st += p.s_theta_adapt * max(0.0, 1.0 - 2.0 / max(s.nis_lp, 1e-300))
     for i in range(n):
         for j in range(n):
             Qm[i, j] = 0.0
@@ -631,6 +636,12 @@ def bearing_update(s, p, y, dt, w, bc):  # noqa: ANN001, ANN201
         if force:  # re-acquisition: re-open the gain so a drifted estimate can be pulled back
             for i in range(p._n):
                 s.P[i, i] = s.P[i, i] + p._P0[i]
+    # the low-passed NIS of the fused bearings (core.yaw_noise); the first one starts it
+    if math.isfinite(nis):  # a non-finite NIS (not expected: P + Rg > 0) must not reach the process noise
+        if math.isinf(s.nis_lp):
+            s.nis_lp = nis
+        else:
+            s.nis_lp += -math.expm1(-dt / p.nis_tau) * (nis - s.nis_lp)
     tr_noise = 0.0 if linearised else _bias_trace(p, bc)
     if tr_noise > 0 and not (y[0] * w.cam[0] + y[1] * w.cam[1] + y[2] * w.cam[2]
                              > COS_COMPENSATE * math.sqrt(max(rng2, 1e-300))):

@@ -47,6 +47,13 @@ class ObserverParams:
     s_xi: float = 0.005
     s_v: float = 0.01
     s_theta: float = 0.001
+    #: extra yaw random-walk density while the bearings disagree with the estimate (coupled observer) [rad^2/s]:
+    #: the density is ``s_theta + s_theta_adapt * max(0, 1 - 2 / nis_lp)``, ``nis_lp`` the bearing's normalised
+    #: innovation squared (2 dof) low-passed over ``nis_tau`` s: the fraction of the innovation variance the model
+    #: does not explain (covariance matching), 0 at consistency, 1 before any bearing; with ``estimate_bias`` the
+    #: whole ``s_theta_adapt`` always (core.yaw_noise; docs/real-sensors.md)
+    s_theta_adapt: float = 0.0
+    nis_tau: float = 2.0
     gamma_rule: bool = True
     gamma_floor: float = 1e-2
     #: range used to initialise ``xi_hat`` along the first bearing when ``xi0`` is not given [m]
@@ -86,7 +93,7 @@ class ObserverParams:
     s_ba: float = 1e-6
     #: bearing noise per tangent axis [rad]; when > 0 a bearing sample is fused with the covariance
     #: (|xi_hat + p_BC| bearing_noise)^2 I3 of its position-equivalent noise (Kalman-Bucy reading of the Riccati
-    #: observer, docs/noise.md) instead of (D dt)^-1
+    #: observer, docs/real-sensors.md) instead of (D dt)^-1
     bearing_noise: float = 0.0
     #: with bearing_noise > 0: linearise the bearing output at the prediction when within this angle [deg]
     linearize_deg: float = 10.0
@@ -132,11 +139,11 @@ class ObserverParams:
             else:
                 object.__setattr__(self, f.name, fval)  # numpy scalars become plain floats
         positive = ("k_R", "D", "p0_xi", "p0_v", "p0_theta", "init_range", "max_vision_dt", "max_imu_gap", "p0_bg",
-                    "bias_excitation_tau")
+                    "bias_excitation_tau", "nis_tau")
         for name in positive:
             if getattr(self, name) <= 0:
                 raise InputError(f"must be > 0, got {getattr(self, name)!r}", where=name)
-        for name in ("range_sigma", "range_gate_chi2", "s_xi", "s_v", "s_theta", "gamma_floor", "s_bg", "ups_leak", "p0_ba", "s_ba",
+        for name in ("range_sigma", "range_gate_chi2", "s_xi", "s_v", "s_theta", "s_theta_adapt", "gamma_floor", "s_bg", "ups_leak", "p0_ba", "s_ba",
                      "gate_chi2", "normal_noise", "gyro_noise_density", "bearing_noise",
                      "linearize_deg", "gate_bearing_noise"):
             if getattr(self, name) < 0:

@@ -313,6 +313,7 @@ class StreamingObserver:
         n = self.params.n
         last[0]["P"][:n, :n] += self.params.P0
         last[0]["P_att"] = last[0]["P_att"] + 0.25 * np.eye(3)
+        last[0]["nis_lp"] = math.inf  # the yaw noise's adaptation starts again (core.yaw_noise)
         last[0]["t_bearing"] = last[0]["t_normal"] = math.nan
         self.flush()
         self._pool.clear()
