@@ -149,3 +149,74 @@ def test_recorded_excitation_columns(backend):
     assert np.all(cols[1:, 0] < 0.01)
     assert h.t[-1] == h.final.t  # 2001 samples, every 200th recorded: the last row is the final state
     np.testing.assert_allclose(cols[-1], core.biases_from_state(h.final, p).excitation, atol=1e-12)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_accel_bias_null_space_is_neither_moved_nor_taught(seed):
+    """The bearing update's gain on the accelerometer-bias rows, without relative rotation (``w_exc = 0``): the
+    directions ``(R^T e_k, e_k) / sqrt 2`` of ``(b_aB, b_aT)`` -- where the biases cancel in ``-b_aB + R^T b_aT`` --
+    keep their estimate and their variance in ``P`` exactly, from a state whose ``P`` correlates them with
+    everything; without the gate both change."""
+    rng = np.random.default_rng(10 + seed)
+    R = Rotation.random(random_state=200 + seed).as_matrix()
+    kw = dict(bearing_noise=0.005, linearize_deg=10.0, estimate_bias=True)
+    base = ObserverParams.coupled_default(**kw)
+    n, i = base.n, base.i_bias
+    A = rng.normal(size=(n, n))
+    P = 1e-2 * (A @ A.T + 0.1 * np.eye(n))
+    xi = np.array([0.5, -1.0, -6.0])
+    st = core.ObserverState(t=0.0, R=R, xi=xi, v=np.zeros(3), P=P, normal_err=np.array(0.0), t0=0.0,
+                            b_gB=np.zeros(3), b_gT=np.zeros(3), b_aB=rng.normal(scale=0.05, size=3),
+                            b_aT=rng.normal(scale=0.05, size=3), P_att=1e-4 * np.eye(3),
+                            gate=np.zeros(5, dtype=np.int64), ups=np.zeros((3, 6)), P_bg=1e-4 * np.eye(6),
+                            w_exc=np.zeros((3, 3)))
+    y = -(xi + rng.normal(scale=0.05, size=3))
+    y /= np.linalg.norm(y)
+    D = np.zeros((3, n))
+    for k in range(3):
+        D[k, i:i + 3], D[k, i + 3 + k] = R[k] / np.sqrt(2.0), 1.0 / np.sqrt(2.0)
+    for gate in (True, False):
+        p = ObserverParams.coupled_default(**kw, bias_excitation_gate=gate)
+        out = core.bearing_update(st, p, y, 1 / 30)
+        b0 = np.concatenate([st.b_aB, st.b_aT])
+        b1 = np.concatenate([out.b_aB, out.b_aT])
+        moved = np.abs(D[:, i:] @ (b1 - b0))
+        taught = np.abs(np.einsum("ki,ij,kj->k", D, out.P, D) - np.einsum("ki,ij,kj->k", D, P, D))
+        if gate:
+            assert np.all(moved < 1e-15) and np.all(taught < 1e-15), (moved, taught)
+        else:
+            assert np.max(moved) > 1e-6 and np.max(taught) > 1e-8, (moved, taught)
+        assert np.all(np.linalg.eigvalsh(out.P) > 0)
+
+
+def test_accel_bias_vertical_pair_stays_at_its_prior_on_a_still_pad():
+    """level-static (no relative tilt rotation), 300 s, coupled observer with ``tuned_gains``: the vertical pair
+    ``(R^T e3, e3)`` of the accelerometer biases is not observable (only ``b_aB,z - b_aT,z`` acts), so its estimate
+    must stay at the prior.  Measured seeds 0-3: within 0.0012 m/s^2 with the gate, -0.35 to -0.37 m/s^2 after
+    300 s without (the second-order regressors of the gyro case, here in the Riccati part)."""
+    import test_bias_outliers as T
+
+    from relnav.sim.sensors import ImuNoise
+    from relnav.tuning import tuned_gains
+
+    g_d, a_d = 0.014 * np.pi / 180, 175e-6 * 9.81
+    deg = np.pi / 180
+
+    def imu(gb, ab):
+        return ImuNoise(gyro_density=g_d, accel_density=a_d, gyro_bias=gb, accel_bias=ab)
+
+    sc = T._scenario("level-static", duration=300.0,
+                     uav_imu=imu((0.3 * deg, -0.4 * deg, 0.4 * deg), (0.05, -0.05, 0.05)),
+                     target_imu=imu((-0.5 * deg, 0.3 * deg, 0.5 * deg), (-0.05, 0.05, 0.05)),
+                     bearing_noise=0.005, normal_noise=0.005)
+    d = sc.simulate(0)
+    pairs = []
+    for gate in (True, False):
+        kw = dict(estimate_bias=True, bias_excitation_gate=gate)
+        kw.update(tuned_gains("coupled", gyro_noise=g_d, accel_noise=a_d, bearing_noise=0.005, normal_noise=0.005,
+                              vision_rate=sc.sensors.vision_rate))
+        f = T._run(d, ObserverParams.coupled_default(**kw), d.R[0], d.xi[0], d.v[0], every=20).final
+        eta = np.asarray(f.R)[2, :]
+        pairs.append(float(eta @ np.asarray(f.b_aB) + np.asarray(f.b_aT)[2]) / np.sqrt(2.0))
+    assert abs(pairs[0]) < 0.01, pairs
+    assert abs(pairs[1]) > 0.1, pairs  # the drift the gate removes

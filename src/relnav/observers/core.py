@@ -558,6 +558,29 @@ def excitation_projector(w_exc: Array, R: Array, params: ObserverParams) -> Arra
     return M
 
 
+def accel_excitation_projector(w_exc: Array, R: Array, params: ObserverParams) -> Array:
+    """``M`` (n x n) for the Riccati gain of the bearing update: identity but on the accelerometer-bias rows, where
+    it is ``I6 - sum_k (1 - c_k) d_k d_k^T`` over ``d_k = (R_hat^T e_k, e_k) / sqrt 2``, k = 1..3 (in
+    ``(b_aB, b_aT)``).  Those directions are the null space of the biases' effect on the relative acceleration
+    (``-b_aB + R_hat^T b_aT``) while the relative attitude is still; a relative rotation ``w_r`` reveals ``d_k`` as far
+    as ``w_r x e_k`` is not zero, so ``c_k = |w_r x e_k|^2 / (|w_r x e_k|^2 + 2 p0_bg)`` (the low-passed ``w_r`` of
+    ``w_exc``, its error prior as for the gyro biases).  Unexcited, they are neither corrected nor taught (the
+    Schmidt-Kalman consider form, as :func:`excitation_projector` for the gyro biases)."""
+    n, i = params.n, params.i_bias
+    wr = w_exc[..., 1, :]
+    w2 = wr * wr
+    q = np.stack([w2[..., 1] + w2[..., 2], w2[..., 0] + w2[..., 2], w2[..., 0] + w2[..., 1]], axis=-1)
+    c = q / (q + 2.0 * params.p0_bg)
+    M = np.broadcast_to(np.eye(n), R.shape[:-2] + (n, n)).copy()
+    e = np.broadcast_to(np.eye(3), R.shape)
+    for k in range(3):
+        d = np.zeros(R.shape[:-2] + (n,))
+        d[..., i:i + 3] = R[..., k, :] / np.sqrt(2.0)
+        d[..., i + 3:i + 6] = e[..., k, :] / np.sqrt(2.0)
+        M = M - (1.0 - c[..., k])[..., None, None] * (d[..., :, None] * d[..., None, :])
+    return M
+
+
 #: the pseudo-linear bias compensation of :func:`bearing_update` applies within this angle of the predicted
 #: bearing [deg]
 COMPENSATE_DEG = 10.0
@@ -662,6 +685,10 @@ def bearing_update(state: ObserverState, params: ObserverParams, y: Array, dt: f
         near = yc > math.cos(math.radians(COMPENSATE_DEG)) * np.sqrt(np.maximum(rng2, 1e-300))
         c = np.where(pseudo_linear & near, sbar * tr_noise * yc, 0.0)
         dx = dx + c[..., None] * _mv(P[..., :, 0:3], np.broadcast_to(y, cam.shape))
+    if params.estimate_bias and params.bias_excitation_gate:  # the accelerometer biases' null space (docs/biases.md)
+        M = accel_excitation_projector(state.w_exc, state.R, params)
+        K = M @ K
+        dx = _mv(M, dx)
     KC = np.zeros(state.batch_shape + (n, n))
     KC[..., :, 0:3] = K @ Pi
     IKC = np.eye(n) - KC

@@ -521,6 +521,31 @@ def _bearing_output(s, p, w, dt):  # noqa: ANN001, ANN202
 
 
 @njit(cache=True, error_model="numpy")
+def _accel_excitation_project(s, p, KT, dx, d):  # noqa: ANN001, ANN202
+    """``K <- M K``, ``dx <- M dx`` on the accelerometer-bias rows (:func:`.core.accel_excitation_projector`):
+    ``d_k = (R_hat^T e_k, e_k) / sqrt 2``, ``c_k = |w_r x e_k|^2 / (|w_r x e_k|^2 + 2 p0_bg)``."""
+    ib, R, wr = p._i_bias, s.R, s.w_exc[1]
+    r = 1.0 / math.sqrt(2.0)
+    for k in range(3):
+        q = wr[0] * wr[0] + wr[1] * wr[1] + wr[2] * wr[2] - wr[k] * wr[k]
+        g = 1.0 - q / (q + 2.0 * p.p0_bg)
+        for j in range(3):
+            d[j] = r * R[k, j]
+            d[3 + j] = r if j == k else 0.0
+        for a in range(3):
+            acc = 0.0
+            for j in range(6):
+                acc += KT[a, ib + j] * d[j]
+            for j in range(6):
+                KT[a, ib + j] -= g * acc * d[j]
+        acc = 0.0
+        for j in range(6):
+            acc += dx[ib + j] * d[j]
+        for j in range(6):
+            dx[ib + j] -= g * acc * d[j]
+
+
+@njit(cache=True, error_model="numpy")
 def _kalman_correct(s, p, w, tr_noise):  # noqa: ANN001, ANN202
     """Kalman gain, Joseph-form covariance (measurement covariance ``w.Rm``) and the state correction
     (core.bearing_update); ``tr_noise`` > 0: the trace of the bearing's noise covariance, whose range-shortening
@@ -550,6 +575,8 @@ def _kalman_correct(s, p, w, tr_noise):  # noqa: ANN001, ANN202
         y = w.y
         for i in range(n):
             dx[i] += comp * (P[i, 0] * y[0] + P[i, 1] * y[1] + P[i, 2] * y[2])
+    if p.estimate_bias and p.bias_excitation_gate:
+        _accel_excitation_project(s, p, KT, dx, w.db)
     for i in range(n):  # I - [K Pi, 0]
         for j in range(n):
             IKC[i, j] = 1.0 if i == j else 0.0

@@ -81,10 +81,11 @@ class ObserverParams:
     #: tilt rotation below the gyro-bias prior is indistinguishable from a bias error and must not make the
     #: relative yaw-rate bias look observable (docs/biases.md)
     ups_transport_shrink: bool = True
-    #: adapt a gyro-bias combination only as far as the motion excites it (docs/biases.md): the gain's components
-    #: along the relative yaw-rate bias (seen only through the platform's tilt rotation) and along the null space
-    #: of ``[R_hat, -I]`` (seen only through the relative rotation) are weighted by ``|w|^2 / (|w|^2 + prior)`` of
-    #: the low-passed rates that reveal them
+    #: adapt a bias combination only as far as the motion excites it (docs/biases.md): the gyro-bias gain's
+    #: components along the relative yaw-rate bias (seen only through the platform's tilt rotation) and along the
+    #: null space of ``[R_hat, -I]`` (seen only through the relative rotation), and the Riccati gain's along the
+    #: accelerometer biases' null space ``(R_hat^T d, d)`` (seen only through the relative rotation), are weighted by
+    #: ``|w|^2 / (|w|^2 + prior)`` of the low-passed rates that reveal them
     bias_excitation_gate: bool = True
     #: time constant of those low-passed rates [s]
     bias_excitation_tau: float = 1.0
