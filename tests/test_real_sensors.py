@@ -83,10 +83,10 @@ def _score(pair: str, observer: str, bias: bool, declared: bool = False) -> tupl
 
 
 # measured (numpy 2.4, numba 0.68): attitude deg / position m, bias off -> on
-#   16-09 cascade 1.78/0.42 -> 1.75/0.31, coupled 1.89/0.58 -> 1.77/0.50
-#   18-08 cascade 5.02/2.74 -> 1.45/1.19, coupled 4.91/3.12 -> 1.41/0.80
+#   16-09 cascade 1.78/0.42 -> 1.75/0.31, coupled 1.89/0.58 -> 1.76/0.50
+#   18-08 cascade 5.02/2.74 -> 1.45/1.19, coupled 4.91/3.12 -> 1.41/0.82
 # (before issue 11: bias on gave 32 deg / 2.7 m and 86 deg / 3.4 m for the coupled observer)
-ATT_ON_BOUND = 2.0  # the issue's target; measured at most 1.77 deg
+ATT_ON_BOUND = 2.0  # the issue's target; measured at most 1.76 deg
 POS_ON_BOUND = {"16-09": 0.45, "18-08": 1.4}  # measured 0.31 (cascade) and 1.19 m, + ~20 %; coupled below
 
 
@@ -117,8 +117,8 @@ def test_broad_bias_estimation_helps_and_meets_targets(pair, observer):
 def test_broad_declared_bearing_noise(pair, observer):
     """The bearing noise declared (bias-compensated pseudo-linear update, docs/biases.md): bias estimation still
     never worse than without it, and the position no worse than with the paper's configuration (measured,
-    attitude / position: 16-09 cascade 1.75 deg / 0.29 m, coupled 1.75 / 0.34; 18-08 cascade 1.45 / 1.02,
-    coupled 1.49 / 0.85; paper configuration 0.31, 0.50, 1.19, 0.81 m)."""
+    attitude / position: 16-09 cascade 1.75 deg / 0.29 m, coupled 1.74 / 0.34; 18-08 cascade 1.45 / 1.03,
+    coupled 1.48 / 0.85; paper configuration 0.31, 0.50, 1.19, 0.82 m)."""
     att_off, pos_off, _ = _score(pair, observer, False, True)
     att_on, pos_on, _ = _score(pair, observer, True, True)
     _, pos_paper, _ = _score(pair, observer, True)
