@@ -11,7 +11,7 @@ pytest.importorskip("cv2")
 import relnav.vision as V  # noqa: E402
 from relnav.errors import InputError  # noqa: E402
 from relnav.vision._util import angle_between  # noqa: E402
-from relnav.vision.render import _pose_at  # noqa: E402
+from relnav.vision._util import relative_pose_at  # noqa: E402
 
 
 def _rot(axis, angle):
@@ -44,7 +44,7 @@ def _rolling_pixels(R, xi, v, wB, wT):
         u = uv[i]
         for _ in range(50):
             tau = (u[1] - (h - 1) / 2.0) * LINE
-            Rt, xt = _pose_at(R, xi, tau, v, wB, wT)
+            Rt, xt = relative_pose_at(R, xi, tau, v, wB, wT)
             u1, _ = V.project(CAM, PAD, Rt, xt)
             if np.max(np.abs(u1[i] - u)) < 1e-12:
                 break

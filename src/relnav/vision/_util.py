@@ -72,3 +72,15 @@ def angle_between(a: np.ndarray, b: np.ndarray) -> float:
     b0, b1, b2 = (float(x) for x in b)
     c0, c1, c2 = a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0
     return math.atan2(math.sqrt(c0 * c0 + c1 * c1 + c2 * c2), a0 * b0 + a1 * b1 + a2 * b2)
+
+
+def relative_pose_at(R: np.ndarray, xi: np.ndarray, tau: Any, v: np.ndarray, w_B: np.ndarray,
+                     w_T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Relative pose ``tau`` seconds after ``(R, xi)`` at constant rates (eqs. R_dynamics, dyn_p):
+    ``R(tau) = exp(-tau w_T^) R exp(tau w_B^)``, ``xi(tau) = xi + tau (v - w_B x xi)``; ``tau`` a scalar or an
+    (N,) array (then (N, 3, 3) and (N, 3)).  The model of :func:`relnav.vision.render`'s motion and of
+    :func:`relnav.vision.measure`'s rolling-shutter correction."""
+    from ..lie import exp_so3  # noqa: PLC0415
+
+    t = np.asarray(tau, dtype=np.float64)[..., None]
+    return exp_so3(-t * w_T) @ R @ exp_so3(t * w_B), xi + t * (v - np.cross(w_B, xi))

@@ -34,8 +34,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..lie import exp_so3
-from ._util import InputError, angle_between, cv2, unit
+from ._util import InputError, angle_between, cv2, relative_pose_at, unit
 from .camera import Camera
 from .pad import Pad
 
@@ -721,9 +720,8 @@ def _rolling_shutter_correct(cam: Camera, pad: Pad, uv: np.ndarray, id_arr: np.n
     X = pad.points_T[rows[ok]]
     R = (cam.R_BC @ R_CT).T  # B -> T
     xi = -(cam.R_BC @ t) - cam.p_BC
-    v, wB, wT = (np.asarray(x) for x in (motion.v, motion.omega_B, motion.omega_T))
-    R_tau = exp_so3(-tau[:, None] * wT) @ R @ exp_so3(tau[:, None] * wB)  # (N, 3, 3)
-    xi_tau = xi + tau[:, None] * (v - np.cross(wB, xi))
+    R_tau, xi_tau = relative_pose_at(R, xi, tau, np.asarray(motion.v), np.asarray(motion.omega_B),
+                                     np.asarray(motion.omega_T))  # (N, 3, 3), (N, 3)
     # X_C = R_BC^T (R^T X_T - xi - p_BC), at each landmark's own time and at the reference time
     Xb = np.einsum("nji,nj->ni", R_tau, X) - xi_tau - cam.p_BC
     X_tau = Xb @ cam.R_BC

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._util import InputError, cv2
+from ._util import InputError, cv2, relative_pose_at
 from .camera import Camera
 from .pad import Pad
 
@@ -82,20 +82,6 @@ def _vec3(value: object, name: str) -> np.ndarray:
     return np.zeros(3) if value is None else np.asarray(as_matrix(value, (3,), name))
 
 
-def _exp(w: np.ndarray) -> np.ndarray:
-    th = float(np.linalg.norm(w))
-    if th < 1e-12:
-        return np.eye(3)
-    k = w / th
-    K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
-    return np.eye(3) + np.sin(th) * K + (1.0 - np.cos(th)) * K @ K
-
-
-def _pose_at(R: np.ndarray, xi: np.ndarray, tau: float, v: np.ndarray, w_B: np.ndarray,
-             w_T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Relative pose ``tau`` seconds after ``(R, xi)`` at constant rates (eqs. R_dynamics, dyn_p):
-    ``R(tau) = exp(-tau w_T^) R exp(tau w_B^)``, ``xi(tau) = xi + tau (v - w_B x xi)``."""
-    return _exp(-tau * w_T) @ R @ _exp(tau * w_B), xi + tau * (v - np.cross(w_B, xi))
 
 
 def _draw(cam: Camera, pad: Pad, R: np.ndarray, xi: np.ndarray, s: int, background: float,
@@ -256,7 +242,7 @@ def render(
         out = 0.0
         uv0, f0 = cam.project_camera_points(P @ cam.pad_pose(R, xi)[0].T + cam.pad_pose(R, xi)[1])
         for sgn in (-1.0, 1.0):
-            Rt, xt = _pose_at(R, xi, sgn * tau, v_, wB, wT)
+            Rt, xt = relative_pose_at(R, xi, sgn * tau, v_, wB, wT)
             R_CT, t = cam.pad_pose(Rt, xt)
             uv1, f1 = cam.project_camera_points(P @ R_CT.T + t)
             ok = f0 & f1 & cam.in_image(uv0, -w) & cam.in_image(uv1, -w)
@@ -293,7 +279,7 @@ def render(
             if len(rows) == 0:
                 continue
             r0, r1 = int(rows[0]), int(rows[-1]) + 1
-            Rt, xt = _pose_at(R, xi, float(taus[k]), v_, wB, wT)
+            Rt, xt = relative_pose_at(R, xi, float(taus[k]), v_, wB, wT)
             layer = _draw(cam, pad, Rt, xt, s, float(background), (r0, r1), layers)
             canvas[r0 * s:r1 * s] += W_hi[r0 * s:r1 * s, k:k + 1] * layer
     img = cv.resize(canvas, (w, h), interpolation=cv.INTER_AREA) if s > 1 else canvas
