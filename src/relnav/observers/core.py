@@ -540,6 +540,23 @@ def bias_excitation(w_exc: Array, params: ObserverParams) -> Array:
     return c
 
 
+def _null_pair(R: Array, k: int, sign: float = 1.0) -> Array:
+    """The 6-vector ``(R_hat^T e_k, sign e_k) / sqrt 2`` of a (B-frame, T-frame) bias pair (``R_hat^T e_k`` is the
+    k-th row of ``R_hat``), batched like ``R``."""
+    eT = np.zeros(R.shape[:-1])
+    eT[..., k] = sign
+    return np.concatenate([R[..., k, :], eT], axis=-1) / np.sqrt(2.0)
+
+
+def _deflated(size: int, offset: int, dirs: list[tuple[Array, Array]], batch: tuple[int, ...]) -> Array:
+    """``I - sum (1 - c) d d^T`` (size x size), each 6-vector ``d`` placed at rows/columns ``offset:offset + 6``."""
+    M = np.broadcast_to(np.eye(size), batch + (size, size)).copy()
+    o = slice(offset, offset + 6)
+    for d, c in dirs:
+        M[..., o, o] -= (1.0 - c)[..., None, None] * (d[..., :, None] * d[..., None, :])
+    return M
+
+
 def excitation_projector(w_exc: Array, R: Array, params: ObserverParams) -> Array:
     """``M = I6 - sum_k (1 - c_k) d_k d_k^T`` (symmetric, 6x6) over the orthonormal directions ``d_k`` of
     :func:`bias_excitation` (built from ``R_hat``): the gyro-bias gain ``K`` is replaced by ``M K``, so a direction
@@ -547,15 +564,9 @@ def excitation_projector(w_exc: Array, R: Array, params: ObserverParams) -> Arra
     projecting the *gain* rather than ``H`` keeps an unexcited direction fixed whatever correlations ``P_bg`` has
     built up (projecting ``H`` does not: ``K`` also acts through ``P_bg``'s cross terms)."""
     c = bias_excitation(w_exc, params)
-    e = np.broadcast_to(np.eye(3), R.shape)  # rows e_k, batched like R
-    # (R_hat^T e_k in B, +-e_k in T) / sqrt 2; R_hat^T e_k is the k-th row of R_hat
-    dirs = [(R[..., 2, :], -e[..., 2, :], c[..., 0]), (R[..., 2, :], e[..., 2, :], c[..., 1]),
-            (R[..., 0, :], e[..., 0, :], c[..., 2]), (R[..., 1, :], e[..., 1, :], c[..., 2])]
-    M = np.broadcast_to(np.eye(6), R.shape[:-2] + (6, 6)).copy()
-    for dB, dT, ck in dirs:
-        d = np.concatenate([dB, dT], axis=-1) / np.sqrt(2.0)
-        M = M - (1.0 - ck)[..., None, None] * (d[..., :, None] * d[..., None, :])
-    return M
+    dirs = [(_null_pair(R, 2, -1.0), c[..., 0]), (_null_pair(R, 2), c[..., 1]), (_null_pair(R, 0), c[..., 2]),
+            (_null_pair(R, 1), c[..., 2])]
+    return _deflated(6, 0, dirs, R.shape[:-2])
 
 
 def accel_excitation_projector(w_exc: Array, R: Array, params: ObserverParams) -> Array:
@@ -566,19 +577,10 @@ def accel_excitation_projector(w_exc: Array, R: Array, params: ObserverParams) -
     as ``w_r x e_k`` is not zero, so ``c_k = |w_r x e_k|^2 / (|w_r x e_k|^2 + 2 p0_bg)`` (the low-passed ``w_r`` of
     ``w_exc``, its error prior as for the gyro biases).  Unexcited, they are neither corrected nor taught (the
     Schmidt-Kalman consider form, as :func:`excitation_projector` for the gyro biases)."""
-    n, i = params.n, params.i_bias
-    wr = w_exc[..., 1, :]
-    w2 = wr * wr
-    q = np.stack([w2[..., 1] + w2[..., 2], w2[..., 0] + w2[..., 2], w2[..., 0] + w2[..., 1]], axis=-1)
+    w2 = w_exc[..., 1, :] ** 2
+    q = np.sum(w2, axis=-1, keepdims=True) - w2  # |w_r x e_k|^2
     c = q / (q + 2.0 * params.p0_bg)
-    M = np.broadcast_to(np.eye(n), R.shape[:-2] + (n, n)).copy()
-    e = np.broadcast_to(np.eye(3), R.shape)
-    for k in range(3):
-        d = np.zeros(R.shape[:-2] + (n,))
-        d[..., i:i + 3] = R[..., k, :] / np.sqrt(2.0)
-        d[..., i + 3:i + 6] = e[..., k, :] / np.sqrt(2.0)
-        M = M - (1.0 - c[..., k])[..., None, None] * (d[..., :, None] * d[..., None, :])
-    return M
+    return _deflated(params.n, params.i_bias, [(_null_pair(R, k), c[..., k]) for k in range(3)], R.shape[:-2])
 
 
 #: the pseudo-linear bias compensation of :func:`bearing_update` applies within this angle of the predicted

@@ -324,35 +324,46 @@ def _normal_gate(s, p, eta, var):  # noqa: ANN001, ANN202
 
 
 @njit(cache=True, error_model="numpy")
+def _null_pair(R, k, sign, d):  # noqa: ANN001, ANN202
+    """``d <- (R_hat^T e_k, sign e_k) / sqrt 2`` (core._null_pair)."""
+    r = 1.0 / math.sqrt(2.0)
+    for j in range(3):
+        d[j] = r * R[k, j]
+        d[3 + j] = r * sign if j == k else 0.0
+
+
+@njit(cache=True, error_model="numpy")
+def _deflate_rows(KT, off, d, g):  # noqa: ANN001, ANN202
+    """``K <- (I - g d d^T) K`` on the 6 rows of ``K`` (columns of the 3-row ``KT``) from ``off`` (core._deflated)."""
+    for a in range(3):
+        acc = 0.0
+        for j in range(6):
+            acc += KT[a, off + j] * d[j]
+        for j in range(6):
+            KT[a, off + j] -= g * acc * d[j]
+
+
+@njit(cache=True, error_model="numpy")
 def _excitation_project(s, p, KT, d):  # noqa: ANN001, ANN202
-    """``K <- M K`` (:func:`.core.excitation_projector`): ``K^T <- K^T - sum_k (1 - c_k) (K^T d_k) d_k^T`` over the
-    four directions ``d_k = (R_hat^T e_j, +-e_j) / sqrt 2`` with the weights of :func:`.core.bias_excitation`."""
+    """``K <- M K`` (:func:`.core.excitation_projector`) over the four directions ``(R_hat^T e_j, +-e_j) / sqrt 2``
+    with the weights of :func:`.core.bias_excitation`."""
     we, R = s.w_exc, s.R
     qT = we[0, 0] * we[0, 0] + we[0, 1] * we[0, 1]
     qxy = we[1, 0] * we[1, 0] + we[1, 1] * we[1, 1]
     qz = we[1, 2] * we[1, 2]
-    r = 1.0 / math.sqrt(2.0)
-    for k in range(4):
-        row = 2 if k < 2 else k - 2  # R_hat^T e_row is R_hat's row
-        if k == 0:
-            c, sg = qT / (qT + p.p0_bg), -1.0
-            if p.coupled:  # the coupled observer also sees the yaw through the platform's horizontal force
-                qa = we[2, 0] * we[2, 0] + we[2, 1] * we[2, 1]
-                c = 1.0 - (1.0 - c) * (1.0 - qa / (qa + 2.0 * p.p0_ba))
-        elif k == 1:
-            c, sg = qxy / (qxy + 2.0 * p.p0_bg), 1.0
-        else:
-            c, sg = qz / (qz + 2.0 * p.p0_bg), 1.0
-        for j in range(3):
-            d[j] = r * R[row, j]
-            d[3 + j] = r * sg if j == row else 0.0
-        g = 1.0 - c
-        for i in range(3):
-            acc = 0.0
-            for j in range(6):
-                acc += KT[i, j] * d[j]
-            for j in range(6):
-                KT[i, j] -= g * acc * d[j]
+    c_yaw = qT / (qT + p.p0_bg)
+    if p.coupled:  # the coupled observer also sees the yaw through the platform's horizontal force
+        qa = we[2, 0] * we[2, 0] + we[2, 1] * we[2, 1]
+        c_yaw = 1.0 - (1.0 - c_yaw) * (1.0 - qa / (qa + 2.0 * p.p0_ba))
+    c_tilt = qxy / (qxy + 2.0 * p.p0_bg)
+    c_null = qz / (qz + 2.0 * p.p0_bg)
+    _null_pair(R, 2, -1.0, d)
+    _deflate_rows(KT, 0, d, 1.0 - c_yaw)
+    _null_pair(R, 2, 1.0, d)
+    _deflate_rows(KT, 0, d, 1.0 - c_tilt)
+    for k in range(2):
+        _null_pair(R, k, 1.0, d)
+        _deflate_rows(KT, 0, d, 1.0 - c_null)
 
 
 @njit(cache=True, error_model="numpy")
@@ -524,20 +535,12 @@ def _bearing_output(s, p, w, dt):  # noqa: ANN001, ANN202
 def _accel_excitation_project(s, p, KT, dx, d):  # noqa: ANN001, ANN202
     """``K <- M K``, ``dx <- M dx`` on the accelerometer-bias rows (:func:`.core.accel_excitation_projector`):
     ``d_k = (R_hat^T e_k, e_k) / sqrt 2``, ``c_k = |w_r x e_k|^2 / (|w_r x e_k|^2 + 2 p0_bg)``."""
-    ib, R, wr = p._i_bias, s.R, s.w_exc[1]
-    r = 1.0 / math.sqrt(2.0)
+    ib, wr = p._i_bias, s.w_exc[1]
     for k in range(3):
         q = wr[0] * wr[0] + wr[1] * wr[1] + wr[2] * wr[2] - wr[k] * wr[k]
         g = 1.0 - q / (q + 2.0 * p.p0_bg)
-        for j in range(3):
-            d[j] = r * R[k, j]
-            d[3 + j] = r if j == k else 0.0
-        for a in range(3):
-            acc = 0.0
-            for j in range(6):
-                acc += KT[a, ib + j] * d[j]
-            for j in range(6):
-                KT[a, ib + j] -= g * acc * d[j]
+        _null_pair(s.R, k, 1.0, d)
+        _deflate_rows(KT, ib, d, g)
         acc = 0.0
         for j in range(6):
             acc += dx[ib + j] * d[j]
