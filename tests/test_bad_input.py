@@ -483,3 +483,107 @@ def test_offline_nan_vision_rows_are_no_measurement():
     assert np.all(np.isfinite(h1.final.xi)) and np.all(np.isfinite(h1.final.P))
     assert not np.allclose(h1.final.P, h0.final.P, atol=0, rtol=1e-12)
     np.testing.assert_array_equal(h1.final.R, h0.final.R)  # the cascade attitude uses the normal only
+
+
+# ------------------------------------------------------------- frames that would make the state non-finite
+
+
+def _tangent(y, var):
+    y = np.asarray(y, float) / np.linalg.norm(y)
+    return var * (np.eye(3) - np.outer(y, y))
+
+
+@pytest.mark.parametrize("extra", [
+    dict(bearing_cov=0.0), dict(bearing_cov=1e308), dict(bearing_cov=10.0), dict(normal_cov=0.0),
+    dict(normal_cov=1e308), dict(range=1e300), dict(range=2e5), dict(range=5.0, range_sigma=1e300),
+    dict(range_sigma=0.1), dict(range_sigma=-1.0)], ids=str)
+def test_degenerate_frame_extras_are_rejected_before_any_state_is_touched(obs, extra):
+    """A zero or huge frame covariance, an absurd range or range_sigma, or a range_sigma without a range: a typed
+    error when added (they used to be queued and then make every later step non-finite)."""
+    d = data()
+    k = N_FED
+    y, eta = d.bearing[0], d.normal[0]
+    kw = {}
+    for key, val in extra.items():
+        kw[key] = _tangent(y if key == "bearing_cov" else eta, val) if key.endswith("_cov") else val
+    before = snapshot(obs)
+    with pytest.raises(InputError):
+        obs.add_vision(d.t[k], y, eta, **kw)  # newer than the horizon: would be queued
+    assert_unchanged(before, obs)
+    t, *imu = next_imu()
+    assert obs.add_imu(t, *imu) == FusionStatus.ACCEPTED and np.all(np.isfinite(obs.xi))
+
+
+def test_degenerate_offline_extras_are_rejected():
+    from relnav.observers.offline import run_offline
+
+    d = data()
+    M = len(d.t_vis)
+    for kw in (dict(bearing_cov=np.zeros((M, 3, 3))), dict(range=np.full(M, 1e300)),
+               dict(range=np.full(M, 5.0), range_sigma=np.full(M, 1e300))):
+        with pytest.raises(InputError):
+            run_offline(ObserverParams.cascade(), d.t, d.omega_B, d.a_B, d.omega_T, d.a_T, d.t_vis, d.bearing,
+                        d.normal, **kw)
+
+
+def test_a_frame_that_makes_the_step_non_finite_is_dropped_not_kept(obs, monkeypatch):
+    """Whatever passes validation and still makes a step non-finite (simulated here by the kernel refusing every
+    step with a bearing): the frame is dropped and counted (``non_finite``), the step is taken without it, and the
+    observer goes on -- it used to keep the frame and refuse every later IMU sample."""
+    from relnav.observers import kernel, streaming
+
+    d = data()
+    real_step = kernel.stream_step
+
+    def refuse_bearings(*a):  # noqa: ANN002, ANN202
+        return False if a[7] else real_step(*a)
+
+    monkeypatch.setattr(streaming.kernel, "stream_step", refuse_bearings)
+    k = N_FED
+    assert obs.add_vision(d.t[k], d.bearing[0]) == FusionStatus.QUEUED
+    for j in range(k, k + 5):
+        assert obs.add_imu(d.t[j], d.omega_B[j], d.a_B[j], d.omega_T[j], d.a_T[j]) == FusionStatus.ACCEPTED
+    assert obs.t == d.t[k + 4] and np.all(np.isfinite(obs.P))
+    assert obs.status.rejected["non_finite"] == 1
+
+
+def test_a_refused_imu_sample_is_not_stored(obs, monkeypatch):
+    """An IMU sample whose step is non-finite is an InputError and leaves the observer as it was: the same sample can
+    be given again (it used to be stored anyway, and then refused as "not after the previous sample")."""
+    from relnav.observers import streaming
+
+    before = snapshot(obs)
+    t, *imu = next_imu()
+    monkeypatch.setattr(streaming.kernel, "stream_step", lambda *a: False)
+    with pytest.raises(InputError, match="non-finite"):
+        obs.add_imu(t, *imu)
+    assert_unchanged(before, obs)
+    monkeypatch.undo()
+    assert obs.add_imu(t, *imu) == FusionStatus.ACCEPTED and obs.t == t
+
+
+def test_a_new_bearing_replaces_its_old_covariance(obs):
+    """Two parts of the same frame: a second bearing replaces the first *with* its covariance (the old covariance is
+    not in the new bearing's tangent plane); a normal given later keeps the bearing's covariance."""
+    d = data()
+    k = N_FED
+    y1, y2 = d.bearing[0], d.bearing[0] + np.array([0.3, 0.0, 0.0])
+    y2 = y2 / np.linalg.norm(y2)
+    obs.add_vision(d.t[k], y1, bearing_cov=_tangent(y1, 1e-6))
+    obs.add_vision(d.t[k], y2)
+    ev = obs._vis[d.t[k]]
+    assert ev[2] is None or np.all(np.isnan(ev[2][3:12]))
+    obs.add_vision(d.t[k], y1, bearing_cov=_tangent(y1, 1e-6))
+    obs.add_vision(d.t[k], normal=d.normal[0])
+    np.testing.assert_allclose(obs._vis[d.t[k]][2][3:12], _tangent(y1, 1e-6).ravel())
+
+
+@pytest.mark.parametrize("name", ["p0_xi", "p0_v", "p0_theta", "p0_bg", "p0_ba"])
+def test_prior_variances_are_bounded(name):
+    """A prior some 1e30 times the noise made the Joseph update lose positive definiteness (p0_v = 1e40: a
+    negative diagonal and a false sigma_position); such priors are an InputError."""
+    from relnav.observers.params import MAX_P0
+
+    ObserverParams.coupled_default(**{name: MAX_P0})
+    with pytest.raises(InputError, match=name):
+        ObserverParams.coupled_default(**{name: 1e40})

@@ -85,7 +85,8 @@ def test_unexcited_directions_are_neither_moved_nor_taught(seed):
     D = _directions(R)
     for gate in (True, False):
         p = ObserverParams.cascade(estimate_bias=True, bias_excitation_gate=gate)
-        out = core.gyro_bias_update(state, p, s_inn, np.array(1e-5), np.array(True), R, 0.9)
+        att_IKH = np.diag([0.9 ** 0.5, 0.9 ** 0.5, 1.0])  # a tilt-only attitude correction
+        out = core.gyro_bias_update(state, p, s_inn, np.array(1e-5), np.array(True), R, att_IKH)
         b1 = np.concatenate([out["b_gB"], out["b_gT"]])
         moved = np.abs(D @ (b1 - b0))
         taught = np.abs(np.einsum("ki,ij,kj->k", D, out["P_bg"], D) - np.einsum("ki,ij,kj->k", D, P, D))

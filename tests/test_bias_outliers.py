@@ -90,8 +90,8 @@ def test_bias_acceptance_attitude():
 
 @pytest.mark.xfail(strict=True, reason="issue 5 asks for < 10 cm; re-measured after issue 11: 1.11 m with the "
                    "paper's gains (1.01-1.14 m over seeds 0-3; 0.41 m with estimate_bias=False; attitude 0.10 deg "
-                   "against 0.73) and 0.47 m with tuned_gains (bias-compensated bearing update; 0.33-0.47 m over "
-                   "seeds 0-3). On "
+                   "against 0.73) and 0.48 m with tuned_gains (bias-compensated bearing update, attitude gain from "
+                   "P_att; 0.22-0.48 m over seeds 0-3; 0.33-0.47 m with its fixed attitude gain). On "
                    "paper-cascade the relative specific force a_B - R^T a_T is constant in the UAV frame (steady "
                    "circle, platform fixed in space), so a constant b_aB along it trades against the range: "
                    "(xi, v, b_aB) -> (l xi, l v, b_aB + (l-1) a_rel) leaves the bearings unchanged; the body-y "

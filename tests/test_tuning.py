@@ -29,15 +29,27 @@ def test_coupled_tilt_gain_is_the_kalman_bucy_gain(gyro, normal):
     assert g["gyro_noise_density"] == pytest.approx(math.sqrt(q))
 
 
-def test_cascade_gain_is_clipped_and_overrides_build_parameters():
+def test_overrides_build_parameters():
     for obs, make in (("cascade", ObserverParams.cascade), ("coupled", ObserverParams.coupled_default)):
         g = tuned_gains(obs, **NOISE)
         p = make(**g)
         assert p.bearing_noise == NOISE["bearing_noise"] and p.normal_noise == NOISE["normal_noise"]
         if obs == "cascade":
-            assert CASCADE_K_R[0] <= p.k_R <= CASCADE_K_R[1] and p.linearize_deg == 0.0
+            # the gain from P_att; k_R, the fixed gain's best, is the fallback without it
+            assert p.kalman_attitude and p.linearize_deg == 0.0 and CASCADE_K_R[0] <= p.k_R <= CASCADE_K_R[1]
         else:
             assert "p0_theta" not in g and p.p0_theta == ObserverParams.coupled_default().p0_theta
+
+
+def test_cascade_fixed_gain_tuning_is_kept_on_request():
+    """``kalman_attitude=False``: the paper's fixed gain tuned for the cascade (its earlier tuning, which the landing
+    loop keeps); the default sets the gain from ``P_att``; the coupled observer has no such option."""
+    fixed, kal = tuned_gains("cascade", **NOISE, kalman_attitude=False), tuned_gains("cascade", **NOISE)
+    assert fixed["kalman_attitude"] is False and kal["kalman_attitude"] is True
+    assert fixed["k_R"] == kal["k_R"] and fixed["s_v"] < kal["s_v"]  # the Kalman tilt loop's yaw error counted more
+    assert "kalman_attitude" not in tuned_gains("coupled", **NOISE)
+    with pytest.raises(InputError, match="kalman_attitude"):
+        tuned_gains("coupled", **NOISE, kalman_attitude=True)
 
 
 def test_initial_yaw_unknown_sets_the_uniform_yaw_prior():
@@ -49,7 +61,8 @@ def test_initial_yaw_unknown_sets_the_uniform_yaw_prior():
 
 @pytest.mark.parametrize("bad", [
     dict(observer="ekf"), dict(gyro_noise=0.0), dict(accel_noise=-1.0), dict(bearing_noise=float("nan")),
-    dict(normal_noise="0.01"), dict(vision_rate=float("inf")), dict(initial_yaw_unknown=1)])
+    dict(normal_noise="0.01"), dict(vision_rate=float("inf")), dict(initial_yaw_unknown=1),
+    dict(kalman_attitude="yes")])
 def test_bad_input_is_a_typed_error(bad):
     kw = {**NOISE, **bad}
     observer = kw.pop("observer", "coupled")

@@ -115,3 +115,28 @@ def test_bad_calibration_files(tmp_path):
         V.Camera.from_file(DATA / "kalibr_camchain.yaml", camera="cam7")
     with pytest.raises(ConfigError):
         V.Camera.from_file(12)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("text, match", [
+    ('<?xml version="1.0"?>\n<opencv_storage>\n<camera_matrix type_id="opencv-matrix"><rows>3</rows><cols>3</cols>'
+     '<dt>d</dt><data>550 0 320 0 550 240 0 0</data></camera_matrix>\n', "malformed"),
+    ('<?xml version="1.0"?>\n<opencv_storage>\n<camera_matrix type_id="opencv-matrix"><rows>3</rows><cols>3</cols>'
+     '<dt>d</dt><data>550 0 320 0 550 240 0 0 1</data></camera_matrix><image_width>640</image_width>'
+     '<image_height>480</image_height><distortion_coefficients type_id="opencv-matrix"><rows>1</rows><cols>5</cols>'
+     '<dt>d</dt><data>0 0 0 0 nan</data></distortion_coefficients></opencv_storage>\n', "cannot read a value")],
+    ids=["truncated-matrix", "nan-in-matrix"])
+def test_malformed_opencv_xml_is_a_config_error(tmp_path, text, match):
+    """OpenCV's reader raises cv2.error or a bare SystemError on these; both become one readable ConfigError."""
+    p = tmp_path / "cam.xml"
+    p.write_text(text)
+    with pytest.raises(ConfigError, match=match):
+        V.Camera.from_file(p)
+
+
+def test_booleans_are_not_numbers_in_calibration_files(tmp_path):
+    p = tmp_path / "cam.yaml"
+    p.write_text("image_width: true\nimage_height: 480\ncamera_name: cam\n"
+                 "camera_matrix: {rows: 3, cols: 3, data: [550, 0, 320, 0, 550, 240, 0, 0, 1]}\n"
+                 "distortion_model: plumb_bob\ndistortion_coefficients: {rows: 1, cols: 5, data: [0, 0, 0, 0, 0]}\n")
+    with pytest.raises(ConfigError, match="true/false"):
+        V.Camera.from_file(p)

@@ -35,7 +35,8 @@ def test_from_markers_geometry_and_validation():
                 [(0, 0.6, 0.0, 0.0), (1, 0.09, -0.15, -0.15)],  # fills the white cell: no quiet zone
                 [(0, 0.2, 0, 0), (0, 0.2, 1, 0)],  # repeated id
                 [(60, 0.2, 0, 0)],  # not in DICT_4X4_50
-                [(0, -0.2, 0, 0)], [(0, 0.2, np.nan, 0)], [], [("a", 0.2, 0, 0)], [(0.5, 0.2, 0, 0)]):
+                [(0, -0.2, 0, 0)], [(0, 0.2, np.nan, 0)], [], [("a", 0.2, 0, 0)], [(0.5, 0.2, 0, 0)],
+                [(True, 0.2, 0, 0)], [(0, True, 0, 0)]):  # a boolean is not an id or a size
         with pytest.raises(InputError):
             V.Pad.from_markers(bad)
     for size in (0.0, -1.0, np.inf, "1"):

@@ -18,9 +18,11 @@ reading of the Riccati observer) and the attitude gain is the steady-state Kalma
   (``s_theta_adapt``) by the share of the bearing innovations the model does not explain (``core.yaw_noise``), and
   always with bias estimation; with ``initial_yaw_unknown`` its prior is that of an unknown yaw
   (``P0_THETA = pi^2 / 3``);
-* the cascade observer has no yaw state: its yaw is learnt only through the tilt loop, so its ``k_R`` is kept at
-  within ``CASCADE_K_R`` and its velocity noise counts the yaw error too (``CASCADE_YAW_FACTOR``, measured); it
-  keeps the bias-compensated pseudo-linear bearing output with gain ``CASCADE_D`` (long runs, see there).
+* the cascade observer has no yaw state: its normal's gain comes from its attitude-error covariance
+  (``kalman_attitude``: the tilt's Kalman fraction and, near convergence, the yaw row of the Kalman gain, which
+  the platform's rotation makes non-zero), its velocity noise counts the yaw error too (``CASCADE_YAW_FACTOR``,
+  measured), and it keeps the bias-compensated pseudo-linear bearing output with gain ``CASCADE_D`` (long runs,
+  see there).
 
 The gates and the tilt variance ``p_tilt`` get the same noise figures.
 """
@@ -56,15 +58,21 @@ S_THETA_MIN = 1e-4
 P0_THETA = math.pi ** 2 / 3.0
 #: nominal range for the gyro-noise term of ``s_xi`` (``xi_dot = -omega_B x xi + v``) [m]
 NOMINAL_RANGE = 5.0
-#: the cascade observer learns the yaw only through the platform's rotation seen by the tilt loop (eq. PE eta), and
-#: its best k_R is not the tilt's Kalman gain: measured on paper-cascade with the accuracy benchmark's noise (Kalman
-#: k_R 3.9), attitude RMSE 0.89 deg at k_R 0.3, 0.65 at 0.6, 0.59 at 1.0, 0.60 at 1.5, 0.69 at 2.5, 0.98 at 3.9
-#: (bound 0.44 deg); its k_R is the Kalman one clipped to this range
+#: the cascade observer learns the yaw only through the platform's rotation (eq. PE eta).  With the paper's fixed
+#: gain its best k_R is not the tilt's Kalman gain (paper-cascade, the accuracy benchmark's noise, Kalman k_R 3.9:
+#: attitude RMSE 0.89 deg at k_R 0.3, 0.59 at 1.0, 0.98 at 3.9; bound 0.43 deg, 0.47 from the normals alone): the
+#: cascade's ``k_R`` is the Kalman one clipped to this range, the fixed gain used without ``kalman_attitude`` (and
+#: for its floor).  With the gain from P_att (``kalman_attitude``, set here) the attitude is 0.46 deg, the
+#: normals-only bound
 CASCADE_K_R = (0.5, 1.0)
 #: the cascade's attitude error in the velocity model is tilt *and* yaw (which it cannot estimate in the Riccati
-#: part): its velocity noise counts this many times the tilt variance (measured with CASCADE_D: position NEES
-#: 2.7 in its 95 % band 2.0-4.2 on the quick accuracy benchmark; 3.9 with 1, 1.3 with 5)
-CASCADE_YAW_FACTOR = 2.0
+#: part): its velocity noise counts this many times the tilt variance (measured with ``kalman_attitude`` and
+#: CASCADE_D on the accuracy benchmark, s_v 0.0015: position NEES 3.07 in its 95 % band 2.54-3.50; 4.18 with 1, 2.43
+#: with 5.4)
+CASCADE_YAW_FACTOR = 7.0
+#: the same with the paper's fixed gain (``tuned_gains(..., kalman_attitude=False)``; position NEES 2.7 in its band
+#: 2.0-4.2 on the quick accuracy benchmark; 3.9 with 1, 1.3 with 5)
+CASCADE_YAW_FACTOR_FIXED = 2.0
 #: the cascade keeps the pseudo-linear bearing output everywhere (``linearize_deg = 0``) with the bias
 #: compensation, and this gain ``D``: on 10-minute runs with accelerometer-bias estimation the output linearised
 #: at the prediction lets the range drift outwards along the unobservable (range, radial accelerometer bias) mode
@@ -87,7 +95,8 @@ def _positive(x: Any, name: str) -> float:
 
 
 def tuned_gains(observer: str, *, gyro_noise: float, accel_noise: float, bearing_noise: float,
-                normal_noise: float, vision_rate: float, initial_yaw_unknown: bool = False) -> dict[str, Any]:
+                normal_noise: float, vision_rate: float, initial_yaw_unknown: bool = False,
+                kalman_attitude: bool | None = None) -> dict[str, Any]:
     """Constructor overrides (``ObserverParams`` field -> value) of ``"cascade"`` or ``"coupled"`` for sensors of
     the given noise: ``gyro_noise`` [rad/s/sqrt(Hz)] and ``accel_noise`` [m/s^2/sqrt(Hz)] are each IMU's own
     white-noise density (the two IMUs alike), ``bearing_noise``/``normal_noise`` the per-axis angular sigma of one
@@ -96,6 +105,9 @@ def tuned_gains(observer: str, *, gyro_noise: float, accel_noise: float, bearing
     ``initial_yaw_unknown`` (coupled observer): the yaw state's prior is that of an unknown yaw, ``P0_THETA``
     (``pi^2 / 3``), instead of the paper's 0.1 rad^2: use it when the initial relative yaw is not known (no
     ``R0``, or an ``R0`` whose yaw is a guess).
+    ``kalman_attitude`` (cascade observer; default True): the normal's gain from the attitude-error covariance
+    (``ObserverParams.kalman_attitude``); False keeps the paper's fixed gain, tuned for it (``k_R`` within
+    ``CASCADE_K_R``, ``CASCADE_YAW_FACTOR_FIXED``).
     """
     if observer not in ("cascade", "coupled"):
         raise InputError(f"observer must be 'cascade' or 'coupled', got {observer!r}"[:120], where="observer")
@@ -106,16 +118,25 @@ def tuned_gains(observer: str, *, gyro_noise: float, accel_noise: float, bearing
     f = _positive(vision_rate, "vision_rate")
     if not isinstance(initial_yaw_unknown, bool):
         raise InputError("must be True or False", where="initial_yaw_unknown")
+    if kalman_attitude is not None and not isinstance(kalman_attitude, bool):
+        raise InputError("must be True, False or None", where="kalman_attitude")
+    if observer == "coupled" and kalman_attitude:
+        raise InputError("the coupled observer's yaw is its Riccati's; kalman_attitude is for the cascade",
+                         where="kalman_attitude")
+    kalman = observer == "cascade" and kalman_attitude is not False
     q = 2.0 * g_d ** 2
     r = s_n ** 2 / f
     k_R = 0.5 * math.sqrt(q / r)
     yaw = 1.0
-    if observer == "cascade":  # the yaw is learnt only through the tilt loop: keep it fast, count its error
-        k_R = min(max(k_R, CASCADE_K_R[0]), CASCADE_K_R[1])
-        yaw = CASCADE_YAW_FACTOR
+    if observer == "cascade":  # no yaw state in the Riccati part: count the yaw error in the velocity noise
+        yaw = CASCADE_YAW_FACTOR if kalman else CASCADE_YAW_FACTOR_FIXED
+        if not kalman:  # the fixed gain at its best for the cascade (its tilt loop at that gain below)
+            k_R = min(max(k_R, CASCADE_K_R[0]), CASCADE_K_R[1])
     K = 2.0 * k_R
     p_t = (q + K * K * r) / (2.0 * K)  # steady tilt variance of the fixed-gain loop (sqrt(q r) at the optimum)
     s_v = 2.0 * a_d ** 2 + yaw * G ** 2 * p_t / k_R
+    if kalman:  # k_R is then only the floor of the Kalman fraction: the fixed gain's best
+        k_R = min(max(k_R, CASCADE_K_R[0]), CASCADE_K_R[1])
     out: dict[str, Any] = dict(
         k_R=k_R, gamma_rule=True, gamma_floor=GAMMA_FLOOR, s_v=s_v / (G ** 2 * GAMMA_FLOOR),
         s_xi=q * NOMINAL_RANGE ** 2,
@@ -127,7 +148,7 @@ def tuned_gains(observer: str, *, gyro_noise: float, accel_noise: float, bearing
         if initial_yaw_unknown:
             out["p0_theta"] = P0_THETA
     else:
-        out.update(linearize_deg=0.0, D=CASCADE_D)
+        out.update(linearize_deg=0.0, D=CASCADE_D, kalman_attitude=kalman)
     return out
 
 

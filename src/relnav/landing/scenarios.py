@@ -216,14 +216,20 @@ def tuned_landing_gains(observer: str, sensors: "LandingSensors | None" = None) 
 
     sn = sensors if sensors is not None else LandingSensors()
     imu = PRESETS[sn.uav_imu]
+    # the cascade keeps the paper's fixed attitude gain here: with the gain from P_att (kalman_attitude) the tilt
+    # variance is smaller and the normal's consistency check in status.valid trips more often on the rolling deck
+    # with unmodelled biases (ship-ss4, 100 runs, seed 0: 97 % success and 0.44 wave-offs per run, against 99 %
+    # and 0.04)
     out = tuned_gains(observer, gyro_noise=imu.gyro_density, accel_noise=imu.accel_density,
-                      bearing_noise=sn.bearing_noise, normal_noise=sn.normal_noise, vision_rate=sn.vision_rate)
+                      bearing_noise=sn.bearing_noise, normal_noise=sn.normal_noise, vision_rate=sn.vision_rate,
+                      **({"kalman_attitude": False} if observer == "cascade" else {}))
     # a landing measures the range (the pad pose), which observes the (range, accelerometer bias) mode that the
     # cascade's compensated pseudo-linear output guards on long runs; here the output linearised near convergence
     # is the more accurate (ship-ss4, 20 runs, seed 0: 100 % success, position p50 0.13 m; 85 % and 0.22 m with
     # the compensated pseudo-linear output)
     out.pop("linearize_deg", None)
     out.pop("D", None)
+    out.pop("kalman_attitude", None)
     return out
 #: EKF noise figures inflated (same rule for every scenario) to cover the unmodelled biases, lever-arm
 #: residuals and late vision; with the white-noise densities alone it diverges in the loop

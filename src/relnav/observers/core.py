@@ -298,7 +298,14 @@ def propagate(state: ObserverState, params: ObserverParams, t1: float, imu0: Imu
     P1 = _sym(Phi @ state.P @ _T(Phi) + process_noise(params, h, s_v, b1, st))
     # attitude-error covariance: eps(t + h) = Gamma_T^T eps(t) + gyro noise (the transport that makes the yaw
     # observable under PE eta also moves its variance into the tilt)
-    P_att = _sym(_T(GT) @ state.P_att @ GT) + params.gyro_noise_density ** 2 * h * np.eye(3)
+    G_att = GT
+    if params.kalman_attitude and not params.coupled:
+        # its yaw-tilt correlation sets the yaw row of the normal's gain: the tilt part of a measured rate is shrunk
+        # where it is of the gyro noise's size (a level platform does not correlate them; with the noisy rate it
+        # would, at random, and the yaw would wander: transport_rotation)
+        G_att = transport_rotation(h, imu0.omega_T, imu1.omega_T, params,
+                                   params.gyro_noise_density ** 2 / (2.0 * h))
+    P_att = _sym(_T(G_att) @ state.P_att @ G_att) + params.gyro_noise_density ** 2 * h * np.eye(3)
     extra = {}
     if params.estimate_bias:
         # sensitivity of the attitude error eps (R_tilde ~ I + eps^x, target frame) to the gyro-bias errors:
@@ -309,6 +316,7 @@ def propagate(state: ObserverState, params: ObserverParams, t1: float, imu0: Imu
         ups[..., 2, :] *= np.exp(-params.ups_leak * h)  # bounded yaw row (docs/biases.md)
         extra["ups"] = ups
         extra.update(gyro_bias_model(state, params, h))
+    if params.estimate_bias or (params.kalman_attitude and not params.coupled):
         # low-passed rates for the excitation weights (bias_excitation): white gyro noise averages out of them
         wT = 0.5 * (imu0.omega_T + imu1.omega_T)
         wr = _mv(state.R, 0.5 * (imu0.omega_B + imu1.omega_B)) - wT
@@ -323,7 +331,8 @@ def tilt_variance(P_att: Array) -> Array:
     return 0.5 * (P_att[..., 0, 0] + P_att[..., 1, 1])
 
 
-def transport_rotation(h: float, omega0: Array, omega1: Array, params: ObserverParams) -> Array:
+def transport_rotation(h: float, omega0: Array, omega1: Array, params: ObserverParams,
+                       var: float | None = None) -> Array:
     """Rotation that transports the sensitivity ``Upsilon`` over ``h`` (``eps_dot = -w_T x eps``): the platform's
     mid-step rate (bias-corrected) with its tilt part shrunk by ``c = |w_xy|^2 / (|w_xy|^2 + p0_bg)``.
 
@@ -337,10 +346,12 @@ def transport_rotation(h: float, omega0: Array, omega1: Array, params: ObserverP
     0.90), one of the bias's size counts half, a still platform's residual (~0.3 deg/s) 0.08; the yaw part (about ``e3``, which only
     rotates the tilt rows among themselves) is kept.  Shrinking the regressor is the Bayesian (Wiener) estimate of
     the true rate's tilt part under a prior of that size: the adaptation then uses only excitation it can trust,
-    which is the dead-zone idea of robust adaptive control in a smooth form (docs/biases.md)."""
+    which is the dead-zone idea of robust adaptive control in a smooth form (docs/biases.md).  ``var`` replaces
+    ``p0_bg`` as the error variance of the tilt rate (``kalman_attitude``: the mid-step rate's white noise, for
+    ``P_att``)."""
     w = 0.5 * (omega0 + omega1)
     q2 = w[..., 0] ** 2 + w[..., 1] ** 2
-    c = q2 / (q2 + params.p0_bg)
+    c = q2 / (q2 + (params.p0_bg if var is None else var))
     return exp_so3(h * np.stack([c * w[..., 0], c * w[..., 1], w[..., 2]], axis=-1))
 
 
@@ -374,12 +385,18 @@ def normal_flow(R: Array, eta: Array, k_R: float, dt: float) -> tuple[Array, Arr
     rotation is rate independent and keeps Lemma 1's ``tr(I - R_tilde)`` non-increasing.
     Returns ``(R_new, 1 - e3^T R_hat eta)`` (the latter before the correction).
     """
+    return _normal_flow(R, eta, np.exp(-2.0 * np.asarray(k_R) * dt))
+
+
+def _normal_flow(R: Array, eta: Array, contraction: Array) -> tuple[Array, Array]:
+    """:func:`normal_flow` with the contraction ``tan(theta_1/2) / tan(theta_0/2)`` in (0, 1] given (any
+    value keeps Lemma 1's argument: the rotation is about the same axis, by a fraction of the angle)."""
     r = _mv(R, eta)
     c = r[..., 2]
     axis = cross(r, E3)
     s = np.linalg.norm(axis, axis=-1)
     th0 = np.arctan2(s, c)
-    th1 = 2.0 * np.arctan(np.tan(0.5 * th0) * np.exp(-2.0 * k_R * dt))
+    th1 = 2.0 * np.arctan(np.tan(0.5 * th0) * contraction)
     scale = np.where(s > 1e-300, (th0 - th1) / np.where(s > 1e-300, s, 1.0), 0.0)
     return exp_so3(scale[..., None] * axis) @ R, 1.0 - c
 
@@ -408,6 +425,11 @@ def _count(gate: Array, rejected: Array, slot: int, run_slot: int, reason: Array
     g[..., run_slot] = np.where(rejected, g[..., run_slot] + 1, 0)
     return g
 
+
+#: with ``kalman_attitude`` (cascade observer), the yaw row of the normal's gain applies while the normal is within
+#: this angle of its prediction [deg]: the linearisation it rests on holds there; farther away only the tilt flow
+#: (Lemma 1's argument) corrects the attitude
+KALMAN_YAW_DEG = 10.0
 
 #: bounds of the per-frame gain scale ``(normal_noise / sigma_frame)^2`` of the attitude filter (normal_cov given):
 #: a noisy frame slows the filter down (Kalman-like, gain ~ 1/variance), a clean one never speeds it up beyond k_R
@@ -438,21 +460,46 @@ def normal_update(state: ObserverState, params: ObserverParams, eta: Array, dt: 
     ``e3`` is tested against its predicted variance ``p_tilt + normal_noise^2`` (chi-square, 2 dof); a rejected
     sample whose mirror image about the predicted line of sight, or whose opposite, passes is counted as a
     flipped normal (the planar-pose ambiguity).
+    With ``kalman_attitude`` (cascade observer) the tilt's fraction is the Kalman one from ``P_att`` and, near
+    convergence, the yaw row of the Kalman gain corrects the yaw too (docs/real-sensors.md).
     """
     R = state.R
     r = _mv(R, eta)
     s_inn = cross(r, E3)
     nv, k_R = frame_normal_var(normal_cov, params)
-    R1, nerr = normal_flow(R, eta, k_R, dt)
-    f2 = np.exp(-4.0 * k_R * dt)  # squared contraction of the linearised error per sample
+    kalman = params.kalman_attitude and not params.coupled
+    Pa0 = state.P_att
+    if kalman:  # the tilt's Kalman fraction from P_att (floored at the rate of 0.05 k_R)
+        pt = tilt_variance(Pa0)
+        kappa = np.maximum(pt / (pt + nv), -math.expm1(-2.0 * NORMAL_GAIN_SCALE[0] * params.k_R * dt))
+    else:  # the flow with the fixed gain k_R removes this fraction of the linearised tilt error per sample
+        kappa = np.asarray(-math.expm1(-2.0 * k_R * dt))
+    R1, nerr = _normal_flow(R, eta, 1.0 - kappa)
     var = state.p_tilt + nv
-    # the flow removes the fraction kappa of the tilt error and adds that of the normal's noise (Joseph form of the
-    # fixed gain): P <- M P M + kappa^2 nv pi_e3, M = I - kappa pi_e3; the yaw is not corrected (per axis:
-    # p_tilt <- f2 p_tilt + (1 - sqrt f2)^2 nv)
-    kappa = 1.0 - np.sqrt(f2)
-    m = np.array([1.0, 1.0, 0.0])
-    Mv = 1.0 - kappa * m
-    P_att = _sym(state.P_att * Mv[:, None] * Mv[None, :] + (kappa * kappa * nv) * np.diag(m))
+    # the correction as a gain on s = -pi_e3 eps (eps the attitude error, target frame): K = [[-kappa I2, 0],
+    # [k_z, 0]] with the yaw row k_z = 0 for the paper's flow; Joseph form P <- (I + K pi) P (I + K pi)^T +
+    # nv K pi K^T, which for k_z = 0 is p_tilt <- (1 - kappa)^2 p_tilt + kappa^2 nv per axis, the yaw untouched
+    K = np.zeros(Pa0.shape)
+    K[..., 0, 0] = K[..., 1, 1] = -kappa
+    if kalman:
+        # near convergence, the yaw row of the Kalman gain: the platform's rotation correlates the yaw error with
+        # the tilt (P_att's transport), so a normal also tells the yaw (the optimal row whatever the tilt gain)
+        Stt = Pa0[..., 0:2, 0:2] + nv * np.eye(2)
+        kz = -np.linalg.solve(Stt, Pa0[..., 0:2, 2:3])[..., 0]
+        near = np.arccos(np.clip(r[..., 2], -1.0, 1.0)) <= math.radians(KALMAN_YAW_DEG)
+        # weighted by the square of the yaw's excitation by the platform's tilt rotation (bias_excitation's c_yaw):
+        # with noisy rates the transport also correlates them at random, and a yaw the motion does not reveal must
+        # not be corrected from that.  Measured on paper-coupled (a level, yawing platform; the fixed gain: 3.55 deg
+        # of attitude RMSE): 21 deg without the weight, 6.4 with it, 3.9 with its square; on paper-cascade 0.465
+        # deg either way
+        c_rot = bias_excitation(state.w_exc, params)[..., 0] ** 2
+        kz = np.where(near[..., None], c_rot[..., None] * kz, 0.0)
+        K[..., 2, 0:2] = kz
+        ez = np.sum(kz * s_inn[..., 0:2], axis=-1)  # estimated yaw error
+        R1 = exp_so3(-ez[..., None] * E3) @ R1
+    KPi = K @ proj(E3)
+    IKH = np.eye(3) + KPi
+    P_att = _sym(IKH @ Pa0 @ _T(IKH) + np.asarray(nv)[..., None, None] * (KPi @ _T(K)))
     gate = state.gate
     accept = np.ones(state.batch_shape, dtype=bool)
 
@@ -481,12 +528,12 @@ def normal_update(state: ObserverState, params: ObserverParams, eta: Array, dt: 
     out = dict(R=_where(accept, R1, R), normal_err=np.where(accept, nerr, state.normal_err),
                P_att=_where(accept, P_att, state.P_att), gate=gate, nis_normal=nis_n)
     if params.estimate_bias:
-        out.update(gyro_bias_update(state, params, s_inn, var, accept, out["R"], f2))
+        out.update(gyro_bias_update(state, params, s_inn, var, accept, out["R"], IKH))
     return state.replace(**out)
 
 
 def gyro_bias_update(state: ObserverState, params: ObserverParams, s_inn: Array, var: Array, accept: Array,
-                     R: Array, f2: float) -> dict[str, Array]:
+                     R: Array, att_IKH: Array) -> dict[str, Array]:
     """Covariance-weighted gyro-bias adaptation by one normal sample (docs/biases.md).
 
     The innovation ``s = (R_hat eta) x e3 = -pi_e3 eps`` and ``eps = Upsilon b_tilde + e`` make a linear
@@ -496,6 +543,8 @@ def gyro_bias_update(state: ObserverState, params: ObserverParams, s_inn: Array,
     ``R_hat <- exp(-(Upsilon db)^x) R_hat`` removes the error the old estimate caused.  An unobservable combination
     (``H`` blind to it) gets no gain, so it cannot random-walk; ``K`` is normalised by ``S``, so a large ``Upsilon``
     cannot make the discrete update overshoot (the failure of the fixed-gain form, issue 11).
+    ``att_IKH`` (3x3) is what the attitude correction did to the error, ``eps <- att_IKH eps``
+    (:func:`normal_update`): ``Upsilon <- att_IKH Upsilon``.
     """
     ups, P = state.ups, state.P_bg
     Pi = proj(E3)
@@ -509,9 +558,8 @@ def gyro_bias_update(state: ObserverState, params: ObserverParams, s_inn: Array,
     db = accept[..., None] * _mv(K, s_inn)
     IKH = np.eye(6) - K @ H
     P1 = _sym(IKH @ P @ _T(IKH) + vb * (K @ _T(K)))
-    shrink = np.eye(3) - (1.0 - np.sqrt(f2)) * Pi  # the proportional part contracts the tilt part of eps
     return dict(b_gB=state.b_gB + db[..., 0:3], b_gT=state.b_gT + db[..., 3:6], R=exp_so3(-_mv(ups, db)) @ R,
-                ups=_where(accept, shrink @ ups, ups), P_bg=_where(accept, P1, P))
+                ups=_where(accept, att_IKH @ ups, ups), P_bg=_where(accept, P1, P))
 
 
 def bias_excitation(w_exc: Array, params: ObserverParams) -> Array:

@@ -30,7 +30,7 @@ from numba import njit
 
 from .algebra_nb import (abat, copy3x3, dt_since, exp_so3, mm3, mtm3, mtv3, mv3, phi_p_phit, preintegrate, solve,
                          tilt_nis)
-from .core import COMPENSATE_DEG, NMAX
+from .core import COMPENSATE_DEG, KALMAN_YAW_DEG, NMAX, NORMAL_GAIN_SCALE
 
 Array = np.ndarray
 
@@ -230,8 +230,17 @@ def propagate(s, p, t1, imu0, imu1, w):  # noqa: ANN001, ANN201
             P[i, j] = 0.5 * (Pn[i, j] + Pn[j, i])
     # attitude-error covariance (core.propagate): P_att <- Gamma_T^T P_att Gamma_T + q h I
     Pa, M2 = s.P_att, w.M2
-    mm3(Pa, w.GT, M2)
-    mtm3(w.GT, M2, Pa)
+    GA = w.GT
+    if p.kalman_attitude and not p.coupled:  # transported by the rate with its noise-level tilt part shrunk
+        wx = 0.5 * (u0[2, 0] + u1[2, 0])
+        wy = 0.5 * (u0[2, 1] + u1[2, 1])
+        wz = 0.5 * (u0[2, 2] + u1[2, 2])
+        q2 = wx * wx + wy * wy
+        c = q2 / (q2 + p.gyro_noise_density ** 2 / (2.0 * h))
+        exp_so3(h * c * wx, h * c * wy, h * wz, small, w.M3)
+        GA = w.M3
+    mm3(Pa, GA, M2)
+    mtm3(GA, M2, Pa)
     qh = p.gyro_noise_density ** 2 * h
     for i in range(3):
         for j in range(i + 1, 3):
@@ -260,6 +269,7 @@ def propagate(s, p, t1, imu0, imu1, w):  # noqa: ANN001, ANN201
         for j in range(6):
             ups[2, j] *= leak
         _gyro_bias_model(s, p, h)
+    if p.estimate_bias or (p.kalman_attitude and not p.coupled):
         # low-passed platform and relative rates of the excitation weights (core.propagate, core.bias_excitation)
         a = -math.expm1(-h / p.bias_excitation_tau)
         we = s.w_exc
@@ -367,9 +377,10 @@ def _excitation_project(s, p, KT, d):  # noqa: ANN001, ANN202
 
 
 @njit(cache=True, error_model="numpy")
-def _gyro_bias_adapt(s, p, w, dt, accept, f2, var):  # noqa: ANN001, ANN202
+def _gyro_bias_adapt(s, p, w, dt, accept, kap, kz0, kz1, var):  # noqa: ANN001, ANN202
     """Covariance-weighted gyro-bias step of :func:`.core.gyro_bias_update`: ``H = -pi_e3 Ups``,
-    ``K = P_bg H^T (H P_bg H^T + var I)^-1``, ``db = K s``, Joseph form, ``R <- exp(-(Ups db)^x) R``."""
+    ``K = P_bg H^T (H P_bg H^T + var I)^-1``, ``db = K s``, Joseph form, ``R <- exp(-(Ups db)^x) R``; then
+    ``Ups <- (I + K_att pi_e3) Ups`` with the attitude gain's tilt fraction ``kap`` and yaw row ``(kz0, kz1)``."""
     ups, P, H, KT, Sb, db, s_inn, tv2 = s.ups, s.P_bg, w.Hb, w.KbT, w.Sb, w.db, w.s_inn, w.tv2
     vb = max(var, 1e-12)
     for j in range(6):
@@ -417,10 +428,11 @@ def _gyro_bias_adapt(s, p, w, dt, accept, f2, var):  # noqa: ANN001, ANN202
         for i in range(6):
             for j in range(6):
                 P[i, j] = 0.5 * (Pn[i, j] + Pn[j, i])
-        sh = 1.0 - math.sqrt(f2)  # the proportional correction contracts the tilt part of the error
-        for j in range(6):
-            ups[0, j] = (1.0 - sh) * ups[0, j]
-            ups[1, j] = (1.0 - sh) * ups[1, j]
+        for j in range(6):  # the attitude correction's effect on the error: eps <- (I + K_att pi_e3) eps
+            u0, u1 = ups[0, j], ups[1, j]
+            ups[2, j] += kz0 * u0 + kz1 * u1
+            ups[0, j] = (1.0 - kap) * u0
+            ups[1, j] = (1.0 - kap) * u1
 
 
 @njit(cache=True, error_model="numpy")
@@ -434,18 +446,36 @@ def normal_update(s, p, eta, dt, w, nvar=math.nan):  # noqa: ANN001, ANN201
         k_R = p.k_R * min(max(nn2 / v, 0.05), 1.0)
         nn2 = v
     R, R1, M1 = s.R, w.R1, w.M1
+    Pa = s.P_att
     mv3(R, eta, w.tv1)  # r = R_hat eta
     r0, r1, r2 = w.tv1[0], w.tv1[1], w.tv1[2]
     w.s_inn[0], w.s_inn[1], w.s_inn[2] = r1, -r0, 0.0
     sn = math.sqrt(r1 * r1 + r0 * r0)
     th0 = math.atan2(sn, r2)
-    th1 = 2.0 * math.atan(math.tan(0.5 * th0) * math.exp(-2.0 * k_R * dt))
+    kalman = p.kalman_attitude and not p.coupled
+    pt = 0.5 * (Pa[0, 0] + Pa[1, 1])  # core.ObserverState.p_tilt
+    if kalman:  # the tilt's Kalman fraction, floored at the rate of 0.05 k_R (core.normal_update)
+        kap = max(pt / (pt + nn2), -math.expm1(-2.0 * NORMAL_GAIN_SCALE[0] * p.k_R * dt))
+    else:
+        kap = -math.expm1(-2.0 * k_R * dt)
+    th1 = 2.0 * math.atan(math.tan(0.5 * th0) * (1.0 - kap))
     scale = (th0 - th1) / sn if sn > 1e-300 else 0.0
     exp_so3(scale * r1, scale * -r0, 0.0, p._small, M1)
     mm3(M1, R, R1)  # flowed attitude
+    kz0, kz1 = 0.0, 0.0
+    if kalman and th0 <= math.radians(KALMAN_YAW_DEG):  # the yaw row of the Kalman gain, -S_tt^-1 P_att[0:2, 2]
+        a, b, d = Pa[0, 0] + nn2, Pa[0, 1], Pa[1, 1] + nn2
+        det = a * d - b * b
+        qT = s.w_exc[0, 0] * s.w_exc[0, 0] + s.w_exc[0, 1] * s.w_exc[0, 1]
+        c_rot = (qT / (qT + p.p0_bg)) ** 2  # the yaw's excitation by the platform's tilt rotation, squared (core)
+        kz0 = -c_rot * (d * Pa[0, 2] - b * Pa[1, 2]) / det
+        kz1 = -c_rot * (a * Pa[1, 2] - b * Pa[0, 2]) / det
+        ez = kz0 * r1 - kz1 * r0  # k_z . s_inn
+        exp_so3(0.0, 0.0, -ez, p._small, M1)
+        mm3(M1, R1, w.M2)
+        copy3x3(w.M2, R1)
     nerr_new = 1.0 - r2
-    f2 = math.exp(-4.0 * k_R * dt)
-    var = 0.5 * (s.P_att[0, 0] + s.P_att[1, 1]) + nn2  # core.ObserverState.p_tilt + the normal's noise
+    var = pt + nn2  # the tilt variance + the normal's noise
     s.nis_normal = th0 * th0 / var
     accept = True
     force = False
@@ -454,21 +484,25 @@ def normal_update(s, p, eta, dt, w, nvar=math.nan):  # noqa: ANN001, ANN201
     if accept:
         copy3x3(R1, R)
         s.normal_err = nerr_new
-        # the flow's fixed-gain correction of the tilt block (core.normal_update): P <- M P M + kappa^2 nv pi_e3
-        Pa = s.P_att
-        kap = 1.0 - math.sqrt(f2)
+        # Joseph form of the gain K = [[-kap I2, 0], [kz, 0]] on s = -pi_e3 eps (core.normal_update):
+        # P <- A P A^T + nv K pi K^T, A = I + K pi = [[1 - kap, 0, 0], [0, 1 - kap, 0], [kz0, kz1, 1]]
         mk = 1.0 - kap
-        for i in range(3):
-            for j in range(3):
-                Pa[i, j] *= (mk if i < 2 else 1.0) * (mk if j < 2 else 1.0)
-        Pa[0, 0] += kap * kap * nn2
-        Pa[1, 1] += kap * kap * nn2
+        p00, p01, p02, p11, p12, p22 = Pa[0, 0], Pa[0, 1], Pa[0, 2], Pa[1, 1], Pa[1, 2], Pa[2, 2]
+        q02 = mk * (kz0 * p00 + kz1 * p01 + p02)
+        q12 = mk * (kz0 * p01 + kz1 * p11 + p12)
+        q22 = (kz0 * kz0 * p00 + 2.0 * kz0 * kz1 * p01 + kz1 * kz1 * p11 + 2.0 * (kz0 * p02 + kz1 * p12) + p22)
+        Pa[0, 0] = mk * mk * p00 + kap * kap * nn2
+        Pa[1, 1] = mk * mk * p11 + kap * kap * nn2
+        Pa[0, 1] = Pa[1, 0] = mk * mk * p01
+        Pa[0, 2] = Pa[2, 0] = q02 - kap * kz0 * nn2
+        Pa[1, 2] = Pa[2, 1] = q12 - kap * kz1 * nn2
+        Pa[2, 2] = q22 + (kz0 * kz0 + kz1 * kz1) * nn2
         if force:  # re-acquired: the tilt is uncertain again (tilt block 0.25, uncorrelated with the yaw)
             for i in range(3):
                 Pa[0, i] = Pa[i, 0] = Pa[1, i] = Pa[i, 1] = 0.0
             Pa[0, 0] = Pa[1, 1] = 0.25
     if p.estimate_bias:
-        _gyro_bias_adapt(s, p, w, dt, accept, f2, var)
+        _gyro_bias_adapt(s, p, w, dt, accept, kap, kz0, kz1, var)
 
 
 @njit(cache=True, error_model="numpy")

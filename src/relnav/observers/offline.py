@@ -309,18 +309,41 @@ def _check_extras(t_vis: Array | None, bearing: Array | None, normal: Array | No
             for j in np.nonzero(given)[0]:
                 check_tangent_cov(C[j], None if d is None else d[j], f"{name} row {j}")
     for name in ("range", "range_sigma"):
-        if name in out and np.any(out[name][np.isfinite(out[name])] <= 0):
-            raise InputError("must be > 0", where=name)
+        if name in out:
+            a = out[name][np.isfinite(out[name])]
+            if np.any((a <= 0) | (a > MAX_RANGE)):
+                raise InputError(f"must be in (0, {MAX_RANGE:g}] m", where=name)
     return out
 
 
+#: bounds of a frame covariance's two tangent variances [rad^2]: a zero one is a perfect measurement (a singular
+#: update), and beyond a 90 deg standard deviation a direction carries no information the linearisation can use
+TANGENT_VAR_RANGE = (1e-18, (0.5 * np.pi) ** 2)
+#: largest range or range standard deviation accepted [m] (100 km: far beyond any landing camera)
+MAX_RANGE = 1e5
+
+
+def check_range(x: float, name: str) -> None:
+    """A measured range or its standard deviation: a number in (0, MAX_RANGE] metres."""
+    if not 0.0 < x <= MAX_RANGE:
+        raise InputError(f"must be in (0, {MAX_RANGE:g}] m, got {x:g}", where=name)
+
+
 def check_tangent_cov(C: Array, direction: Array | None, name: str) -> None:
-    """A frame covariance: symmetric, positive semi-definite, in the tangent plane of ``direction``."""
+    """A frame covariance: symmetric, positive semi-definite, in the tangent plane of ``direction``, with its two
+    tangent variances within :data:`TANGENT_VAR_RANGE`."""
+    if not np.all(np.isfinite(C)) or np.abs(C).max() > 1e6:
+        raise InputError("covariance entries must be finite and below 1e6 rad^2", where=name)
     scale = max(float(np.trace(C)), 1e-300)
     if np.abs(C - C.T).max() > 1e-9 * scale + 1e-18:
         raise InputError("covariance not symmetric", where=name)
-    if np.linalg.eigvalsh(0.5 * (C + C.T)).min() < -1e-9 * scale:
+    ev = np.linalg.eigvalsh(0.5 * (C + C.T))
+    if ev.min() < -1e-9 * scale:
         raise InputError("covariance not positive semi-definite", where=name)
+    lo, hi = TANGENT_VAR_RANGE
+    if ev[1] < lo or ev[2] > hi:  # the two largest are the tangent ones (the third is ~0 along the direction)
+        raise InputError(f"the covariance's two tangent variances must be in [{lo:g}, {hi:.3g}] rad^2, got "
+                         f"{ev[1]:.3g} and {ev[2]:.3g}", where=name)
     if direction is not None and np.all(np.isfinite(direction)):
         u = direction / np.linalg.norm(direction)
         if float(u @ C @ u) > 1e-6 * scale:

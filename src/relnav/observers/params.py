@@ -23,9 +23,13 @@ def _vec3(x: Any, name: str) -> np.ndarray:
 MAX_IMU_GAP = 10.0
 
 
+#: upper limit of the prior variances ``p0_*``: P's Joseph update in double precision loses its positive
+#: definiteness with priors some 1e30 times the measurement noise (measured: a negative diagonal at p0_v = 1e40)
+MAX_P0 = 1e8
+
 #: the boolean fields of ObserverParams
 _FLAGS = ("coupled", "gamma_rule", "estimate_bias", "gating", "bearing_bias_compensation", "ups_transport_shrink",
-          "bias_excitation_gate")
+          "bias_excitation_gate", "kalman_attitude")
 
 
 @dataclass(frozen=True)
@@ -87,6 +91,12 @@ class ObserverParams:
     #: accelerometer biases' null space ``(R_hat^T d, d)`` (seen only through the relative rotation), are weighted by
     #: ``|w|^2 / (|w|^2 + prior)`` of the low-passed rates that reveal them
     bias_excitation_gate: bool = True
+    #: cascade observer: the normal's gain from the attitude-error covariance ``P_att`` instead of the fixed
+    #: ``k_R``: the tilt's Kalman fraction ``p_tilt / (p_tilt + normal variance)`` (floored at the rate of
+    #: ``0.05 k_R``) in the paper's exact flow, and, while the normal is within ``core.KALMAN_YAW_DEG`` of its
+    #: prediction, the yaw row of the Kalman gain (the yaw-tilt correlation that the platform's rotation builds in
+    #: ``P_att``); docs/real-sensors.md.  The coupled observer's yaw is its Riccati's: not allowed there
+    kalman_attitude: bool = False
     #: time constant of those low-passed rates [s]
     bias_excitation_tau: float = 1.0
     #: initial covariance and random-walk density of the accelerometer-bias states [(m/s^2)^2, (m/s^2)^2/s]
@@ -149,6 +159,10 @@ class ObserverParams:
                      "linearize_deg", "gate_bearing_noise"):
             if getattr(self, name) < 0:
                 raise InputError(f"must be >= 0, got {getattr(self, name)!r}", where=name)
+        for name in ("p0_xi", "p0_v", "p0_theta", "p0_bg", "p0_ba"):
+            if getattr(self, name) > MAX_P0:
+                raise InputError(f"must be <= {MAX_P0:g} (a larger prior loses the precision of P's update), got "
+                                 f"{getattr(self, name)!r}", where=name)
         if self.max_imu_gap > MAX_IMU_GAP:
             raise InputError(f"must be <= {MAX_IMU_GAP:g} s (longer gaps cannot be integrated: the IMUs are "
                              f"the model), got {self.max_imu_gap!r}", where="max_imu_gap")
@@ -158,6 +172,9 @@ class ObserverParams:
                 raise InputError(f"must be True or False, got {val!r}"[:80], where=name)
             object.__setattr__(self, name, bool(val))
         object.__setattr__(self, "p_BC", tuple(float(x) for x in _vec3(self.p_BC, "p_BC")))
+        if self.kalman_attitude and self.coupled:
+            raise InputError("the coupled observer's yaw is estimated by its Riccati part; kalman_attitude is for "
+                             "the cascade observer", where="kalman_attitude")
         if self.gate_reacquire < 1:
             raise InputError(f"must be an integer >= 1, got {self.gate_reacquire!r}", where="gate_reacquire")
 

@@ -49,6 +49,8 @@ class FusionStatus(enum.Enum):
     REJECTED_STALE = "stale"  #: older than ``max_delay`` behind the horizon
     REJECTED_FUTURE = "future"  #: newer than every IMU sample received
     REJECTED_OUT_OF_BUFFER = "out_of_buffer"  #: before the oldest buffered state (e.g. before the time origin)
+    #: fusing it made the state non-finite: dropped when the IMU samples reached it (the state is as without it)
+    REJECTED_NON_FINITE = "non_finite"
 
     @property
     def rejected(self) -> bool:
@@ -355,8 +357,19 @@ class StreamingObserver:
         self._uav.x.append(xB)
         self._tgt.t.append(t)
         self._tgt.x.append(xT)
-        self._advance()
+        self._advance_or_undo(self._uav, self._tgt)
         return FusionStatus.ACCEPTED
+
+    def _advance_or_undo(self, *streams: _Stream) -> None:
+        """:meth:`_advance` after new IMU samples were appended to ``streams``; if it raises (the samples make the
+        state non-finite), the samples are removed again, so a rejected call leaves the observer as it was."""
+        try:
+            self._advance()
+        except InputError:
+            for st in streams:
+                st.t.pop()
+                st.x.pop()
+            raise
 
     def add_imu_uav(self, t: float, omega_B: Any, a_B: Any) -> FusionStatus:
         """A UAV IMU sample on its own clock (strictly increasing times)."""
@@ -366,7 +379,7 @@ class StreamingObserver:
             self._recover(self._uav, t)
         self._uav.t.append(t)
         self._uav.x.append(x)
-        self._advance()
+        self._advance_or_undo(self._uav)
         return FusionStatus.ACCEPTED
 
     def add_imu_target(self, t: float, omega_T: Any, a_T: Any) -> FusionStatus:
@@ -380,7 +393,7 @@ class StreamingObserver:
             self._recover(self._tgt, t)
         self._tgt.t.append(t)
         self._tgt.x.append(x)
-        self._advance()
+        self._advance_or_undo(self._tgt)
         return FusionStatus.ACCEPTED
 
     def _resume_target(self, t: float, x: tuple[float, ...]) -> FusionStatus:
@@ -417,7 +430,7 @@ class StreamingObserver:
         y = None if bearing is None else unit_vector(bearing, "bearing")
         eta = None if normal is None else unit_vector(normal, "normal")
         ext = None
-        if bearing_cov is not None or normal_cov is not None or range is not None:
+        if bearing_cov is not None or normal_cov is not None or range is not None or range_sigma is not None:
             ext = self._extras(y, eta, bearing_cov, normal_cov, range, range_sigma)
         if y is None and eta is None and range is None:
             return FusionStatus.EMPTY
@@ -434,11 +447,17 @@ class StreamingObserver:
         if ev is None:
             bisect.insort(self._vis_t, t)
             self._vis[t] = [y, eta, ext]
-        else:  # a second part of the same sample: merge (the newer value wins)
-            ev[0] = y if y is not None else ev[0]
-            ev[1] = eta if eta is not None else ev[1]
-            if ext is not None:
-                ev[2] = ext if ev[2] is None else np.where(np.isnan(ext), ev[2], ext)
+        else:  # a second part of the same sample: merge (the newer value wins, a direction with its covariance)
+            old = np.full(kernel.N_EXT, np.nan) if ev[2] is None else ev[2].copy()
+            if y is not None:
+                ev[0] = y
+                old[3:12] = np.nan  # kernel.pack_extras: the bearing's covariance belongs to the old bearing
+            if eta is not None:
+                ev[1] = eta
+                old[2] = np.nan  # and the normal's variance to the old normal
+            ev[2] = old if ext is None else np.where(np.isnan(ext), old, ext)
+            if np.all(np.isnan(ev[2])):
+                ev[2] = None
         if not self._snaps or t > self._snaps[-1].t:
             if t > latest:  # waits for IMU samples past it: nothing can be fused now
                 self._n_waited += 1
@@ -483,7 +502,7 @@ class StreamingObserver:
     @staticmethod
     def _extras(y: Any, eta: Any, bearing_cov: Any, normal_cov: Any, range_m: Any, range_sigma: Any) -> Array:
         """Validated extras of one frame as the kernel's vector (kernel.pack_extras)."""
-        from .offline import check_tangent_cov
+        from .offline import check_range, check_tangent_cov
         from .validation import real_array
 
         covs = []
@@ -499,11 +518,14 @@ class StreamingObserver:
             check_tangent_cov(a, np.array(d), name)
             covs.append(a)
         r = sr = None
+        if range_sigma is not None and range_m is None:
+            raise InputError("range_sigma given without a range", where="range_sigma")
         if range_m is not None:
             r = real(range_m, "range")
             sr = None if range_sigma is None else real(range_sigma, "range_sigma")
-            if r <= 0 or (sr is not None and sr <= 0):
-                raise InputError("range and range_sigma must be > 0", where="range")
+            check_range(r, "range")
+            if sr is not None:
+                check_range(sr, "range_sigma")
         return kernel.pack_extras(r, sr, covs[1], covs[0])
 
     def _vision_args(self, t: float) -> tuple[bool, Array, bool, Array, Array]:
@@ -608,6 +630,14 @@ class StreamingObserver:
             prm = self._prm if t <= t_tgt_last else self._prm_held
             ok = kernel.stream_step(prev.post, pre, post, prm, t, prev.imu, imu, has_b, y, has_n, eta, ext,
                                     self._work)
+            if not ok and t in self._vis:
+                # the vision sample at t made the state non-finite: drop it (counted) and step without it, so that
+                # it cannot block every later step
+                del self._vis[t]
+                self._vis_t.remove(t)
+                self._reject(FusionStatus.REJECTED_NON_FINITE)
+                ok = kernel.stream_step(prev.post, pre, post, prm, t, prev.imu, imu, False, _NO_DIR, False, _NO_DIR,
+                                        _NO_EXT, self._work)
             if not ok:  # keep the state as it was before this call: drop what this call added
                 if n_new:
                     del self._snaps[-n_new:]

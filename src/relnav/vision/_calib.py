@@ -18,6 +18,7 @@ Formats (recognised from the content, not the extension):
 from __future__ import annotations
 
 import os
+import re
 from pathlib import Path
 from typing import Any
 
@@ -41,16 +42,23 @@ def _err(path: Path, msg: str, where: str | None = None) -> ConfigError:
 
 
 def _num(path: Path, value: Any, n: int | None, where: str) -> np.ndarray:
+    if isinstance(value, (bool, np.bool_)) or (isinstance(value, (list, tuple))
+                                                and any(isinstance(v, (bool, np.bool_)) for v in value)):
+        raise _err(path, "must be numbers, not true/false", where)
     try:
         a = np.array(value, dtype=np.float64).ravel()
     except (TypeError, ValueError) as exc:
         raise _err(path, "must be numbers", where) from exc
-    if (n is not None and a.size != n) or not np.all(np.isfinite(a)):
-        raise _err(path, f"must be {n} finite numbers, got {a.size}" if n else "must be finite numbers", where)
+    if n is not None and a.size != n:
+        raise _err(path, f"must be {n} numbers, got {a.size}", where)
+    if not np.all(np.isfinite(a)):
+        raise _err(path, f"must be finite numbers, got {', '.join(str(x) for x in a[~np.isfinite(a)][:3])}", where)
     return a
 
 
 def _size(path: Path, w: Any, h: Any, where: str) -> tuple[int, int]:
+    if isinstance(w, (bool, np.bool_)) or isinstance(h, (bool, np.bool_)):
+        raise _err(path, "image size must be two integers, not true/false", where)
     try:
         wi, hi = int(w), int(h)
     except (TypeError, ValueError) as exc:
@@ -130,48 +138,66 @@ def _kalibr(path: Path, y: dict, camera: str | int | None) -> dict[str, Any]:
 
 def _filestorage(path: Path) -> dict[str, Any]:
     cv = cv2()
+    # OpenCV raises cv2.error, or a SystemError from its bindings, on a malformed file or matrix node (e.g. fewer
+    # data values than rows x cols, or a non-numeric one)
     try:
         fs = cv.FileStorage(str(path), cv.FILE_STORAGE_READ)
-    except cv.error as exc:
-        raise _err(path, f"OpenCV cannot parse it: {str(exc).strip().splitlines()[-1]}") from exc
+    except (cv.error, SystemError) as exc:
+        raise _err(path, f"OpenCV cannot parse it: {_cv_message(exc)}") from None
     try:
-        if not fs.isOpened():
-            raise _err(path, "OpenCV cannot open it")
-
-        def node(*names: str) -> Any:
-            for n in names:
-                nd = fs.getNode(n)
-                if not nd.empty():
-                    return nd
-            return None
-
-        k = node("camera_matrix", "cameraMatrix", "K", "intrinsic_matrix")
-        if k is None or not k.isMap() and k.mat() is None:
-            raise _err(path, "no camera_matrix", "camera_matrix")
-        K = _num(path, k.mat(), 9, "camera_matrix").reshape(3, 3)
-        d = node("distortion_coefficients", "dist_coeffs", "distCoeffs", "D", "distortion")
-        dvals = None if d is None else d.mat()
-        model = "pinhole"
-        dm = node("distortion_model")
-        if dm is not None and dm.isString():
-            model = _model(path, dm.string(), "distortion_model")
-        fm = node("fisheye_model")
-        if fm is not None and fm.isInt() and int(fm.real()):
-            model = "fisheye"
-        w, h = node("image_width", "width"), node("image_height", "height")
-        if w is not None and h is not None:
-            size = _size(path, w.real(), h.real(), "image_width/image_height")
-        else:
-            sz = node("image_size", "imageSize")
-            if sz is None:
-                raise _err(path, "no image size (image_width/image_height or image_size)", "image_width")
-            s = sz.mat() if sz.isSeq() is False else np.array([sz.at(i).real() for i in range(sz.size())])
-            s = _num(path, s, 2, "image_size")
-            size = _size(path, s[0], s[1], "image_size")
-        return {"K": K, "distortion": _dist(path, dvals, model, "distortion_coefficients"), "size": size,
-                "model": model}
+        return _filestorage_nodes(path, fs)
+    except (cv.error, SystemError) as exc:
+        raise _err(path, f"OpenCV cannot read a value: {_cv_message(exc)}") from None
     finally:
         fs.release()
+
+
+def _cv_message(exc: BaseException) -> str:
+    """The reason in an OpenCV error, without its source location (``... error: (-2:Unspecified error) why``)."""
+    if isinstance(exc, SystemError):  # the bindings' own failure says nothing about the file
+        return "malformed (e.g. a matrix with fewer data values than rows x cols)"
+    text = " ".join(str(exc).split())
+    m = re.search(r"error: \(-?\d+:[^)]*\) (.*)", text)
+    return (m.group(1) if m else text) or "malformed file"
+
+
+def _filestorage_nodes(path: Path, fs: Any) -> dict[str, Any]:
+    """The calibration fields of an open ``cv2.FileStorage``."""
+    if not fs.isOpened():
+        raise _err(path, "OpenCV cannot open it")
+
+    def node(*names: str) -> Any:
+        for n in names:
+            nd = fs.getNode(n)
+            if not nd.empty():
+                return nd
+        return None
+
+    k = node("camera_matrix", "cameraMatrix", "K", "intrinsic_matrix")
+    if k is None or not k.isMap() and k.mat() is None:
+        raise _err(path, "no camera_matrix", "camera_matrix")
+    K = _num(path, k.mat(), 9, "camera_matrix").reshape(3, 3)
+    d = node("distortion_coefficients", "dist_coeffs", "distCoeffs", "D", "distortion")
+    dvals = None if d is None else d.mat()
+    model = "pinhole"
+    dm = node("distortion_model")
+    if dm is not None and dm.isString():
+        model = _model(path, dm.string(), "distortion_model")
+    fm = node("fisheye_model")
+    if fm is not None and fm.isInt() and int(fm.real()):
+        model = "fisheye"
+    w, h = node("image_width", "width"), node("image_height", "height")
+    if w is not None and h is not None:
+        size = _size(path, w.real(), h.real(), "image_width/image_height")
+    else:
+        sz = node("image_size", "imageSize")
+        if sz is None:
+            raise _err(path, "no image size (image_width/image_height or image_size)", "image_width")
+        s = sz.mat() if sz.isSeq() is False else np.array([sz.at(i).real() for i in range(sz.size())])
+        s = _num(path, s, 2, "image_size")
+        size = _size(path, s[0], s[1], "image_size")
+    return {"K": K, "distortion": _dist(path, dvals, model, "distortion_coefficients"), "size": size,
+            "model": model}
 
 
 def read_calibration(path: str | os.PathLike, *, camera: str | int | None = None) -> dict[str, Any]:

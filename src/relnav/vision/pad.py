@@ -226,10 +226,12 @@ class Pad:
         the markers. The pad centre is the origin of T, wherever the markers are.
         """
         try:
+            if any(isinstance(v, (bool, np.bool_)) for row in markers for v in row):
+                raise TypeError("a boolean is not a number")
             rows = [(int(m), float(sz), float(x), float(y)) for m, sz, x, y in markers]
             raw_ids = [m for m, *_ in markers]
         except (TypeError, ValueError) as exc:
-            raise InputError("markers must be a list of (marker_id, size, x, y)", where="markers") from exc
+            raise InputError("markers must be a list of (marker_id, size, x, y) numbers", where="markers") from exc
         if not rows:
             raise InputError("markers is empty", where="markers")
         if any(int(m) != m for m in raw_ids):
