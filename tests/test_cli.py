@@ -577,3 +577,19 @@ def test_health_on_asynchronous_logs_counts_every_vision_sample(tmp_path: Path) 
         # samples fused on target-only rows of the merged time line are reported on the next UAV row
         assert int(r["fused_bearing"].sum()) + late == r.n_bearing
         assert late == r.n_late_rejected and (late > 0) == (max_delay == 0.1)
+
+
+def test_messages_name_the_users_path_and_plain_numbers(simulated: tuple[Path, Path], tmp_path: Path) -> None:
+    """An output folder that does not exist is named as the user wrote it (not the temporary file), and numbers
+    in messages are plain (no ``np.float64(...)``)."""
+    src, _ = simulated
+    small = _put(tmp_path / "small.csv", _lines(src, 100))
+    bad = tmp_path / "no-such-folder" / "o.csv"
+    code, _, err = run("estimate", str(small), "-o", str(bad))
+    line = _one_line(err)
+    assert code == 2 and str(bad) in line and ".part" not in line
+    lines = _lines(src, 100)
+    lines[5], lines[6] = lines[6], lines[5]  # two rows out of order
+    code, _, err = run("estimate", str(_put(tmp_path / "u.csv", lines)), "-o", str(tmp_path / "o.csv"))
+    line = _one_line(err)
+    assert code == 2 and "not after the previous row" in line and "np.float64" not in line

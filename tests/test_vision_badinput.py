@@ -184,6 +184,10 @@ def test_constructor_validation():
         V.MeasureConfig(pixel_sigma_dof=-1.0)
     with pytest.raises(InputError):
         V.measure(CAM, PAD, *view(), normal_prior=[0, 0, 1.0], normal_prior_sigma=-0.1)
+    with pytest.raises(InputError):  # its density underflows: the covariances came out NaN
+        V.measure(CAM, PAD, *view(), normal_prior=[0, 0, 1.0], normal_prior_sigma=1e-200)
+    m = V.measure(CAM, PAD, *view(), normal_prior=[0, 0, 1.0], normal_prior_sigma=1e-9)
+    assert m.bearing_cov is None or np.all(np.isfinite(m.bearing_cov))
     with pytest.raises(InputError):
         V.measure(CAM, PAD, view()[0] + 0j, view()[1])  # complex pixels
     with pytest.raises(InputError):

@@ -119,7 +119,10 @@ def atomic_output(path: str | Path) -> Iterator[Path]:
     exception (a write error, a full disk, KeyboardInterrupt) it is removed and ``path`` is left untouched."""
     path = Path(path)
     folder = path.parent if str(path.parent) else Path(".")
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=folder)
+    try:
+        fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part", dir=folder)
+    except OSError as exc:  # name the user's path, not the temporary one
+        raise InputError(f"cannot write here: {exc.strerror or exc}", where=str(path)) from None
     os.close(fd)
     tmp = Path(tmp_name)
     try:
@@ -626,7 +629,7 @@ def _with_extras(log: Log, raw: RawTable) -> Log:
             bad = np.isinf(x) | (x <= 0)
             if bad.any():
                 r = int(np.argmax(bad))
-                raise InputError(f"must be a positive number of metres, got {x[r]!r}", where=c, row=int(raw.row[r]))
+                raise InputError(f"must be a positive number of metres, got {float(x[r]):g}", where=c, row=int(raw.row[r]))
             out[c] = x
     return dataclasses.replace(log, extras=out) if out else log
 
@@ -670,7 +673,7 @@ def _validate_columns(raw: RawTable, path: Path, max_imu_gap: float | None, time
         bad = np.isinf(x) | np.isnan(x) if j == 0 else np.isinf(x)
         if bad.any():
             r = _first(bad)
-            what = "empty or NaN time" if np.isnan(x[r]) else f"non-finite value {x[r]!r}"
+            what = "empty or NaN time" if np.isnan(x[r]) else f"non-finite value {float(x[r])!r}"
             raise InputError(what, where=c, row=int(rn[r]))
     t = M[:, 0]
     nan = np.stack([np.isnan(M[:, j]) for j in range(1, 19)], axis=1).reshape(n, 6, 3)
@@ -706,8 +709,8 @@ def _validate_columns(raw: RawTable, path: Path, max_imu_gap: float | None, time
     dt = np.diff(t)
     bad_t = np.nonzero(dt <= 0 if sync else dt < 0)[0]
     if len(bad_t):
-        raise InputError(f"time {t[bad_t[0] + 1]!r} is not after the previous row's {t[bad_t[0]]!r}", where="t",
-                         row=int(rn[bad_t[0] + 1]))
+        raise InputError(f"time {float(t[bad_t[0] + 1])!r} is not after the previous row's "
+                         f"{float(t[bad_t[0]])!r}", where="t", row=int(rn[bad_t[0] + 1]))
     hint = "" if time_unit != "s" else " (times not in seconds? see --time-unit)"
     streams = [(None if sync else has_uav, "UAV IMU"), (None if sync else has_tgt, "target IMU"), (has_vis, "vision")]
     for mask, label in streams:
@@ -718,7 +721,7 @@ def _validate_columns(raw: RawTable, path: Path, max_imu_gap: float | None, time
         if label == "vision" or not sync:
             if np.any(d <= 0):
                 k = int(np.nonzero(d <= 0)[0][0]) + 1
-                raise InputError(f"{label} time {ts[k]!r} repeats the previous {label} sample", where="t",
+                raise InputError(f"{label} time {float(ts[k])!r} repeats the previous {label} sample", where="t",
                                  row=int(rs[k]))
         if label != "vision" and max_imu_gap is not None and np.any(d > max_imu_gap):
             k = int(np.nonzero(d > max_imu_gap)[0][0]) + 1

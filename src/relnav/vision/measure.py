@@ -627,8 +627,9 @@ def _check_inputs(cam: Camera, pad: Pad, image_points: object, ids: object, norm
         prior = unit(prior)
     ps = None
     if normal_prior_sigma is not None:
-        if not (_nonneg(normal_prior_sigma) and 0 < float(normal_prior_sigma) < math.inf):  # type: ignore[arg-type]
-            raise InputError("normal_prior_sigma must be a finite angle > 0 (rad)", where="normal_prior_sigma")
+        # below 1e-9 rad the prior's density underflows and the branch posterior becomes NaN
+        if not (_nonneg(normal_prior_sigma) and 1e-9 <= float(normal_prior_sigma) < math.inf):  # type: ignore[arg-type]
+            raise InputError("normal_prior_sigma must be a finite angle >= 1e-9 rad", where="normal_prior_sigma")
         ps = float(normal_prior_sigma)  # type: ignore[arg-type]
     return uv, id_arr, prior, ps
 
