@@ -98,6 +98,9 @@ def test_far_from_convergence_the_flow_keeps_lemma_1(seed):
     exact flow with a gain in (0, 1], so ``tr(I - R_tilde)`` does not increase (Lemma 1), whatever ``P_att``."""
     rng = np.random.default_rng(seed)
     p = _tuned()
+    w_exc = np.zeros((3, 3))
+    w_exc[0] = (1.0, 0.5, 0.0)  # a platform that rolls and pitches: the yaw row is fully weighted (c_yaw ~ 1)
+    near = 0
     for _ in range(50):
         R_true = Rotation.random(random_state=rng).as_matrix()
         eta = R_true.T @ np.array([0.0, 0.0, 1.0])  # noise-free normal in B
@@ -105,7 +108,7 @@ def test_far_from_convergence_the_flow_keeps_lemma_1(seed):
                                      / np.pi).as_matrix() @ R_true
         tilt = np.arccos(np.clip((R_hat @ eta)[2], -1.0, 1.0))
         A = rng.normal(size=(3, 3))
-        s = core.initial_state(p, 0.0).replace(R=R_hat, P_att=A @ A.T + 1e-3 * np.eye(3))
+        s = core.initial_state(p, 0.0).replace(R=R_hat, P_att=A @ A.T + 1e-3 * np.eye(3), w_exc=w_exc)
         out = core.normal_update(s, p, eta, 1.0 / 30.0)
         v0 = np.trace(np.eye(3) - R_hat @ R_true.T)
         v1 = np.trace(np.eye(3) - out.R @ R_true.T)
@@ -113,6 +116,10 @@ def test_far_from_convergence_the_flow_keeps_lemma_1(seed):
             assert v1 <= v0 + 1e-12
             # a tilt-only correction: R_hat eta moves towards e3 about the axis (R_hat eta) x e3, the yaw untouched
             np.testing.assert_allclose(np.asarray(out.P_att)[2, 2], s.P_att[2, 2], rtol=1e-12)
+        else:  # near convergence the yaw row acts: the yaw variance falls (Joseph form of a Kalman row)
+            near += 1
+            assert np.asarray(out.P_att)[2, 2] < s.P_att[2, 2]
+    assert near > 0  # both regimes were drawn
 
 
 def test_no_yaw_learning_without_the_platforms_rotation():
