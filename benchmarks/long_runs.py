@@ -62,7 +62,8 @@ def one(name: str, gains: str, seed: int, duration: float, observer: str | None 
     if gains == "declared":  # the paper's gains, the bearing noise declared: the compensated pseudo-linear update
         kw.update(bearing_noise=0.005, linearize_deg=0.0)
     elif gains == "tuned":
-        kw.update(tuned_gains(obs, gyro_noise=sens.uav_imu.gyro_density, accel_noise=sens.uav_imu.accel_density,
+        kw.update(tuned_gains(obs, estimate_bias=True, gyro_noise=sens.uav_imu.gyro_density,
+                              accel_noise=sens.uav_imu.accel_density,
                               bearing_noise=0.005, normal_noise=normal_noise, vision_rate=sens.vision_rate))
     p = (ObserverParams.coupled_default if obs == "coupled" else ObserverParams.cascade)(**kw)
     t0 = time.perf_counter()

@@ -157,3 +157,24 @@ def test_yaw_converges_with_the_platforms_rotation():
 def test_not_for_the_coupled_observer():
     with pytest.raises(InputError, match="kalman_attitude"):
         ObserverParams.coupled_default(kalman_attitude=True)
+
+
+def test_attitude_noise_follows_the_geometry():
+    """``core.attitude_noise``: the velocity error ``R_hat^T (eps x a_T)`` as a white noise of density
+    ``2 tau Cov``.  Checked against a Monte Carlo of ``eps ~ N(0, P_att)`` (2e5 draws: the sample covariance's
+    relative error is ~ sqrt(2 / 2e5) = 0.3 %, asserted at 2 %), and its geometry: a pure yaw error does not
+    count while the platform's specific force is along its yaw axis, and does once it is not."""
+    rng = np.random.default_rng(3)
+    p = ObserverParams.cascade(attitude_noise_tau=0.4)
+    R = Rotation.random(random_state=rng).as_matrix()
+    A = rng.normal(size=(3, 3))
+    s = core.initial_state(p, 0.0).replace(R=R, P_att=A @ A.T * 1e-4)
+    a_T = np.array([1.0, -2.0, 9.5])
+    eps = rng.multivariate_normal(np.zeros(3), s.P_att, size=200_000)
+    dv = (R.T @ np.cross(eps, a_T).T).T
+    np.testing.assert_allclose(core.attitude_noise(s, p, a_T), 2 * 0.4 * np.cov(dv.T), rtol=0.02,
+                               atol=0.02 * 2 * 0.4 * np.abs(np.cov(dv.T)).max())
+    yaw_only = s.replace(P_att=np.diag([0.0, 0.0, 1e-2]))
+    np.testing.assert_allclose(core.attitude_noise(yaw_only, p, np.array([0.0, 0.0, 9.81])), 0.0, atol=1e-15)
+    assert np.trace(core.attitude_noise(yaw_only, p, np.array([3.0, 0.0, 9.3]))) > 1e-3
+    assert core.attitude_noise(s, ObserverParams.cascade(), a_T) is None  # off by default

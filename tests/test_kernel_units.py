@@ -260,7 +260,7 @@ PERTURB = {"coupled": False, "k_R": 1.7, "D": 80.0, "p0_xi": 3.0, "p0_v": 1.1, "
            "bias_excitation_tau": 0.05, "s_theta_adapt": 3e-3, "nis_tau": 0.3,
            "gating": False, "gate_chi2": 3.0, "gate_reacquire": 2, "gate_bearing_noise": 0.001,
            "normal_noise": 0.002, "gyro_noise_density": 0.2, "range_sigma": 0.5, "range_gate_chi2": 0.5,
-           "kalman_attitude": True}
+           "kalman_attitude": True, "attitude_noise_tau": 0.3}
 
 
 def _bases() -> list[ObserverParams]:
@@ -270,7 +270,8 @@ def _bases() -> list[ObserverParams]:
             # tuned_gains("cascade"): declared noise with the compensated pseudo-linear output everywhere
             ObserverParams.cascade(bearing_noise=0.003, linearize_deg=0.0, D=100.0, **common),
             # the same with the normal's gain from P_att (tuned_gains("cascade") now)
-            ObserverParams.cascade(bearing_noise=0.003, linearize_deg=0.0, D=100.0, kalman_attitude=True, **common),
+            ObserverParams.cascade(bearing_noise=0.003, linearize_deg=0.0, D=100.0, kalman_attitude=True,
+                                   attitude_noise_tau=0.1, **common),
             # tuned_gains("coupled") without bias estimation: the NIS-adaptive yaw noise (core.yaw_noise) acts
             ObserverParams.coupled_default(bearing_noise=0.003, s_theta=1e-6, s_theta_adapt=2e-3,
                                            **{**common, "estimate_bias": False})]
@@ -302,9 +303,9 @@ def test_every_field_is_honoured_by_both_paths(name):
     """Changing the field changes the result (on at least one base configuration) and both paths agree."""
     changed = False
     for base in _bases():
-        if name == "kalman_attitude" and base.coupled:  # cascade only (an InputError for the coupled observer)
-            with pytest.raises(InputError, match="kalman_attitude"):
-                dataclasses.replace(base, kalman_attitude=True)
+        if name in ("kalman_attitude", "attitude_noise_tau") and base.coupled:  # cascade only (an InputError)
+            with pytest.raises(InputError, match=name):
+                dataclasses.replace(base, **{name: PERTURB[name]})
             continue
         p = dataclasses.replace(base, **{name: PERTURB[name]})
         if name == "max_imu_gap":  # a validation rule: the same InputError on both paths

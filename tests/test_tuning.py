@@ -52,6 +52,21 @@ def test_cascade_fixed_gain_tuning_is_kept_on_request():
         tuned_gains("coupled", **NOISE, kalman_attitude=True)
 
 
+def test_cascade_output_follows_bias_estimation():
+    """Without bias estimation the cascade's bearing output is linearised near convergence (the accurate one); with
+    it, or not said, the compensated pseudo-linear output that holds the range on long runs; the attitude error's
+    share of the velocity noise by its geometry (``attitude_noise_tau``) in the first, a share of ``s_v`` else."""
+    lin, pl, unsaid = (tuned_gains("cascade", **NOISE, estimate_bias=e) for e in (False, True, None))
+    assert "linearize_deg" not in lin and "D" not in lin
+    assert pl == unsaid and pl["linearize_deg"] == 0.0 and pl["D"] == 100.0
+    assert lin["attitude_noise_tau"] > 0 and "attitude_noise_tau" not in pl and lin["s_v"] < pl["s_v"]
+    assert "attitude_noise_tau" not in tuned_gains("cascade", **NOISE, kalman_attitude=False)
+    assert "estimate_bias" not in lin  # the caller sets it (a returned value would override theirs)
+    ObserverParams.cascade(estimate_bias=True, **pl)
+    with pytest.raises(InputError, match="attitude_noise_tau"):
+        ObserverParams.coupled_default(attitude_noise_tau=0.1)
+
+
 def test_initial_yaw_unknown_sets_the_uniform_yaw_prior():
     g = tuned_gains("coupled", **NOISE, initial_yaw_unknown=True)
     assert g["p0_theta"] == pytest.approx(math.pi ** 2 / 3) == P0_THETA  # variance of U(-pi, pi)
@@ -62,7 +77,7 @@ def test_initial_yaw_unknown_sets_the_uniform_yaw_prior():
 @pytest.mark.parametrize("bad", [
     dict(observer="ekf"), dict(gyro_noise=0.0), dict(accel_noise=-1.0), dict(bearing_noise=float("nan")),
     dict(normal_noise="0.01"), dict(vision_rate=float("inf")), dict(initial_yaw_unknown=1),
-    dict(kalman_attitude="yes")])
+    dict(kalman_attitude="yes"), dict(estimate_bias=1)])
 def test_bad_input_is_a_typed_error(bad):
     kw = {**NOISE, **bad}
     observer = kw.pop("observer", "coupled")

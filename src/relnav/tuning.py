@@ -20,9 +20,11 @@ reading of the Riccati observer) and the attitude gain is the steady-state Kalma
   (``P0_THETA = pi^2 / 3``);
 * the cascade observer has no yaw state: its normal's gain comes from its attitude-error covariance
   (``kalman_attitude``: the tilt's Kalman fraction and, near convergence, the yaw row of the Kalman gain, which
-  the platform's rotation makes non-zero), its velocity noise counts the yaw error too (``CASCADE_YAW_FACTOR``,
-  measured), and it keeps the bias-compensated pseudo-linear bearing output with gain ``CASCADE_D`` (long runs,
-  see there).
+  the platform's rotation makes non-zero); with bias estimation (or ``estimate_bias`` not said) its velocity
+  noise counts the yaw error as a share of the tilt variance (``CASCADE_YAW_FACTOR``, measured) and it keeps the
+  bias-compensated pseudo-linear bearing output with gain ``CASCADE_D`` (long runs, see there); without, its
+  output is linearised near convergence and the attitude error enters the velocity noise through the platform's
+  specific force (``attitude_noise_tau = CASCADE_ATTITUDE_TAU``, measured).
 
 The gates and the tilt variance ``p_tilt`` get the same noise figures.
 """
@@ -65,14 +67,24 @@ NOMINAL_RANGE = 5.0
 #: for its floor).  With the gain from P_att (``kalman_attitude``, set here) the attitude is 0.46 deg, the
 #: normals-only bound
 CASCADE_K_R = (0.5, 1.0)
-#: the cascade's attitude error in the velocity model is tilt *and* yaw (which it cannot estimate in the Riccati
-#: part): its velocity noise counts this many times the tilt variance (measured with ``kalman_attitude`` and
-#: CASCADE_D on the accuracy benchmark, s_v 0.0015: position NEES 3.07 in its 95 % band 2.54-3.50; 4.18 with 1, 2.43
-#: with 5.4)
-CASCADE_YAW_FACTOR = 7.0
-#: the same with the paper's fixed gain (``tuned_gains(..., kalman_attitude=False)``; position NEES 2.7 in its band
-#: 2.0-4.2 on the quick accuracy benchmark; 3.9 with 1, 1.3 with 5)
+#: with the paper's fixed gain (``tuned_gains(..., kalman_attitude=False)``) the cascade's attitude error in the
+#: velocity model, tilt *and* yaw (which it cannot estimate in the Riccati part), counts this many times the tilt
+#: variance in ``s_v`` (position NEES 2.7 in its band 2.0-4.2 on the quick accuracy benchmark; 3.9 with 1, 1.3
+#: with 5)
 CASCADE_YAW_FACTOR_FIXED = 2.0
+#: with ``kalman_attitude`` and bias estimation (the compensated pseudo-linear output): that share is this many tilt
+#: variances (accuracy benchmark: position 2.15 x the bound, NEES 3.06 in its band 2.54-3.50; 4.44 with 1, 3.37
+#: with 5).  The geometric share below was measured here too, and kept out: 2.02 x with NEES 3.08 at 0.1 s on the
+#: accuracy runs, but on the 10-minute runs with biases (which P_att does not contain) the tuned cascade's
+#: last-minute position was 0.22-0.60 m instead of 0.13-0.41 m
+CASCADE_YAW_FACTOR = 7.0
+#: with ``kalman_attitude`` and no bias estimation (the output linearised near convergence) that share is
+#: ``attitude_noise_tau`` instead, from ``P_att`` and the platform's specific force (its geometry: a yaw error counts
+#: only while ``a_T`` has a component across the yaw axis): its correlation time [s], measured on the accuracy
+#: benchmark for the position NEES (band 2.54-3.50): 1.29 / 1.27 / 1.25 / 1.24 x the bound at 0.2 / 0.3 / 0.4 /
+#: 0.5 s, NEES 3.62 / 3.21 / 2.98 / 2.82 (a white noise for a coloured error: more of it helps the gain and
+#: inflates P); a constant share of 7 tilt variances gave 1.62 x with NEES 4.88
+CASCADE_ATTITUDE_TAU = 0.4
 #: the cascade keeps the pseudo-linear bearing output everywhere (``linearize_deg = 0``) with the bias
 #: compensation, and this gain ``D``: on 10-minute runs with accelerometer-bias estimation the output linearised
 #: at the prediction lets the range drift outwards along the unobservable (range, radial accelerometer bias) mode
@@ -96,7 +108,7 @@ def _positive(x: Any, name: str) -> float:
 
 def tuned_gains(observer: str, *, gyro_noise: float, accel_noise: float, bearing_noise: float,
                 normal_noise: float, vision_rate: float, initial_yaw_unknown: bool = False,
-                kalman_attitude: bool | None = None) -> dict[str, Any]:
+                kalman_attitude: bool | None = None, estimate_bias: bool | None = None) -> dict[str, Any]:
     """Constructor overrides (``ObserverParams`` field -> value) of ``"cascade"`` or ``"coupled"`` for sensors of
     the given noise: ``gyro_noise`` [rad/s/sqrt(Hz)] and ``accel_noise`` [m/s^2/sqrt(Hz)] are each IMU's own
     white-noise density (the two IMUs alike), ``bearing_noise``/``normal_noise`` the per-axis angular sigma of one
@@ -108,6 +120,10 @@ def tuned_gains(observer: str, *, gyro_noise: float, accel_noise: float, bearing
     ``kalman_attitude`` (cascade observer; default True): the normal's gain from the attitude-error covariance
     (``ObserverParams.kalman_attitude``); False keeps the paper's fixed gain, tuned for it (``k_R`` within
     ``CASCADE_K_R``, ``CASCADE_YAW_FACTOR_FIXED``).
+    ``estimate_bias`` (cascade observer): say whether the run estimates the IMU biases (the value is not returned:
+    pass ``estimate_bias`` to the constructor yourself).  ``False``: the bearing output is linearised near
+    convergence, the more accurate; ``True`` or ``None`` (not said): the bias-compensated pseudo-linear output with
+    ``CASCADE_D``, which holds the range on long runs where the range and an accelerometer bias trade (``CASCADE_D``).
     """
     if observer not in ("cascade", "coupled"):
         raise InputError(f"observer must be 'cascade' or 'coupled', got {observer!r}"[:120], where="observer")
@@ -123,13 +139,17 @@ def tuned_gains(observer: str, *, gyro_noise: float, accel_noise: float, bearing
     if observer == "coupled" and kalman_attitude:
         raise InputError("the coupled observer's yaw is its Riccati's; kalman_attitude is for the cascade",
                          where="kalman_attitude")
+    if estimate_bias is not None and not isinstance(estimate_bias, bool):
+        raise InputError("must be True, False or None", where="estimate_bias")
     kalman = observer == "cascade" and kalman_attitude is not False
+    linearised = observer == "cascade" and estimate_bias is False
     q = 2.0 * g_d ** 2
     r = s_n ** 2 / f
     k_R = 0.5 * math.sqrt(q / r)
     yaw = 1.0
     if observer == "cascade":  # no yaw state in the Riccati part: count the yaw error in the velocity noise
-        yaw = CASCADE_YAW_FACTOR if kalman else CASCADE_YAW_FACTOR_FIXED
+        # (with kalman_attitude and no bias estimation by its geometry, attitude_noise_tau, instead of s_v)
+        yaw = (0.0 if linearised else CASCADE_YAW_FACTOR) if kalman else CASCADE_YAW_FACTOR_FIXED
         if not kalman:  # the fixed gain at its best for the cascade (its tilt loop at that gain below)
             k_R = min(max(k_R, CASCADE_K_R[0]), CASCADE_K_R[1])
     K = 2.0 * k_R
@@ -148,7 +168,11 @@ def tuned_gains(observer: str, *, gyro_noise: float, accel_noise: float, bearing
         if initial_yaw_unknown:
             out["p0_theta"] = P0_THETA
     else:
-        out.update(linearize_deg=0.0, D=CASCADE_D, kalman_attitude=kalman)
+        out["kalman_attitude"] = kalman
+        if kalman and linearised:
+            out["attitude_noise_tau"] = CASCADE_ATTITUDE_TAU
+        if not linearised:
+            out.update(linearize_deg=0.0, D=CASCADE_D)
     return out
 
 

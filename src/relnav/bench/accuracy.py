@@ -129,7 +129,9 @@ def run(quick: bool, out: Path, *, runs: int | None = None, duration: float | No
         ests = {
             "cascade": ObserverParams.cascade(p_BC=sc.sensors.p_BC),
             "coupled": ObserverParams.coupled_default(p_BC=sc.sensors.p_BC),
-            "cascade-tuned": ObserverParams.cascade(p_BC=sc.sensors.p_BC, **tuned_gains("cascade", **tg)),
+            # these runs do not estimate the IMU biases: the cascade's bearing output is then linearised
+            "cascade-tuned": ObserverParams.cascade(p_BC=sc.sensors.p_BC,
+                                                    **tuned_gains("cascade", **tg, estimate_bias=False)),
             "coupled-tuned": ObserverParams.coupled_default(p_BC=sc.sensors.p_BC, **tuned_gains("coupled", **tg)),
             "ekf": p,
         }

@@ -83,8 +83,10 @@ def tuned_fixed(observer: str, vision_rate: float, yaw_prior: str = "unknown") -
 
     if yaw_prior not in ("unknown", "paper"):
         raise ValueError(f"yaw_prior must be 'unknown' or 'paper', got {yaw_prior!r}")
+    # the accuracy benchmark's gains (its runs do not estimate the IMU biases: estimate_bias=False)
     g = tuned_gains(observer, gyro_noise=GYRO_DENSITY, accel_noise=ACCEL_DENSITY, bearing_noise=VISION_NOISE,
-                    normal_noise=VISION_NOISE, vision_rate=vision_rate, initial_yaw_unknown=yaw_prior == "unknown")
+                    normal_noise=VISION_NOISE, vision_rate=vision_rate, initial_yaw_unknown=yaw_prior == "unknown",
+                    estimate_bias=False)
     return {f"gains.{k}": v for k, v in g.items()}
 
 

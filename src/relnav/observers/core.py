@@ -199,12 +199,14 @@ def yaw_noise(state: ObserverState, params: ObserverParams) -> Array:
 
 
 def process_noise(params: ObserverParams, h: float, s_v: Array, b: Array | None,
-                  s_theta: Array | None = None) -> Array:
+                  s_theta: Array | None = None, s_att: Array | None = None) -> Array:
     """``Q_d = int_0^h Phi(h, s) S Phi(h, s)^T ds`` for ``S = diag(s_xi I3, s_v I3[, s_theta])``.
 
     Exact for the 6-state block (the rotation in ``Phi`` cancels on isotropic blocks); for the coupled
     observer the ``theta`` column of ``Phi`` is taken with ``b`` (the column ``A[3:6, 6]``) frozen over the step.
     ``s_theta``: the yaw density per batch member (:func:`yaw_noise`; default ``params.s_theta``).
+    ``s_att`` (3x3): a velocity noise density added to ``s_v I3`` (:func:`attitude_noise`), with the rotation over
+    the step neglected (it is anisotropic; the steps are milliseconds).
     """
     s_v = np.asarray(s_v, dtype=float)
     batch = s_v.shape
@@ -216,6 +218,11 @@ def process_noise(params: ObserverParams, h: float, s_v: Array, b: Array | None,
     Q[..., 0:3, 3:6] = (sv * h**2 / 2.0) * I3
     Q[..., 3:6, 0:3] = Q[..., 0:3, 3:6]
     Q[..., 3:6, 3:6] = (sv * h) * I3
+    if s_att is not None:
+        Q[..., 0:3, 0:3] += s_att * h**3 / 3.0
+        Q[..., 0:3, 3:6] += s_att * h**2 / 2.0
+        Q[..., 3:6, 0:3] += s_att * h**2 / 2.0
+        Q[..., 3:6, 3:6] += s_att * h
     if params.coupled:
         st = np.broadcast_to(np.asarray(params.s_theta if s_theta is None else s_theta, dtype=float), batch)
         stm, stv = st[..., None, None], st[..., None]
@@ -234,6 +241,19 @@ def process_noise(params: ObserverParams, h: float, s_v: Array, b: Array | None,
         i = params.i_bias
         Q[..., i:i + 6, i:i + 6] = params.s_ba * h * np.eye(6)
     return Q
+
+
+def attitude_noise(state: ObserverState, params: ObserverParams, a_T: Array) -> Array | None:
+    """The velocity noise density of the cascade's attitude error (``attitude_noise_tau``; None when 0): the error
+    ``eps`` (target frame, covariance ``P_att``) enters ``v_dot`` as ``R_hat^T (eps x a_T) = -M eps`` with
+    ``M = R_hat^T a_T^x``; as a white noise of correlation time ``tau`` its density is ``2 tau M P_att M^T``."""
+    if params.attitude_noise_tau <= 0 or params.coupled:
+        return None
+    ax = np.zeros(np.shape(a_T)[:-1] + (3, 3))
+    ax[..., 0, 1], ax[..., 0, 2], ax[..., 1, 2] = -a_T[..., 2], a_T[..., 1], -a_T[..., 0]
+    ax[..., 1, 0], ax[..., 2, 0], ax[..., 2, 1] = a_T[..., 2], -a_T[..., 1], a_T[..., 0]
+    M = _T(state.R) @ ax
+    return 2.0 * params.attitude_noise_tau * (M @ state.P_att @ _T(M))
 
 
 def propagate(state: ObserverState, params: ObserverParams, t1: float, imu0: ImuSample,
@@ -295,7 +315,7 @@ def propagate(state: ObserverState, params: ObserverParams, t1: float, imu0: Imu
     a_Tm = 0.5 * (imu0.a_T + imu1.a_T)
     s_v = params.s_v * _gamma(state, params, a_Tm)
     st = yaw_noise(state, params) if params.coupled else None
-    P1 = _sym(Phi @ state.P @ _T(Phi) + process_noise(params, h, s_v, b1, st))
+    P1 = _sym(Phi @ state.P @ _T(Phi) + process_noise(params, h, s_v, b1, st, attitude_noise(state, params, a_Tm)))
     # attitude-error covariance: eps(t + h) = Gamma_T^T eps(t) + gyro noise (the transport that makes the yaw
     # observable under PE eta also moves its variance into the tilt)
     G_att = GT

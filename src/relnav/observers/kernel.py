@@ -153,6 +153,27 @@ def _process_noise(s, p, w, h, sv):  # noqa: ANN001, ANN202
         ib = p._i_bias
         for i in range(6):
             Qm[ib + i, ib + i] = p.s_ba * h
+    if p.attitude_noise_tau > 0.0 and not p.coupled:  # core.attitude_noise: 2 tau M P_att M^T, M = -R^T a_T^x
+        a0 = 0.5 * (w.u0[3, 0] + w.u1[3, 0])
+        a1 = 0.5 * (w.u0[3, 1] + w.u1[3, 1])
+        a2 = 0.5 * (w.u0[3, 2] + w.u1[3, 2])
+        R, Pa, M, T = s.R, s.P_att, w.M1, w.M2
+        for i in range(3):  # M = R^T a^x: M[i, :] = R[:, i]^T a^x, with a^x = [[0, -a2, a1], [a2, 0, -a0], [-a1, a0, 0]]
+            r0, r1, r2 = R[0, i], R[1, i], R[2, i]
+            M[i, 0] = r1 * a2 - r2 * a1
+            M[i, 1] = -r0 * a2 + r2 * a0
+            M[i, 2] = r0 * a1 - r1 * a0
+        for i in range(3):  # T = M P_att
+            for j in range(3):
+                T[i, j] = M[i, 0] * Pa[0, j] + M[i, 1] * Pa[1, j] + M[i, 2] * Pa[2, j]
+        c = 2.0 * p.attitude_noise_tau
+        for i in range(3):
+            for j in range(3):
+                sa = c * (T[i, 0] * M[j, 0] + T[i, 1] * M[j, 1] + T[i, 2] * M[j, 2])
+                Qm[i, j] += sa * h3 / 3.0
+                Qm[i, 3 + j] += sa * h2 / 2.0
+                Qm[3 + i, j] += sa * h2 / 2.0
+                Qm[3 + i, 3 + j] += sa * h
 
 
 @njit(cache=True, error_model="numpy")

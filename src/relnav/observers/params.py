@@ -97,6 +97,11 @@ class ObserverParams:
     #: prediction, the yaw row of the Kalman gain (the yaw-tilt correlation that the platform's rotation builds in
     #: ``P_att``); docs/real-sensors.md.  The coupled observer's yaw is its Riccati's: not allowed there
     kalman_attitude: bool = False
+    #: cascade observer: the attitude error's effect on the velocity model, ``R_hat^T (eps x a_T)``, entered as a
+    #: white velocity noise of density ``2 tau R_hat^T a_T^x P_att a_T^x^T R_hat`` (``tau`` its correlation time,
+    #: this field [s]; 0: off).  It follows the geometry: a yaw error counts only while the platform's specific
+    #: force has a component across its yaw axis (docs/real-sensors.md)
+    attitude_noise_tau: float = 0.0
     #: time constant of those low-passed rates [s]
     bias_excitation_tau: float = 1.0
     #: initial covariance and random-walk density of the accelerometer-bias states [(m/s^2)^2, (m/s^2)^2/s]
@@ -154,7 +159,7 @@ class ObserverParams:
         for name in positive:
             if getattr(self, name) <= 0:
                 raise InputError(f"must be > 0, got {getattr(self, name)!r}", where=name)
-        for name in ("range_sigma", "range_gate_chi2", "s_xi", "s_v", "s_theta", "s_theta_adapt", "gamma_floor", "s_bg", "ups_leak", "p0_ba", "s_ba",
+        for name in ("attitude_noise_tau", "range_sigma", "range_gate_chi2", "s_xi", "s_v", "s_theta", "s_theta_adapt", "gamma_floor", "s_bg", "ups_leak", "p0_ba", "s_ba",
                      "gate_chi2", "normal_noise", "gyro_noise_density", "bearing_noise",
                      "linearize_deg", "gate_bearing_noise"):
             if getattr(self, name) < 0:
@@ -175,6 +180,9 @@ class ObserverParams:
         if self.kalman_attitude and self.coupled:
             raise InputError("the coupled observer's yaw is estimated by its Riccati part; kalman_attitude is for "
                              "the cascade observer", where="kalman_attitude")
+        if self.attitude_noise_tau > 0 and self.coupled:
+            raise InputError("the coupled observer's Riccati part models its yaw error; attitude_noise_tau is for "
+                             "the cascade observer", where="attitude_noise_tau")
         if self.gate_reacquire < 1:
             raise InputError(f"must be an integer >= 1, got {self.gate_reacquire!r}", where="gate_reacquire")
 
