@@ -587,3 +587,35 @@ def test_prior_variances_are_bounded(name):
     ObserverParams.coupled_default(**{name: MAX_P0})
     with pytest.raises(InputError, match=name):
         ObserverParams.coupled_default(**{name: 1e40})
+
+
+def test_an_imu_caused_failure_keeps_the_vision_sample(obs, monkeypatch):
+    """When the step fails with and without the vision sample at its time, the IMU is the cause: the call is
+    refused and the queued vision sample is kept, not counted as ``non_finite``."""
+    from relnav.observers import streaming
+
+    d = data()
+    k = N_FED
+    assert obs.add_vision(d.t[k], d.bearing[0]) == FusionStatus.QUEUED
+    before = snapshot(obs)
+    monkeypatch.setattr(streaming.kernel, "stream_step", lambda *a: False)
+    with pytest.raises(InputError, match="non-finite"):
+        obs.add_imu(d.t[k], d.omega_B[k], d.a_B[k], d.omega_T[k], d.a_T[k])
+    assert_unchanged(before, obs)
+    assert d.t[k] in obs._vis and obs.status.rejected["non_finite"] == 0
+
+
+def test_the_finite_check_covers_the_attitude_covariance():
+    """``kernel._finite`` (the streaming step's acceptance test) also looks at ``P_att``, ``ups`` and ``P_bg``: a
+    NaN ``P_att`` drives the normal's gain with ``kalman_attitude`` and would make every later normal look bad."""
+    from relnav.observers import kernel
+    from relnav.observers.core import initial_state
+    from relnav.observers.layout import pack_states
+
+    p = ObserverParams.cascade(kalman_attitude=True)
+    rec = pack_states(initial_state(p, 0.0), p.n)
+    assert kernel._finite(rec[0], p.n)
+    for field in ("P_att", "ups", "P_bg"):
+        bad = rec.copy()
+        bad[0][field][0, 0] = np.nan
+        assert not kernel._finite(bad[0], p.n), field

@@ -178,3 +178,19 @@ def test_attitude_noise_follows_the_geometry():
     np.testing.assert_allclose(core.attitude_noise(yaw_only, p, np.array([0.0, 0.0, 9.81])), 0.0, atol=1e-15)
     assert np.trace(core.attitude_noise(yaw_only, p, np.array([3.0, 0.0, 9.3]))) > 1e-3
     assert core.attitude_noise(s, ObserverParams.cascade(), a_T) is None  # off by default
+
+
+@pytest.mark.parametrize("backend", ["numpy", "numba"])
+def test_noise_free_declarations_and_shared_imu_batches(backend):
+    """Zero declared gyro and normal noise on a still, level platform (the shrunk transport's weight and the yaw
+    row's ``S_tt`` at their limits) stay finite; a batch over a shared IMU runs in both backends and they agree."""
+    sc = dataclasses.replace(scenarios.get("level-static"), duration=3.0)
+    d = sc.simulate(0)
+    p = ObserverParams.cascade(kalman_attitude=True, attitude_noise_tau=0.3, gyro_noise_density=0.0, normal_noise=0.0)
+    h = run_offline(p, d.t, d.omega_B, d.a_B, d.omega_T, d.a_T, d.t_vis, d.bearing, d.normal, backend=backend)
+    assert np.all(np.isfinite(h.R)) and np.all(np.isfinite(np.asarray(h.final.P_att)))
+    pb = ObserverParams.cascade(kalman_attitude=True)
+    R0 = np.stack([d.R[0], exp_so3(np.array([0.0, 0.0, 0.2])) @ d.R[0]])
+    runs = [run_offline(pb, d.t, d.omega_B, d.a_B, d.omega_T, d.a_T, d.t_vis, d.bearing, d.normal, R0=R0,
+                        batch_shape=(2,), backend=b) for b in ("numpy", "numba")]
+    np.testing.assert_allclose(runs[0].R, runs[1].R, atol=1e-10)

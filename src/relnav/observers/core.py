@@ -324,7 +324,7 @@ def propagate(state: ObserverState, params: ObserverParams, t1: float, imu0: Imu
         # where it is of the gyro noise's size (a level platform does not correlate them; with the noisy rate it
         # would, at random, and the yaw would wander: transport_rotation)
         G_att = transport_rotation(h, imu0.omega_T, imu1.omega_T, params,
-                                   params.gyro_noise_density ** 2 / (2.0 * h))
+                                   max(params.gyro_noise_density ** 2 / (2.0 * h), 1e-300))
     P_att = _sym(_T(G_att) @ state.P_att @ G_att) + params.gyro_noise_density ** 2 * h * np.eye(3)
     extra = {}
     if params.estimate_bias:
@@ -342,6 +342,7 @@ def propagate(state: ObserverState, params: ObserverParams, t1: float, imu0: Imu
         wr = _mv(state.R, 0.5 * (imu0.omega_B + imu1.omega_B)) - wT
         a = -np.expm1(-h / params.bias_excitation_tau)
         aT = 0.5 * (imu0.a_T + imu1.a_T)
+        wT, wr, aT = np.broadcast_arrays(wT, wr, aT)  # shared IMU rows, batched R
         extra["w_exc"] = state.w_exc + a * (np.stack([wT, wr, aT], axis=-2) - state.w_exc)
     return state.replace(t=float(t1), R=R1, xi=xi1, v=v1, P=P1, P_att=P_att, **extra)
 
@@ -490,6 +491,7 @@ def normal_update(state: ObserverState, params: ObserverParams, eta: Array, dt: 
     kalman = params.kalman_attitude and not params.coupled
     Pa0 = state.P_att
     if kalman:  # the tilt's Kalman fraction from P_att (floored at the rate of 0.05 k_R)
+        nv = max(nv, 1e-18)  # a noise-free normal (normal_noise 0): S_tt stays invertible
         pt = tilt_variance(Pa0)
         kappa = np.maximum(pt / (pt + nv), -math.expm1(-2.0 * NORMAL_GAIN_SCALE[0] * params.k_R * dt))
     else:  # the flow with the fixed gain k_R removes this fraction of the linearised tilt error per sample

@@ -257,7 +257,7 @@ def propagate(s, p, t1, imu0, imu1, w):  # noqa: ANN001, ANN201
         wy = 0.5 * (u0[2, 1] + u1[2, 1])
         wz = 0.5 * (u0[2, 2] + u1[2, 2])
         q2 = wx * wx + wy * wy
-        c = q2 / (q2 + p.gyro_noise_density ** 2 / (2.0 * h))
+        c = q2 / (q2 + max(p.gyro_noise_density ** 2 / (2.0 * h), 1e-300))  # 0 for a still platform, noise-free
         exp_so3(h * c * wx, h * c * wy, h * wz, small, w.M3)
         GA = w.M3
     mm3(Pa, GA, M2)
@@ -476,6 +476,7 @@ def normal_update(s, p, eta, dt, w, nvar=math.nan):  # noqa: ANN001, ANN201
     kalman = p.kalman_attitude and not p.coupled
     pt = 0.5 * (Pa[0, 0] + Pa[1, 1])  # core.ObserverState.p_tilt
     if kalman:  # the tilt's Kalman fraction, floored at the rate of 0.05 k_R (core.normal_update)
+        nn2 = max(nn2, 1e-18)  # a noise-free normal (normal_noise 0): S_tt stays invertible
         kap = max(pt / (pt + nn2), -math.expm1(-2.0 * NORMAL_GAIN_SCALE[0] * p.k_R * dt))
     else:
         kap = -math.expm1(-2.0 * k_R * dt)
@@ -925,6 +926,10 @@ def _finite(s, n):  # noqa: ANN001, ANN202
     acc = 0.0
     for i in range(3):
         acc += s.xi[i] + s.v[i] + s.R[i, 0] + s.R[i, 1] + s.R[i, 2]
+        for j in range(3):  # P_att sets the normal's gain (kalman_attitude) and the gates
+            acc += s.P_att[i, j]
+        for j in range(6):  # the gyro-bias sensitivity and covariance (zeros without estimate_bias)
+            acc += s.ups[i, j] + s.P_bg[i, j] + s.P_bg[3 + i, j]
     for i in range(n):
         for j in range(n):
             acc += s.P[i, j]

@@ -449,6 +449,8 @@ class StreamingObserver:
             self._vis[t] = [y, eta, ext]
         else:  # a second part of the same sample: merge (the newer value wins, a direction with its covariance)
             old = np.full(kernel.N_EXT, np.nan) if ev[2] is None else ev[2].copy()
+            if range is not None:
+                old[1] = np.nan  # kernel.pack_extras: a new range comes with its own sigma (or the default)
             if y is not None:
                 ev[0] = y
                 old[3:12] = np.nan  # kernel.pack_extras: the bearing's covariance belongs to the old bearing
@@ -631,13 +633,15 @@ class StreamingObserver:
             ok = kernel.stream_step(prev.post, pre, post, prm, t, prev.imu, imu, has_b, y, has_n, eta, ext,
                                     self._work)
             if not ok and t in self._vis:
-                # the vision sample at t made the state non-finite: drop it (counted) and step without it, so that
-                # it cannot block every later step
-                del self._vis[t]
-                self._vis_t.remove(t)
-                self._reject(FusionStatus.REJECTED_NON_FINITE)
+                # the vision sample at t may be what made the state non-finite: step without it, and if that is
+                # finite drop it (counted), so that it cannot block every later step; if not, the IMU is the cause
+                # and the sample stays (the call is refused below)
                 ok = kernel.stream_step(prev.post, pre, post, prm, t, prev.imu, imu, False, _NO_DIR, False, _NO_DIR,
                                         _NO_EXT, self._work)
+                if ok:
+                    del self._vis[t]
+                    self._vis_t.remove(t)
+                    self._reject(FusionStatus.REJECTED_NON_FINITE)
             if not ok:  # keep the state as it was before this call: drop what this call added
                 if n_new:
                     del self._snaps[-n_new:]
