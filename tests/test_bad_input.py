@@ -619,3 +619,15 @@ def test_the_finite_check_covers_the_attitude_covariance():
         bad = rec.copy()
         bad[0][field][0, 0] = np.nan
         assert not kernel._finite(bad[0], p.n), field
+
+
+@pytest.mark.parametrize("name", ["normal_noise", "bearing_noise", "gate_bearing_noise", "gyro_noise_density", "s_xi",
+                                  "s_v", "s_theta", "s_theta_adapt", "s_bg", "s_ba", "range_sigma",
+                                  "attitude_noise_tau", "D", "gamma_floor", "init_range"])
+def test_absurd_noise_figures_are_rejected(name):
+    """A noise figure of 1e300 used to be accepted and then made every step non-finite (every sample refused)."""
+    with pytest.raises(InputError, match=name):
+        ObserverParams.cascade(**{name: 1e300})
+    if name == "bearing_noise":  # and one so small that (|xi| sigma)^2 underflows
+        with pytest.raises(InputError, match=name):
+            ObserverParams.cascade(bearing_noise=1e-300)

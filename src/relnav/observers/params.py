@@ -27,6 +27,13 @@ MAX_IMU_GAP = 10.0
 #: definiteness with priors some 1e30 times the measurement noise (measured: a negative diagonal at p0_v = 1e40)
 MAX_P0 = 1e8
 
+#: upper limits of the noise figures, far beyond any sensor (a density of 1e300 made every step non-finite, so the
+#: observer refused every sample): angular sigmas [rad], densities as MAX_P0, the gyro density [rad/s/sqrt(Hz)]
+_UPPER = {"normal_noise": 10.0, "bearing_noise": 10.0, "gate_bearing_noise": 10.0, "gyro_noise_density": 10.0,
+          "s_xi": MAX_P0, "s_v": MAX_P0, "s_theta": MAX_P0, "s_theta_adapt": MAX_P0, "s_bg": MAX_P0,
+          "s_ba": MAX_P0, "range_sigma": 1e5, "attitude_noise_tau": 1e3, "D": MAX_P0, "gamma_floor": 1e3,
+          "init_range": 1e5}
+
 #: the boolean fields of ObserverParams
 _FLAGS = ("coupled", "gamma_rule", "estimate_bias", "gating", "bearing_bias_compensation", "ups_transport_shrink",
           "bias_excitation_gate", "kalman_attitude")
@@ -168,6 +175,12 @@ class ObserverParams:
             if getattr(self, name) > MAX_P0:
                 raise InputError(f"must be <= {MAX_P0:g} (a larger prior loses the precision of P's update), got "
                                  f"{getattr(self, name)!r}", where=name)
+        for name, bound in _UPPER.items():  # absurd noise figures make every step non-finite
+            if getattr(self, name) > bound:
+                raise InputError(f"must be <= {bound:g}, got {getattr(self, name)!r}", where=name)
+        if 0.0 < self.bearing_noise < 1e-9:  # (|xi| sigma)^2 underflows: a singular bearing update
+            raise InputError(f"must be 0 (not declared) or >= 1e-9 rad, got {self.bearing_noise!r}",
+                             where="bearing_noise")
         if self.max_imu_gap > MAX_IMU_GAP:
             raise InputError(f"must be <= {MAX_IMU_GAP:g} s (longer gaps cannot be integrated: the IMUs are "
                              f"the model), got {self.max_imu_gap!r}", where="max_imu_gap")
