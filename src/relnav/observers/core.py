@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..lie import E3, cross, exp_so3, mv, proj, rotation_between, sym, transpose
+from ..lie import E3, cross, exp_so3, hat, mv, proj, rotation_between, sym, transpose
 from .params import ObserverParams
 
 Array = np.ndarray
@@ -249,10 +249,7 @@ def attitude_noise(state: ObserverState, params: ObserverParams, a_T: Array) -> 
     ``M = R_hat^T a_T^x``; as a white noise of correlation time ``tau`` its density is ``2 tau M P_att M^T``."""
     if params.attitude_noise_tau <= 0 or params.coupled:
         return None
-    ax = np.zeros(np.shape(a_T)[:-1] + (3, 3))
-    ax[..., 0, 1], ax[..., 0, 2], ax[..., 1, 2] = -a_T[..., 2], a_T[..., 1], -a_T[..., 0]
-    ax[..., 1, 0], ax[..., 2, 0], ax[..., 2, 1] = a_T[..., 2], -a_T[..., 1], a_T[..., 0]
-    M = _T(state.R) @ ax
+    M = _T(state.R) @ hat(a_T)
     return 2.0 * params.attitude_noise_tau * (M @ state.P_att @ _T(M))
 
 

@@ -177,6 +177,26 @@ def _process_noise(s, p, w, h, sv):  # noqa: ANN001, ANN202
 
 
 @njit(cache=True, error_model="numpy")
+def _shrunk_transport(h, u0, u1, var, small, out):  # noqa: ANN001, ANN202
+    """``out <- exp(h (c w_x, c w_y, w_z)^x)`` for the platform's mid-step rate ``w`` (row 2 of the corrected
+    samples) with ``c = |w_xy|^2 / (|w_xy|^2 + var)`` (core.transport_rotation)."""
+    wx = 0.5 * (u0[2, 0] + u1[2, 0])
+    wy = 0.5 * (u0[2, 1] + u1[2, 1])
+    wz = 0.5 * (u0[2, 2] + u1[2, 2])
+    q2 = wx * wx + wy * wy
+    c = q2 / (q2 + var)
+    exp_so3(h * c * wx, h * c * wy, h * wz, small, out)
+
+
+@njit(cache=True, error_model="numpy")
+def _tilt_rotation_weight(s, p):  # noqa: ANN001, ANN202
+    """``|w_T,xy|^2 / (|w_T,xy|^2 + p0_bg)`` of the low-passed platform rate (core.bias_excitation's rotation
+    part of ``c_yaw``)."""
+    qT = s.w_exc[0, 0] * s.w_exc[0, 0] + s.w_exc[0, 1] * s.w_exc[0, 1]
+    return qT / (qT + p.p0_bg)
+
+
+@njit(cache=True, error_model="numpy")
 def _gyro_bias_model(s, p, h):  # noqa: ANN001, ANN202
     """Gauss-Markov model of the gyro biases over ``h`` (:func:`.core.gyro_bias_model`)."""
     f2 = math.exp(-h * p.s_bg / p.p0_bg)
@@ -253,12 +273,7 @@ def propagate(s, p, t1, imu0, imu1, w):  # noqa: ANN001, ANN201
     Pa, M2 = s.P_att, w.M2
     GA = w.GT
     if p.kalman_attitude and not p.coupled:  # transported by the rate with its noise-level tilt part shrunk
-        wx = 0.5 * (u0[2, 0] + u1[2, 0])
-        wy = 0.5 * (u0[2, 1] + u1[2, 1])
-        wz = 0.5 * (u0[2, 2] + u1[2, 2])
-        q2 = wx * wx + wy * wy
-        c = q2 / (q2 + max(p.gyro_noise_density ** 2 / (2.0 * h), 1e-300))  # 0 for a still platform, noise-free
-        exp_so3(h * c * wx, h * c * wy, h * wz, small, w.M3)
+        _shrunk_transport(h, u0, u1, max(p.gyro_noise_density ** 2 / (2.0 * h), 1e-300), small, w.M3)
         GA = w.M3
     mm3(Pa, GA, M2)
     mtm3(GA, M2, Pa)
@@ -272,12 +287,7 @@ def propagate(s, p, t1, imu0, imu1, w):  # noqa: ANN001, ANN201
     if p.estimate_bias:  # sensitivity of the attitude error to the gyro-bias errors
         GT, ups, ups1 = w.GT, s.ups, w.ups1
         if p.ups_transport_shrink:  # tilt part of the platform rate shrunk (core.transport_rotation)
-            wx = 0.5 * (u0[2, 0] + u1[2, 0])
-            wy = 0.5 * (u0[2, 1] + u1[2, 1])
-            wz = 0.5 * (u0[2, 2] + u1[2, 2])
-            q2 = wx * wx + wy * wy
-            c = q2 / (q2 + p.p0_bg)
-            exp_so3(h * c * wx, h * c * wy, h * wz, small, w.M1)
+            _shrunk_transport(h, u0, u1, p.p0_bg, small, w.M1)
             GT = w.M1
         for i in range(3):
             for j in range(6):
@@ -379,10 +389,9 @@ def _excitation_project(s, p, KT, d):  # noqa: ANN001, ANN202
     """``K <- M K`` (:func:`.core.excitation_projector`) over the four directions ``(R_hat^T e_j, +-e_j) / sqrt 2``
     with the weights of :func:`.core.bias_excitation`."""
     we, R = s.w_exc, s.R
-    qT = we[0, 0] * we[0, 0] + we[0, 1] * we[0, 1]
     qxy = we[1, 0] * we[1, 0] + we[1, 1] * we[1, 1]
     qz = we[1, 2] * we[1, 2]
-    c_yaw = qT / (qT + p.p0_bg)
+    c_yaw = _tilt_rotation_weight(s, p)
     if p.coupled:  # the coupled observer also sees the yaw through the platform's horizontal force
         qa = we[2, 0] * we[2, 0] + we[2, 1] * we[2, 1]
         c_yaw = 1.0 - (1.0 - c_yaw) * (1.0 - qa / (qa + 2.0 * p.p0_ba))
@@ -488,8 +497,7 @@ def normal_update(s, p, eta, dt, w, nvar=math.nan):  # noqa: ANN001, ANN201
     if kalman and th0 <= math.radians(KALMAN_YAW_DEG):  # the yaw row of the Kalman gain, -S_tt^-1 P_att[0:2, 2]
         a, b, d = Pa[0, 0] + nn2, Pa[0, 1], Pa[1, 1] + nn2
         det = a * d - b * b
-        qT = s.w_exc[0, 0] * s.w_exc[0, 0] + s.w_exc[0, 1] * s.w_exc[0, 1]
-        c_rot = (qT / (qT + p.p0_bg)) ** 2  # the yaw's excitation by the platform's tilt rotation, squared (core)
+        c_rot = _tilt_rotation_weight(s, p) ** 2  # the yaw's excitation by the platform's tilt rotation, squared
         kz0 = -c_rot * (d * Pa[0, 2] - b * Pa[1, 2]) / det
         kz1 = -c_rot * (a * Pa[1, 2] - b * Pa[0, 2]) / det
         ez = kz0 * r1 - kz1 * r0  # k_z . s_inn
