@@ -74,8 +74,8 @@ class ObserverState:
     ``(b_gB, b_gT)`` that weights the adaptation (docs/biases.md); ``w_exc`` (3x3) holds the low-passed
     bias-corrected platform rate ``w_T``, relative rate ``R_hat w_B - w_T`` and platform specific force ``a_T``
     (all in T) that decide which gyro-bias combinations the motion excites (:func:`bias_excitation`).
-    ``P_att`` (3x3) is the covariance of the attitude error ``eps`` (target frame) of the fixed-gain attitude
-    filter: gyro noise, the platform's rotation (which turns a yaw error into a tilt error, eq. PE eta) and the
+    ``P_att`` (3x3) is the covariance of the attitude error ``eps`` (target frame) of the attitude filter (the
+    paper's fixed gain, or the Kalman one with ``kalman_attitude``): gyro noise, the platform's rotation (which turns a yaw error into a tilt error, eq. PE eta) and the
     normal's correction of the tilt; for the coupled observer its yaw entry is the Riccati's ``P_theta theta``
     after each bearing.  :attr:`p_tilt` (derived) is its tilt block's
     variance per axis, used by the normal's gate and the gyro-bias adaptation; ``gate``
