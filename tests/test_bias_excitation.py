@@ -48,7 +48,9 @@ def test_weights_limits():
     """Still platform, still relative attitude: all weights 0; rates far above the bias prior: all near 1; the
     coupled observer's yaw weight also rises with the platform's horizontal specific force (Assumption 1)."""
     p = ObserverParams.cascade(estimate_bias=True)
-    pc = ObserverParams.coupled_default(estimate_bias=True)
+    pc = ObserverParams.coupled_default(estimate_bias=True, yaw_rate_bias_state=False)
+    # with the Riccati's relative yaw-rate bias state the force route is that state's (core.yaw_force_excitation)
+    pr = ObserverParams.coupled_default(estimate_bias=True)
     still = np.zeros((3, 3))
     still[2] = [0.0, 0.0, 9.81]  # gravity only: no horizontal force
     np.testing.assert_allclose(core.bias_excitation(still, p), 0.0, atol=1e-15)
@@ -60,6 +62,8 @@ def test_weights_limits():
     assert core.bias_excitation(pushed, p)[0] == 0.0  # the cascade does not estimate the yaw from acceleration
     c = core.bias_excitation(pushed, pc)
     assert c[0] > 0.95 and c[1] == 0.0 and c[2] == 0.0
+    assert core.bias_excitation(pushed, pr)[0] == 0.0
+    assert core.yaw_force_excitation(pushed, pr) > 0.95 and core.yaw_force_excitation(still, pr) == 0.0
     # batched like the state
     cb = core.bias_excitation(np.stack([still, fast, pushed]), pc)
     np.testing.assert_allclose(cb[1], core.bias_excitation(fast, pc))
@@ -181,7 +185,7 @@ def test_accel_bias_null_space_is_neither_moved_nor_taught(seed):
         out = core.bearing_update(st, p, y, 1 / 30)
         b0 = np.concatenate([st.b_aB, st.b_aT])
         b1 = np.concatenate([out.b_aB, out.b_aT])
-        moved = np.abs(D[:, i:] @ (b1 - b0))
+        moved = np.abs(D[:, i:i + 6] @ (b1 - b0))
         taught = np.abs(np.einsum("ki,ij,kj->k", D, out.P, D) - np.einsum("ki,ij,kj->k", D, P, D))
         if gate:
             assert np.all(moved < 1e-15) and np.all(taught < 1e-15), (moved, taught)

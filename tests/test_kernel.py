@@ -125,7 +125,7 @@ def test_estimate_bias(name):
     imu_b = ImuNoise(gyro_bias=(0.01, -0.02, 0.015), accel_bias=(0.05, -0.03, 0.02))
     imu_t = ImuNoise(gyro_bias=(-0.01, 0.005, 0.02), accel_bias=(-0.02, 0.04, -0.01))
     p, d = _sim(name, (("estimate_bias", True),), uav_imu=imu_b, target_imu=imu_t)
-    assert p.n == (13 if p.coupled else 12)
+    assert p.n == (14 if p.coupled else 12)  # the coupled Riccati also carries the relative yaw-rate bias
     R0, xi0, v0 = _initial(d)
     ref, fast, _ = _compare(p, d, R0=R0, xi0=xi0, v0=v0)
     assert np.any(ref.final.b_gB != 0) and np.any(ref.final.b_aT != 0)

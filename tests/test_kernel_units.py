@@ -260,7 +260,7 @@ PERTURB = {"coupled": False, "k_R": 1.7, "D": 80.0, "p0_xi": 3.0, "p0_v": 1.1, "
            "bias_excitation_tau": 0.05, "s_theta_adapt": 3e-3, "nis_tau": 0.3,
            "gating": False, "gate_chi2": 3.0, "gate_reacquire": 2, "gate_bearing_noise": 0.001,
            "normal_noise": 0.002, "gyro_noise_density": 0.2, "range_sigma": 0.5, "range_gate_chi2": 0.5,
-           "kalman_attitude": True, "attitude_noise_tau": 0.3}
+           "kalman_attitude": True, "attitude_noise_tau": 0.3, "yaw_rate_bias_state": False}
 
 
 def _bases() -> list[ObserverParams]:

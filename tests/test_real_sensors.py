@@ -170,9 +170,10 @@ def test_biases_from_state_both_layouts():
     p = ObserverParams.coupled_default(estimate_bias=True, p0_bg=4e-6, p0_ba=0.01)
     s = initial_state(p, 0.0).replace(b_gB=np.array([1e-3, 0, 0]), b_aT=np.array([0, 0.2, 0]))
     b1, b2 = biases_from_state(s, p), biases_from_state(pack_states(s, p.n), p)
-    for f in ("b_gB", "b_aT", "sd_gB", "sd_aT"):
+    for f in ("b_gB", "b_gT", "b_aT", "sd_gB", "sd_gT", "sd_aT", "b_psi", "sd_psi"):
         np.testing.assert_array_equal(getattr(b1, f), getattr(b2, f))
-    np.testing.assert_allclose(b1.sd_gT, 2e-3)
+    # the platform's z axis also carries the Riccati's relative yaw-rate bias (prior 2 p0_bg)
+    np.testing.assert_allclose(b1.sd_gT, [2e-3, 2e-3, math.sqrt(3.0) * 2e-3])
     np.testing.assert_allclose(b1.sd_aB, 0.1)
     assert not b1.observable_gB.any()  # nothing learnt yet: prior standard deviation
     off = biases_from_state(initial_state(ObserverParams.cascade(), 0.0), ObserverParams.cascade())
@@ -190,14 +191,17 @@ def test_rest_start_record_matches_state_version():
     a = np.array([0.5, 0.0, -9.8]) + rng.normal(scale=0.02, size=(len(t), 3))
     r = detect_rest(t, w, a, w, np.array([0.0, 0.0, -9.81]) + 0 * a)
     assert r is not None
-    p = ObserverParams.cascade(estimate_bias=True)
-    s = initial_state(p, 0.0)
-    ref = apply_rest_start(s, p, r, set_tilt=True)
-    rec = pack_states(s, p.n)
-    apply_rest_start_record(rec, p, r, set_tilt=True)
-    got = unpack_states(rec, p.n, ())
-    for f in ("b_gB", "b_gT", "P_bg", "R"):
-        np.testing.assert_array_equal(getattr(ref, f), getattr(got, f))
+    for p in (ObserverParams.cascade(estimate_bias=True), ObserverParams.coupled_default(estimate_bias=True)):
+        s = initial_state(p, 0.0)
+        ref = apply_rest_start(s, p, r, set_tilt=True)
+        rec = pack_states(s, p.n)
+        apply_rest_start_record(rec, p, r, set_tilt=True)
+        got = unpack_states(rec, p.n, ())
+        for f in ("b_gB", "b_gT", "P_bg", "R", "P", "b_psi"):
+            np.testing.assert_array_equal(getattr(ref, f), getattr(got, f))
+    # the coupled Riccati's relative yaw-rate bias starts from the rest interval's figures, not 2 p0_bg
+    j = p.n - 1
+    assert ref.P[j, j] == pytest.approx(np.max(r.sd_gB) ** 2 + r.sd_gT[2] ** 2) and ref.P[j, j] < 0.01 * p.p0_bg
     assert got.R_init
     # the tilt maps the UAV's measured down direction onto the target's
     gB = -a[t <= r.t_end].mean(axis=0)

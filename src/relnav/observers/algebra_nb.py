@@ -168,7 +168,8 @@ def abat(A: Array, P: Array, n: int, T: Array, out: Array) -> None:
 @njit(cache=True, error_model="numpy", inline="always")
 def phi_p_phit(Phi: Array, P: Array, n: int, T: Array, out: Array) -> None:
     """``out = Phi P Phi^T`` for the transition matrix of :func:`core.propagate`: rows 0-2 of ``Phi`` are full,
-    rows 3-5 zero in columns 0-2, rows 6.. identity rows.  The skipped terms are exact zeros and the others are
+    rows 3-5 zero in columns 0-2, rows 7.. identity rows, row 6 an identity row plus entries to its right (the
+    relative yaw-rate bias' column).  The skipped terms are exact zeros and the others are
     summed in the order of the dense product, so the result is that of :func:`_abat`, bit for bit (unrolled
     fixed-length sums: twice as fast)."""
     for i in range(3):
@@ -187,6 +188,12 @@ def phi_p_phit(Phi: Array, P: Array, n: int, T: Array, out: Array) -> None:
     for i in range(6, n):
         for j in range(n):
             T[i, j] = P[i, j]
+    if n > 7:  # row 6 (theta) may have entries to its right: the b_psi column
+        for j in range(n):
+            s = T[6, j]
+            for k in range(7, n):
+                s += Phi[6, k] * P[k, j]
+            T[6, j] = s
     for i in range(n):
         for j in range(3):
             s = (T[i, 0] * Phi[j, 0] + T[i, 1] * Phi[j, 1] + T[i, 2] * Phi[j, 2] + T[i, 3] * Phi[j, 3]
@@ -201,6 +208,11 @@ def phi_p_phit(Phi: Array, P: Array, n: int, T: Array, out: Array) -> None:
             out[i, j] = s
         for j in range(6, n):
             out[i, j] = T[i, j]
+        if n > 7:
+            s = out[i, 6]
+            for k in range(7, n):
+                s += T[i, k] * Phi[6, k]
+            out[i, 6] = s
 
 
 @njit(cache=True, error_model="numpy")

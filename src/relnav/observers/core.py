@@ -51,8 +51,9 @@ class ImuSample:
 #: would overflow).  The compiled twin uses the same literal (kernel.bearing_update).
 MIN_VISION_DT = 1e-9
 
-#: largest Riccati dimension: (xi, v, theta, b_aB, b_aT); the compiled layout stores P in an NMAX x NMAX block
-NMAX = 13
+#: largest Riccati dimension: (xi, v, theta, b_aB, b_aT, b_psi); the compiled layout stores P in an NMAX x NMAX
+#: block
+NMAX = 14
 
 
 def _f(shape: tuple[int, ...], kind: str = "f8", **kw: object) -> object:
@@ -112,6 +113,9 @@ class ObserverState:
     nis_normal: Array | float = _f((), default=float("nan"))
     #: the bearing NIS low-passed over ``nis_tau`` (inf before any bearing): drives ``s_theta_adapt``
     nis_lp: Array | float = _f((), default=float("inf"))
+    #: the relative yaw-rate bias about the platform axis learnt by the coupled Riccati (0 unless
+    #: ``params.has_yaw_rate_bias``) [rad/s]: the platform rate is corrected by ``-b_gT + b_psi e3``
+    b_psi: Array | float = _f((), default=0.0)
 
     @property
     def batch_shape(self) -> tuple[int, ...]:
@@ -143,7 +147,7 @@ def initial_state(params: ObserverParams, t0: float, R0: Array | None = None, xi
                          gate=np.zeros(batch_shape + (5,), dtype=np.int64),
                          ups=np.zeros(batch_shape + (3, 6)),
                          P_bg=np.broadcast_to(params.p0_bg * np.eye(6), batch_shape + (6, 6)).copy(),
-                         w_exc=np.zeros(batch_shape + (3, 3)),
+                         w_exc=np.zeros(batch_shape + (3, 3)), b_psi=np.zeros(batch_shape),
                          R_init=R0 is not None, xi_init=xi0 is not None,
                          nis_bearing=np.full(batch_shape, np.nan), nis_normal=np.full(batch_shape, np.nan),
                          nis_range=np.full(batch_shape, np.nan), nis_lp=np.full(batch_shape, np.inf))
@@ -199,7 +203,7 @@ def yaw_noise(state: ObserverState, params: ObserverParams) -> Array:
 
 
 def process_noise(params: ObserverParams, h: float, s_v: Array, b: Array | None,
-                  s_theta: Array | None = None, s_att: Array | None = None) -> Array:
+                  s_theta: Array | None = None, s_att: Array | None = None, c_psi: Array | None = None) -> Array:
     """``Q_d = int_0^h Phi(h, s) S Phi(h, s)^T ds`` for ``S = diag(s_xi I3, s_v I3[, s_theta])``.
 
     Exact for the 6-state block (the rotation in ``Phi`` cancels on isotropic blocks); for the coupled
@@ -207,6 +211,7 @@ def process_noise(params: ObserverParams, h: float, s_v: Array, b: Array | None,
     ``s_theta``: the yaw density per batch member (:func:`yaw_noise`; default ``params.s_theta``).
     ``s_att`` (3x3): a velocity noise density added to ``s_v I3`` (:func:`attitude_noise`), with the rotation over
     the step neglected (it is anisotropic; the steps are milliseconds).
+    ``c_psi``: the weight with which ``b_psi`` drives ``theta`` (:func:`yaw_force_excitation`; 1 if not given).
     """
     s_v = np.asarray(s_v, dtype=float)
     batch = s_v.shape
@@ -240,6 +245,12 @@ def process_noise(params: ObserverParams, h: float, s_v: Array, b: Array | None,
     if params.estimate_bias:
         i = params.i_bias
         Q[..., i:i + 6, i:i + 6] = params.s_ba * h * np.eye(6)
+    if params.has_yaw_rate_bias:  # b_psi a random walk integrated by theta (the v, xi terms are O(h^4), neglected)
+        j, sb = n - 1, 2.0 * params.s_bg
+        c = np.ones(batch) if c_psi is None else np.broadcast_to(c_psi, batch)
+        Q[..., 6, 6] += c * c * sb * h**3 / 3.0
+        Q[..., 6, j] = Q[..., j, 6] = c * sb * h**2 / 2.0
+        Q[..., j, j] = sb * h
     return Q
 
 
@@ -309,10 +320,25 @@ def propagate(state: ObserverState, params: ObserverParams, t1: float, imu0: Imu
             Phi[..., 3:6, col:col + 3] = sign * (GBt @ iG)
             Phi[..., 0:3, col:col + 3] = sign * (GBt @ iiG)
         Phi[..., i:i + 6, i:i + 6] = np.eye(6)
+    c_psi = None
+    if params.has_yaw_rate_bias:
+        # theta_dot = c b_psi: theta(s) = theta + c s b_psi, so b_psi's columns are theta's weighted by c s (to first
+        # order in h: int f(s) s ds = h/2 int f, int (h - s) f(s) s ds = h/3 int (h - s) f).  c = c_acc: b_psi drives
+        # the yaw model only as far as the platform's horizontal force reveals the yaw; unrevealed, the yaw stays the
+        # plain random walk, whose variance grows linearly, not as P_psi t^2, so that regressors made of noise in
+        # the theta column (a_T x e3 of a level platform) carry no weight (docs/biases.md)
+        j = n - 1
+        c_psi = yaw_force_excitation(state.w_exc, params)
+        c = c_psi[..., None]
+        Phi[..., 6, j] = h * c_psi
+        Phi[..., 3:6, j] = (0.5 * h) * c * Phi[..., 3:6, 6]
+        Phi[..., 0:3, j] = (h / 3.0) * c * Phi[..., 0:3, 6]
+        Phi[..., j, j] = 1.0
     a_Tm = 0.5 * (imu0.a_T + imu1.a_T)
     s_v = params.s_v * _gamma(state, params, a_Tm)
     st = yaw_noise(state, params) if params.coupled else None
-    P1 = _sym(Phi @ state.P @ _T(Phi) + process_noise(params, h, s_v, b1, st, attitude_noise(state, params, a_Tm)))
+    P1 = _sym(Phi @ state.P @ _T(Phi) + process_noise(params, h, s_v, b1, st, attitude_noise(state, params, a_Tm),
+                                                                c_psi))
     # attitude-error covariance: eps(t + h) = Gamma_T^T eps(t) + gyro noise (the transport that makes the yaw
     # observable under PE eta also moves its variance into the tilt)
     G_att = GT
@@ -386,10 +412,24 @@ def gyro_bias_model(state: ObserverState, params: ObserverParams, h: float) -> d
                 b_gT=f * state.b_gT)
 
 
+def target_gyro_bias(b_gT: Array, b_psi: Array, P_bg: Array, P: Array, params: ObserverParams) -> tuple[Array, Array]:
+    """The platform gyro's bias as the observer subtracts it, ``b_gT - b_psi e3`` (:func:`correct_imu`), and the
+    variances of its components: ``P_bg``'s, plus ``b_psi``'s Riccati variance on the axis ``e3``
+    (``params.has_yaw_rate_bias``; the two estimates taken as independent).  Batched like ``b_gT``."""
+    b = np.array(b_gT, dtype=float)
+    var = np.array(np.diagonal(P_bg, axis1=-2, axis2=-1)[..., 3:6], dtype=float)
+    if params.has_yaw_rate_bias:
+        j = params.n - 1
+        b[..., 2] -= b_psi
+        var[..., 2] += P[..., j, j]
+    return b, var
+
+
 def correct_imu(imu: ImuSample, state: ObserverState) -> ImuSample:
-    """Measured rates and specific forces minus the current bias estimates."""
-    return ImuSample(imu.omega_B - state.b_gB, imu.a_B - state.b_aB, imu.omega_T - state.b_gT,
-                     imu.a_T - state.b_aT)
+    """Measured rates and specific forces minus the current bias estimates (the platform rate also plus
+    ``b_psi e3``, the coupled Riccati's relative yaw-rate bias: zero unless ``params.has_yaw_rate_bias``)."""
+    b_gT = state.b_gT - np.asarray(state.b_psi)[..., None] * E3
+    return ImuSample(imu.omega_B - state.b_gB, imu.a_B - state.b_aB, imu.omega_T - b_gT, imu.a_T - state.b_aT)
 
 
 # ------------------------------------------------------------------------------------------ innovation
@@ -600,11 +640,18 @@ def bias_excitation(w_exc: Array, params: ObserverParams) -> Array:
     wT, wr, aT = w_exc[..., 0, :], w_exc[..., 1, :], w_exc[..., 2, :]
     q = np.stack([wT[..., 0] ** 2 + wT[..., 1] ** 2, wr[..., 0] ** 2 + wr[..., 1] ** 2, wr[..., 2] ** 2], axis=-1)
     c = q / (q + np.array([1.0, 2.0, 2.0]) * params.p0_bg)
-    if params.coupled:
-        qa = aT[..., 0] ** 2 + aT[..., 1] ** 2
-        c_acc = qa / (qa + 2.0 * params.p0_ba)
+    if params.coupled and not params.has_yaw_rate_bias:  # with b_psi that route is the Riccati's
+        c_acc = yaw_force_excitation(w_exc, params)
         c[..., 0] = 1.0 - (1.0 - c[..., 0]) * (1.0 - c_acc)
     return c
+
+
+def yaw_force_excitation(w_exc: Array, params: ObserverParams) -> Array:
+    """``c_acc = q_a / (q_a + 2 p0_ba)``, ``q_a = |a_T,xy|^2`` of the low-passed platform specific force: how far
+    the platform's horizontal force reveals the coupled observer's yaw, and with it the relative yaw-rate bias
+    (Assumption 1); the denominator is the prior variance of that force's error (the accelerometer biases)."""
+    qa = w_exc[..., 2, 0] ** 2 + w_exc[..., 2, 1] ** 2
+    return qa / (qa + 2.0 * params.p0_ba)
 
 
 def _null_pair(R: Array, k: int, sign: float = 1.0) -> Array:
@@ -647,7 +694,11 @@ def accel_excitation_projector(w_exc: Array, R: Array, params: ObserverParams) -
     w2 = w_exc[..., 1, :] ** 2
     q = np.sum(w2, axis=-1, keepdims=True) - w2  # |w_r x e_k|^2
     c = q / (q + 2.0 * params.p0_bg)
-    return _deflated(params.n, params.i_bias, [(_null_pair(R, k), c[..., k]) for k in range(3)], R.shape[:-2])
+    M = _deflated(params.n, params.i_bias, [(_null_pair(R, k), c[..., k]) for k in range(3)], R.shape[:-2])
+    if params.has_yaw_rate_bias:  # b_psi only as far as the platform's horizontal force reveals the yaw
+        j = params.n - 1
+        M[..., j, j] = yaw_force_excitation(w_exc, params)
+    return M
 
 
 #: the pseudo-linear bias compensation of :func:`bearing_update` applies within this angle of the predicted
@@ -778,7 +829,7 @@ def bearing_update(state: ObserverState, params: ObserverParams, y: Array, dt: f
     start = np.where(np.isfinite(lp), lp, nis_ok)  # the first fused bearing starts the average
     out["nis_lp"] = np.where(ok, start + a * (nis_ok - start), lp)
     if accept is not None:
-        old = dict(xi=state.xi, v=state.v, P=state.P, R=state.R, b_aB=state.b_aB, b_aT=state.b_aT,
+        old = dict(xi=state.xi, v=state.v, P=state.P, R=state.R, b_aB=state.b_aB, b_aT=state.b_aT, b_psi=state.b_psi,
                    P_att=state.P_att, nis_lp=state.nis_lp)
         out = {k: _where(accept, val, old[k]) for k, val in out.items()}
     return state.replace(gate=gate, nis_bearing=nis, **out)
@@ -794,6 +845,8 @@ def _apply_correction(state: ObserverState, params: ObserverParams, dx: Array) -
         i = params.i_bias
         out["b_aB"] = state.b_aB + dx[..., i:i + 3]
         out["b_aT"] = state.b_aT + dx[..., i + 3:i + 6]
+    if params.has_yaw_rate_bias:
+        out["b_psi"] = state.b_psi + dx[..., params.n - 1]
     return out
 
 
@@ -823,7 +876,8 @@ def range_update(state: ObserverState, params: ObserverParams, r: float, sigma: 
     out["P"] = P1
     if params.gating:
         accept = nis <= params.range_gate_chi2
-        old = dict(xi=state.xi, v=state.v, P=state.P, R=state.R, b_aB=state.b_aB, b_aT=state.b_aT)
+        old = dict(xi=state.xi, v=state.v, P=state.P, R=state.R, b_aB=state.b_aB, b_aT=state.b_aT,
+                   b_psi=state.b_psi)
         out = {k: _where(accept, val, old[k]) for k, val in out.items()}
     return state.replace(nis_range=nis, **out)
 
@@ -880,7 +934,8 @@ def step(state: ObserverState, params: ObserverParams, t1: float, imu0: ImuSampl
 class Biases:
     """IMU bias estimates in each IMU's own frame with their standard deviations (zeros/NaN without
     ``estimate_bias``): gyro biases ``b_gB``, ``b_gT`` [rad/s] (from ``P_bg``), accelerometer biases ``b_aB``,
-    ``b_aT`` [m/s^2] (from the Riccati matrix ``P``).  ``observable_gB``/``observable_gT`` say per axis whether the
+    ``b_aT`` [m/s^2] (from the Riccati matrix ``P``); ``b_gT`` is the bias the observer subtracts from the platform's
+    rate (:func:`target_gyro_bias`).  ``observable_gB``/``observable_gT`` say per axis whether the
     data have taught the estimate anything: its standard deviation is below half the prior's ``sqrt(p0_bg)``.
     ``excitation`` (``estimate_bias`` only) is :func:`bias_excitation` now: how far the motion currently excites the
     combinations it alone reveals (0: that combination is not being adapted)."""
@@ -896,6 +951,10 @@ class Biases:
     observable_gB: Array
     observable_gT: Array
     excitation: Array | None = None
+    #: the coupled observer's relative yaw-rate bias about the platform axis (``params.has_yaw_rate_bias``), already
+    #: included in ``b_gT[2]`` with the opposite sign, and its standard deviation [rad/s] (0 and NaN otherwise)
+    b_psi: float = 0.0
+    sd_psi: float = float("nan")
 
 
 def biases_from_state(state: "ObserverState | np.void | Array", params: ObserverParams) -> Biases:
@@ -915,9 +974,12 @@ def biases_from_state(state: "ObserverState | np.void | Array", params: Observer
     if get("xi").shape != (3,):
         raise ValueError("biases_from_state takes one (unbatched) state")
     P_bg, P = get("P_bg"), get("P")
-    sd_g = np.sqrt(np.maximum(np.diagonal(P_bg), 0.0))
+    b_gT, var_gT = target_gyro_bias(get("b_gT"), get("b_psi"), P_bg, P, params)
+    sd_g = np.sqrt(np.maximum(np.concatenate([np.diagonal(P_bg)[0:3], var_gT]), 0.0))
     i = params.i_bias
     sd_a = np.sqrt(np.maximum(np.diagonal(P)[i:i + 6], 0.0))
     obs = sd_g < 0.5 * np.sqrt(params.p0_bg)
-    return Biases(get("b_gB"), get("b_gT"), get("b_aB"), get("b_aT"), sd_g[0:3], sd_g[3:6], sd_a[0:3], sd_a[3:6],
-                  obs[0:3], obs[3:6], bias_excitation(get("w_exc"), params))
+    b_psi, sd_psi = (float(get("b_psi")), float(np.sqrt(max(P[params.n - 1, params.n - 1], 0.0)))) \
+        if params.has_yaw_rate_bias else (0.0, float("nan"))
+    return Biases(get("b_gB"), b_gT, get("b_aB"), get("b_aT"), sd_g[0:3], sd_g[3:6], sd_a[0:3], sd_a[3:6],
+                  obs[0:3], obs[3:6], bias_excitation(get("w_exc"), params), b_psi, sd_psi)

@@ -153,6 +153,14 @@ def _process_noise(s, p, w, h, sv):  # noqa: ANN001, ANN202
         ib = p._i_bias
         for i in range(6):
             Qm[ib + i, ib + i] = p.s_ba * h
+        if p.coupled and p.yaw_rate_bias_state:  # b_psi's random walk integrated by theta (core.process_noise)
+            j, sb = n - 1, 2.0 * p.s_bg
+            qa = s.w_exc[2, 0] * s.w_exc[2, 0] + s.w_exc[2, 1] * s.w_exc[2, 1]
+            c = qa / (qa + 2.0 * p.p0_ba)  # core.yaw_force_excitation
+            Qm[6, 6] += c * c * sb * h3 / 3.0
+            Qm[6, j] = c * sb * h2 / 2.0
+            Qm[j, 6] = Qm[6, j]
+            Qm[j, j] = sb * h
     if p.attitude_noise_tau > 0.0 and not p.coupled:  # core.attitude_noise: 2 tau M P_att M^T, M = -R^T a_T^x
         a0 = 0.5 * (w.u0[3, 0] + w.u1[3, 0])
         a1 = 0.5 * (w.u0[3, 1] + w.u1[3, 1])
@@ -226,6 +234,9 @@ def propagate(s, p, t1, imu0, imu1, w):  # noqa: ANN001, ANN201
             u0[1, i], u1[1, i] = imu0[1, i] - s.b_aB[i], imu1[1, i] - s.b_aB[i]
             u0[2, i], u1[2, i] = imu0[2, i] - s.b_gT[i], imu1[2, i] - s.b_gT[i]
             u0[3, i], u1[3, i] = imu0[3, i] - s.b_aT[i], imu1[3, i] - s.b_aT[i]
+        if p.coupled and p.yaw_rate_bias_state:  # + b_psi e3 (core.correct_imu)
+            u0[2, 2] += s.b_psi
+            u1[2, 2] += s.b_psi
     else:
         for r in range(4):
             for i in range(3):
@@ -254,6 +265,15 @@ def propagate(s, p, t1, imu0, imu1, w):  # noqa: ANN001, ANN201
         _phi_target_columns(s, p, w, h)
     if p.estimate_bias:
         _phi_bias_columns(s, p, w, h)
+        if p.coupled and p.yaw_rate_bias_state:  # theta_dot = b_psi (core.propagate)
+            j = n - 1
+            qa = s.w_exc[2, 0] * s.w_exc[2, 0] + s.w_exc[2, 1] * s.w_exc[2, 1]
+            c = qa / (qa + 2.0 * p.p0_ba)  # core.yaw_force_excitation
+            Phi[6, j] = h * c
+            for i in range(3):
+                Phi[3 + i, j] = 0.5 * h * c * Phi[3 + i, 6]
+                Phi[i, j] = (h / 3.0) * c * Phi[i, 6]
+            Phi[j, j] = 1.0
     gam = 1.0
     if p.gamma_rule:  # gamma rule with the (bias-corrected) a_T at the step middle
         q0 = 0.5 * (u0[3, 0] + u1[3, 0])
@@ -392,8 +412,8 @@ def _excitation_project(s, p, KT, d):  # noqa: ANN001, ANN202
     qxy = we[1, 0] * we[1, 0] + we[1, 1] * we[1, 1]
     qz = we[1, 2] * we[1, 2]
     c_yaw = _tilt_rotation_weight(s, p)
-    if p.coupled:  # the coupled observer also sees the yaw through the platform's horizontal force
-        qa = we[2, 0] * we[2, 0] + we[2, 1] * we[2, 1]
+    if p.coupled and not p.yaw_rate_bias_state:  # the coupled observer also sees the yaw through the platform's
+        qa = we[2, 0] * we[2, 0] + we[2, 1] * we[2, 1]  # horizontal force (with b_psi that route is the Riccati's)
         c_yaw = 1.0 - (1.0 - c_yaw) * (1.0 - qa / (qa + 2.0 * p.p0_ba))
     c_tilt = qxy / (qxy + 2.0 * p.p0_bg)
     c_null = qz / (qz + 2.0 * p.p0_bg)
@@ -610,6 +630,13 @@ def _accel_excitation_project(s, p, KT, dx, d):  # noqa: ANN001, ANN202
             acc += dx[ib + j] * d[j]
         for j in range(6):
             dx[ib + j] -= g * acc * d[j]
+    if p.coupled and p.yaw_rate_bias_state:  # b_psi as far as the platform's force reveals the yaw (core)
+        we, j = s.w_exc, p._n - 1
+        qa = we[2, 0] * we[2, 0] + we[2, 1] * we[2, 1]
+        c = qa / (qa + 2.0 * p.p0_ba)
+        for a in range(3):
+            KT[a, j] *= c
+        dx[j] *= c
 
 
 @njit(cache=True, error_model="numpy")
@@ -678,6 +705,8 @@ def _apply_dx(s, p, w):  # noqa: ANN001, ANN202
         for i in range(3):
             s.b_aB[i] += dx[ib + i]
             s.b_aT[i] += dx[ib + 3 + i]
+        if p.coupled and p.yaw_rate_bias_state:
+            s.b_psi += dx[p._n - 1]
 
 
 @njit(cache=True, error_model="numpy")
@@ -862,6 +891,10 @@ def _record(s, p, r, b, out_R, out_xi, out_v, out_P, out_bias):  # noqa: ANN001,
         for i in range(6):
             out_bias[r, b, 12 + i] = math.sqrt(max(s.P_bg[i, i], 0.0))
             out_bias[r, b, 18 + i] = math.sqrt(max(s.P[ib + i, ib + i], 0.0))
+        if p.coupled and p.yaw_rate_bias_state:  # the platform bias as subtracted: b_gT - b_psi e3 (core.target_gyro_bias)
+            j = p._n - 1
+            out_bias[r, b, 5] = s.b_gT[2] - s.b_psi
+            out_bias[r, b, 17] = math.sqrt(max(s.P_bg[5, 5] + s.P[j, j], 0.0))
         for i in range(3):  # the low-passed rates of the excitation weights (offline.BIAS_RECORD)
             for j in range(3):
                 out_bias[r, b, 24 + 3 * i + j] = s.w_exc[i, j]
@@ -941,7 +974,7 @@ def _finite(s, n):  # noqa: ANN001, ANN202
     for i in range(n):
         for j in range(n):
             acc += s.P[i, j]
-    return math.isfinite(acc)
+    return math.isfinite(acc + s.b_psi)
 
 
 @njit(cache=True, error_model="numpy")

@@ -13,7 +13,8 @@ from typing import Callable
 import numpy as np
 
 from ..errors import InputError
-from .core import ImuSample, ObserverState, bias_excitation, fuse_vision, initial_state, propagate
+from .core import (ImuSample, ObserverState, bias_excitation, fuse_vision, initial_state, propagate,
+                   target_gyro_bias)
 from .params import ObserverParams
 from .validation import MAX_RATE, MAX_SPECIFIC_FORCE, real_array, unit_rows
 
@@ -478,8 +479,10 @@ def _run_numpy(params: ObserverParams, tl: Timeline, state: ObserverState, beari
                 if params.estimate_bias:
                     i = params.i_bias
                     sd_a = np.sqrt(np.maximum(np.diagonal(state.P, axis1=-2, axis2=-1)[..., i:i + 6], 0.0))
-                    sd_g = np.sqrt(np.maximum(np.diagonal(state.P_bg, axis1=-2, axis2=-1), 0.0))
-                    out_bias[r] = np.concatenate([state.b_gB, state.b_gT, state.b_aB, state.b_aT, sd_g, sd_a,
+                    b_gT, var_gT = target_gyro_bias(state.b_gT, state.b_psi, state.P_bg, state.P, params)
+                    sd_g = np.sqrt(np.maximum(np.concatenate(
+                        [np.diagonal(state.P_bg, axis1=-2, axis2=-1)[..., 0:3], var_gT], axis=-1), 0.0))
+                    out_bias[r] = np.concatenate([state.b_gB, b_gT, state.b_aB, state.b_aT, sd_g, sd_a,
                                                   state.w_exc.reshape(batch_shape + (9,))], axis=-1)
             acc = [nan, nan, 0, 0, 0, 0, 0]
         if callback is not None:

@@ -36,7 +36,7 @@ _UPPER = {"normal_noise": 10.0, "bearing_noise": 10.0, "gate_bearing_noise": 10.
 
 #: the boolean fields of ObserverParams
 _FLAGS = ("coupled", "gamma_rule", "estimate_bias", "gating", "bearing_bias_compensation", "ups_transport_shrink",
-          "bias_excitation_gate", "kalman_attitude")
+          "bias_excitation_gate", "kalman_attitude", "yaw_rate_bias_state")
 
 
 @dataclass(frozen=True)
@@ -92,6 +92,11 @@ class ObserverParams:
     #: tilt rotation below the gyro-bias prior is indistinguishable from a bias error and must not make the
     #: relative yaw-rate bias look observable (docs/biases.md)
     ups_transport_shrink: bool = True
+    #: coupled observer with ``estimate_bias``: a Riccati state for the relative yaw-rate bias about the platform
+    #: axis, ``theta_dot = b_psi``, learnt from the yaw the platform's acceleration reveals (Assumption 1); without
+    #: it the yaw state lags a yaw-rate bias by ``bias / gain`` (docs/biases.md).  Prior ``2 p0_bg``, random walk
+    #: ``2 s_bg`` (both gyros)
+    yaw_rate_bias_state: bool = True
     #: adapt a bias combination only as far as the motion excites it (docs/biases.md): the gyro-bias gain's
     #: components along the relative yaw-rate bias (seen only through the platform's tilt rotation) and along the
     #: null space of ``[R_hat, -I]`` (seen only through the relative rotation), and the Riccati gain's along the
@@ -201,9 +206,16 @@ class ObserverParams:
 
     @property
     def n(self) -> int:
-        """Dimension of the Riccati state ``(xi, v[, theta][, b_aB, b_aT])``: 6, 7 with the yaw error of the
-        coupled observer, +6 with the accelerometer biases."""
-        return 6 + int(self.coupled) + 6 * int(self.estimate_bias)
+        """Dimension of the Riccati state ``(xi, v[, theta][, b_aB, b_aT][, b_psi])``: 6, 7 with the yaw error of
+        the coupled observer, +6 with the accelerometer biases, +1 with the relative yaw-rate bias
+        (:attr:`has_yaw_rate_bias`)."""
+        return 6 + int(self.coupled) + 6 * int(self.estimate_bias) + int(self.has_yaw_rate_bias)
+
+    @property
+    def has_yaw_rate_bias(self) -> bool:
+        """Whether the Riccati state ends with the relative yaw-rate bias ``b_psi`` (coupled, ``estimate_bias``,
+        ``yaw_rate_bias_state``); its index is ``n - 1``."""
+        return self.coupled and self.estimate_bias and self.yaw_rate_bias_state
 
     @property
     def i_bias(self) -> int:
@@ -214,6 +226,7 @@ class ObserverParams:
     def P0(self) -> np.ndarray:
         d = [self.p0_xi] * 3 + [self.p0_v] * 3 + ([self.p0_theta] if self.coupled else [])
         d += [self.p0_ba] * 6 if self.estimate_bias else []
+        d += [2.0 * self.p0_bg] if self.has_yaw_rate_bias else []
         return np.diag(d)
 
     @classmethod

@@ -140,9 +140,22 @@ def apply_rest_start(state: ObserverState, params: ObserverParams, rest: RestSta
     kw: dict[str, object] = dict(b_gB=np.broadcast_to(rest.b_gB, batch + (3,)).copy(),
                                  b_gT=np.broadcast_to(rest.b_gT, batch + (3,)).copy(),
                                  P_bg=np.broadcast_to(P_bg, batch + (6, 6)).copy())
+    if params.has_yaw_rate_bias:  # the relative yaw-rate bias starts from the same rest estimate
+        j = params.n - 1
+        P = np.array(state.P, dtype=float)
+        P[..., j, :] = 0.0
+        P[..., :, j] = 0.0
+        P[..., j, j] = _yaw_rate_bias_var(rest)
+        kw.update(P=P, b_psi=np.zeros(batch))
     if set_tilt and not state.R_init:
         kw.update(R=np.broadcast_to(rest.R0_tilt, batch + (3, 3)).copy(), R_init=True)
     return state.replace(**kw)
+
+
+def _yaw_rate_bias_var(rest: RestStart) -> float:
+    """Prior variance of the relative yaw-rate bias ``eta_B^T b_gB - e3^T b_gT`` after a rest start: the largest
+    body-axis variance (``eta_B`` not known yet) plus the platform's z-axis one."""
+    return float(np.max(rest.sd_gB) ** 2 + rest.sd_gT[2] ** 2)
 
 
 def apply_rest_start_record(rec: Array, params: ObserverParams, rest: RestStart, set_tilt: bool = False) -> None:
@@ -152,6 +165,12 @@ def apply_rest_start_record(rec: Array, params: ObserverParams, rest: RestStart,
     r["b_gB"] = rest.b_gB
     r["b_gT"] = rest.b_gT
     r["P_bg"] = np.diag(np.concatenate([rest.sd_gB, rest.sd_gT]) ** 2)
+    if params.has_yaw_rate_bias:
+        j = params.n - 1
+        r["P"][j, :] = 0.0
+        r["P"][:, j] = 0.0
+        r["P"][j, j] = _yaw_rate_bias_var(rest)
+        r["b_psi"] = 0.0
     if set_tilt and not bool(r["R_init"]):
         r["R"] = rest.R0_tilt
         r["R_init"] = True
