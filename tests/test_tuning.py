@@ -87,8 +87,8 @@ def test_bad_input_is_a_typed_error(bad):
 
 def test_yaw_noise_is_covariance_matching():
     """``core.yaw_noise``: ``s_theta + s_theta_adapt * max(0, 1 - 2 / nis_lp)`` -- the model's density at a consistent
-    NIS (2 dof), the full floor before any bearing (``nis_lp`` = inf) or with bias estimation, half of it when the
-    innovations carry twice the predicted variance."""
+    NIS (2 dof), the full floor before any bearing (``nis_lp`` = inf) or with bias estimation but no yaw-rate bias
+    state (the yaw's drift unmodelled), half of it when the innovations carry twice the predicted variance."""
     from relnav.observers import core
 
     p = ObserverParams.coupled_default(s_theta=1e-6, s_theta_adapt=1e-4)
@@ -96,8 +96,13 @@ def test_yaw_noise_is_covariance_matching():
     assert core.yaw_noise(s, p) == pytest.approx(1.01e-4)
     for lp, want in ((2.0, 1e-6), (1.0, 1e-6), (4.0, 1e-6 + 0.5e-4), (20.0, 1e-6 + 0.9e-4)):
         assert core.yaw_noise(s.replace(nis_lp=np.float64(lp)), p) == pytest.approx(want)
-    pb = ObserverParams.coupled_default(s_theta=1e-6, s_theta_adapt=1e-4, estimate_bias=True)
+    pb = ObserverParams.coupled_default(s_theta=1e-6, s_theta_adapt=1e-4, estimate_bias=True,
+                                        yaw_rate_bias_state=False)
     assert core.yaw_noise(s.replace(nis_lp=np.float64(2.0)), pb) == pytest.approx(1.01e-4)
+    # with the state the drift is modelled: the covariance-matching rule again
+    pr = ObserverParams.coupled_default(s_theta=1e-6, s_theta_adapt=1e-4, estimate_bias=True)
+    assert core.yaw_noise(s.replace(nis_lp=np.float64(2.0)), pr) == pytest.approx(1e-6)
+    assert core.yaw_noise(s.replace(nis_lp=np.float64(4.0)), pr) == pytest.approx(1e-6 + 0.5e-4)
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])

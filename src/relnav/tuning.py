@@ -165,10 +165,10 @@ def tuned_gains(observer: str, *, gyro_noise: float, accel_noise: float, bearing
         # the yaw random walk is the gyros' q; the floor only while the bearings disagree (s_theta_adapt)
         out["s_theta"] = q
         out["s_theta_adapt"] = max(S_THETA_MIN - q, 0.0)
-        # no relative yaw-rate bias state in the Riccati: with this loose yaw random walk (s_theta_adapt, always on
-        # with bias estimation) it trades with the accelerometer biases; measured, 10-minute runs with biases on
-        # paper-coupled (benchmarks/long_runs.py, seeds 0-2): last-minute position 1.02-1.48 m with it, 0.09-0.42 m
-        # without (docs/biases.md).  Harmless without estimate_bias
+        # no relative yaw-rate bias state in the Riccati: measured, 10-minute runs with biases (benchmarks/long_runs.py,
+        # seeds 0-2), paper-coupled's last-minute position is 0.39-0.99 m with it against 0.09-0.42 m without (its yaw
+        # and the platform accelerometer's bias form one unobservable mode there); the ship deck's yaw is 0.29-0.62
+        # deg with it against 0.54-0.95 (docs/biases.md).  Harmless without estimate_bias
         out["yaw_rate_bias_state"] = False
         if initial_yaw_unknown:
             out["p0_theta"] = P0_THETA

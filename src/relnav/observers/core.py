@@ -192,11 +192,12 @@ def _gamma(state: ObserverState, params: ObserverParams, a_T: Array) -> Array:
 def yaw_noise(state: ObserverState, params: ObserverParams) -> Array:
     """The coupled observer's yaw random-walk density ``s_theta + s_theta_adapt * max(0, 1 - 2 / nis_lp)``: the
     model's density plus the share of the bearing innovations' variance it does not explain (covariance
-    matching with the low-passed NIS, 2 dof; 1 before any bearing).  With ``estimate_bias`` the whole
-    ``s_theta_adapt`` always: the yaw then also drifts at the error of the relative yaw-rate bias, which the yaw
-    state does not model and which the normal does not see on a level pad (measured, 10-minute runs on
-    paper-coupled with the adaptive share: last-minute yaw 25-42 deg against 3-13 deg)."""
-    if params.estimate_bias:
+    matching with the low-passed NIS, 2 dof; 1 before any bearing).  With ``estimate_bias`` but no yaw-rate bias
+    state (``params.has_yaw_rate_bias``) the whole ``s_theta_adapt`` always: the yaw then also drifts at the error
+    of the relative yaw-rate bias, which the normal does not see on a level pad and which the yaw state does not
+    model (measured, 10-minute runs on paper-coupled with the adaptive share: last-minute yaw 25-42 deg against
+    3-13 deg); with the state that drift is modelled and the rule above applies (docs/biases.md)."""
+    if params.estimate_bias and not params.has_yaw_rate_bias:
         return np.full(np.shape(state.nis_lp), params.s_theta + params.s_theta_adapt)
     lp = np.asarray(state.nis_lp, dtype=float)
     return params.s_theta + params.s_theta_adapt * np.maximum(0.0, 1.0 - 2.0 / np.maximum(lp, 1e-300))
@@ -631,7 +632,8 @@ def bias_excitation(w_exc: Array, params: ObserverParams) -> Array:
     * ``c_yaw``: the relative yaw-rate bias ``(eta_B, -e3)``, revealed by the platform's tilt rotation ``w_T,xy``
       (which turns a yaw error into tilt, eq. PE eta; ``var = p0_bg``) and, for the coupled observer, by the
       platform's horizontal specific force ``a_T,xy``, from which it estimates the yaw (Assumption 1;
-      ``var = 2 p0_ba``, the accelerometer-bias prior): ``c_yaw = 1 - (1 - c_rot)(1 - c_acc)``;
+      ``var = 2 p0_ba``, the accelerometer-bias prior): ``c_yaw = 1 - (1 - c_rot)(1 - c_acc)``; with
+      ``params.has_yaw_rate_bias`` that route is the Riccati's ``b_psi`` and ``c_yaw = c_rot``;
     * ``c_tilt_null``: ``(eta_B, e3)``, in the null space of ``[R_hat, -I]`` (no effect on the attitude error at
       all while the relative attitude is still), revealed by the relative tilt rotation ``w_r,xy``;
       ``var = 2 p0_bg``;

@@ -120,8 +120,8 @@ def _process_noise(s, p, w, h, sv):  # noqa: ANN001, ANN202
     """``Q_d`` of core.process_noise into ``w.Qm`` (built in the same order as there)."""
     n, Qm, b1 = p._n, w.Qm, w.b1
     st = p.s_theta  # + the unexplained share of the bearing innovations (core.yaw_noise)
-    if p.estimate_bias:  # the unmodelled yaw-rate bias error: the whole share always (core.yaw_noise)
-        st += p.s_theta_adapt
+    if p.estimate_bias and not (p.coupled and p.yaw_rate_bias_state):  # the unmodelled yaw-rate bias error: the
+        st += p.s_theta_adapt  # whole share always (core.yaw_noise)
     elif p.s_theta_adapt > 0.0:
         st += p.s_theta_adapt * max(0.0, 1.0 - 2.0 / max(s.nis_lp, 1e-300))
     for i in range(n):

@@ -61,8 +61,8 @@ class ObserverParams:
     #: extra yaw random-walk density while the bearings disagree with the estimate (coupled observer) [rad^2/s]:
     #: the density is ``s_theta + s_theta_adapt * max(0, 1 - 2 / nis_lp)``, ``nis_lp`` the bearing's normalised
     #: innovation squared (2 dof) low-passed over ``nis_tau`` s: the fraction of the innovation variance the model
-    #: does not explain (covariance matching), 0 at consistency, 1 before any bearing; with ``estimate_bias`` the
-    #: whole ``s_theta_adapt`` always (core.yaw_noise; docs/real-sensors.md)
+    #: does not explain (covariance matching), 0 at consistency, 1 before any bearing; with ``estimate_bias`` and no
+    #: ``yaw_rate_bias_state`` the whole ``s_theta_adapt`` always (core.yaw_noise; docs/real-sensors.md)
     s_theta_adapt: float = 0.0
     nis_tau: float = 2.0
     gamma_rule: bool = True
@@ -93,9 +93,9 @@ class ObserverParams:
     #: relative yaw-rate bias look observable (docs/biases.md)
     ups_transport_shrink: bool = True
     #: coupled observer with ``estimate_bias``: a Riccati state for the relative yaw-rate bias about the platform
-    #: axis, ``theta_dot = b_psi``, learnt from the yaw the platform's acceleration reveals (Assumption 1); without
-    #: it the yaw state lags a yaw-rate bias by ``bias / gain`` (docs/biases.md).  Prior ``2 p0_bg``, random walk
-    #: ``2 s_bg`` (both gyros)
+    #: axis, ``theta_dot = c b_psi``, learnt from the yaw the platform's horizontal force reveals (Assumption 1;
+    #: ``c = core.yaw_force_excitation``, also on its gain); without it the yaw state lags a yaw-rate bias by
+    #: ``bias / gain`` (docs/biases.md).  Prior ``2 p0_bg``, random walk ``2 s_bg`` (both gyros)
     yaw_rate_bias_state: bool = True
     #: adapt a bias combination only as far as the motion excites it (docs/biases.md): the gyro-bias gain's
     #: components along the relative yaw-rate bias (seen only through the platform's tilt rotation) and along the
