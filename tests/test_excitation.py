@@ -6,6 +6,8 @@ All signals are built analytically from closed-form trajectories (inertial z dow
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -309,9 +311,13 @@ def test_online_monitor_agrees_with_batch() -> None:
         if j in eval_at:
             s, r = mon.margins, m.at(k)
             assert s is not None
-            for name in ("pe_eta", "pe_pv", "assumption1", "b0_norm", "b1_proj_rms", "mu_a1", "yaw_info", "coverage"):
+            for name in ("pe_eta", "pe_pv", "assumption1", "b0_norm", "b1_proj_rms", "mu_a1", "yaw_info", "yaw_info_ab",
+                         "coverage"):
                 a, b = getattr(s, name), getattr(r, name)
-                assert (np.isnan(a) and np.isnan(b)) or a == pytest.approx(b, abs=1e-9, rel=1e-9), name
+                # yaw_info_ab is the sqrt of a Schur complement that is ~0 on some of these windows: sqrt turns the
+                # two anchorings' 1e-12 rounding into 1e-6 there
+                tol = 1e-5 if name == "yaw_info_ab" else 1e-9
+                assert (np.isnan(a) and np.isnan(b)) or a == pytest.approx(b, abs=tol, rel=1e-9), name
             assert (s.pe_eta_ok, s.pe_pv_ok, s.assumption1_ok) == (r.pe_eta_ok, r.pe_pv_ok, r.assumption1_ok)
             assert s.covered == r.covered
             k += 1
@@ -342,3 +348,44 @@ def test_input_validation() -> None:
     mon.update(0.0, np.zeros(3), np.zeros(3))
     with pytest.raises(InputError):
         mon.update(0.0, np.zeros(3), np.zeros(3))
+
+
+# ------------------------------------------------------------------- yaw with the accelerometer bias a nuisance
+
+
+@pytest.mark.parametrize("target", ["circle_fast", "circle_slow", "rolling", "accelerating"])
+def test_yaw_info_with_the_platform_accelerometer_bias_as_a_nuisance(target: str) -> None:
+    """``yaw_info_ab`` is a Schur complement against a superset of ``yaw_info``'s nuisances, so never larger.  On a
+    platform driving a circle heading along its velocity (the paper's coupled scenario) its specific force is
+    constant in its own frame and a yaw error is exactly a bias across it: ~0 (measured <= 6.3e-6) while
+    ``yaw_info`` is 0.09-0.54; a rolling platform moves gravity in its own frame and keeps it (measured 0.19-0.48);
+    a constant acceleration with a small surge keeps a little (0.001-0.004)."""
+    _, m = run(target, "circling")
+    plain, ab = full(m, "yaw_info"), full(m, "yaw_info_ab")
+    assert np.all(np.isfinite(ab)) and np.all(ab <= plain * (1.0 + 1e-9) + 1e-12)
+    if target.startswith("circle"):
+        assert ab.max() < 1e-4 < 0.09 < plain.min()
+    elif target == "rolling":
+        assert ab.min() > 0.1
+    else:
+        assert 0.0 < ab.min() and ab.max() < 0.05  # below the observers' YAW_INFO_MIN
+
+
+def test_observer_status_yaw_with_bias_estimation() -> None:
+    """The streaming coupled observer's ``status.observable.yaw`` on the paper's coupled scenario: True without
+    bias estimation (Assumption 1 / the yaw Gramian), False with it (the accelerometer bias mimics the yaw)."""
+    from relnav import CoupledObserver
+    from relnav.sim import scenarios
+
+    d = dataclasses.replace(scenarios.get("paper-coupled"), duration=12.0).simulate(0)
+    seen = {}
+    for bias in (False, True):
+        o = CoupledObserver(R0=d.R[0], xi0=d.xi[0], v0=d.v[0], excitation_window=5.0, estimate_bias=bias)
+        iv = 0
+        for k in range(len(d.t)):
+            o.add_imu(d.t[k], d.omega_B[k], d.a_B[k], d.omega_T[k], d.a_T[k])
+            while iv < len(d.t_vis) and d.t_vis[iv] <= d.t[k]:
+                o.add_vision(d.t_vis[iv], bearing=d.bearing[iv], normal=d.normal[iv])
+                iv += 1
+        seen[bias] = o.status.observable.yaw
+    assert seen == {False: True, True: False}

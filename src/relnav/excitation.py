@@ -45,6 +45,7 @@ from relnav.lie import exp_so3, orthonormalize
 Array = NDArray[np.float64]
 
 __all__ = [
+    "YAW_INFO_MIN",
     "ExcitationThresholds",
     "ExcitationStatus",
     "ExcitationMargins",
@@ -53,6 +54,9 @@ __all__ = [
 ]
 
 _E3 = np.array([0.0, 0.0, 1.0])
+#: the windowed yaw information (``yaw_info``, ``yaw_info_ab``) above which the coupled observer's yaw counts as
+#: excited (the streaming observers' ``yaw_info_min``, ``relnav estimate``'s warnings)
+YAW_INFO_MIN = 0.05
 _REORTHO_EVERY = 1000
 # |b|^2 below this (m^2/s^4, i.e. |b| < 1e-6 m/s^2) counts as b == 0: the normalised Assumption-1 margin is 0.
 _B2_ZERO = 1e-12
@@ -125,6 +129,11 @@ class ExcitationStatus:
             in metres of projected position signal per radian of yaw error that no relative position or
             velocity error can mimic over the window.  A diagnostic of actual (not sufficient-condition) yaw
             observability; no threshold.
+        yaw_info_ab: the same with a constant platform accelerometer bias ``b_aT`` (in T) also a nuisance
+            (Schur complement against position, velocity and ``b_aT``): the yaw observability of an observer that
+            estimates that bias (``estimate_bias``).  Zero where the platform's specific force is constant in its
+            own frame (a platform driving a circle heading along its velocity, as in the paper's coupled
+            scenario): a yaw error then acts on the velocity exactly as a bias across that force does.
         pe_eta_axis: unit eigenvector of the smallest ``pe_eta`` eigenvalue, in the target frame at ``t``:
             the relative-attitude rotation axis that the normal does not reveal (e3 for a yawing target).
         pe_pv_axis: unit eigenvector of the smallest ``pe_pv`` eigenvalue, in the UAV frame at ``t``: the
@@ -150,6 +159,7 @@ class ExcitationStatus:
     pe_eta_ok: bool
     pe_pv_ok: bool
     assumption1_ok: bool
+    yaw_info_ab: float = float("nan")
 
     @property
     def covered(self) -> bool:
@@ -166,6 +176,7 @@ _SCALAR_FIELDS = (
     "b1_proj_rms",
     "mu_a1",
     "yaw_info",
+    "yaw_info_ab",
     "coverage",
 )
 _BOOL_FIELDS = ("pe_eta_ok", "pe_pv_ok", "assumption1_ok")
@@ -197,6 +208,8 @@ class ExcitationMargins:
     assumption1_ok: NDArray[np.bool_]
     window: float
     thresholds: ExcitationThresholds = field(default_factory=ExcitationThresholds)
+    #: see :class:`ExcitationStatus` (NaN where ``yaw_info`` is)
+    yaw_info_ab: Array = field(default_factory=lambda: np.zeros(0))
 
     def __len__(self) -> int:
         return int(self.t.shape[0])
@@ -285,12 +298,14 @@ def _window_stats(
     coverage: float,
     th: ExcitationThresholds,
     yaw_gramian: bool = True,
+    G_T: Array | None = None,
 ) -> dict[str, Any]:
     """All margins of one window from anchored samples (``yaw_gramian=False`` skips ``yaw_info``: NaN).
 
     ``eta`` (n,3): normals ``G_T e3``; ``y_b`` (n,3): bearings ``G_B y`` (NaN rows = no measurement);
     ``b`` (n,3): ``G_T (a_T x e3)``; ``y_t`` (n,3): bearings in the target anchor ``G_T R y``.
-    ``G_T_end``/``G_B_end`` map the anchor frames to the current frames (for the axes).
+    ``G_T_end``/``G_B_end`` map the anchor frames to the current frames (for the axes); ``G_T`` (n,3,3), the
+    platform's anchored rotations, gives ``yaw_info_ab`` (NaN without it).
     """
     w = _cell_weights(tw)
     nan = float("nan")
@@ -314,7 +329,7 @@ def _window_stats(
             out["pe_pv"], out["pe_pv_axis"] = _min_eig(M_pv, G_B_end)
 
     # Assumption 1 (eq. secondPEcondition) and the yaw Gramian (proof of Lemma lemma_pv_yaw_uo)
-    for name in ("assumption1", "b0_norm", "b_rms", "b1_proj_rms", "mu_a1", "yaw_info"):
+    for name in ("assumption1", "b0_norm", "b_rms", "b1_proj_rms", "mu_a1", "yaw_info", "yaw_info_ab"):
         out[name] = nan
     if b is not None and np.isfinite(b).all():
         wn = w / w.sum()
@@ -339,7 +354,7 @@ def _window_stats(
                 rhs = 0.25 * mu * float(b0 @ b0)
                 out["assumption1"] = (rhs - lhs) / b2 if b2 > _B2_ZERO else 0.0
                 if yaw_gramian:
-                    out["yaw_info"] = _yaw_info(tw, b, Pi, wv)
+                    out["yaw_info"], out["yaw_info_ab"] = _yaw_info(tw, b, Pi, wv, G_T)
 
     ok_cov = coverage >= th.min_coverage - 1e-9
     out["pe_eta_ok"] = bool(ok_cov and out["pe_eta"] >= th.pe_eta)
@@ -350,31 +365,48 @@ def _window_stats(
     return out
 
 
-def _yaw_info(tw: Array, b: Array, Pi: Array, wv: Array) -> float:
-    """sqrt of the Schur complement of the yaw entry of the windowed Gramian ``W_theta`` (appendix).
+def _double_integral(tau: Array, f: Array) -> Array:
+    """``int_{t0}^{s_k} (s_k - tau) f(tau) dtau`` at every sample (trapezoid rule), ``f`` (n, ...)."""
+    shape = (-1,) + (1,) * (f.ndim - 1)
+    d = np.diff(tau).reshape(shape)
+    c1 = np.concatenate([np.zeros((1,) + f.shape[1:]), np.cumsum(0.5 * d * (f[1:] + f[:-1]), axis=0)])
+    tf = tau.reshape(shape) * f
+    c2 = np.concatenate([np.zeros((1,) + f.shape[1:]), np.cumsum(0.5 * d * (tf[1:] + tf[:-1]), axis=0)])
+    return tau.reshape(shape) * c1 - c2
+
+
+def _schur(W: Array, i: int) -> float:
+    """sqrt of the Schur complement of entry ``i`` of the symmetric PSD ``W`` against all the others."""
+    rest = [j for j in range(W.shape[0]) if j != i]
+    Wxt = W[rest, i]
+    schur = W[i, i] - Wxt @ np.linalg.pinv(W[np.ix_(rest, rest)], rcond=1e-10, hermitian=True) @ Wxt
+    return float(np.sqrt(max(schur, 0.0)))
+
+
+def _yaw_info(tw: Array, b: Array, Pi: Array, wv: Array, G_T: Array | None = None) -> tuple[float, float]:
+    """sqrt of the Schur complement of the yaw entry of the windowed Gramian ``W_theta`` (appendix), and the same
+    with the platform accelerometer's bias as a nuisance too (NaN without ``G_T``).
 
     ``W = sum_k wv_k M_k^T Pi_k M_k`` with ``M_k = [I3, tau_k I3, beta_k]`` (3x7), ``tau = s - t0`` and
     ``beta(s) = int_{t0}^s (s - tau) b(tau) dtau`` (eq. phi_bar); the Schur complement
-    ``W_tt - W_tx W_xx^+ W_xt`` is the part of the yaw signature not reproducible by ``(xi~, v~)``.
+    ``W_tt - W_tx W_xx^+ W_xt`` is the part of the yaw signature not reproducible by ``(xi~, v~)``.  A constant
+    bias ``b_aT`` (in T) adds ``int (s - tau) G_T(tau) dtau b_aT`` to the anchored position error: three more
+    columns of ``M``; where ``a_T x e3`` is constant in T, ``beta`` is those columns times it and the yaw carries
+    no information of its own.
     """
     tau = tw - tw[0]
     if tau[-1] <= 0.0:
-        return 0.0
-    d = np.diff(tau)[:, None]
-    c1 = np.vstack([np.zeros(3), np.cumsum(0.5 * d * (b[1:] + b[:-1]), axis=0)])
-    tb = tau[:, None] * b
-    c2 = np.vstack([np.zeros(3), np.cumsum(0.5 * d * (tb[1:] + tb[:-1]), axis=0)])
-    beta = tau[:, None] * c1 - c2
+        return 0.0, (0.0 if G_T is not None else float("nan"))
     n = tw.shape[0]
-    M = np.zeros((n, 3, 7))
+    M = np.zeros((n, 3, 10 if G_T is not None else 7))
     M[:, :, 0:3] = np.eye(3)
     M[:, :, 3:6] = tau[:, None, None] * np.eye(3)
-    M[:, :, 6] = beta
+    M[:, :, 6] = _double_integral(tau, b)
+    if G_T is not None:
+        M[:, :, 7:10] = _double_integral(tau, G_T)
     W = np.einsum("k,kai,kab,kbj->ij", wv, M, Pi, M)
     W = 0.5 * (W + W.T)
-    Wxx, Wxt, Wtt = W[:6, :6], W[:6, 6], W[6, 6]
-    schur = Wtt - Wxt @ np.linalg.pinv(Wxx, rcond=1e-10, hermitian=True) @ Wxt
-    return float(np.sqrt(max(schur, 0.0)))
+    return _schur(W[:7, :7], 6), (_schur(W, 6) if G_T is not None else float("nan"))
 
 
 def _as_array(x: ArrayLike, shape_tail: tuple[int, ...], n: int, name: str) -> Array:
@@ -480,6 +512,7 @@ def margins(
                 coverage,
                 th,
                 yaw_gramian,
+                G_T[sl],
             )
         )
     cols: dict[str, Any] = {}
@@ -517,7 +550,7 @@ class ExcitationMonitor:
             raise InputError("max_samples must be >= 2", where="max_samples")
         self.window = float(window)
         self.thresholds = thresholds if thresholds is not None else ExcitationThresholds()
-        self._buf: deque[tuple[float, Array, Array, Array, Array]] = deque(maxlen=max_samples)
+        self._buf: deque[tuple[float, Array, Array, Array, Array, Array]] = deque(maxlen=max_samples)
         self._t0: float | None = None
         self._t_last: float | None = None
         self._G_B = np.eye(3)
@@ -567,7 +600,7 @@ class ExcitationMonitor:
                 if R is not None:
                     y_t = self._G_T @ (np.asarray(R, dtype=float).reshape(3, 3) @ y)
         b = nan3 if a_T is None else self._G_T @ np.cross(np.asarray(a_T, dtype=float).reshape(3), _E3)
-        self._buf.append((t, self._G_T[:, 2].copy(), y_b, b, y_t))
+        self._buf.append((t, self._G_T[:, 2].copy(), y_b, b, y_t, self._G_T.copy()))
         lo = t - self.window - _tol(self.window)
         while self._buf and self._buf[0][0] < lo:
             self._buf.popleft()
@@ -583,7 +616,7 @@ class ExcitationMonitor:
         """The :class:`ExcitationStatus` of the window ending at the last sample (None before any sample)."""
         if self._cache is None and self._buf:
             tw = np.array([s[0] for s in self._buf])
-            eta, y_b, b, y_t = (np.array([s[i] for s in self._buf]) for i in range(1, 5))
+            eta, y_b, b, y_t, G_T = (np.array([s[i] for s in self._buf]) for i in range(1, 6))
             assert self._t0 is not None
             span = tw[-1] - self._t0
             coverage = 1.0 if span >= self.window - _tol(self.window) else span / self.window
@@ -599,6 +632,7 @@ class ExcitationMonitor:
                 self._G_B,
                 coverage,
                 self.thresholds,
+                G_T=G_T,
             )
             self._cache = ExcitationStatus(t=float(tw[-1]), **st)
         return self._cache

@@ -443,13 +443,14 @@ def estimate_log(source: str | Path | Log, output: str | Path | None = None, *, 
     tbl = _table(log, t_out, R, xi, v, P, health, groups, late_t,
                  excitation_window or DEFAULT_EXCITATION_WINDOW, relative_time, prm.gate_chi2)
     if "excitation" in groups:
-        notes = _unobservable(tbl, observer, min_unobservable)
+        notes = _unobservable(tbl, observer, min_unobservable, prm.estimate_bias)
     elif check_observability and len(t_out) > 1:
         # say what cannot be estimated even when the margins are not asked for as columns: a coarse check
-        # (margins every 1 s on a 50 Hz decimation, without the yaw Gramian it does not use), warnings only
+        # (margins every 1 s on a 50 Hz decimation, the yaw Gramian only where it is used), warnings only
+        gram = observer == "coupled" and prm.estimate_bias
         probe = {"t": tbl["t"], **excitation_columns(log, t_out, R, excitation_window or DEFAULT_EXCITATION_WINDOW,
-                                                     step=1.0, yaw_gramian=False)}
-        notes = _unobservable(probe, observer, min_unobservable)
+                                                     step=1.0, yaw_gramian=gram)}
+        notes = _unobservable(probe, observer, min_unobservable, prm.estimate_bias)
     else:
         notes = ()
     terr = None
@@ -465,15 +466,17 @@ def estimate_log(source: str | Path | Log, output: str | Path | None = None, *, 
                           output=None if output is None else Path(output), truth_errors=terr, warnings=notes)
 
 
-def _unobservable(tbl: dict[str, Array], observer: str, min_duration: float) -> tuple[str, ...]:
+def _unobservable(tbl: dict[str, Array], observer: str, min_duration: float,
+                  estimate_bias: bool = False) -> tuple[str, ...]:
     """Flags and warning lines of relnav.logs.observability from the ``exc_*`` columns (added to ``tbl``)."""
     try:
         from .logs.observability import unobservable, warning_lines
     except ModuleNotFoundError:
         return ()
-    found, flags = unobservable(tbl, observer=observer, min_duration=min_duration)
+    found, flags = unobservable(tbl, observer=observer, min_duration=min_duration, estimate_bias=estimate_bias)
     tbl.update(flags)
-    return tuple(line.removeprefix("warning: ") for line in warning_lines(found))
+    lines = warning_lines(found, bias_mimics_yaw=observer == "coupled" and estimate_bias)
+    return tuple(line.removeprefix("warning: ") for line in lines)
 
 
 def _mask(m: Array | None, log: Log) -> Array:

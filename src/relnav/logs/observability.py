@@ -2,7 +2,9 @@
 
 From the excitation margins (:func:`relnav.excitation.margins`, columns ``exc_*`` of ``relnav estimate
 --excitation``): the relative **yaw** about the pad axis is observable from the normal when PE eta holds
-(``pe_eta_ok``) and, for the coupled observer, also when Assumption 1 holds (``assumption1_ok``); the
+(``pe_eta_ok``) and, for the coupled observer, also when Assumption 1 holds (``assumption1_ok``) -- with bias
+estimation when the yaw Gramian with the platform accelerometer's bias as a nuisance is excited
+(``exc_yaw_info_ab >= relnav.excitation.YAW_INFO_MIN``), since such a bias can mimic the yaw; the
 **range** is observable from the bearings when PE pv holds (``pe_pv_ok``).  A span where a flag is false for
 at least ``min_duration`` s (default 5 s) is reported; evaluations before a full window has been seen
 (``coverage < 1``) do not count either way.
@@ -48,14 +50,20 @@ def spans(t: Array, bad: Array, min_duration: float = DEFAULT_MIN_DURATION) -> l
 
 
 def unobservable(columns: dict[str, Array], observer: str = "cascade",
-                 min_duration: float = DEFAULT_MIN_DURATION) -> tuple[list[UnobservableSpan], dict[str, Array]]:
+                 min_duration: float = DEFAULT_MIN_DURATION,
+                 estimate_bias: bool = False) -> tuple[list[UnobservableSpan], dict[str, Array]]:
     """Spans and per-row flags (``unobservable_yaw``, ``unobservable_range``: 1 where unobservable, for the
-    output) from excitation columns (``t`` or the output rows' times under ``t``, ``exc_*``)."""
+    output) from excitation columns (``t`` or the output rows' times under ``t``, ``exc_*``).  ``estimate_bias``
+    (coupled observer): the yaw needs ``exc_yaw_info_ab`` (when present) instead of Assumption 1."""
     t = np.asarray(columns["t"], float)
     cov = np.asarray(columns.get("exc_coverage", np.ones(len(t))), float) >= 1.0 - 1e-9
     pe_eta = np.asarray(columns["exc_pe_eta_ok"]).astype(bool)
     a1 = np.asarray(columns.get("exc_assumption1_ok", np.zeros(len(t)))).astype(bool)
     pe_pv = np.asarray(columns["exc_pe_pv_ok"]).astype(bool)
+    if observer == "coupled" and estimate_bias and "exc_yaw_info_ab" in columns:
+        from ..excitation import YAW_INFO_MIN
+
+        a1 = np.nan_to_num(np.asarray(columns["exc_yaw_info_ab"], float)) >= YAW_INFO_MIN
     yaw_ok = pe_eta | (a1 if observer == "coupled" else False)
     flags = {"unobservable_yaw": (cov & ~yaw_ok).astype(np.int64),
              "unobservable_range": (cov & ~pe_pv).astype(np.int64)}
@@ -64,10 +72,15 @@ def unobservable(columns: dict[str, Array], observer: str = "cascade",
     return out, flags
 
 
-def warning_lines(found: list[UnobservableSpan]) -> list[str]:
-    """One line per quantity, e.g. ``warning: yaw cannot be estimated over 2.0-60.0 s (58.0 s) ...``."""
+def warning_lines(found: list[UnobservableSpan], bias_mimics_yaw: bool = False) -> list[str]:
+    """One line per quantity, e.g. ``warning: yaw cannot be estimated over 2.0-60.0 s (58.0 s) ...``.
+    ``bias_mimics_yaw``: the reason given for the yaw is that of :func:`unobservable` with ``estimate_bias``."""
     why = {"yaw": "the pad's normal does not excite the rotation about the pad axis (PE eta fails"
-                  "; a level, non-rotating pad: use the coupled observer with an accelerating pad, or a pad pose)",
+                  "; a level, non-rotating pad: use the coupled observer with an accelerating pad, or a pad pose)"
+           if not bias_mimics_yaw else
+           "the pad's normal does not excite the rotation about the pad axis (PE eta fails) and the platform's "
+           "specific force does not change in its own frame, so its accelerometer bias (estimate_bias) mimics "
+           "the yaw; a platform that changes its acceleration or turns its heading against it reveals it",
            "range": "the bearings do not excite the range (PE pv fails: the UAV moves along the line of sight "
                     "or hovers; opt in to use_range with a ranging source)"}
     lines = []

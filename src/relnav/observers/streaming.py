@@ -30,6 +30,7 @@ from typing import Any, Callable, Mapping, NamedTuple
 import numpy as np
 
 from ..errors import InputError
+from ..excitation import YAW_INFO_MIN
 from . import kernel
 from .core import ObserverState, bias_excitation, initial_state, tilt_variance
 from .layout import STATE_DTYPE, pack_params, pack_states, unpack_states
@@ -108,7 +109,8 @@ class Observability:
     """Observability of the parts of the state over the recent data (``None``: not known, e.g. without an
     excitation monitor).  ``tilt``: normals fused within ``valid_timeout``; ``range``: the bearing's direction
     moved enough (eq. PE pv over ``excitation_window``); ``yaw``: the coupled observer's yaw about the platform
-    normal is excited (Assumption 1, or the windowed yaw Gramian above ``yaw_info_min``).  A part can be
+    normal is excited (Assumption 1, or the windowed yaw Gramian above ``yaw_info_min``; with ``estimate_bias``
+    the Gramian with the platform accelerometer's bias as a nuisance, ``ExcitationStatus.yaw_info_ab``).  A part can be
     unobservable while its estimate is still good (a vertical final descent keeps its range estimate for a
     while): ``valid`` is about the uncertainty, this is about the information coming in.  ``gyro_bias``
     (``estimate_bias`` only): the excitation weights ``(c_yaw, c_tilt_null, c_yaw_null)`` in [0, 1] with which the
@@ -203,7 +205,7 @@ class StreamingObserver:
                  excitation_window: float | None = None, held_accel_density: float = 2.0,
                  held_rate_density: float = 0.5, max_predict: float = 1.0, gap_policy: str = "recover",
                  valid_position_sigma: float = VALID_POSITION_SIGMA, valid_tilt_sigma_deg: float = 10.0,
-                 yaw_info_min: float = 0.05, excitation_refresh: float = 0.25, max_vision_wait: float = 0.1,
+                 yaw_info_min: float = YAW_INFO_MIN, excitation_refresh: float = 0.25, max_vision_wait: float = 0.1,
                  rest_start: bool = True, **gain_overrides: Any) -> None:
         base = ObserverParams.coupled_default if self._coupled else ObserverParams.cascade
         self.params: ObserverParams = base(**gain_overrides)
@@ -856,7 +858,11 @@ class StreamingObserver:
         rng_ok = yaw_ok = None
         if exc is not None:
             rng_ok = bool(exc.pe_pv_ok)
-            if self.params.coupled:
+            if self.params.coupled and self.params.estimate_bias:
+                # a platform accelerometer bias can mimic the yaw (a force constant in the platform's frame):
+                # Assumption 1 does not account for it, the Gramian with that bias as a nuisance does
+                yaw_ok = bool(exc.coverage >= 1.0 and exc.yaw_info_ab >= self.yaw_info_min)
+            elif self.params.coupled:
                 yaw_ok = bool(exc.assumption1_ok or (exc.coverage >= 1.0 and exc.yaw_info >= self.yaw_info_min))
         elif not self.params.coupled:
             yaw_ok = None
