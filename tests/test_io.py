@@ -250,3 +250,22 @@ def test_streams_log_keeps_every_sample_at_its_time() -> None:
     assert np.array_equal(vis_t, t_vis)  # nothing moved to a nearby IMU time
     assert len(log.t) == 12  # two vision samples between IMU rows got rows of their own
     assert int(log.has_uav.sum()) == 10 and np.array_equal(log.t[log.has_uav], t)
+
+
+def test_p_columns_name_every_riccati_state_of_every_observer():
+    """One name per diagonal entry, in the state order of ``ObserverParams.n`` (the yaw at index 6 for the coupled
+    observer, the accelerometer biases at ``i_bias``, the relative yaw-rate bias last)."""
+    from relnav.io import p_columns
+    from relnav.observers.params import ObserverParams
+
+    for p in (ObserverParams.cascade(), ObserverParams.coupled_default(), ObserverParams.cascade(estimate_bias=True),
+              ObserverParams.coupled_default(estimate_bias=True, yaw_rate_bias_state=False),
+              ObserverParams.coupled_default(estimate_bias=True)):
+        names = p_columns(p.n)
+        assert len(names) == len(set(names)) == p.n
+        assert all(not n[2:].isdigit() for n in names)  # no placeholder names
+        if p.coupled:
+            assert names[6] == "P_theta"
+        if p.estimate_bias:
+            assert names[p.i_bias] == "P_baB_x" and names[p.i_bias + 5] == "P_baT_z"
+        assert (names[-1] == "P_psi") == p.has_yaw_rate_bias

@@ -26,7 +26,7 @@ from relnav.lie import exp_so3
 from relnav.observers.offline import run_offline
 from relnav.observers.params import ObserverParams
 from relnav.sim import scenarios
-from relnav.sim.sensors import ImuNoise, SensorConfig
+from relnav.sim.sensors import ImuNoise
 
 from relnav.observers import kernel
 

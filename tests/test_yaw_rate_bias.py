@@ -93,3 +93,61 @@ def test_read_out_folds_the_state_into_the_platform_bias():
     assert not ObserverParams.cascade(estimate_bias=True).has_yaw_rate_bias
     assert tuned_gains("coupled", gyro_noise=2e-4, accel_noise=2e-3, bearing_noise=0.005, normal_noise=0.005,
                        vision_rate=30.0)["yaw_rate_bias_state"] is False
+
+
+def test_discretisation_matches_van_loan():
+    """``core.propagate``/``core.process_noise`` for the (theta, b_psi) block against Van Loan's exact
+    discretisation of ``theta_dot = c b_psi``, ``b_psi_dot = w`` (density ``2 s_bg``) with the weight ``c`` of the
+    platform's force (here 0.5: ``|a_T,xy|^2 = 2 p0_ba``): ``Phi = [[1, c h], [0, 1]]``,
+    ``Q = s [[c^2 h^3/3, c h^2/2], [c h^2/2, h]]``.  A level, non-rotating platform keeps the rest of ``Phi``
+    simple; the checked entries do not depend on it (tolerance: rounding)."""
+    from scipy.linalg import expm
+
+    from relnav.observers import core
+
+    p = ObserverParams.coupled_default(estimate_bias=True, s_bg=1e-6)
+    j, h = p.n - 1, 0.01
+    q_a = 2.0 * p.p0_ba
+    w_exc = np.zeros((3, 3))
+    w_exc[2] = [math.sqrt(q_a), 0.0, -9.81]  # low-passed platform force with |a_xy|^2 = 2 p0_ba: c = 0.5
+    c = float(core.yaw_force_excitation(w_exc, p))
+    assert c == pytest.approx(0.5)
+    s = initial_state(p, 0.0, R0=np.eye(3)).replace(P=np.zeros((p.n, p.n)), w_exc=w_exc)
+    imu = core.ImuSample(np.zeros(3), np.array([0.0, 0.0, -9.81]), np.zeros(3), np.array([0.0, 0.0, -9.81]))
+    out = core.propagate(s, p, h, imu, imu)
+    A = np.array([[0.0, c], [0.0, 0.0]])
+    S = np.diag([0.0, 2.0 * p.s_bg])
+    V = expm(np.block([[-A, S], [np.zeros((2, 2)), A.T]]) * h)  # Van Loan
+    Phi = V[2:, 2:].T
+    Q = Phi @ V[:2, 2:]
+    Q_obs = out.P[np.ix_([6, j], [6, j])] - np.diag([p.s_theta * h, 0.0])  # theta's own random walk aside
+    np.testing.assert_allclose(Q_obs, Q, rtol=1e-9, atol=1e-30)
+    # Phi's theta-b_psi entry, through the propagation of a unit b_psi variance
+    s1 = s.replace(P=np.diag(np.r_[np.zeros(p.n - 1), 1.0]))
+    P1 = core.propagate(s1, p, h, imu, imu).P
+    assert P1[6, j] == pytest.approx(Phi[0, 1] + Q[0, 1], rel=1e-12)
+
+
+def test_gain_row_is_weighted_by_the_platform_force():
+    """The bearing update's correction of ``b_psi`` is ``c`` times the unweighted one (the consider form of the
+    excitation gate), from a state whose ``P`` correlates ``b_psi`` with the position; ``c = 0`` leaves it."""
+    from relnav.observers import core
+
+    rng = np.random.default_rng(3)
+    for c_target in (0.0, 0.3, 1.0):
+        p = ObserverParams.coupled_default(estimate_bias=True, bearing_noise=0.005)
+        n, j = p.n, p.n - 1
+        A = rng.normal(size=(n, n))
+        P = 1e-2 * (A @ A.T + 0.1 * np.eye(n))
+        w_exc = np.zeros((3, 3))
+        q = 2.0 * p.p0_ba * c_target / (1.0 - c_target) if c_target < 1 else 1e12
+        w_exc[2] = [math.sqrt(q), 0.0, -9.81]
+        xi = np.array([0.5, -1.0, -6.0])
+        s = initial_state(p, 0.0, R0=np.eye(3), xi0=xi).replace(P=P, w_exc=w_exc)
+        y = -(xi + rng.normal(scale=0.05, size=3))
+        y /= np.linalg.norm(y)
+        on = core.bearing_update(s, p, y, 1 / 30)
+        off = core.bearing_update(s, dataclasses.replace(p, bias_excitation_gate=False), y, 1 / 30)
+        d_on, d_off = float(on.b_psi - s.b_psi), float(off.b_psi - s.b_psi)
+        assert abs(d_off) > 1e-6
+        assert d_on == pytest.approx(c_target * d_off, rel=1e-9, abs=1e-15)

@@ -275,10 +275,13 @@ def write_streams(path: str | Path, t_uav: Array, omega_B: Array, a_B: Array, t_
 
 
 def p_columns(n: int) -> list[str]:
-    """Names of the Riccati diagonal entries for an ``n``-state observer (6, 7, 12 or 13)."""
-    pn = [f"P_xi_{a}" for a in AXES] + [f"P_v_{a}" for a in AXES] + (["P_theta"] if n in (7, 13) else [])
+    """Names of the Riccati diagonal entries for an ``n``-state observer (6, 7, 12, 13 or 14: cascade, coupled, each
+    with the accelerometer biases, and the coupled one also with the relative yaw-rate bias ``b_psi``)."""
+    pn = [f"P_xi_{a}" for a in AXES] + [f"P_v_{a}" for a in AXES] + (["P_theta"] if n in (7, 13, 14) else [])
     if n >= 12:
         pn += [f"P_baB_{a}" for a in AXES] + [f"P_baT_{a}" for a in AXES]
+    if n == 14:
+        pn += ["P_psi"]
     return pn[:n] if len(pn) >= n else pn + [f"P_{i}" for i in range(len(pn), n)]
 
 

@@ -169,7 +169,7 @@ def abat(A: Array, P: Array, n: int, T: Array, out: Array) -> None:
 def phi_p_phit(Phi: Array, P: Array, n: int, T: Array, out: Array) -> None:
     """``out = Phi P Phi^T`` for the transition matrix of :func:`core.propagate`: rows 0-2 of ``Phi`` are full,
     rows 3-5 zero in columns 0-2, rows 7.. identity rows, row 6 an identity row plus entries to its right (the
-    relative yaw-rate bias' column).  The skipped terms are exact zeros and the others are
+    coupled observer's theta row, with the relative yaw-rate bias' column; zeros otherwise).  The skipped terms are exact zeros and the others are
     summed in the order of the dense product, so the result is that of :func:`_abat`, bit for bit (unrolled
     fixed-length sums: twice as fast)."""
     for i in range(3):
@@ -188,7 +188,7 @@ def phi_p_phit(Phi: Array, P: Array, n: int, T: Array, out: Array) -> None:
     for i in range(6, n):
         for j in range(n):
             T[i, j] = P[i, j]
-    if n > 7:  # row 6 (theta) may have entries to its right: the b_psi column
+    if n > 7:  # row 6 (the coupled observer's theta) may have entries to its right: the b_psi column
         for j in range(n):
             s = T[6, j]
             for k in range(7, n):

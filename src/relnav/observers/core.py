@@ -246,7 +246,8 @@ def process_noise(params: ObserverParams, h: float, s_v: Array, b: Array | None,
     if params.estimate_bias:
         i = params.i_bias
         Q[..., i:i + 6, i:i + 6] = params.s_ba * h * np.eye(6)
-    if params.has_yaw_rate_bias:  # b_psi a random walk integrated by theta (the v, xi terms are O(h^4), neglected)
+    if params.has_yaw_rate_bias:  # b_psi a random walk integrated by theta (exact; the v, xi terms, through the small
+        # theta column b, are neglected: c s b h^3 / 6 and smaller)
         j, sb = n - 1, 2.0 * params.s_bg
         c = np.ones(batch) if c_psi is None else np.broadcast_to(c_psi, batch)
         Q[..., 6, 6] += c * c * sb * h**3 / 3.0
@@ -639,7 +640,7 @@ def bias_excitation(w_exc: Array, params: ObserverParams) -> Array:
       ``var = 2 p0_bg``;
     * ``c_yaw_null``: ``(R_hat^T e_k, e_k)``, k = 1, 2, the rest of that null space, revealed by the relative
       yaw rotation ``w_r,z``; ``var = 2 p0_bg``."""
-    wT, wr, aT = w_exc[..., 0, :], w_exc[..., 1, :], w_exc[..., 2, :]
+    wT, wr = w_exc[..., 0, :], w_exc[..., 1, :]
     q = np.stack([wT[..., 0] ** 2 + wT[..., 1] ** 2, wr[..., 0] ** 2 + wr[..., 1] ** 2, wr[..., 2] ** 2], axis=-1)
     c = q / (q + np.array([1.0, 2.0, 2.0]) * params.p0_bg)
     if params.coupled and not params.has_yaw_rate_bias:  # with b_psi that route is the Riccati's

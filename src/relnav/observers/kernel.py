@@ -265,7 +265,7 @@ def propagate(s, p, t1, imu0, imu1, w):  # noqa: ANN001, ANN201
         _phi_target_columns(s, p, w, h)
     if p.estimate_bias:
         _phi_bias_columns(s, p, w, h)
-        if p.coupled and p.yaw_rate_bias_state:  # theta_dot = b_psi (core.propagate)
+        if p.coupled and p.yaw_rate_bias_state:  # theta_dot = c b_psi (core.propagate)
             j = n - 1
             qa = s.w_exc[2, 0] * s.w_exc[2, 0] + s.w_exc[2, 1] * s.w_exc[2, 1]
             c = qa / (qa + 2.0 * p.p0_ba)  # core.yaw_force_excitation

@@ -94,7 +94,8 @@ class ObserverParams:
     ups_transport_shrink: bool = True
     #: coupled observer with ``estimate_bias``: a Riccati state for the relative yaw-rate bias about the platform
     #: axis, ``theta_dot = c b_psi``, learnt from the yaw the platform's horizontal force reveals (Assumption 1;
-    #: ``c = core.yaw_force_excitation``, also on its gain); without it the yaw state lags a yaw-rate bias by
+    #: ``c = core.yaw_force_excitation``, also on its bearing-update gain with ``bias_excitation_gate``); without it
+    #: the yaw state lags a yaw-rate bias by
     #: ``bias / gain`` (docs/biases.md).  Prior ``2 p0_bg``, random walk ``2 s_bg`` (both gyros)
     yaw_rate_bias_state: bool = True
     #: adapt a bias combination only as far as the motion excites it (docs/biases.md): the gyro-bias gain's

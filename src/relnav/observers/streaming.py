@@ -781,7 +781,8 @@ class StreamingObserver:
 
     @property
     def P(self) -> Array:
-        """Riccati matrix (6x6, or 7x7 for the coupled observer; +6 with accelerometer biases)."""
+        """Riccati matrix (6x6, or 7x7 for the coupled observer; +6 with accelerometer biases; +1, the relative yaw-rate
+        bias, for the coupled observer with them: ``params.n``)."""
         n = self.params.n
         return np.array(self._rec()["P"][:n, :n])
 
