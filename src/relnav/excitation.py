@@ -208,8 +208,12 @@ class ExcitationMargins:
     assumption1_ok: NDArray[np.bool_]
     window: float
     thresholds: ExcitationThresholds = field(default_factory=ExcitationThresholds)
-    #: see :class:`ExcitationStatus` (NaN where ``yaw_info`` is)
+    #: see :class:`ExcitationStatus` (NaN where ``yaw_info`` is; all NaN when not given)
     yaw_info_ab: Array = field(default_factory=lambda: np.zeros(0))
+
+    def __post_init__(self) -> None:
+        if len(self.yaw_info_ab) == 0:  # not given (built before the field existed): unknown
+            object.__setattr__(self, "yaw_info_ab", np.full(len(self.t), np.nan))
 
     def __len__(self) -> int:
         return int(self.t.shape[0])
