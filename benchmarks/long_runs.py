@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from relnav.excitation import YAW_INFO_MIN, margins
+from relnav.excitation import YAW_INFO_MIN, ExcitationThresholds, margins
 from relnav.observers.offline import run_offline
 from relnav.observers.params import ObserverParams
 from relnav.sim import scenarios
@@ -82,23 +82,26 @@ def one(name: str, gains: str, seed: int, duration: float, observer: str | None 
             "tilt_deg": [rms(tilt, m2), rms(tilt, last)], "yaw_deg": [rms(yaw, m2), rms(yaw, last)],
             "position_m": [rms(pos, m2), rms(pos, last)], "yaw_drift_deg_per_min": drift,
             "true_yaw_rate_bias_deg_per_min": _yaw_rate_bias(sc, d, seed),
-            "yaw_observable_fraction": _yaw_observable(d, obs, duration), "wall_s": wall}
+            **dict(zip(("yaw_observable_fraction", "range_observable_fraction"), _observable(d, obs, duration))),
+            "wall_s": wall}
 
 
-def _yaw_observable(d: object, observer: str, duration: float) -> float:
-    """Fraction of the second half in which the excitation monitor (5 s windows every 2 s, true attitude and
-    noisy IMUs) says the yaw is observable to an observer that estimates the biases: PE eta, or for the coupled
-    observer the yaw Gramian with the platform accelerometer's bias as a nuisance (``yaw_info_ab``)."""
+def _observable(d: object, observer: str, duration: float) -> tuple[float, float]:
+    """Fractions of the second half in which the excitation monitor (5 s windows every 2 s, true attitude and
+    noisy IMUs) says the yaw and the range are observable to an observer that estimates the biases: the yaw from
+    PE eta, or for the coupled observer the yaw Gramian with the platform accelerometer's bias as a nuisance
+    (``yaw_info_ab``); the range from ``pe_pv_ab`` (the UAV accelerometer's bias a nuisance) against PE pv's
+    threshold."""
     k = slice(None, None, 4)  # 50 Hz is plenty for windowed integrals of slowly varying directions
     bearing = np.full_like(d.omega_B[k], np.nan)
     tk = d.t[k]
     j = np.clip(np.searchsorted(tk, d.t_vis), 0, len(tk) - 1)
     bearing[j] = d.bearing
-    m = margins(tk, d.omega_B[k], d.omega_T[k], d.a_T[k], bearing, d.R[k], window=5.0, step=2.0,
-                yaw_gramian=observer == "coupled")
+    m = margins(tk, d.omega_B[k], d.omega_T[k], d.a_T[k], bearing, d.R[k], window=5.0, step=2.0)
     ok = m.pe_eta_ok | ((m.yaw_info_ab >= YAW_INFO_MIN) if observer == "coupled" else False)
+    rng = m.pe_pv_ab >= ExcitationThresholds().pe_pv
     half = m.t >= duration / 2
-    return float(np.mean(ok[half]))
+    return float(np.mean(ok[half])), float(np.mean(rng[half]))
 
 
 def _yaw_rate_bias(sc: scenarios.Scenario, d: object, seed: int) -> float:
@@ -128,12 +131,13 @@ def main(argv: list[str] | None = None) -> int:
     cases += [(n, scenarios.get(n).observer) for n in scenarios.BUILTIN if n not in {c[0] for c in cases}]
     rows = [one(n, g, s, a.duration, o) for n, o in cases for g in ("paper", "declared", "tuned") for s in a.seeds]
     print(f"{'scenario':<16}{'observer':<9}{'gains':<9}{'seed':>5}  {'tilt [deg]':>14}{'yaw [deg]':>16}"
-          f"{'position [m]':>16}{'yaw drift':>11}{'bias':>11}{'yaw obs.':>9}")
+          f"{'position [m]':>16}{'yaw drift':>11}{'bias':>11}{'yaw obs.':>9}{'range obs.':>11}")
     for r in rows:
         f = lambda k: f"{r[k][0]:.2f} -> {r[k][1]:.2f}"  # noqa: E731
         print(f"{r['scenario']:<16}{r['observer']:<9}{r['gains']:<9}{r['seed']:>5}  {f('tilt_deg'):>14}"
               f"{f('yaw_deg'):>16}{f('position_m'):>16}{r['yaw_drift_deg_per_min']:>8.2f}/min"
-              f"{r['true_yaw_rate_bias_deg_per_min']:>7.2f}/min{r['yaw_observable_fraction']:>8.0%}")
+              f"{r['true_yaw_rate_bias_deg_per_min']:>7.2f}/min{r['yaw_observable_fraction']:>8.0%}"
+              f"{r['range_observable_fraction']:>10.0%}")
     if a.out:
         a.out.parent.mkdir(parents=True, exist_ok=True)
         a.out.write_text(json.dumps({"benchmark": "long_runs", "duration_s": a.duration, "rows": rows}, indent=1))

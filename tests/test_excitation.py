@@ -79,6 +79,10 @@ def scenario(
         QB = rz(0.5 * t)
         wB = np.stack([z, z, 0.5 * np.ones(n)], axis=1)
         d = np.stack([5 * np.cos(0.5 * t), 5 * np.sin(0.5 * t), -3.0 * np.ones(n)], axis=1)
+    elif uav == "circling_bobbing":  # the same circle with the altitude oscillating: a varying relative force
+        QB = rz(0.5 * t)
+        wB = np.stack([z, z, 0.5 * np.ones(n)], axis=1)
+        d = np.stack([5 * np.cos(0.5 * t), 5 * np.sin(0.5 * t), -3.0 + 1.0 * np.sin(0.9 * t)], axis=1)
     elif uav == "hover_yawing":  # constant relative position, UAV yawing at 0.5 rad/s
         QB = rz(0.5 * t)
         wB = np.stack([z, z, 0.5 * np.ones(n)], axis=1)
@@ -312,11 +316,11 @@ def test_online_monitor_agrees_with_batch() -> None:
             s, r = mon.margins, m.at(k)
             assert s is not None
             for name in ("pe_eta", "pe_pv", "assumption1", "b0_norm", "b1_proj_rms", "mu_a1", "yaw_info", "yaw_info_ab",
-                         "coverage"):
+                         "pe_pv_ab", "coverage"):
                 a, b = getattr(s, name), getattr(r, name)
                 # yaw_info_ab is the sqrt of a Schur complement that is ~0 on some of these windows: sqrt turns the
-                # two anchorings' 1e-12 rounding into 1e-6 there
-                tol = 1e-5 if name == "yaw_info_ab" else 1e-9
+                # two anchorings' 1e-12 rounding into 1e-6 there (pe_pv_ab, a complement too, likewise)
+                tol = 1e-5 if name in ("yaw_info_ab", "pe_pv_ab") else 1e-9
                 assert (np.isnan(a) and np.isnan(b)) or a == pytest.approx(b, abs=tol, rel=1e-9), name
             assert (s.pe_eta_ok, s.pe_pv_ok, s.assumption1_ok) == (r.pe_eta_ok, r.pe_pv_ok, r.assumption1_ok)
             assert s.covered == r.covered
@@ -389,3 +393,21 @@ def test_observer_status_yaw_with_bias_estimation() -> None:
                 iv += 1
         seen[bias] = o.status.observable.yaw
     assert seen == {False: True, True: False}
+
+
+@pytest.mark.parametrize("uav", ["circling", "circling_bobbing", "hover_yawing"])
+def test_range_with_the_uav_accelerometer_bias_as_a_nuisance(uav: str) -> None:
+    """``pe_pv_ab`` (the position block's Schur complement against the velocity and a constant UAV accelerometer
+    bias) is at most ``pe_pv`` (fewer directions left) and ~0 on a steady circle with the heading along the
+    velocity, where the relative specific force is constant in the UAV frame and a range error is a radial bias
+    (measured <= 3.3e-13 against ``pe_pv`` 0.29); a 1 m altitude oscillation on the same circle separates them,
+    weakly over 5 s windows (measured 5.0e-5 to 8.3e-4: a 1 m range error leaves 7-29 mm of bias-free signal)."""
+    _, m = run("level", uav)
+    pv, ab = full(m, "pe_pv"), full(m, "pe_pv_ab")
+    assert np.all(ab <= pv + 1e-12)
+    if uav == "circling":
+        assert ab.max() < 1e-9 < 0.2 < pv.min()
+    elif uav == "circling_bobbing":
+        assert ab.min() > 1e-5
+    else:
+        assert ab.max() < 1e-9

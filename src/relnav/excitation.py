@@ -129,6 +129,11 @@ class ExcitationStatus:
             in metres of projected position signal per radian of yaw error that no relative position or
             velocity error can mimic over the window.  A diagnostic of actual (not sufficient-condition) yaw
             observability; no threshold.
+        pe_pv_ab: the range's counterpart with the accelerometer bias, a diagnostic: the smallest eigenvalue of the
+            Schur complement of the position block of the windowed bearing Gramian against the velocity and a
+            constant UAV accelerometer bias ``b_aB`` (in B), over the time weight (so ``pe_pv_ab <= pe_pv``'s scale;
+            NaN without bearings).  Zero where the relative specific force is constant in the UAV's frame (a
+            steady circle with the heading along the velocity): a range error is then mimicked by a radial bias.
         yaw_info_ab: the same with a constant platform accelerometer bias ``b_aT`` (in T) also a nuisance
             (Schur complement against position, velocity and ``b_aT``): the yaw observability of an observer that
             estimates that bias (``estimate_bias``).  Zero where the platform's specific force is constant in its
@@ -160,6 +165,7 @@ class ExcitationStatus:
     pe_pv_ok: bool
     assumption1_ok: bool
     yaw_info_ab: float = float("nan")
+    pe_pv_ab: float = float("nan")
 
     @property
     def covered(self) -> bool:
@@ -177,6 +183,7 @@ _SCALAR_FIELDS = (
     "mu_a1",
     "yaw_info",
     "yaw_info_ab",
+    "pe_pv_ab",
     "coverage",
 )
 _BOOL_FIELDS = ("pe_eta_ok", "pe_pv_ok", "assumption1_ok")
@@ -208,12 +215,14 @@ class ExcitationMargins:
     assumption1_ok: NDArray[np.bool_]
     window: float
     thresholds: ExcitationThresholds = field(default_factory=ExcitationThresholds)
-    #: see :class:`ExcitationStatus` (NaN where ``yaw_info`` is; all NaN when not given)
+    #: see :class:`ExcitationStatus` (all NaN when not given)
     yaw_info_ab: Array = field(default_factory=lambda: np.zeros(0))
+    pe_pv_ab: Array = field(default_factory=lambda: np.zeros(0))
 
     def __post_init__(self) -> None:
-        if len(self.yaw_info_ab) == 0:  # not given (built before the field existed): unknown
-            object.__setattr__(self, "yaw_info_ab", np.full(len(self.t), np.nan))
+        for name in ("yaw_info_ab", "pe_pv_ab"):
+            if len(getattr(self, name)) == 0:  # not given (built before the field existed): unknown
+                object.__setattr__(self, name, np.full(len(self.t), np.nan))
 
     def __len__(self) -> int:
         return int(self.t.shape[0])
@@ -303,13 +312,14 @@ def _window_stats(
     th: ExcitationThresholds,
     yaw_gramian: bool = True,
     G_T: Array | None = None,
+    G_B: Array | None = None,
 ) -> dict[str, Any]:
     """All margins of one window from anchored samples (``yaw_gramian=False`` skips ``yaw_info``: NaN).
 
     ``eta`` (n,3): normals ``G_T e3``; ``y_b`` (n,3): bearings ``G_B y`` (NaN rows = no measurement);
     ``b`` (n,3): ``G_T (a_T x e3)``; ``y_t`` (n,3): bearings in the target anchor ``G_T R y``.
     ``G_T_end``/``G_B_end`` map the anchor frames to the current frames (for the axes); ``G_T`` (n,3,3), the
-    platform's anchored rotations, gives ``yaw_info_ab`` (NaN without it).
+    platform's anchored rotations, gives ``yaw_info_ab``, and ``G_B`` the UAV's ``pe_pv_ab`` (NaN without them).
     """
     w = _cell_weights(tw)
     nan = float("nan")
@@ -321,7 +331,7 @@ def _window_stats(
     out["pe_eta"], out["pe_eta_axis"] = _min_eig(M_eta, G_T_end)
 
     # eq. (PE pv)
-    out["pe_pv"], out["pe_pv_axis"] = nan, nan3
+    out["pe_pv"], out["pe_pv_axis"], out["pe_pv_ab"] = nan, nan3, nan
     if y_b is not None:
         valid = np.isfinite(y_b).all(axis=1)
         wv = np.where(valid, w, 0.0)
@@ -331,6 +341,8 @@ def _window_stats(
             yv = np.where(valid[:, None], y_b, 0.0)
             M_pv = np.eye(3) - np.einsum("k,ki,kj->ij", wv, yv, yv) / wv.sum()
             out["pe_pv"], out["pe_pv_axis"] = _min_eig(M_pv, G_B_end)
+            if G_B is not None and yaw_gramian:
+                out["pe_pv_ab"] = _range_info_ab(tw, yv, wv, G_B)
 
     # Assumption 1 (eq. secondPEcondition) and the yaw Gramian (proof of Lemma lemma_pv_yaw_uo)
     for name in ("assumption1", "b0_norm", "b_rms", "b1_proj_rms", "mu_a1", "yaw_info", "yaw_info_ab"):
@@ -385,6 +397,25 @@ def _schur(W: Array, i: int) -> float:
     Wxt = W[rest, i]
     schur = W[i, i] - Wxt @ np.linalg.pinv(W[np.ix_(rest, rest)], rcond=1e-10, hermitian=True) @ Wxt
     return float(np.sqrt(max(schur, 0.0)))
+
+
+def _range_info_ab(tw: Array, y: Array, wv: Array, G_B: Array) -> float:
+    """``pe_pv_ab``: with the anchored position error ``dX(s) = dX0 + tau dV0 - int (s - tau) G_B dtau b_aB``
+    seen through ``pi_y(s)``, the smallest eigenvalue of the Schur complement of the ``dX0`` block of
+    ``W = sum wv_k M_k^T pi_k M_k`` (``M_k = [I3, tau_k I3, -C_B,k]``) against ``(dV0, b_aB)``, over ``sum wv``.
+    Without nuisances this is ``pe_pv``; the complement is invariant to the nuisances' units."""
+    tau = tw - tw[0]
+    n = tw.shape[0]
+    M = np.zeros((n, 3, 9))
+    M[:, :, 0:3] = np.eye(3)
+    M[:, :, 3:6] = tau[:, None, None] * np.eye(3)
+    if tau[-1] > 0.0:
+        M[:, :, 6:9] = -_double_integral(tau, G_B)
+    Pi = np.eye(3) - y[:, :, None] * y[:, None, :]
+    W = np.einsum("k,kai,kab,kbj->ij", wv, M, Pi, M)
+    W = 0.5 * (W + W.T)
+    S = W[:3, :3] - W[:3, 3:] @ np.linalg.pinv(W[3:, 3:], rcond=1e-10, hermitian=True) @ W[3:, :3]
+    return float(max(np.linalg.eigvalsh(0.5 * (S + S.T))[0], 0.0) / wv.sum())
 
 
 def _yaw_info(tw: Array, b: Array, Pi: Array, wv: Array, G_T: Array | None = None) -> tuple[float, float]:
@@ -517,6 +548,7 @@ def margins(
                 th,
                 yaw_gramian,
                 G_T[sl],
+                G_B[sl],
             )
         )
     cols: dict[str, Any] = {}
@@ -554,7 +586,7 @@ class ExcitationMonitor:
             raise InputError("max_samples must be >= 2", where="max_samples")
         self.window = float(window)
         self.thresholds = thresholds if thresholds is not None else ExcitationThresholds()
-        self._buf: deque[tuple[float, Array, Array, Array, Array, Array]] = deque(maxlen=max_samples)
+        self._buf: deque[tuple[float, Array, Array, Array, Array, Array, Array]] = deque(maxlen=max_samples)
         self._t0: float | None = None
         self._t_last: float | None = None
         self._G_B = np.eye(3)
@@ -604,7 +636,7 @@ class ExcitationMonitor:
                 if R is not None:
                     y_t = self._G_T @ (np.asarray(R, dtype=float).reshape(3, 3) @ y)
         b = nan3 if a_T is None else self._G_T @ np.cross(np.asarray(a_T, dtype=float).reshape(3), _E3)
-        self._buf.append((t, self._G_T[:, 2].copy(), y_b, b, y_t, self._G_T.copy()))
+        self._buf.append((t, self._G_T[:, 2].copy(), y_b, b, y_t, self._G_T.copy(), self._G_B.copy()))
         lo = t - self.window - _tol(self.window)
         while self._buf and self._buf[0][0] < lo:
             self._buf.popleft()
@@ -620,7 +652,7 @@ class ExcitationMonitor:
         """The :class:`ExcitationStatus` of the window ending at the last sample (None before any sample)."""
         if self._cache is None and self._buf:
             tw = np.array([s[0] for s in self._buf])
-            eta, y_b, b, y_t, G_T = (np.array([s[i] for s in self._buf]) for i in range(1, 6))
+            eta, y_b, b, y_t, G_T, G_B = (np.array([s[i] for s in self._buf]) for i in range(1, 7))
             assert self._t0 is not None
             span = tw[-1] - self._t0
             coverage = 1.0 if span >= self.window - _tol(self.window) else span / self.window
@@ -637,6 +669,7 @@ class ExcitationMonitor:
                 coverage,
                 self.thresholds,
                 G_T=G_T,
+                G_B=G_B,
             )
             self._cache = ExcitationStatus(t=float(tw[-1]), **st)
         return self._cache
