@@ -318,9 +318,10 @@ def test_online_monitor_agrees_with_batch() -> None:
             for name in ("pe_eta", "pe_pv", "assumption1", "b0_norm", "b1_proj_rms", "mu_a1", "yaw_info", "yaw_info_ab",
                          "pe_pv_ab", "coverage"):
                 a, b = getattr(s, name), getattr(r, name)
-                # yaw_info_ab is the sqrt of a Schur complement that is ~0 on some of these windows: sqrt turns the
-                # two anchorings' 1e-12 rounding into 1e-6 there (pe_pv_ab, a complement too, likewise)
-                tol = 1e-5 if name in ("yaw_info_ab", "pe_pv_ab") else 1e-9
+                # yaw_info_ab is the sqrt of a Schur complement that cancels to ~0 on some of these windows (W's
+                # entries up to ~1e2, its nuisance block conditioned ~1e8): the two anchorings' rounding leaves
+                # ~1e-9 in it and its sqrt ~3e-5; the observers compare it with 0.05 (pe_pv_ab likewise)
+                tol = 1e-4 if name in ("yaw_info_ab", "pe_pv_ab") else 1e-9
                 assert (np.isnan(a) and np.isnan(b)) or a == pytest.approx(b, abs=tol, rel=1e-9), name
             assert (s.pe_eta_ok, s.pe_pv_ok, s.assumption1_ok) == (r.pe_eta_ok, r.pe_pv_ok, r.assumption1_ok)
             assert s.covered == r.covered
@@ -361,7 +362,7 @@ def test_input_validation() -> None:
 def test_yaw_info_with_the_platform_accelerometer_bias_as_a_nuisance(target: str) -> None:
     """``yaw_info_ab`` is a Schur complement against a superset of ``yaw_info``'s nuisances, so never larger.  On a
     platform driving a circle heading along its velocity (the paper's coupled scenario) its specific force is
-    constant in its own frame and a yaw error is exactly a bias across it: ~0 (measured <= 6.3e-6) while
+    constant in its own frame and a yaw error is exactly a bias across it: ~0 (measured <= 7.5e-6) while
     ``yaw_info`` is 0.09-0.54; a rolling platform moves gravity in its own frame and keeps it (measured 0.19-0.48);
     a constant acceleration with a small surge keeps a little (0.001-0.004)."""
     _, m = run(target, "circling")
@@ -400,7 +401,7 @@ def test_range_with_the_uav_accelerometer_bias_as_a_nuisance(uav: str) -> None:
     """``pe_pv_ab`` (the position block's Schur complement against the velocity and a constant UAV accelerometer
     bias) is at most ``pe_pv`` (fewer directions left) and ~0 on a steady circle with the heading along the
     velocity, where the relative specific force is constant in the UAV frame and a range error is a radial bias
-    (measured <= 3.3e-13 against ``pe_pv`` 0.29); a 1 m altitude oscillation on the same circle separates them,
+    (measured <= 2.7e-13 against ``pe_pv`` 0.29); a 1 m altitude oscillation on the same circle separates them,
     weakly over 5 s windows (measured 5.0e-5 to 8.3e-4: a 1 m range error leaves 7-29 mm of bias-free signal)."""
     _, m = run("level", uav)
     pv, ab = full(m, "pe_pv"), full(m, "pe_pv_ab")

@@ -381,6 +381,15 @@ def _window_stats(
     return out
 
 
+def _gramian(M: Array, Pi: Array, wv: Array) -> Array:
+    """``sum_k wv_k M_k^T Pi_k M_k`` (symmetrised) for ``M`` (n, 3, m), ``Pi`` (n, 3, 3): one matrix product (the
+    four-operand einsum loops over every index, ~10 times slower at a 5 s, 200 Hz window)."""
+    n, _, m = M.shape
+    PM = np.matmul(Pi, M).reshape(3 * n, m)
+    W = (M * wv[:, None, None]).reshape(3 * n, m).T @ PM
+    return 0.5 * (W + W.T)
+
+
 def _double_integral(tau: Array, f: Array) -> Array:
     """``int_{t0}^{s_k} (s_k - tau) f(tau) dtau`` at every sample (trapezoid rule), ``f`` (n, ...)."""
     shape = (-1,) + (1,) * (f.ndim - 1)
@@ -412,8 +421,7 @@ def _range_info_ab(tw: Array, y: Array, wv: Array, G_B: Array) -> float:
     if tau[-1] > 0.0:
         M[:, :, 6:9] = -_double_integral(tau, G_B)
     Pi = np.eye(3) - y[:, :, None] * y[:, None, :]
-    W = np.einsum("k,kai,kab,kbj->ij", wv, M, Pi, M)
-    W = 0.5 * (W + W.T)
+    W = _gramian(M, Pi, wv)
     S = W[:3, :3] - W[:3, 3:] @ np.linalg.pinv(W[3:, 3:], rcond=1e-10, hermitian=True) @ W[3:, :3]
     return float(max(np.linalg.eigvalsh(0.5 * (S + S.T))[0], 0.0) / wv.sum())
 
@@ -439,8 +447,7 @@ def _yaw_info(tw: Array, b: Array, Pi: Array, wv: Array, G_T: Array | None = Non
     M[:, :, 6] = _double_integral(tau, b)
     if G_T is not None:
         M[:, :, 7:10] = _double_integral(tau, G_T)
-    W = np.einsum("k,kai,kab,kbj->ij", wv, M, Pi, M)
-    W = 0.5 * (W + W.T)
+    W = _gramian(M, Pi, wv)
     return _schur(W[:7, :7], 6), (_schur(W, 6) if G_T is not None else float("nan"))
 
 
