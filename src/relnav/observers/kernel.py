@@ -116,8 +116,9 @@ def _phi_bias_columns(s, p, w, h):  # noqa: ANN001, ANN202
 
 
 @njit(cache=True, error_model="numpy")
-def _process_noise(s, p, w, h, sv):  # noqa: ANN001, ANN202
-    """``Q_d`` of core.process_noise into ``w.Qm`` (built in the same order as there)."""
+def _process_noise(s, p, w, h, sv, c_psi):  # noqa: ANN001, ANN202
+    """``Q_d`` of core.process_noise into ``w.Qm`` (built in the same order as there); ``c_psi`` the weight of
+    ``b_psi`` in the yaw model (used only with the yaw-rate bias state)."""
     n, Qm, b1 = p._n, w.Qm, w.b1
     st = p.s_theta  # + the unexplained share of the bearing innovations (core.yaw_noise)
     if p.estimate_bias and not (p.coupled and p.yaw_rate_bias_state):  # the unmodelled yaw-rate bias error: the
@@ -154,9 +155,7 @@ def _process_noise(s, p, w, h, sv):  # noqa: ANN001, ANN202
         for i in range(6):
             Qm[ib + i, ib + i] = p.s_ba * h
         if p.coupled and p.yaw_rate_bias_state:  # b_psi's random walk integrated by theta (core.process_noise)
-            j, sb = n - 1, 2.0 * p.s_bg
-            qa = s.w_exc[2, 0] * s.w_exc[2, 0] + s.w_exc[2, 1] * s.w_exc[2, 1]
-            c = qa / (qa + 2.0 * p.p0_ba)  # core.yaw_force_excitation
+            j, sb, c = n - 1, 2.0 * p.s_bg, c_psi
             Qm[6, 6] += c * c * sb * h3 / 3.0
             Qm[6, j] = c * sb * h2 / 2.0
             Qm[j, 6] = Qm[6, j]
@@ -194,6 +193,13 @@ def _shrunk_transport(h, u0, u1, var, small, out):  # noqa: ANN001, ANN202
     q2 = wx * wx + wy * wy
     c = q2 / (q2 + var)
     exp_so3(h * c * wx, h * c * wy, h * wz, small, out)
+
+
+@njit(cache=True, error_model="numpy")
+def _yaw_force_weight(s, p):  # noqa: ANN001, ANN202
+    """``|a_T,xy|^2 / (|a_T,xy|^2 + 2 p0_ba)`` of the low-passed platform force (:func:`.core.yaw_force_excitation`)."""
+    qa = s.w_exc[2, 0] * s.w_exc[2, 0] + s.w_exc[2, 1] * s.w_exc[2, 1]
+    return qa / (qa + 2.0 * p.p0_ba)
 
 
 @njit(cache=True, error_model="numpy")
@@ -263,16 +269,15 @@ def propagate(s, p, t1, imu0, imu1, w):  # noqa: ANN001, ANN201
             Phi[3 + i, 3 + j] = g
     if p.coupled:
         _phi_target_columns(s, p, w, h)
+    c_psi = 1.0
     if p.estimate_bias:
         _phi_bias_columns(s, p, w, h)
         if p.coupled and p.yaw_rate_bias_state:  # theta_dot = c b_psi (core.propagate)
-            j = n - 1
-            qa = s.w_exc[2, 0] * s.w_exc[2, 0] + s.w_exc[2, 1] * s.w_exc[2, 1]
-            c = qa / (qa + 2.0 * p.p0_ba)  # core.yaw_force_excitation
-            Phi[6, j] = h * c
+            j, c_psi = n - 1, _yaw_force_weight(s, p)
+            Phi[6, j] = h * c_psi
             for i in range(3):
-                Phi[3 + i, j] = 0.5 * h * c * Phi[3 + i, 6]
-                Phi[i, j] = (h / 3.0) * c * Phi[i, 6]
+                Phi[3 + i, j] = 0.5 * h * c_psi * Phi[3 + i, 6]
+                Phi[i, j] = (h / 3.0) * c_psi * Phi[i, 6]
             Phi[j, j] = 1.0
     gam = 1.0
     if p.gamma_rule:  # gamma rule with the (bias-corrected) a_T at the step middle
@@ -282,7 +287,7 @@ def propagate(s, p, t1, imu0, imu1, w):  # noqa: ANN001, ANN201
         gam = (q0 * q0 + q1 * q1 + q2 * q2) * (s.normal_err + p.gamma_floor)
     P, Pn = s.P, w.Pn
     phi_p_phit(Phi, P, n, w.Tn, Pn)
-    _process_noise(s, p, w, h, p.s_v * gam)
+    _process_noise(s, p, w, h, p.s_v * gam, c_psi)
     for i in range(n):
         for j in range(n):
             Pn[i, j] += w.Qm[i, j]
@@ -413,8 +418,7 @@ def _excitation_project(s, p, KT, d):  # noqa: ANN001, ANN202
     qz = we[1, 2] * we[1, 2]
     c_yaw = _tilt_rotation_weight(s, p)
     if p.coupled and not p.yaw_rate_bias_state:  # the coupled observer also sees the yaw through the platform's
-        qa = we[2, 0] * we[2, 0] + we[2, 1] * we[2, 1]  # horizontal force (with b_psi that route is the Riccati's)
-        c_yaw = 1.0 - (1.0 - c_yaw) * (1.0 - qa / (qa + 2.0 * p.p0_ba))
+        c_yaw = 1.0 - (1.0 - c_yaw) * (1.0 - _yaw_force_weight(s, p))  # force (with b_psi: the Riccati's route)
     c_tilt = qxy / (qxy + 2.0 * p.p0_bg)
     c_null = qz / (qz + 2.0 * p.p0_bg)
     _null_pair(R, 2, -1.0, d)
@@ -631,9 +635,7 @@ def _accel_excitation_project(s, p, KT, dx, d):  # noqa: ANN001, ANN202
         for j in range(6):
             dx[ib + j] -= g * acc * d[j]
     if p.coupled and p.yaw_rate_bias_state:  # b_psi as far as the platform's force reveals the yaw (core)
-        we, j = s.w_exc, p._n - 1
-        qa = we[2, 0] * we[2, 0] + we[2, 1] * we[2, 1]
-        c = qa / (qa + 2.0 * p.p0_ba)
+        j, c = p._n - 1, _yaw_force_weight(s, p)
         for a in range(3):
             KT[a, j] *= c
         dx[j] *= c
