@@ -1,7 +1,8 @@
 """Issue 11 item 6 -- 10-minute noisy runs with IMU biases, bias estimation on.
 
 Every built-in scenario and ``examples/ship_deck.toml`` (the paper's two with their own observer, the others with
-both), consumer IMU presets on both
+both), and the steady circles again with the UAV holding its heading (``+fixed-heading``: its specific force then
+turns in its own frame, which separates the range from its accelerometer bias), consumer IMU presets on both
 vehicles (noise densities and bias random walks of ``relnav.sim.noise``) with turn-on biases of 0.3-0.5 deg/s and
 0.05 m/s^2 per axis, vision noise 0.005 rad (0.01 rad normal on the ship deck), started at the true attitude with
 (1, -1, 0.5) m position error.  Three gain sets: the paper's §5 gains; the same with the bearing noise declared
@@ -9,7 +10,8 @@ vehicles (noise densities and bias random walks of ``relnav.sim.noise``) with tu
 Printed: RMSE of the tilt, the yaw and the position over minute 2 (60-120 s, after a convergence allowance) and
 the last minute, the yaw drift (slope of the yaw error over the second half, deg/min) and the run's relative
 yaw-rate bias over the same half (what the yaw drifts by where it is not observable and the bias is left at its
-prior).
+prior), and the fractions of the second half in which the excitation monitor finds the yaw and the range observable
+with the biases as nuisances (the range over 5 s and over 30 s windows).
 
     python benchmarks/long_runs.py [--duration 600] [--seeds 0 1] [--out docs/bench/long_runs.json]
 """
@@ -50,8 +52,23 @@ def _tilt_yaw(R_hat: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     return tilt, (yaw + 180.0) % 360.0 - 180.0
 
 
-def one(name: str, gains: str, seed: int, duration: float, observer: str | None = None) -> dict[str, object]:
+#: a scenario name with this suffix: the same scenario with the UAV holding its heading instead of turning it with
+#: its velocity, so that its specific force turns in its own frame (what separates the range from its accelerometer
+#: bias; docs/biases.md)
+FIXED_HEADING = "+fixed-heading"
+
+
+def _base(name: str) -> scenarios.Scenario:
+    fixed = name.endswith(FIXED_HEADING)
+    name = name.removesuffix(FIXED_HEADING)
     base = scenarios.get(str(ROOT / "examples" / "ship_deck.toml") if name == "ship-deck" else name)
+    if fixed:
+        base = dataclasses.replace(base, uav=dataclasses.replace(base.uav, yaw_follows_velocity=False))
+    return base
+
+
+def one(name: str, gains: str, seed: int, duration: float, observer: str | None = None) -> dict[str, object]:
+    base = _base(name)
     normal_noise = 0.01 if name == "ship-deck" else 0.005
     sens = dataclasses.replace(base.sensors, uav_imu=preset("consumer", GB, AB), target_imu=preset("consumer", GT, AT),
                                bearing_noise=0.005, normal_noise=normal_noise, outlier_rate=0.0, flip_rate=0.0,
@@ -82,16 +99,17 @@ def one(name: str, gains: str, seed: int, duration: float, observer: str | None 
             "tilt_deg": [rms(tilt, m2), rms(tilt, last)], "yaw_deg": [rms(yaw, m2), rms(yaw, last)],
             "position_m": [rms(pos, m2), rms(pos, last)], "yaw_drift_deg_per_min": drift,
             "true_yaw_rate_bias_deg_per_min": _yaw_rate_bias(sc, d, seed),
-            **dict(zip(("yaw_observable_fraction", "range_observable_fraction"), _observable(d, obs, duration))),
+            **dict(zip(("yaw_observable_fraction", "range_observable_fraction", "range_observable_fraction_30s"),
+                       _observable(d, obs, duration))),
             "wall_s": wall}
 
 
-def _observable(d: object, observer: str, duration: float) -> tuple[float, float]:
+def _observable(d: object, observer: str, duration: float) -> tuple[float, float, float]:
     """Fractions of the second half in which the excitation monitor (5 s windows every 2 s, true attitude and
     noisy IMUs) says the yaw and the range are observable to an observer that estimates the biases: the yaw from
     PE eta, or for the coupled observer the yaw Gramian with the platform accelerometer's bias as a nuisance
     (``yaw_info_ab``); the range from ``pe_pv_ab`` (the UAV accelerometer's bias a nuisance) against PE pv's
-    threshold."""
+    threshold; the same over 30 s windows (a constant bias separates from the range only over such spans)."""
     k = slice(None, None, 4)  # 50 Hz is plenty for windowed integrals of slowly varying directions
     bearing = np.full_like(d.omega_B[k], np.nan)
     tk = d.t[k]
@@ -101,7 +119,9 @@ def _observable(d: object, observer: str, duration: float) -> tuple[float, float
     ok = m.pe_eta_ok | ((m.yaw_info_ab >= YAW_INFO_MIN) if observer == "coupled" else False)
     rng = m.pe_pv_ab >= ExcitationThresholds().pe_pv
     half = m.t >= duration / 2
-    return float(np.mean(ok[half])), float(np.mean(rng[half]))
+    m30 = margins(tk, d.omega_B[k], d.omega_T[k], d.a_T[k], bearing, d.R[k], window=30.0, step=10.0)
+    rng30 = m30.pe_pv_ab[m30.t >= duration / 2] >= ExcitationThresholds().pe_pv
+    return float(np.mean(ok[half])), float(np.mean(rng[half])), float(np.mean(rng30))
 
 
 def _yaw_rate_bias(sc: scenarios.Scenario, d: object, seed: int) -> float:
@@ -129,15 +149,18 @@ def main(argv: list[str] | None = None) -> int:
     cases = [("paper-cascade", "cascade"), ("paper-coupled", "coupled"), ("level-static", "cascade"),
              ("level-static", "coupled"), ("ship-deck", "cascade"), ("ship-deck", "coupled")]
     cases += [(n, scenarios.get(n).observer) for n in scenarios.BUILTIN if n not in {c[0] for c in cases}]
+    # the steady circles with the UAV's heading held: its specific force then turns in its own frame
+    cases += [("paper-cascade" + FIXED_HEADING, "cascade"), ("level-static" + FIXED_HEADING, "cascade"),
+              ("level-static" + FIXED_HEADING, "coupled")]
     rows = [one(n, g, s, a.duration, o) for n, o in cases for g in ("paper", "declared", "tuned") for s in a.seeds]
-    print(f"{'scenario':<16}{'observer':<9}{'gains':<9}{'seed':>5}  {'tilt [deg]':>14}{'yaw [deg]':>16}"
-          f"{'position [m]':>16}{'yaw drift':>11}{'bias':>11}{'yaw obs.':>9}{'range obs.':>11}")
+    print(f"{'scenario':<29}{'observer':<9}{'gains':<9}{'seed':>5}  {'tilt [deg]':>14}{'yaw [deg]':>16}"
+          f"{'position [m]':>16}{'yaw drift':>11}{'bias':>11}{'yaw obs.':>9}{'range obs.':>11}{'30 s':>6}")
     for r in rows:
         f = lambda k: f"{r[k][0]:.2f} -> {r[k][1]:.2f}"  # noqa: E731
-        print(f"{r['scenario']:<16}{r['observer']:<9}{r['gains']:<9}{r['seed']:>5}  {f('tilt_deg'):>14}"
+        print(f"{r['scenario']:<29}{r['observer']:<9}{r['gains']:<9}{r['seed']:>5}  {f('tilt_deg'):>14}"
               f"{f('yaw_deg'):>16}{f('position_m'):>16}{r['yaw_drift_deg_per_min']:>8.2f}/min"
               f"{r['true_yaw_rate_bias_deg_per_min']:>7.2f}/min{r['yaw_observable_fraction']:>8.0%}"
-              f"{r['range_observable_fraction']:>10.0%}")
+              f"{r['range_observable_fraction']:>10.0%}{r['range_observable_fraction_30s']:>6.0%}")
     if a.out:
         a.out.parent.mkdir(parents=True, exist_ok=True)
         a.out.write_text(json.dumps({"benchmark": "long_runs", "duration_s": a.duration, "rows": rows}, indent=1))

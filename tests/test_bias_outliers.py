@@ -96,10 +96,35 @@ def test_bias_acceptance_attitude():
                    "circle, platform fixed in space), so a constant b_aB along it trades against the range: "
                    "(xi, v, b_aB) -> (l xi, l v, b_aB + (l-1) a_rel) leaves the bearings unchanged; the body-y "
                    "(radial) component of b_aB is unobservable: the paper's form pulls it to +0.08, the compensated "
-                   "one leaves it at -0.04 (true -0.1); 10 cm would need that bias known")
+                   "one leaves it at -0.04 (true -0.1); 10 cm would need that bias known. The mode is the "
+                   "trajectory's: with the UAV holding its heading on the same circle the same run gives 0.05-0.13 m "
+                   "(seeds 0-3; test_fixed_heading_separates_the_range_from_the_accelerometer_bias)")
 def test_bias_acceptance_position_10cm():
     _, pos_on, _ = _acceptance(True)
     assert pos_on < 0.10
+
+
+def _acceptance_position(fixed_heading: bool, seed: int) -> float:
+    """Mean position error over 55-60 s of the acceptance run (paper's gains, bias estimation on), the UAV turning
+    its heading with its velocity (the paper's scenario) or holding it."""
+    sc = _scenario(uav_imu=preset("consumer", G_B, A_B), target_imu=preset("consumer", G_T, A_T),
+                   bearing_noise=0.005, normal_noise=0.005)
+    if fixed_heading:
+        sc = dataclasses.replace(sc, uav=dataclasses.replace(sc.uav, yaw_follows_velocity=False))
+    d = sc.simulate(seed)
+    h = _run(d, ObserverParams.cascade(estimate_bias=True), d.R[0], d.xi[0] + np.array([1.0, -1.0, 0.5]), d.v[0])
+    _, pos = _errors(h, d, 10)
+    return float(pos[h.t >= 55.0].mean())
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_fixed_heading_separates_the_range_from_the_accelerometer_bias(seed):
+    """The mode behind the 10 cm xfail is the trajectory's, not the estimator's: on the same circle with the UAV
+    holding its heading, its specific force turns in its own frame, a constant ``b_aB`` can no longer mimic a range
+    scale, and the acceptance run's position error drops from 1.01-1.14 m to 0.05-0.13 m (measured, seeds 0-3;
+    bounds 0.25 m and 0.8 m: about twice the largest of the one and 0.8 times the smallest of the other)."""
+    assert _acceptance_position(True, seed) < 0.25
+    assert _acceptance_position(False, seed) > 0.8
 
 
 # ------------------------------------------------------------------------------ gyro biases under PE

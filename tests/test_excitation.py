@@ -83,6 +83,10 @@ def scenario(
         QB = rz(0.5 * t)
         wB = np.stack([z, z, 0.5 * np.ones(n)], axis=1)
         d = np.stack([5 * np.cos(0.5 * t), 5 * np.sin(0.5 * t), -3.0 + 1.0 * np.sin(0.9 * t)], axis=1)
+    elif uav == "circling_fixed_heading":  # the same circle, the UAV holding its heading: its force turns in B
+        QB = np.broadcast_to(np.eye(3), (n, 3, 3)).copy()
+        wB = np.zeros((n, 3))
+        d = np.stack([5 * np.cos(0.5 * t), 5 * np.sin(0.5 * t), -3.0 * np.ones(n)], axis=1)
     elif uav == "hover_yawing":  # constant relative position, UAV yawing at 0.5 rad/s
         QB = rz(0.5 * t)
         wB = np.stack([z, z, 0.5 * np.ones(n)], axis=1)
@@ -374,6 +378,27 @@ def test_yaw_info_with_the_platform_accelerometer_bias_as_a_nuisance(target: str
         assert ab.min() > 0.1
     else:
         assert 0.0 < ab.min() and ab.max() < 0.05  # below the observers' YAW_INFO_MIN
+
+
+@pytest.mark.parametrize("uav", ["circling", "circling_fixed_heading"])
+def test_range_with_accelerometer_bias_needs_the_force_to_turn_in_the_uav_frame(uav: str) -> None:
+    """Over 30 s windows ``pe_pv_ab`` tells the two circles apart: with the heading along the velocity the relative
+    specific force is constant in B and the range trades exactly against ``b_aB`` (measured <= 1.1e-12); with the
+    heading held the force turns in B once per lap and the range is separated (measured 0.039 on this 5 m, 0.5 rad/s circle,
+    above PE pv's threshold 0.01).  Over 5 s windows even the held heading leaves little (a constant bias is then
+    close to a quadratic in time, which position and velocity already absorb: measured 1.2e-5), so the bias-aware
+    range figure needs the longer window."""
+    t = np.arange(0.0, 60.0 + 1e-9, 0.02)
+    sc = scenario(t, "level", uav)
+    m30 = margins(t, **inputs(sc), window=30.0, step=5.0)
+    ab30 = m30.pe_pv_ab[m30.coverage >= 1.0]
+    m5 = margins(t, **inputs(sc), window=5.0, step=5.0)
+    ab5 = m5.pe_pv_ab[m5.coverage >= 1.0]
+    if uav == "circling":
+        assert ab30.max() < 1e-9 and ab5.max() < 1e-9
+    else:
+        assert ab30.min() > ExcitationThresholds().pe_pv
+        assert ab5.max() < 0.1 * ab30.min()
 
 
 def test_observer_status_yaw_with_bias_estimation() -> None:

@@ -163,6 +163,37 @@ def test_rest_detector_synthetic():
         detect_rest(t, w[:5], a, wT, aT)
 
 
+@pytest.mark.parametrize("motion", ["fixed_heading_circle", "slow_turn", "still"])
+def test_rest_detector_sees_motion_the_window_scatter_hides(motion):
+    """Motion that no 0.5 s window shows in its own scatter, found by the drift of the window means: a UAV circling
+    at a fixed heading (its gyros read only the bias; its 1 m/s^2 centripetal force turns at 0.5 rad/s, a per-window
+    RMS deviation of ~0.07 m/s^2 against ``accel_std`` 0.3) was taken for 60 s of rest, and so was a turn at
+    0.03 rad/s starting at 5 s (below ``gyro_mean``, so it went into the gyro bias).  Neither is rest now; the same
+    IMU noise without the motion still is (the whole log)."""
+    rng = np.random.default_rng(5)
+    t = np.arange(0.0, 60.0, 0.005)
+    bg = np.array([0.004, -0.003, 0.002])
+    w = bg + rng.normal(scale=0.003, size=(len(t), 3))
+    a = np.array([0.0, 0.0, -9.81]) + rng.normal(scale=0.03, size=(len(t), 3))
+    wT, aT = bg + rng.normal(scale=0.003, size=(len(t), 3)), a + rng.normal(scale=0.03, size=(len(t), 3))
+    if motion == "fixed_heading_circle":
+        a[:, 0] += np.cos(0.5 * t)
+        a[:, 1] += np.sin(0.5 * t)
+    elif motion == "slow_turn":
+        w[t >= 5.0, 2] += 0.03
+    r = detect_rest(t, w, a, wT, aT)
+    if motion == "fixed_heading_circle":
+        assert r is None
+    elif motion == "slow_turn":
+        assert r is not None and 4.0 <= r.t_end < 5.0
+    else:
+        assert r is not None and r.t_end == t[-1]
+    # the window scatter alone (drift thresholds out of the way) misses both
+    loose = RestThresholds(gyro_drift=1e3, accel_drift=1e3)
+    r_loose = detect_rest(t, w, a, wT, aT, loose)
+    assert r_loose is not None and r_loose.t_end == t[-1]
+
+
 def test_biases_from_state_both_layouts():
     from relnav.observers.core import initial_state
     from relnav.observers.layout import pack_states

@@ -8,9 +8,12 @@ learn the biases.  The detector is deliberately simple and conservative (all thr
 :class:`RestThresholds`): the IMU samples are cut into windows of ``window`` seconds; a window is still for one
 IMU when the RMS deviation of its rates from their window mean is below ``gyro_std``, the mean rate below
 ``gyro_mean`` (larger than any plausible bias), the RMS deviation of the specific-force vector below
-``accel_std`` and its mean norm within ``accel_g_tol`` of ``g``.  The rest interval is the run of windows still
-for *both* IMUs from the first sample, minus the last window (motion may start inside it); it counts only if
-it lasts ``min_duration``.
+``accel_std`` and its mean norm within ``accel_g_tol`` of ``g``, and its mean rate and specific force within
+``gyro_drift`` and ``accel_drift`` of the means of the windows before it (a bias is constant: what changes slowly
+across windows is motion the window's own scatter cannot show, e.g. a vehicle circling at a fixed heading, whose
+gyros read only their bias while its specific force turns).  The rest interval is the run of windows still for
+*both* IMUs from the first sample, minus the last window (motion may start inside it); it counts only if it lasts
+``min_duration``.
 """
 
 from __future__ import annotations
@@ -49,9 +52,16 @@ class RestThresholds:
     accel_g_tol: float = 0.5
     #: shortest rest interval used [s]
     min_duration: float = 2.0
+    #: largest deviation of a window's mean rate from the mean of the windows before it [rad/s] (BROAD at rest:
+    #: at most 6e-4; a rotation starting slowly ends the interval)
+    gyro_drift: float = 0.005
+    #: largest deviation of a window's mean specific force from the mean of the windows before it [m/s^2]
+    #: (BROAD at rest: at most 0.03; a 1 m/s^2 centripetal force turning at 0.5 rad/s exceeds it within 0.5 s)
+    accel_drift: float = 0.2
 
     def __post_init__(self) -> None:
-        for name in ("window", "gyro_std", "gyro_mean", "accel_std", "accel_g_tol", "min_duration"):
+        for name in ("window", "gyro_std", "gyro_mean", "accel_std", "accel_g_tol", "min_duration", "gyro_drift",
+                     "accel_drift"):
             val = getattr(self, name)
             if not (isinstance(val, (int, float)) and math.isfinite(val) and val > 0):
                 raise InputError(f"must be a finite number > 0, got {val!r}", where=name)
@@ -90,6 +100,15 @@ def _still(t: Array, omega: Array, a: Array, th: RestThresholds) -> Array:
     a_rms = np.sqrt(np.bincount(idx, da, nw) / np.maximum(cnt, 1))
     still = (ok & (w_rms < th.gyro_std) & (np.linalg.norm(wm, axis=1) < th.gyro_mean) & (a_rms < th.accel_std)
              & (np.abs(np.linalg.norm(am, axis=1) - G0) < th.accel_g_tol))
+    # each window against the sample-weighted mean of the windows before it (only the initial run is used, so
+    # windows after the first failing one do not matter)
+    for x, tol in ((wm, th.gyro_drift), (am, th.accel_drift)):
+        tot = np.cumsum(x * cnt[:, None], axis=0)
+        n = np.cumsum(cnt)
+        before = np.empty_like(x)
+        before[0] = x[0]
+        before[1:] = tot[:-1] / np.maximum(n[:-1], 1.0)[:, None]
+        still &= np.linalg.norm(x - before, axis=1) < tol
     return still
 
 
