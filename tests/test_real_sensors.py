@@ -194,6 +194,26 @@ def test_rest_detector_sees_motion_the_window_scatter_hides(motion):
     assert r_loose is not None and r_loose.t_end == t[-1]
 
 
+def test_rest_detector_on_the_fixed_heading_circle_of_the_long_runs():
+    """The case that found the gap: level-static with the UAV circling at a fixed heading (``benchmarks/long_runs.py``,
+    ``level-static+fixed-heading``), consumer IMUs with turn-on biases.  The whole log used to be taken for rest
+    (the drift thresholds out of the way reproduce it); now there is none."""
+    import dataclasses
+
+    from relnav.sim import scenarios
+    from relnav.sim.noise import preset
+
+    base = scenarios.get("level-static")
+    sens = dataclasses.replace(base.sensors, uav_imu=preset("consumer", (0.005, -0.007, 0.007), (0.05, -0.05, 0.05)),
+                               target_imu=preset("consumer", (-0.009, 0.005, 0.009), (-0.05, 0.05, 0.05)))
+    sc = dataclasses.replace(base, duration=60.0, sensors=sens,
+                             uav=dataclasses.replace(base.uav, yaw_follows_velocity=False))
+    d = sc.simulate(0)
+    assert detect_rest(d.t, d.omega_B, d.a_B, d.omega_T, d.a_T) is None
+    old = detect_rest(d.t, d.omega_B, d.a_B, d.omega_T, d.a_T, RestThresholds(gyro_drift=1e3, accel_drift=1e3))
+    assert old is not None and old.t_end >= d.t[-1] - 1.0  # all but the last window(s)
+
+
 def test_rest_detector_drift_test_tolerates_a_noisy_imu():
     """A noisy IMU at rest (0.008 rad/s and 0.1 m/s^2 per axis and sample at 100 Hz: window means scatter by
     ~1.1e-3 rad/s per axis, a fifth of ``gyro_drift``) stays at rest for the whole log: the drift tolerance is at

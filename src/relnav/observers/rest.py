@@ -9,8 +9,8 @@ learn the biases.  The detector is deliberately simple and conservative (all thr
 IMU when the RMS deviation of its rates from their window mean is below ``gyro_std``, the mean rate below
 ``gyro_mean`` (larger than any plausible bias), the RMS deviation of the specific-force vector below
 ``accel_std`` and its mean norm within ``accel_g_tol`` of ``g``, and its mean rate and specific force within
-``gyro_drift`` and ``accel_drift`` (or 7 standard deviations of a window mean, if larger) of the means of the
-windows before it (a bias is constant: what changes slowly
+``gyro_drift`` and ``accel_drift`` of the means of the windows before it (raised, up to twice, to 5 times the RMS
+norm of the difference of two window means for a noisy IMU) (a bias is constant: what changes slowly
 across windows is motion the window's own scatter cannot show, e.g. a vehicle circling at a fixed heading, whose
 gyros read only their bias while its specific force turns).  The rest interval is the run of windows still for
 *both* IMUs from the first sample, minus the last window (motion may start inside it); it counts only if it lasts
@@ -102,16 +102,22 @@ def _still(t: Array, omega: Array, a: Array, th: RestThresholds) -> Array:
     still = (ok & (w_rms < th.gyro_std) & (np.linalg.norm(wm, axis=1) < th.gyro_mean) & (a_rms < th.accel_std)
              & (np.abs(np.linalg.norm(am, axis=1) - G0) < th.accel_g_tol))
     # each window against the sample-weighted mean of the windows before it (only the initial run is used, so
-    # windows after the first failing one do not matter); the tolerance is at least 7 standard deviations of the
-    # difference of two window means (5 x sqrt 2: a noisy IMU's own scatter must not end a rest)
-    for x, rms, tol in ((wm, w_rms, th.gyro_drift), (am, a_rms, th.accel_drift)):
-        tot = np.cumsum(x * cnt[:, None], axis=0)
+    # windows after the first failing one do not matter).  The tolerance is raised, up to twice its value, to 5x
+    # the RMS norm of the difference of two window means (~8.7 sigma per axis), the scatter taken from the earlier
+    # windows (from this one for the first): a noisy IMU's own scatter must not end a rest, nor a vibrating
+    # window widen its own test
+    for x, d2, tol in ((wm, dw, th.gyro_drift), (am, da, th.accel_drift)):
         n = np.cumsum(cnt)
+        tot = np.cumsum(x * cnt[:, None], axis=0)
+        sq = np.cumsum(np.bincount(idx, d2, nw))
         before = np.empty_like(x)
         before[0] = x[0]
         before[1:] = tot[:-1] / np.maximum(n[:-1], 1.0)[:, None]
-        noise = 5.0 * math.sqrt(2.0) * rms / np.sqrt(np.maximum(cnt, 1.0))
-        still &= np.linalg.norm(x - before, axis=1) < np.maximum(tol, noise)
+        var = np.empty(nw)
+        var[0] = sq[0] / max(cnt[0], 1.0)
+        var[1:] = sq[:-1] / np.maximum(n[:-1], 1.0)
+        noise = 5.0 * np.sqrt(2.0 * var / np.maximum(cnt, 1.0))
+        still &= np.linalg.norm(x - before, axis=1) < np.clip(noise, tol, 2.0 * tol)
     return still
 
 
