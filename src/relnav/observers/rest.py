@@ -9,10 +9,9 @@ learn the biases.  The detector is deliberately simple and conservative (all thr
 IMU when the RMS deviation of its rates from their window mean is below ``gyro_std``, the mean rate below
 ``gyro_mean`` (larger than any plausible bias), the RMS deviation of the specific-force vector below
 ``accel_std`` and its mean norm within ``accel_g_tol`` of ``g``, and its mean rate and specific force within
-``gyro_drift`` and ``accel_drift`` of the means of the windows before it (raised, up to twice, to 5 times the RMS
-norm of the difference of two window means for a noisy IMU) (a bias is constant: what changes slowly
-across windows is motion the window's own scatter cannot show, e.g. a vehicle circling at a fixed heading, whose
-gyros read only their bias while its specific force turns).  The rest interval is the run of windows still for
+``gyro_drift`` and ``accel_drift`` of the means of the windows before it, tolerances raised (up to twice) for a
+noisy IMU.  A bias is constant, so what changes slowly across windows is motion that the window's own scatter cannot
+show: e.g. a vehicle circling at a fixed heading, whose gyros read only their bias while its specific force turns.  The rest interval is the run of windows still for
 *both* IMUs from the first sample, minus the last window (motion may start inside it); it counts only if it lasts
 ``min_duration``.
 """
@@ -85,7 +84,7 @@ class RestStart:
 
 
 def _still(t: Array, omega: Array, a: Array, th: RestThresholds) -> Array:
-    """Per-window stillness of one IMU; returns the window index of every sample and the per-window flag."""
+    """Per-window stillness of one IMU (windows of ``th.window`` s from ``t[0]``): one flag per window."""
     idx = np.floor((t - t[0]) / th.window).astype(np.int64)
     nw = int(idx[-1]) + 1
     cnt = np.bincount(idx, minlength=nw).astype(float)
