@@ -10,10 +10,10 @@ IMU when the RMS deviation of its rates from their window mean is below ``gyro_s
 ``gyro_mean`` (larger than any plausible bias), the RMS deviation of the specific-force vector below
 ``accel_std`` and its mean norm within ``accel_g_tol`` of ``g``, and its mean rate and specific force within
 ``gyro_drift`` and ``accel_drift`` of the means of the windows before it, tolerances raised (up to twice) for a
-noisy IMU.  A bias is constant, so what changes slowly across windows is motion that the window's own scatter cannot
-show: e.g. a vehicle circling at a fixed heading, whose gyros read only their bias while its specific force turns.  The rest interval is the run of windows still for
-*both* IMUs from the first sample, minus the last window (motion may start inside it); it counts only if it lasts
-``min_duration``.
+noisy IMU.  A bias is constant, so what changes slowly across windows is motion that the window's own scatter
+cannot show: e.g. a vehicle circling at a fixed heading, whose gyros read only their bias while its specific force
+turns.  The rest interval is the run of windows still for *both* IMUs from the first sample, minus the last window
+(motion may start inside it); it counts only if it lasts ``min_duration``.
 """
 
 from __future__ import annotations
