@@ -5,6 +5,7 @@
     python benchmarks/vision_landing.py speed  [--trials 30] [--out docs/bench/vision_landing_speed.json]
     python benchmarks/vision_landing.py nees   [--trials 400] [--out docs/bench/vision_nees.json]
     python benchmarks/vision_landing.py timing [--trials 200] [--out docs/bench/vision_timing.json]
+    python benchmarks/vision_landing.py bound  [--trials 200] [--out docs/bench/vision_normal_bound.json]
 
 Set-up (the issue's target): 640x480 camera, f = 550 px, camera 10 cm off the body origin, tilted 10 deg;
 ``Pad.landing(1.0)``; the pad's normal within 20 deg of the line of sight, its centre within 15 deg of the
@@ -294,17 +295,49 @@ def run_timing(trials: int, seed: int) -> dict:
     return out
 
 
+def run_bound(trials: int, seed: int) -> dict:
+    """The first-order (Cramer-Rao, Gaussian corner noise) standard deviation of the normal from the centre marker
+    of ``Pad.landing`` alone (what OpenCV reads beyond ~7 m with a 1 m pad), as ``measure``'s ``normal_cov`` gives
+    it: exact projections plus ``sigma`` px of noise, ``sigma`` known, the set-up of ``range`` otherwise.  The p95
+    of a 2-D Gaussian error is 2.45 sigma per axis."""
+    cam = camera()
+    out: dict = {"trials": trials, "seed": seed, "rows": []}
+    cfg_of = {s: V.MeasureConfig(pixel_sigma=s, pixel_sigma_dof=float("inf")) for s in (0.1, 0.3)}
+    print("pad m | corner sigma px | range m | normal sigma p50 deg | 2.45 sigma (p95 of the error) deg | frames")
+    for size in (1.0, 2.0):
+        pad = V.Pad.landing(size)
+        ids = np.asarray(pad.ids)
+        for sigma, cfg in cfg_of.items():
+            for r in (5.0, 7.0, 10.0, 14.0, 20.0):
+                rng = np.random.default_rng(seed)
+                sd = []
+                for _ in range(trials):
+                    R, xi = random_pose(cam, rng, r)
+                    uv, vis = V.project(cam, pad, R, xi)
+                    keep = ((ids // 4) == 0) & vis
+                    _, eta = V.true_bearing_normal(cam, R, xi)
+                    m = V.measure(cam, pad, uv[keep] + rng.normal(scale=sigma, size=(int(keep.sum()), 2)),
+                                  ids[keep], eta, normal_prior_sigma=np.deg2rad(5.0), config=cfg)
+                    if m.normal_cov is not None:
+                        sd.append(float(np.degrees(np.sqrt(np.trace(m.normal_cov) / 2.0))))
+                med = float(np.median(sd)) if sd else float("nan")
+                out["rows"].append({"pad_m": size, "sigma_px": sigma, "range_m": r, "normal_sigma_deg_p50": med,
+                                    "frames": len(sd)})
+                print(f"  {size:g} | {sigma:g} | {r:g} | {med:.2f} | {2.45 * med:.2f} | {len(sd)}/{trials}")
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("what", choices=("range", "speed", "nees", "timing"))
+    ap.add_argument("what", choices=("range", "speed", "nees", "timing", "bound"))
     ap.add_argument("--trials", type=int, default=None)
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--size", type=float, default=1.0, help="Pad.landing size (m), range only")
     a = ap.parse_args()
     t0 = time.perf_counter()
-    default = {"range": 40, "speed": 30, "nees": 400, "timing": 200}[a.what]
-    fn = {"range": run_range, "speed": run_speed, "nees": run_nees, "timing": run_timing}[a.what]
+    default = {"range": 40, "speed": 30, "nees": 400, "timing": 200, "bound": 200}[a.what]
+    fn = {"range": run_range, "speed": run_speed, "nees": run_nees, "timing": run_timing, "bound": run_bound}[a.what]
     res = fn(a.trials or default, a.seed, a.size) if a.what == "range" else fn(a.trials or default, a.seed)
     res["wall_s"] = time.perf_counter() - t0
     res["command"] = (f"python benchmarks/vision_landing.py {a.what} --trials {a.trials or default} --seed {a.seed}"
