@@ -542,6 +542,31 @@ def test_unobservable_warning_and_mcap_output(tmp_path: Path) -> None:
     assert n == len(cols["t"])
 
 
+@pytest.mark.parametrize("heading", ["along_velocity", "held"])
+def test_range_bias_mode_warning(tmp_path: Path, heading: str) -> None:
+    """With bias estimation, ``relnav estimate`` warns where the range and the UAV accelerometer's bias are one mode
+    (a steady circle with the heading along the velocity: ``pe_pv_ab / pe_pv`` ~1e-12 over 30 s) and not where the
+    heading is held (0.066); without bias estimation there is nothing to warn about."""
+    pytest.importorskip("relnav.logs")
+    held = "\n[uav]\nyaw_follows_velocity = false\n" if heading == "held" else "\n"
+    (tmp_path / "s.toml").write_text('base = "level-static"\nname = "s"\nduration = 70.0' + held)
+    assert main(["simulate", "--scenario", str(tmp_path / "s.toml"), "-o", str(tmp_path / "in.csv")]) == 0
+    out = tmp_path / "o.parquet"
+    code, _, err = run("estimate", str(tmp_path / "in.csv"), "-o", str(out), "--observer", "coupled",
+                       "--gain", "estimate_bias=true", "--excitation", "5")
+    assert code == 0
+    from relnav.io import read_columns
+
+    flag = read_columns(out)["unobservable_range_bias"]
+    warned = "range (with the accelerometer biases estimated) cannot be estimated" in err
+    if heading == "held":
+        assert not warned and flag.max() == 0, err
+    else:
+        assert warned and flag[-1] == 1, err
+    code, _, err = run("estimate", str(tmp_path / "in.csv"), "-o", str(out), "--observer", "coupled")
+    assert code == 0 and "accelerometer biases" not in err
+
+
 def test_estimate_log_library_call(simulated: tuple[Path, Path], tmp_path: Path) -> None:
     from relnav.errors import InputError
     from relnav.io import read_log

@@ -231,6 +231,27 @@ def test_estimate_clock_on_synthetic_signals() -> None:
 # --------------------------------------------------------------------------- what cannot be estimated
 
 
+def test_range_bias_mode_spans() -> None:
+    """``range_bias_mode``: flagged where PE pv holds but ``pe_pv_ab`` is below RANGE_AB_RATIO_MIN of ``pe_pv``; not
+    where PE pv fails (the range warning covers it), not before a full window, not where ``pe_pv_ab`` is NaN."""
+    from relnav.excitation import RANGE_AB_RATIO_MIN
+    from relnav.logs.observability import range_bias_mode
+
+    t = np.arange(0, 100, 1.0)
+    pv = np.full(len(t), 0.3)
+    ab = np.where((t >= 40) & (t < 70), 0.1 * RANGE_AB_RATIO_MIN * 0.3, 0.05)
+    ab[(t >= 60) & (t < 65)] = np.nan
+    ok = np.where((t >= 45) & (t < 50), 0, 1)
+    cols = {"t": t, "exc_coverage": np.where(t < 30, 0.5, 1.0), "exc_pe_pv": pv, "exc_pe_pv_ab": ab,
+            "exc_pe_pv_ok": ok}
+    found, flag = range_bias_mode(cols, min_duration=5.0)
+    assert [(s.what, s.t0, s.t1) for s in found] == [("range_bias", 40.0, 45.0), ("range_bias", 50.0, 60.0),
+                                                     ("range_bias", 65.0, 70.0)]
+    assert flag.sum() == 5 + 10 + 5
+    line = warning_lines(found)[0]
+    assert line.startswith("warning: range (with the accelerometer biases estimated) cannot be estimated over")
+
+
 def test_unobservable_spans_and_warning() -> None:
     t = np.arange(0, 30, 0.1)
     cols = {"t": t, "exc_coverage": np.where(t < 2, 0.5, 1.0), "exc_pe_eta_ok": (t > 20).astype(int),

@@ -45,6 +45,8 @@ from relnav.lie import exp_so3, orthonormalize
 Array = NDArray[np.float64]
 
 __all__ = [
+    "RANGE_AB_RATIO_MIN",
+    "RANGE_AB_WINDOW",
     "YAW_INFO_MIN",
     "ExcitationThresholds",
     "ExcitationStatus",
@@ -57,6 +59,15 @@ _E3 = np.array([0.0, 0.0, 1.0])
 #: the windowed yaw information (``yaw_info``, ``yaw_info_ab``) above which the coupled observer's yaw counts as
 #: excited (the streaming observers' ``yaw_info_min``, ``relnav estimate``'s warnings)
 YAW_INFO_MIN = 0.05
+#: ``pe_pv_ab / pe_pv`` over ``RANGE_AB_WINDOW`` s below which the range and a constant UAV accelerometer bias count
+#: as one unobservable mode (``relnav estimate``'s warning with ``estimate_bias``).  A ratio, not a level: the
+#: level depends on how far the bearings turn.  Measured over 30 s: steady circles with the heading along the
+#: velocity <= 3e-12 (the exact mode); the same circles with the heading held 0.066; the BROAD pairs, whose bearings
+#: barely turn, 0.007-0.16 (from 30 s after both bodies move; medians 0.02 and 0.09)
+RANGE_AB_RATIO_MIN = 1e-3
+#: the window [s] of that test: over a few seconds a constant bias is nearly a quadratic in time, which position and
+#: velocity absorb in any motion (a held-heading circle: 1.2e-5 over 5 s, 0.039 over 30 s)
+RANGE_AB_WINDOW = 30.0
 _REORTHO_EVERY = 1000
 # |b|^2 below this (m^2/s^4, i.e. |b| < 1e-6 m/s^2) counts as b == 0: the normalised Assumption-1 margin is 0.
 _B2_ZERO = 1e-12

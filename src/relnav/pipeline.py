@@ -357,7 +357,9 @@ def estimate_log(source: str | Path | Log, output: str | Path | None = None, *, 
         truth: a truth file: compared at the output times (read and checked before anything is written).
         min_unobservable: a span of at least this many seconds where yaw (or range) is unobservable gives a
             warning line (in ``EstimateResult.warnings``; the CLI prints it); with the excitation group also the
-            columns ``unobservable_yaw``/``unobservable_range``.
+            columns ``unobservable_yaw``/``unobservable_range``.  With ``estimate_bias`` also where the range and
+            the UAV accelerometer's bias form one mode over 30 s (``unobservable_range_bias``;
+            relnav.logs.observability.range_bias_mode).
         check_observability: run that check also without the excitation group (a coarse, cheap evaluation of the
             margins: every 1 s on a 50 Hz decimation).
     """
@@ -453,6 +455,8 @@ def estimate_log(source: str | Path | Log, output: str | Path | None = None, *, 
         notes = _unobservable(probe, observer, min_unobservable, prm.estimate_bias)
     else:
         notes = ()
+    if prm.estimate_bias and len(t_out) > 1 and ("excitation" in groups or check_observability):
+        notes = notes + _range_bias_mode(log, t_out, R, tbl, min_unobservable, flag="excitation" in groups)
     terr = None
     if truth_data is not None:
         terr = truth_errors(truth_data, t_out, R, xi, v, where=str(truth))
@@ -477,6 +481,24 @@ def _unobservable(tbl: dict[str, Array], observer: str, min_duration: float,
     tbl.update(flags)
     lines = warning_lines(found, bias_mimics_yaw=observer == "coupled" and estimate_bias)
     return tuple(line.removeprefix("warning: ") for line in lines)
+
+
+def _range_bias_mode(log: Log, t: Array, R: Array, tbl: dict[str, Array], min_duration: float,
+                     flag: bool) -> tuple[str, ...]:
+    """With bias estimation: warning lines (and, with ``flag``, the column ``unobservable_range_bias``) where the
+    range and the UAV accelerometer's bias are one mode (relnav.logs.observability.range_bias_mode), from margins
+    over RANGE_AB_WINDOW s every 10 s."""
+    try:
+        from .logs.observability import range_bias_mode, warning_lines
+    except ModuleNotFoundError:
+        return ()
+    from .excitation import RANGE_AB_WINDOW
+
+    cols = excitation_columns(log, t, R, RANGE_AB_WINDOW, step=10.0)
+    found, bad = range_bias_mode({"t": tbl["t"], **cols}, min_duration)
+    if flag:
+        tbl["unobservable_range_bias"] = bad
+    return tuple(line.removeprefix("warning: ") for line in warning_lines(found))
 
 
 def _mask(m: Array | None, log: Log) -> Array:

@@ -5,8 +5,9 @@ From the excitation margins (:func:`relnav.excitation.margins`, columns ``exc_*`
 (``pe_eta_ok``) and, for the coupled observer, also when Assumption 1 holds (``assumption1_ok``) -- with bias
 estimation when the yaw Gramian with the platform accelerometer's bias as a nuisance is excited
 (``exc_yaw_info_ab >= relnav.excitation.YAW_INFO_MIN``), since such a bias can mimic the yaw; the
-**range** is observable from the bearings when PE pv holds (``pe_pv_ok``).  A span where a flag is false for
-at least ``min_duration`` s (default 5 s) is reported; evaluations before a full window has been seen
+**range** is observable from the bearings when PE pv holds (``pe_pv_ok``) -- with bias estimation not where the
+UAV's specific force is constant in its own frame, which :func:`range_bias_mode` finds over 30-s windows.  A span
+where a flag is false for at least ``min_duration`` s (default 5 s) is reported; evaluations before a full window has been seen
 (``coverage < 1``) do not count either way.
 """
 
@@ -23,7 +24,8 @@ DEFAULT_MIN_DURATION = 5.0
 
 @dataclass(frozen=True)
 class UnobservableSpan:
-    """``what`` ("yaw" or "range") was unobservable over ``[t0, t1]`` (s, the log's clock)."""
+    """``what`` ("yaw", "range" or "range_bias": the range against the UAV accelerometer's bias) was unobservable
+    over ``[t0, t1]`` (s, the log's clock)."""
 
     what: str
     t0: float
@@ -72,6 +74,25 @@ def unobservable(columns: dict[str, Array], observer: str = "cascade",
     return out, flags
 
 
+def range_bias_mode(columns: dict[str, Array], min_duration: float = DEFAULT_MIN_DURATION
+                    ) -> tuple[list[UnobservableSpan], Array]:
+    """Spans (``what="range_bias"``) and the per-row flag where the range and a constant UAV accelerometer bias form
+    one unobservable mode, for an observer that estimates the biases: PE pv holds but ``pe_pv_ab / pe_pv`` is below
+    :data:`relnav.excitation.RANGE_AB_RATIO_MIN`, from margins over :data:`relnav.excitation.RANGE_AB_WINDOW` s
+    (``t``, ``exc_pe_pv``, ``exc_pe_pv_ab``, ``exc_pe_pv_ok``, ``exc_coverage``)."""
+    from ..excitation import RANGE_AB_RATIO_MIN
+
+    t = np.asarray(columns["t"], float)
+    cov = np.asarray(columns.get("exc_coverage", np.ones(len(t))), float) >= 1.0 - 1e-9
+    pv = np.asarray(columns["exc_pe_pv"], float)
+    ab = np.nan_to_num(np.asarray(columns["exc_pe_pv_ab"], float), nan=np.inf)  # not evaluated: not flagged
+    ok = np.asarray(columns["exc_pe_pv_ok"]).astype(bool)
+    with np.errstate(invalid="ignore"):
+        bad = cov & ok & (ab < RANGE_AB_RATIO_MIN * pv)
+    flag = bad.astype(np.int64)
+    return [UnobservableSpan("range_bias", a, b) for a, b in spans(t, flag, min_duration)], flag
+
+
 def warning_lines(found: list[UnobservableSpan], bias_mimics_yaw: bool = False) -> list[str]:
     """One line per quantity, e.g. ``warning: yaw cannot be estimated over 2.0-60.0 s (58.0 s) ...``.
     ``bias_mimics_yaw``: the reason given for the yaw is that of :func:`unobservable` with ``estimate_bias``."""
@@ -82,13 +103,18 @@ def warning_lines(found: list[UnobservableSpan], bias_mimics_yaw: bool = False) 
            "specific force does not change in its own frame, so its accelerometer bias (estimate_bias) mimics "
            "the yaw; a platform that changes its acceleration or turns its heading against it reveals it",
            "range": "the bearings do not excite the range (PE pv fails: the UAV moves along the line of sight "
-                    "or hovers; opt in to use_range with a ranging source)"}
+                    "or hovers; opt in to use_range with a ranging source)",
+           "range_bias": "the UAV's specific force does not change in its own frame (e.g. a steady circle with the "
+                         "heading along the velocity), so a constant UAV accelerometer bias (estimate_bias) trades "
+                         "against the range and the data do not hold it; change that force in the UAV frame (e.g. hold "
+                         "the heading while circling) or opt in to use_range with a ranging source"}
     lines = []
-    for what in ("yaw", "range"):
+    for what in ("yaw", "range", "range_bias"):
         sp = [s for s in found if s.what == what]
         if not sp:
             continue
         total = sum(s.duration for s in sp)
         ranges = ", ".join(f"{s.t0:.1f}-{s.t1:.1f} s" for s in sp[:3]) + (", ..." if len(sp) > 3 else "")
-        lines.append(f"warning: {what} cannot be estimated over {ranges} ({total:.1f} s in all): {why[what]}")
+        subject = "range (with the accelerometer biases estimated)" if what == "range_bias" else what
+        lines.append(f"warning: {subject} cannot be estimated over {ranges} ({total:.1f} s in all): {why[what]}")
     return lines
