@@ -542,6 +542,25 @@ def test_unobservable_warning_and_mcap_output(tmp_path: Path) -> None:
     assert n == len(cols["t"])
 
 
+def test_range_scale_warning_on_a_constant_velocity_pass(tmp_path: Path) -> None:
+    """``relnav estimate`` says the range cannot be estimated on a straight pass at constant velocity although PE pv
+    holds (tests/test_range_scale.py), with the column ``unobservable_range_scale``."""
+    pytest.importorskip("relnav.logs")
+    (tmp_path / "s.toml").write_text('base = "paper-cascade"\nname = "pass"\nduration = 16.0\n[uav]\n'
+                                     'p0 = [-14.0, 3.0, -4.0]\nv0 = [2.0, 0.0, 0.0]\ncircle_radius = 0.0\n'
+                                     'circle_rate = 0.0\nyaw_follows_velocity = false\n')
+    assert main(["simulate", "--scenario", str(tmp_path / "s.toml"), "-o", str(tmp_path / "in.csv")]) == 0
+    out = tmp_path / "o.parquet"
+    code, _, err = run("estimate", str(tmp_path / "in.csv"), "-o", str(out), "--excitation", "5",
+                       "--min-unobservable", "3")
+    assert code == 0
+    assert "range cannot be estimated" in err and "the relative acceleration is too small" in err, err
+    from relnav.io import read_columns
+
+    cols = read_columns(out)
+    assert cols["unobservable_range_scale"].max() == 1 and "exc_pe_pv_v" in cols
+
+
 @pytest.mark.parametrize("heading", ["along_velocity", "held"])
 def test_range_bias_mode_warning(tmp_path: Path, heading: str) -> None:
     """With bias estimation, ``relnav estimate`` warns where the range and the UAV accelerometer's bias are one mode

@@ -380,6 +380,39 @@ def test_yaw_info_with_the_platform_accelerometer_bias_as_a_nuisance(target: str
         assert 0.0 < ab.min() and ab.max() < 0.05  # below the observers' YAW_INFO_MIN
 
 
+def _straight_pass(t: np.ndarray, accel: float = 0.0) -> dict[str, np.ndarray]:
+    """The UAV passing a still, level pad in a straight line at 2 m/s (plus ``accel`` m/s^2 along the pass), 4 m up
+    and 3 m to the side, holding its attitude."""
+    n = t.shape[0]
+    d = np.stack([-10.0 + 2.0 * t + 0.5 * accel * t**2, 3.0 * np.ones(n), -4.0 * np.ones(n)], axis=1)
+    y = d / np.linalg.norm(d, axis=1, keepdims=True)
+    eye = np.broadcast_to(np.eye(3), (n, 3, 3)).copy()
+    return dict(omega_B=np.zeros((n, 3)), omega_T=np.zeros((n, 3)), a_T=np.tile([0.0, 0.0, -G], (n, 1)), bearing=y,
+                R=eye)
+
+
+@pytest.mark.parametrize("uav", ["straight_pass", "circling", "circling_bobbing"])
+def test_pe_pv_is_not_enough_without_relative_acceleration(uav: str) -> None:
+    """On a straight pass at constant velocity the bearings turn and PE pv (the paper's Lemma 2 condition) holds over
+    the middle windows (measured up to 0.21), yet ``(l xi, l v)`` gives the same bearings: the position block's Schur
+    complement against the velocity, ``pe_pv_v``, is 0 (measured <= 3.1e-16, ratio to ``pe_pv`` <= 3.5e-14).  On the
+    circles, whose relative acceleration is known and not zero, the ratio is 0.014-0.055 (measured), well above
+    RANGE_V_RATIO_MIN."""
+    from relnav.excitation import RANGE_V_RATIO_MIN
+
+    t = np.arange(0.0, 20.0 + 1e-9, 0.01)
+    sc = _straight_pass(t) if uav == "straight_pass" else inputs(scenario(t, "level", uav))
+    m = margins(t, **sc, window=5.0, step=1.0, yaw_gramian=False)
+    ok = m.coverage >= 1.0
+    assert np.all(m.pe_pv_v[ok] <= m.pe_pv[ok] * (1.0 + 1e-9) + 1e-12)
+    ratio = m.pe_pv_v[ok] / m.pe_pv[ok]
+    if uav == "straight_pass":
+        assert m.pe_pv_ok[ok].any() and m.pe_pv[ok].max() > 0.1
+        assert np.all(m.pe_pv_v[ok] < 1e-12) and ratio.max() < 1e-9 * RANGE_V_RATIO_MIN
+    else:
+        assert ratio.min() > 10.0 * RANGE_V_RATIO_MIN
+
+
 @pytest.mark.parametrize("uav", ["circling", "circling_fixed_heading"])
 def test_range_with_accelerometer_bias_needs_the_force_to_turn_in_the_uav_frame(uav: str) -> None:
     """Over 30 s windows ``pe_pv_ab`` tells the two circles apart: with the heading along the velocity the relative

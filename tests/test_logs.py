@@ -231,6 +231,24 @@ def test_estimate_clock_on_synthetic_signals() -> None:
 # --------------------------------------------------------------------------- what cannot be estimated
 
 
+def test_range_scale_spans() -> None:
+    """With ``exc_pe_pv_v``: ``unobservable_range_scale`` where PE pv holds but ``pe_pv_v / pe_pv`` is below
+    RANGE_V_RATIO_MIN, a ``range_scale`` span and its own reason; without the column, no such flag."""
+    from relnav.excitation import RANGE_V_RATIO_MIN
+
+    t = np.arange(0, 30, 0.1)
+    ok = (t < 20).astype(int)
+    cols = {"t": t, "exc_coverage": np.ones(len(t)), "exc_pe_eta_ok": np.ones(len(t), int), "exc_pe_pv_ok": ok,
+            "exc_pe_pv": np.full(len(t), 0.2), "exc_pe_pv_v": np.where(t >= 10, 0.1 * RANGE_V_RATIO_MIN * 0.2, 0.01)}
+    found, flags = unobservable(cols, "cascade", min_duration=5.0)
+    assert [(s.what, round(s.t0, 1)) for s in found] == [("range", 20.0), ("range_scale", 10.0)]
+    assert flags["unobservable_range_scale"].sum() == np.sum((t >= 10) & (t < 20))
+    lines = warning_lines(found)
+    assert len(lines) == 2 and "relative acceleration is too small" in lines[1]
+    del cols["exc_pe_pv_v"]
+    assert "unobservable_range_scale" not in unobservable(cols, "cascade")[1]
+
+
 def test_range_bias_mode_spans() -> None:
     """``range_bias_mode``: flagged where PE pv holds but ``pe_pv_ab`` is below RANGE_AB_RATIO_MIN of ``pe_pv``; not
     where PE pv fails (the range warning covers it), not before a full window, not where ``pe_pv_ab`` is NaN."""

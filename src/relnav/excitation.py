@@ -46,6 +46,7 @@ Array = NDArray[np.float64]
 
 __all__ = [
     "RANGE_AB_RATIO_MIN",
+    "RANGE_V_RATIO_MIN",
     "RANGE_AB_WINDOW",
     "YAW_INFO_MIN",
     "ExcitationThresholds",
@@ -65,9 +66,16 @@ YAW_INFO_MIN = 0.05
 #: velocity <= 3e-12 (the exact mode); the same circles with the heading held 0.066; the BROAD pairs, whose bearings
 #: barely turn, 0.007-0.16 (from 30 s after both bodies move; medians 0.02 and 0.09)
 RANGE_AB_RATIO_MIN = 1e-3
-#: the window [s] of that test: over a few seconds a constant bias is nearly a quadratic in time, which position and
+#: the window [s] of the ``RANGE_AB_RATIO_MIN`` test: over a few seconds a constant bias is nearly a quadratic in
+#: time, which position and
 #: velocity absorb in any motion (a held-heading circle: 1.2e-5 over 5 s, 0.039 over 30 s)
 RANGE_AB_WINDOW = 30.0
+#: ``pe_pv_v / pe_pv`` below which the bearings, although they turn (PE pv), do not fix the range's scale: the
+#: relative acceleration is too small to tell the trajectory from a scaled copy (``status.observable.range_scale``,
+#: ``relnav estimate``'s warning).  Measured over 5 s windows: a straight pass at constant velocity <= 4e-14 (exactly
+#: unobservable); the built-in scenarios 0.024-0.31; the test scenarios' circles 0.014-0.055; the BROAD pairs
+#: 0.022-0.42 (5th-95th percentile)
+RANGE_V_RATIO_MIN = 1e-3
 _REORTHO_EVERY = 1000
 # |b|^2 below this (m^2/s^4, i.e. |b| < 1e-6 m/s^2) counts as b == 0: the normalised Assumption-1 margin is 0.
 _B2_ZERO = 1e-12
@@ -140,6 +148,13 @@ class ExcitationStatus:
             in metres of projected position signal per radian of yaw error that no relative position or
             velocity error can mimic over the window.  A diagnostic of actual (not sufficient-condition) yaw
             observability; no threshold.
+        pe_pv_v: the range's scale: the smallest eigenvalue of the Schur complement of the position block of the
+            windowed bearing Gramian of ``(xi, v)`` against the velocity, over the time weight (``pe_pv``'s scale,
+            never above it; NaN without bearings).  PE pv (the paper's Lemma 2 condition) does not see the velocity:
+            with no relative acceleration (a straight pass at constant velocity) the bearings turn, PE pv holds, and
+            yet the scaled trajectory ``(l xi, l v)`` gives the same bearings, so the range is not observable;
+            ``pe_pv_v`` is then 0.  The streaming observers' ``status.observable.range_scale`` and ``relnav
+            estimate``'s warning use ``pe_pv_v / pe_pv`` against :data:`RANGE_V_RATIO_MIN`.
         pe_pv_ab: the range's counterpart with the accelerometer bias, a diagnostic: the smallest eigenvalue of the
             Schur complement of the position block of the windowed bearing Gramian against the velocity and a
             constant UAV accelerometer bias ``b_aB`` (in B), over the time weight (so ``pe_pv_ab <= pe_pv``'s scale;
@@ -177,6 +192,7 @@ class ExcitationStatus:
     assumption1_ok: bool
     yaw_info_ab: float = float("nan")
     pe_pv_ab: float = float("nan")
+    pe_pv_v: float = float("nan")
 
     @property
     def covered(self) -> bool:
@@ -195,6 +211,7 @@ _SCALAR_FIELDS = (
     "yaw_info",
     "yaw_info_ab",
     "pe_pv_ab",
+    "pe_pv_v",
     "coverage",
 )
 _BOOL_FIELDS = ("pe_eta_ok", "pe_pv_ok", "assumption1_ok")
@@ -229,9 +246,10 @@ class ExcitationMargins:
     #: see :class:`ExcitationStatus` (all NaN when not given)
     yaw_info_ab: Array = field(default_factory=lambda: np.zeros(0))
     pe_pv_ab: Array = field(default_factory=lambda: np.zeros(0))
+    pe_pv_v: Array = field(default_factory=lambda: np.zeros(0))
 
     def __post_init__(self) -> None:
-        for name in ("yaw_info_ab", "pe_pv_ab"):
+        for name in ("yaw_info_ab", "pe_pv_ab", "pe_pv_v"):
             if len(getattr(self, name)) == 0:  # not given (built before the field existed): unknown
                 object.__setattr__(self, name, np.full(len(self.t), np.nan))
 
@@ -342,7 +360,7 @@ def _window_stats(
     out["pe_eta"], out["pe_eta_axis"] = _min_eig(M_eta, G_T_end)
 
     # eq. (PE pv)
-    out["pe_pv"], out["pe_pv_axis"], out["pe_pv_ab"] = nan, nan3, nan
+    out["pe_pv"], out["pe_pv_axis"], out["pe_pv_ab"], out["pe_pv_v"] = nan, nan3, nan, nan
     if y_b is not None:
         valid = np.isfinite(y_b).all(axis=1)
         wv = np.where(valid, w, 0.0)
@@ -353,7 +371,9 @@ def _window_stats(
             M_pv = np.eye(3) - np.einsum("k,ki,kj->ij", wv, yv, yv) / wv.sum()
             out["pe_pv"], out["pe_pv_axis"] = _min_eig(M_pv, G_B_end)
             if G_B is not None and yaw_gramian:
-                out["pe_pv_ab"] = _range_info_ab(tw, yv, wv, G_B)
+                out["pe_pv_v"], out["pe_pv_ab"] = _range_info(tw, yv, wv, G_B)
+            else:
+                out["pe_pv_v"] = _range_info(tw, yv, wv, None)[0]
 
     # Assumption 1 (eq. secondPEcondition) and the yaw Gramian (proof of Lemma lemma_pv_yaw_uo)
     for name in ("assumption1", "b0_norm", "b_rms", "b1_proj_rms", "mu_a1", "yaw_info", "yaw_info_ab"):
@@ -419,22 +439,27 @@ def _schur(W: Array, i: int) -> float:
     return float(np.sqrt(max(schur, 0.0)))
 
 
-def _range_info_ab(tw: Array, y: Array, wv: Array, G_B: Array) -> float:
-    """``pe_pv_ab``: with the anchored position error ``dX(s) = dX0 + tau dV0 - int (s - tau) G_B dtau b_aB``
-    seen through ``pi_y(s)``, the smallest eigenvalue of the Schur complement of the ``dX0`` block of
-    ``W = sum wv_k M_k^T pi_k M_k`` (``M_k = [I3, tau_k I3, -C_B,k]``) against ``(dV0, b_aB)``, over ``sum wv``.
-    Without nuisances this is ``pe_pv``; the complement is invariant to the nuisances' units."""
+def _range_info(tw: Array, y: Array, wv: Array, G_B: Array | None) -> tuple[float, float]:
+    """``(pe_pv_v, pe_pv_ab)``: with the anchored position error ``dX(s) = dX0 + tau dV0 - int (s - tau) G_B dtau
+    b_aB`` seen through ``pi_y(s)``, the smallest eigenvalue of the Schur complement of the ``dX0`` block of
+    ``W = sum wv_k M_k^T pi_k M_k`` (``M_k = [I3, tau_k I3, -C_B,k]``) against ``dV0``, and against ``(dV0, b_aB)``,
+    over ``sum wv`` (``pe_pv_ab`` NaN without ``G_B``).  Without nuisances this is ``pe_pv``; the complements are
+    invariant to the nuisances' units."""
     tau = tw - tw[0]
     n = tw.shape[0]
-    M = np.zeros((n, 3, 9))
+    M = np.zeros((n, 3, 9 if G_B is not None else 6))
     M[:, :, 0:3] = np.eye(3)
     M[:, :, 3:6] = tau[:, None, None] * np.eye(3)
-    if tau[-1] > 0.0:
+    if G_B is not None and tau[-1] > 0.0:
         M[:, :, 6:9] = -_double_integral(tau, G_B)
     Pi = np.eye(3) - y[:, :, None] * y[:, None, :]
     W = _gramian(M, Pi, wv)
-    S = W[:3, :3] - W[:3, 3:] @ np.linalg.pinv(W[3:, 3:], rcond=1e-10, hermitian=True) @ W[3:, :3]
-    return float(max(np.linalg.eigvalsh(0.5 * (S + S.T))[0], 0.0) / wv.sum())
+
+    def complement(k: int) -> float:
+        S = W[:3, :3] - W[:3, 3:k] @ np.linalg.pinv(W[3:k, 3:k], rcond=1e-10, hermitian=True) @ W[3:k, :3]
+        return float(max(np.linalg.eigvalsh(0.5 * (S + S.T))[0], 0.0) / wv.sum())
+
+    return complement(6), (complement(9) if G_B is not None else float("nan"))
 
 
 def _yaw_info(tw: Array, b: Array, Pi: Array, wv: Array, G_T: Array | None = None) -> tuple[float, float]:

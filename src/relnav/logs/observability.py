@@ -5,7 +5,8 @@ From the excitation margins (:func:`relnav.excitation.margins`, columns ``exc_*`
 (``pe_eta_ok``) and, for the coupled observer, also when Assumption 1 holds (``assumption1_ok``) -- with bias
 estimation when the yaw Gramian with the platform accelerometer's bias as a nuisance is excited
 (``exc_yaw_info_ab >= relnav.excitation.YAW_INFO_MIN``), since such a bias can mimic the yaw; the
-**range** is observable from the bearings when PE pv holds (``pe_pv_ok``) -- with bias estimation not where the
+**range** is observable from the bearings when PE pv holds (``pe_pv_ok``) and the relative acceleration fixes its
+scale (``exc_pe_pv_v / exc_pe_pv >= relnav.excitation.RANGE_V_RATIO_MIN``) -- with bias estimation not where the
 UAV's specific force is constant in its own frame, which :func:`range_bias_mode` finds over 30-s windows.  A span
 where a flag is false for at least ``min_duration`` s (default 5 s) is reported; evaluations before a full window has been seen
 (``coverage < 1``) do not count either way.
@@ -24,8 +25,8 @@ DEFAULT_MIN_DURATION = 5.0
 
 @dataclass(frozen=True)
 class UnobservableSpan:
-    """``what`` ("yaw", "range" or "range_bias": the range against the UAV accelerometer's bias) was unobservable
-    over ``[t0, t1]`` (s, the log's clock)."""
+    """``what`` ("yaw", "range", "range_scale": PE pv holds but not the range's scale, or "range_bias": the range
+    against the UAV accelerometer's bias) was unobservable over ``[t0, t1]`` (s, the log's clock)."""
 
     what: str
     t0: float
@@ -69,8 +70,18 @@ def unobservable(columns: dict[str, Array], observer: str = "cascade",
     yaw_ok = pe_eta | (a1 if observer == "coupled" else False)
     flags = {"unobservable_yaw": (cov & ~yaw_ok).astype(np.int64),
              "unobservable_range": (cov & ~pe_pv).astype(np.int64)}
+    if "exc_pe_pv_v" in columns:  # PE pv holds but the relative acceleration does not fix the range's scale
+        from ..excitation import RANGE_V_RATIO_MIN
+
+        pv = np.asarray(columns["exc_pe_pv"], float)
+        pv_v = np.nan_to_num(np.asarray(columns["exc_pe_pv_v"], float), nan=np.inf)  # not evaluated: not flagged
+        with np.errstate(invalid="ignore"):
+            flags["unobservable_range_scale"] = (cov & pe_pv & (pv_v < RANGE_V_RATIO_MIN * pv)).astype(np.int64)
     out = [UnobservableSpan("yaw", a, b) for a, b in spans(t, flags["unobservable_yaw"], min_duration)]
     out += [UnobservableSpan("range", a, b) for a, b in spans(t, flags["unobservable_range"], min_duration)]
+    if "unobservable_range_scale" in flags:
+        out += [UnobservableSpan("range_scale", a, b)
+                for a, b in spans(t, flags["unobservable_range_scale"], min_duration)]
     return out, flags
 
 
@@ -104,17 +115,22 @@ def warning_lines(found: list[UnobservableSpan], bias_mimics_yaw: bool = False) 
            "the yaw; a platform that changes its acceleration or turns its heading against it reveals it",
            "range": "the bearings do not excite the range (PE pv fails: the UAV moves along the line of sight "
                     "or hovers; opt in to use_range with a ranging source)",
+           "range_scale": "the bearings turn (PE pv holds) but the relative acceleration is too small to fix the "
+                          "range (e.g. a straight pass at constant velocity: the trajectory scaled about the pad gives "
+                          "the same bearings); accelerate or turn relative to the pad, or opt in to use_range with a "
+                          "ranging source",
            "range_bias": "the UAV's specific force does not change in its own frame (e.g. a steady circle with the "
                          "heading along the velocity), so a constant UAV accelerometer bias (estimate_bias) trades "
                          "against the range and the data do not hold it; change that force in the UAV frame (e.g. hold "
                          "the heading while circling) or opt in to use_range with a ranging source"}
     lines = []
-    for what in ("yaw", "range", "range_bias"):
+    for what in ("yaw", "range", "range_scale", "range_bias"):
         sp = [s for s in found if s.what == what]
         if not sp:
             continue
         total = sum(s.duration for s in sp)
         ranges = ", ".join(f"{s.t0:.1f}-{s.t1:.1f} s" for s in sp[:3]) + (", ..." if len(sp) > 3 else "")
-        subject = "range (with the accelerometer biases estimated)" if what == "range_bias" else what
+        subject = {"range_bias": "range (with the accelerometer biases estimated)",
+                   "range_scale": "range"}.get(what, what)
         lines.append(f"warning: {subject} cannot be estimated over {ranges} ({total:.1f} s in all): {why[what]}")
     return lines

@@ -115,12 +115,16 @@ class Observability:
     while): ``valid`` is about the uncertainty, this is about the information coming in.  ``gyro_bias``
     (``estimate_bias`` only): the excitation weights ``(c_yaw, c_tilt_null, c_yaw_null)`` in [0, 1] with which the
     gyro-bias combinations that only motion reveals are being adapted (:func:`.core.bias_excitation`;
-    docs/biases.md): 0 = not observable now, left at its estimate."""
+    docs/biases.md): 0 = not observable now, left at its estimate.  ``range_scale``: PE pv holds *and* the relative
+    acceleration fixes the range's scale (``pe_pv_v / pe_pv >= RANGE_V_RATIO_MIN``, :class:`ExcitationStatus`): PE
+    pv alone also holds on a straight pass at constant velocity, where the scaled trajectory gives the same
+    bearings and the range is not observable (docs/excitation.md)."""
 
     tilt: bool
     range: bool | None
     yaw: bool | None
     gyro_bias: tuple[float, float, float] | None = None
+    range_scale: bool | None = None
 
 
 def _time(t: Any, name: str = "t") -> float:
@@ -856,9 +860,12 @@ class StreamingObserver:
         gb = None
         if r is not None and self.params.estimate_bias:
             gb = tuple(float(c) for c in bias_excitation(np.asarray(r["w_exc"]), self.params))
-        rng_ok = yaw_ok = None
+        rng_ok = yaw_ok = scale_ok = None
         if exc is not None:
+            from ..excitation import RANGE_V_RATIO_MIN
+
             rng_ok = bool(exc.pe_pv_ok)
+            scale_ok = bool(rng_ok and exc.pe_pv_v >= RANGE_V_RATIO_MIN * exc.pe_pv)
             if self.params.coupled and self.params.estimate_bias:
                 # a platform accelerometer bias can mimic the yaw (a force constant in the platform's frame):
                 # Assumption 1 does not account for it, the Gramian with that bias as a nuisance does
@@ -887,7 +894,7 @@ class StreamingObserver:
             excitation=exc,
             n_vision_waited=self._n_waited,
             observable=Observability(tilt=bool(since_n <= self.valid_timeout), range=rng_ok, yaw=yaw_ok,
-                                     gyro_bias=gb),
+                                     gyro_bias=gb, range_scale=scale_ok),
             sigma_position=sig_p,
             sigma_tilt_deg=math.degrees(sig_t),
             recoveries=self._recoveries,
