@@ -554,7 +554,7 @@ def test_range_scale_warning_on_a_constant_velocity_pass(tmp_path: Path) -> None
     code, _, err = run("estimate", str(tmp_path / "in.csv"), "-o", str(out), "--excitation", "5",
                        "--min-unobservable", "3")
     assert code == 0
-    assert "range cannot be estimated" in err and "the relative acceleration is too small" in err, err
+    assert "range cannot be estimated" in err and "a straight pass at constant velocity" in err, err
     from relnav.io import read_columns
 
     cols = read_columns(out)

@@ -395,7 +395,8 @@ def _straight_pass(t: np.ndarray, accel: float = 0.0) -> dict[str, np.ndarray]:
 def test_pe_pv_is_not_enough_without_relative_acceleration(uav: str) -> None:
     """On a straight pass at constant velocity the bearings turn and PE pv (the paper's Lemma 2 condition) holds over
     the middle windows (measured up to 0.21), yet ``(l xi, l v)`` gives the same bearings: the position block's Schur
-    complement against the velocity, ``pe_pv_v``, is 0 (measured <= 3.1e-16, ratio to ``pe_pv`` <= 3.5e-14).  On the
+    complement against the velocity, ``pe_pv_v``, is 0 to rounding (measured <= 1.1e-15, ratio to ``pe_pv`` <= 1.1e-12
+    where ``pe_pv`` is smallest).  On the
     circles, whose relative acceleration is known and not zero, the ratio is 0.014-0.055 (measured), well above
     RANGE_V_RATIO_MIN."""
     from relnav.excitation import RANGE_V_RATIO_MIN
@@ -408,7 +409,7 @@ def test_pe_pv_is_not_enough_without_relative_acceleration(uav: str) -> None:
     ratio = m.pe_pv_v[ok] / m.pe_pv[ok]
     if uav == "straight_pass":
         assert m.pe_pv_ok[ok].any() and m.pe_pv[ok].max() > 0.1
-        assert np.all(m.pe_pv_v[ok] < 1e-12) and ratio.max() < 1e-9 * RANGE_V_RATIO_MIN
+        assert np.all(m.pe_pv_v[ok] < 1e-12) and ratio.max() < 1e-6 * RANGE_V_RATIO_MIN  # rounding: 1e-12
     else:
         assert ratio.min() > 10.0 * RANGE_V_RATIO_MIN
 

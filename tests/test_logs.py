@@ -240,11 +240,13 @@ def test_range_scale_spans() -> None:
     ok = (t < 20).astype(int)
     cols = {"t": t, "exc_coverage": np.ones(len(t)), "exc_pe_eta_ok": np.ones(len(t), int), "exc_pe_pv_ok": ok,
             "exc_pe_pv": np.full(len(t), 0.2), "exc_pe_pv_v": np.where(t >= 10, 0.1 * RANGE_V_RATIO_MIN * 0.2, 0.01)}
+    cols["exc_pe_pv_v"][(t >= 2) & (t < 4)] = np.nan  # not evaluated: not flagged
     found, flags = unobservable(cols, "cascade", min_duration=5.0)
     assert [(s.what, round(s.t0, 1)) for s in found] == [("range", 20.0), ("range_scale", 10.0)]
     assert flags["unobservable_range_scale"].sum() == np.sum((t >= 10) & (t < 20))
+    assert flags["unobservable_range_scale"][(t >= 2) & (t < 4)].max() == 0
     lines = warning_lines(found)
-    assert len(lines) == 2 and "relative acceleration is too small" in lines[1]
+    assert len(lines) == 2 and "as a straight pass at constant velocity would turn them" in lines[1]
     del cols["exc_pe_pv_v"]
     assert "unobservable_range_scale" not in unobservable(cols, "cascade")[1]
 
@@ -257,15 +259,15 @@ def test_range_bias_mode_spans() -> None:
 
     t = np.arange(0, 100, 1.0)
     pv = np.full(len(t), 0.3)
-    ab = np.where((t >= 40) & (t < 70), 0.1 * RANGE_AB_RATIO_MIN * 0.3, 0.05)
+    ab = np.where((t >= 25) & (t < 70), 0.1 * RANGE_AB_RATIO_MIN * 0.3, 0.05)  # low from 25 s, covered from 30 s
     ab[(t >= 60) & (t < 65)] = np.nan
     ok = np.where((t >= 45) & (t < 50), 0, 1)
     cols = {"t": t, "exc_coverage": np.where(t < 30, 0.5, 1.0), "exc_pe_pv": pv, "exc_pe_pv_ab": ab,
             "exc_pe_pv_ok": ok}
     found, flag = range_bias_mode(cols, min_duration=5.0)
-    assert [(s.what, s.t0, s.t1) for s in found] == [("range_bias", 40.0, 45.0), ("range_bias", 50.0, 60.0),
+    assert [(s.what, s.t0, s.t1) for s in found] == [("range_bias", 30.0, 45.0), ("range_bias", 50.0, 60.0),
                                                      ("range_bias", 65.0, 70.0)]
-    assert flag.sum() == 5 + 10 + 5
+    assert flag.sum() == 15 + 10 + 5
     line = warning_lines(found)[0]
     assert line.startswith("warning: range (with the accelerometer biases estimated) cannot be estimated over")
 

@@ -70,11 +70,10 @@ RANGE_AB_RATIO_MIN = 1e-3
 #: time, which position and
 #: velocity absorb in any motion (a held-heading circle: 1.2e-5 over 5 s, 0.039 over 30 s)
 RANGE_AB_WINDOW = 30.0
-#: ``pe_pv_v / pe_pv`` below which the bearings, although they turn (PE pv), do not fix the range's scale: the
-#: relative acceleration is too small to tell the trajectory from a scaled copy (``status.observable.range_scale``,
-#: ``relnav estimate``'s warning).  Measured over 5 s windows: a straight pass at constant velocity <= 4e-14 (exactly
-#: unobservable); the built-in scenarios 0.024-0.31; the test scenarios' circles 0.014-0.055; the BROAD pairs
-#: 0.022-0.42 (5th-95th percentile)
+#: ``pe_pv_v / pe_pv`` below which the bearings, although they turn (PE pv), do not fix the range: they are (nearly)
+#: those of a straight pass at constant velocity (``status.observable.range_scale``, ``relnav estimate``'s warning).
+#: Measured over 5 s windows: such a pass <= 1.1e-12 (0 to rounding); the built-in scenarios 0.024-0.31; the test
+#: scenarios' circles 0.014-0.055; the BROAD pairs 0.022-0.42 (5th-95th percentile)
 RANGE_V_RATIO_MIN = 1e-3
 _REORTHO_EVERY = 1000
 # |b|^2 below this (m^2/s^4, i.e. |b| < 1e-6 m/s^2) counts as b == 0: the normalised Assumption-1 margin is 0.
@@ -151,9 +150,9 @@ class ExcitationStatus:
         pe_pv_v: the range's scale: the smallest eigenvalue of the Schur complement of the position block of the
             windowed bearing Gramian of ``(xi, v)`` against the velocity, over the time weight (``pe_pv``'s scale,
             never above it; NaN without bearings).  PE pv (the paper's Lemma 2 condition) does not see the velocity:
-            with no relative acceleration (a straight pass at constant velocity) the bearings turn, PE pv holds, and
-            yet the scaled trajectory ``(l xi, l v)`` gives the same bearings, so the range is not observable;
-            ``pe_pv_v`` is then 0.  The streaming observers' ``status.observable.range_scale`` and ``relnav
+            where the bearings are those of a straight pass at constant velocity they turn and PE pv holds, yet an
+            error along that pass gives the same bearings, so the window carries no range information; ``pe_pv_v``
+            is then 0.  The streaming observers' ``status.observable.range_scale`` and ``relnav
             estimate``'s warning use ``pe_pv_v / pe_pv`` against :data:`RANGE_V_RATIO_MIN`.
         pe_pv_ab: the range's counterpart with the accelerometer bias, a diagnostic: the smallest eigenvalue of the
             Schur complement of the position block of the windowed bearing Gramian against the velocity and a
@@ -447,13 +446,24 @@ def _range_info(tw: Array, y: Array, wv: Array, G_B: Array | None) -> tuple[floa
     invariant to the nuisances' units."""
     tau = tw - tw[0]
     n = tw.shape[0]
-    M = np.zeros((n, 3, 9 if G_B is not None else 6))
-    M[:, :, 0:3] = np.eye(3)
-    M[:, :, 3:6] = tau[:, None, None] * np.eye(3)
-    if G_B is not None and tau[-1] > 0.0:
-        M[:, :, 6:9] = -_double_integral(tau, G_B)
-    Pi = np.eye(3) - y[:, :, None] * y[:, None, :]
-    W = _gramian(M, Pi, wv)
+    if G_B is None:  # M = [I, tau I]: the Schur complement from three 3x3 moments (the path without the Gramians)
+        wt = np.stack([wv, wv * tau, wv * tau * tau])
+        yy = np.swapaxes(wt[:, :, None] * y[None], 1, 2) @ y  # sum_k w_k tau_k^m y_k y_k^T, m = 0, 1, 2
+        s = wt.sum(axis=1)
+        A, B, C = (s[m] * np.eye(3) - yy[m] for m in range(3))
+        try:  # C = sum w tau^2 pi_y is positive definite unless every bearing is the same
+            S = A - B @ np.linalg.solve(C, B)
+        except np.linalg.LinAlgError:
+            S = A - B @ np.linalg.pinv(C, rcond=1e-10, hermitian=True) @ B
+        return float(max(np.linalg.eigvalsh(0.5 * (S + S.T))[0], 0.0) / s[0]), float("nan")
+    else:
+        M = np.zeros((n, 3, 9))
+        M[:, :, 0:3] = np.eye(3)
+        M[:, :, 3:6] = tau[:, None, None] * np.eye(3)
+        if tau[-1] > 0.0:
+            M[:, :, 6:9] = -_double_integral(tau, G_B)
+        Pi = np.eye(3) - y[:, :, None] * y[:, None, :]
+        W = _gramian(M, Pi, wv)
 
     def complement(k: int) -> float:
         S = W[:3, :3] - W[:3, 3:k] @ np.linalg.pinv(W[3:k, 3:k], rcond=1e-10, hermitian=True) @ W[3:k, :3]
@@ -511,7 +521,8 @@ def margins(
 ) -> ExcitationMargins:
     """Excitation margins (eqs. PE eta, PE pv, secondPEcondition) over a logged run.
 
-    ``yaw_gramian=False`` skips the windowed yaw Gramian (``yaw_info`` NaN), about 80 % of the cost.
+    ``yaw_gramian=False`` skips the windowed Gramians (``yaw_info``, ``yaw_info_ab``, ``pe_pv_ab`` NaN; ``pe_pv_v``
+    from 3x3 moments); measured at 200 Hz, 5 s windows: 37-51 % of the full evaluation's cost.
 
     Args:
         t: (N,) strictly increasing sample times [s].

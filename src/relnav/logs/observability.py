@@ -5,10 +5,10 @@ From the excitation margins (:func:`relnav.excitation.margins`, columns ``exc_*`
 (``pe_eta_ok``) and, for the coupled observer, also when Assumption 1 holds (``assumption1_ok``) -- with bias
 estimation when the yaw Gramian with the platform accelerometer's bias as a nuisance is excited
 (``exc_yaw_info_ab >= relnav.excitation.YAW_INFO_MIN``), since such a bias can mimic the yaw; the
-**range** is observable from the bearings when PE pv holds (``pe_pv_ok``) and the relative acceleration fixes its
-scale (``exc_pe_pv_v / exc_pe_pv >= relnav.excitation.RANGE_V_RATIO_MIN``) -- with bias estimation not where the
-UAV's specific force is constant in its own frame, which :func:`range_bias_mode` finds over 30-s windows.  A span
-where a flag is false for at least ``min_duration`` s (default 5 s) is reported; evaluations before a full window has been seen
+**range** is observable from the bearings when PE pv holds (``pe_pv_ok``) and the bearings are not those of a
+constant-velocity pass (``exc_pe_pv_v / exc_pe_pv >= relnav.excitation.RANGE_V_RATIO_MIN``) -- with bias
+estimation not where the UAV's specific force is constant in its own frame, which :func:`range_bias_mode` finds
+over 30-s windows.  A span where a flag is false for at least ``min_duration`` s (default 5 s) is reported; evaluations before a full window has been seen
 (``coverage < 1``) do not count either way.
 """
 
@@ -115,10 +115,10 @@ def warning_lines(found: list[UnobservableSpan], bias_mimics_yaw: bool = False) 
            "the yaw; a platform that changes its acceleration or turns its heading against it reveals it",
            "range": "the bearings do not excite the range (PE pv fails: the UAV moves along the line of sight "
                     "or hovers; opt in to use_range with a ranging source)",
-           "range_scale": "the bearings turn (PE pv holds) but the relative acceleration is too small to fix the "
-                          "range (e.g. a straight pass at constant velocity: the trajectory scaled about the pad gives "
-                          "the same bearings); accelerate or turn relative to the pad, or opt in to use_range with a "
-                          "ranging source",
+           "range_scale": "the bearings turn (PE pv holds) but as a straight pass at constant velocity would turn "
+                          "them (e.g. flying straight past the pad at constant speed), so an error along that pass "
+                          "gives the same bearings; accelerate across the line of sight (turn, weave), or opt in to "
+                          "use_range with a ranging source",
            "range_bias": "the UAV's specific force does not change in its own frame (e.g. a steady circle with the "
                          "heading along the velocity), so a constant UAV accelerometer bias (estimate_bias) trades "
                          "against the range and the data do not hold it; change that force in the UAV frame (e.g. hold "

@@ -115,10 +115,10 @@ class Observability:
     while): ``valid`` is about the uncertainty, this is about the information coming in.  ``gyro_bias``
     (``estimate_bias`` only): the excitation weights ``(c_yaw, c_tilt_null, c_yaw_null)`` in [0, 1] with which the
     gyro-bias combinations that only motion reveals are being adapted (:func:`.core.bias_excitation`;
-    docs/biases.md): 0 = not observable now, left at its estimate.  ``range_scale``: PE pv holds *and* the relative
-    acceleration fixes the range's scale (``pe_pv_v / pe_pv >= RANGE_V_RATIO_MIN``, :class:`ExcitationStatus`): PE
-    pv alone also holds on a straight pass at constant velocity, where the scaled trajectory gives the same
-    bearings and the range is not observable (docs/excitation.md)."""
+    docs/biases.md): 0 = not observable now, left at its estimate.  ``range_scale``: PE pv holds *and* the bearings
+    are not those of a straight pass at constant velocity (``pe_pv_v / pe_pv >= RANGE_V_RATIO_MIN``,
+    :class:`ExcitationStatus`): PE pv alone also holds on such a pass, where an error along it gives the same
+    bearings and the window carries no range information (docs/excitation.md)."""
 
     tilt: bool
     range: bool | None
@@ -865,7 +865,8 @@ class StreamingObserver:
             from ..excitation import RANGE_V_RATIO_MIN
 
             rng_ok = bool(exc.pe_pv_ok)
-            scale_ok = bool(rng_ok and exc.pe_pv_v >= RANGE_V_RATIO_MIN * exc.pe_pv)
+            # not evaluated (NaN) counts as not failed, as in relnav.logs.observability
+            scale_ok = bool(rng_ok and not (exc.pe_pv_v < RANGE_V_RATIO_MIN * exc.pe_pv))
             if self.params.coupled and self.params.estimate_bias:
                 # a platform accelerometer bias can mimic the yaw (a force constant in the platform's frame):
                 # Assumption 1 does not account for it, the Gramian with that bias as a nuisance does
