@@ -8,8 +8,8 @@ estimation when the yaw Gramian with the platform accelerometer's bias as a nuis
 **range** is observable from the bearings when PE pv holds (``pe_pv_ok``) and the bearings are not those of a
 constant-velocity pass (``exc_pe_pv_v / exc_pe_pv >= relnav.excitation.RANGE_V_RATIO_MIN``) -- with bias
 estimation not where the UAV's specific force is constant in its own frame, which :func:`range_bias_mode` finds
-over 30-s windows.  A span where a flag is false for at least ``min_duration`` s (default 5 s) is reported; evaluations before a full window has been seen
-(``coverage < 1``) do not count either way.
+over 30-s windows.  A span where a flag is false for at least ``min_duration`` s (default 5 s) is reported;
+evaluations before a full window has been seen (``coverage < 1``) do not count either way.
 """
 
 from __future__ import annotations
@@ -70,7 +70,7 @@ def unobservable(columns: dict[str, Array], observer: str = "cascade",
     yaw_ok = pe_eta | (a1 if observer == "coupled" else False)
     flags = {"unobservable_yaw": (cov & ~yaw_ok).astype(np.int64),
              "unobservable_range": (cov & ~pe_pv).astype(np.int64)}
-    if "exc_pe_pv_v" in columns:  # PE pv holds but the relative acceleration does not fix the range's scale
+    if "exc_pe_pv_v" in columns:  # PE pv holds, but the bearings are those of a constant-velocity pass
         from ..excitation import RANGE_V_RATIO_MIN
 
         pv = np.asarray(columns["exc_pe_pv"], float)
