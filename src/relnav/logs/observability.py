@@ -52,6 +52,18 @@ def spans(t: Array, bad: Array, min_duration: float = DEFAULT_MIN_DURATION) -> l
     return out
 
 
+def _pe_pv_but_ratio_fails(columns: dict[str, Array], name: str, ratio: float) -> Array:
+    """Per row: covered, PE pv holds, and ``exc_<name>`` is below ``ratio`` times ``exc_pe_pv`` (a complement of
+    the bearing Gramian that PE pv does not see; NaN = not evaluated, not flagged)."""
+    t = np.asarray(columns["t"], float)
+    cov = np.asarray(columns.get("exc_coverage", np.ones(len(t))), float) >= 1.0 - 1e-9
+    ok = np.asarray(columns["exc_pe_pv_ok"]).astype(bool)
+    pv = np.asarray(columns["exc_pe_pv"], float)
+    x = np.nan_to_num(np.asarray(columns[f"exc_{name}"], float), nan=np.inf)
+    with np.errstate(invalid="ignore"):
+        return cov & ok & (x < ratio * pv)
+
+
 def unobservable(columns: dict[str, Array], observer: str = "cascade",
                  min_duration: float = DEFAULT_MIN_DURATION,
                  estimate_bias: bool = False) -> tuple[list[UnobservableSpan], dict[str, Array]]:
@@ -73,10 +85,8 @@ def unobservable(columns: dict[str, Array], observer: str = "cascade",
     if "exc_pe_pv_v" in columns:  # PE pv holds, but the bearings are those of a constant-velocity pass
         from ..excitation import RANGE_V_RATIO_MIN
 
-        pv = np.asarray(columns["exc_pe_pv"], float)
-        pv_v = np.nan_to_num(np.asarray(columns["exc_pe_pv_v"], float), nan=np.inf)  # not evaluated: not flagged
-        with np.errstate(invalid="ignore"):
-            flags["unobservable_range_scale"] = (cov & pe_pv & (pv_v < RANGE_V_RATIO_MIN * pv)).astype(np.int64)
+        bad = _pe_pv_but_ratio_fails(columns, "pe_pv_v", RANGE_V_RATIO_MIN)
+        flags["unobservable_range_scale"] = bad.astype(np.int64)
     out = [UnobservableSpan("yaw", a, b) for a, b in spans(t, flags["unobservable_yaw"], min_duration)]
     out += [UnobservableSpan("range", a, b) for a, b in spans(t, flags["unobservable_range"], min_duration)]
     if "unobservable_range_scale" in flags:
@@ -93,15 +103,8 @@ def range_bias_mode(columns: dict[str, Array], min_duration: float = DEFAULT_MIN
     (``t``, ``exc_pe_pv``, ``exc_pe_pv_ab``, ``exc_pe_pv_ok``, ``exc_coverage``)."""
     from ..excitation import RANGE_AB_RATIO_MIN
 
-    t = np.asarray(columns["t"], float)
-    cov = np.asarray(columns.get("exc_coverage", np.ones(len(t))), float) >= 1.0 - 1e-9
-    pv = np.asarray(columns["exc_pe_pv"], float)
-    ab = np.nan_to_num(np.asarray(columns["exc_pe_pv_ab"], float), nan=np.inf)  # not evaluated: not flagged
-    ok = np.asarray(columns["exc_pe_pv_ok"]).astype(bool)
-    with np.errstate(invalid="ignore"):
-        bad = cov & ok & (ab < RANGE_AB_RATIO_MIN * pv)
-    flag = bad.astype(np.int64)
-    return [UnobservableSpan("range_bias", a, b) for a, b in spans(t, flag, min_duration)], flag
+    flag = _pe_pv_but_ratio_fails(columns, "pe_pv_ab", RANGE_AB_RATIO_MIN).astype(np.int64)
+    return [UnobservableSpan("range_bias", a, b) for a, b in spans(columns["t"], flag, min_duration)], flag
 
 
 def warning_lines(found: list[UnobservableSpan], bias_mimics_yaw: bool = False) -> list[str]:

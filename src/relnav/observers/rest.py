@@ -105,8 +105,8 @@ def _still(t: Array, omega: Array, a: Array, th: RestThresholds) -> Array:
     # the RMS norm of the difference of two window means (~8.7 sigma per axis), the scatter taken from the earlier
     # windows (from this one for the first): a noisy IMU's own scatter must not end a rest, nor a vibrating
     # window widen its own test
+    n = np.cumsum(cnt)  # samples in the windows up to each one
     for x, d2, tol in ((wm, dw, th.gyro_drift), (am, da, th.accel_drift)):
-        n = np.cumsum(cnt)
         tot = np.cumsum(x * cnt[:, None], axis=0)
         sq = np.cumsum(np.bincount(idx, d2, nw))
         before = np.empty_like(x)
