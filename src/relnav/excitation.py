@@ -445,7 +445,6 @@ def _range_info(tw: Array, y: Array, wv: Array, G_B: Array | None) -> tuple[floa
     over ``sum wv`` (``pe_pv_ab`` NaN without ``G_B``).  Without nuisances this is ``pe_pv``; the complements are
     invariant to the nuisances' units."""
     tau = tw - tw[0]
-    n = tw.shape[0]
     if G_B is None:  # M = [I, tau I]: the Schur complement from three 3x3 moments (the path without the Gramians)
         wt = np.stack([wv, wv * tau, wv * tau * tau])
         yy = np.swapaxes(wt[:, :, None] * y[None], 1, 2) @ y  # sum_k w_k tau_k^m y_k y_k^T, m = 0, 1, 2
@@ -457,7 +456,7 @@ def _range_info(tw: Array, y: Array, wv: Array, G_B: Array | None) -> tuple[floa
             S = A - B @ np.linalg.pinv(C, rcond=1e-10, hermitian=True) @ B
         return float(max(np.linalg.eigvalsh(0.5 * (S + S.T))[0], 0.0) / s[0]), float("nan")
     else:
-        M = np.zeros((n, 3, 9))
+        M = np.zeros((tw.shape[0], 3, 9))
         M[:, :, 0:3] = np.eye(3)
         M[:, :, 3:6] = tau[:, None, None] * np.eye(3)
         if tau[-1] > 0.0:
