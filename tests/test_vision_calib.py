@@ -140,3 +140,75 @@ def test_booleans_are_not_numbers_in_calibration_files(tmp_path):
                  "distortion_model: plumb_bob\ndistortion_coefficients: {rows: 1, cols: 5, data: [0, 0, 0, 0, 0]}\n")
     with pytest.raises(ConfigError, match="true/false"):
         V.Camera.from_file(p)
+
+
+def test_vins_mono_camera_file_with_its_mounting():
+    """camodocal PINHOLE (VINS-Mono): intrinsics and distortion by name, extrinsicRotation/Translation = R_BC, p_BC."""
+    c = V.Camera.from_file(DATA / "vins_mono_pinhole.yaml")
+    assert c.model == "pinhole" and c.size == (752, 480)
+    assert np.allclose(c.K, [[461.6, 0, 363.0], [0, 460.3, 248.1], [0, 0, 1]])
+    assert np.allclose(c.distortion, [-2.917e-01, 8.228e-02, 5.333e-05, -1.578e-04])
+    R_ic = np.array([[0.0148655429818, -0.999880929698, 0.00414029679422],
+                     [0.999557249008, 0.0149672133247, 0.025715529948],
+                     [-0.0257744366974, 0.00375618835797, 0.999660727178]])
+    assert np.allclose(c.R_BC, R_ic, atol=1e-8)  # "rotation from camera frame to imu frame": v_B = R v_C
+    assert np.allclose(c.p_BC, [-0.0216401454975, -0.064676986768, 0.00981073058949])
+
+
+def test_kannala_brandt_file_projects_as_camodocal_does():
+    """camodocal's equidistant model, written out independently: theta_d = theta + k2 theta^3 + ... + k5 theta^9,
+    u = mu theta_d cos(phi) + u0."""
+    c = V.Camera.from_file(DATA / "vins_fusion_cam0_kb.yaml")
+    assert c.model == "fisheye" and c.size == (640, 512)
+    k2, k3, k4, k5, mu, mv, u0, v0 = 1.2e-02, -3.1e-03, 4.5e-04, -2.0e-05, 285.1, 284.9, 319.5, 255.3
+    rng = np.random.default_rng(5)
+    X = np.column_stack([rng.uniform(-2, 2, 40), rng.uniform(-2, 2, 40), rng.uniform(0.3, 3, 40)])
+    th = np.arctan2(np.hypot(X[:, 0], X[:, 1]), X[:, 2])
+    phi = np.arctan2(X[:, 1], X[:, 0])
+    td = th + k2 * th**3 + k3 * th**5 + k4 * th**7 + k5 * th**9
+    ref = np.column_stack([mu * td * np.cos(phi) + u0, mv * td * np.sin(phi) + v0])
+    uv, front = c.project_camera_points(X)
+    assert front.all() and np.allclose(uv, ref, atol=1e-9)
+
+
+def test_vins_fusion_config_follows_its_camera_file():
+    """A VINS-Fusion configuration names the camera file (cam0_calib) and holds body_T_cam0 (camera -> IMU)."""
+    c = V.Camera.from_file(DATA / "vins_fusion.yaml")
+    alone = V.Camera.from_file(DATA / "vins_fusion_cam0_kb.yaml")
+    assert c.model == "fisheye" and np.array_equal(c.K, alone.K) and np.array_equal(c.distortion, alone.distortion)
+    assert np.allclose(c.R_BC, [[0, -1, 0], [1, 0, 0], [0, 0, 1]]) and np.allclose(c.p_BC, [0.05, -0.02, 0.01])
+    assert np.allclose(alone.R_BC, np.eye(3)) and np.allclose(alone.p_BC, 0)  # the camera file alone has none
+
+
+def test_opencv_interactive_calibration_and_undistorted_models(tmp_path):
+    """OpenCV's interactive-calibration output (cameraMatrix, dist_coeffs, cameraResolution); Kalibr's 'none'."""
+    p = tmp_path / "interactive.xml"
+    p.write_text('<?xml version="1.0"?>\n<opencv_storage>\n<cameraResolution>\n  800 600</cameraResolution>\n'
+                 '<cameraMatrix type_id="opencv-matrix"><rows>3</rows><cols>3</cols><dt>d</dt>'
+                 '<data>600. 0. 399.5 0. 601. 299.5 0. 0. 1.</data></cameraMatrix>\n'
+                 '<dist_coeffs type_id="opencv-matrix"><rows>1</rows><cols>5</cols><dt>d</dt>'
+                 '<data>-0.1 0.01 0. 0. 0.</data></dist_coeffs>\n</opencv_storage>\n')
+    c = V.Camera.from_file(p)
+    assert c.size == (800, 600) and c.K[1, 1] == 601.0 and np.allclose(c.distortion, [-0.1, 0.01, 0, 0, 0])
+    kal = tmp_path / "camchain.yaml"
+    kal.write_text("cam0: {camera_model: pinhole, intrinsics: [458.6, 457.3, 367.2, 248.4], resolution: [752, 480],\n"
+                   "  distortion_model: none, distortion_coeffs: []}\n")
+    k = V.Camera.from_file(kal)
+    assert k.model == "pinhole" and k.distortion is None and k.size == (752, 480)
+    kal.write_text("cam0: {camera_model: pinhole, intrinsics: [458.6, 457.3, 367.2, 248.4], resolution: [752, 480],\n"
+                   "  distortion_model: none, distortion_coeffs: [0.1, 0, 0, 0]}\n")
+    with pytest.raises(ConfigError, match="declares no distortion"):
+        V.Camera.from_file(kal)
+
+
+@pytest.mark.parametrize("text, match", [
+    ("%YAML:1.0\nmodel_type: MEI\nimage_width: 640\nimage_height: 480\n", "model_type 'MEI' is not supported"),
+    ("%YAML:1.0\nmodel_type: PINHOLE\nimage_width: 640\nimage_height: 480\n"
+     "projection_parameters:\n   fx: 500\n   fy: 500\n   cx: 320\n", "projection_parameters.cy"),
+    ('%YAML:1.0\ncam0_calib: "missing.yaml"\n', "not a file next to it")],
+    ids=["mei", "missing-cy", "missing-camera-file"])
+def test_bad_camodocal_files(tmp_path, text, match):
+    p = tmp_path / "cam.yaml"
+    p.write_text(text)
+    with pytest.raises(ConfigError, match=match):
+        V.Camera.from_file(p)

@@ -8,9 +8,15 @@ Formats (recognised from the content, not the extension):
   also the message as echoed (``width``, ``height``, ``K``/``k``, ``D``/``d``, ``distortion_model``).
 * **OpenCV** ``FileStorage`` YAML (``%YAML:1.0`` / ``%YAML 1.2`` header or ``!!opencv-matrix`` tags) or XML: ``camera_matrix`` (or ``cameraMatrix``, ``K``),
   ``distortion_coefficients`` (or ``dist_coeffs``, ``distCoeffs``, ``D``), ``image_width``/``image_height``
-  (or ``image_size``/``imageSize``), optional ``distortion_model`` (``fisheye``) or ``fisheye_model: 1``.
+  (or ``image_size``/``imageSize``/``cameraResolution``, as OpenCV's interactive calibration writes), optional
+  ``distortion_model`` (``fisheye``) or ``fisheye_model: 1``.
+* **camodocal / VINS-Mono / VINS-Fusion** ``%YAML:1.0`` camera files: ``model_type: PINHOLE`` (``distortion_parameters:
+  {k1, k2, p1, p2}``, ``projection_parameters: {fx, fy, cx, cy}``) or ``KANNALA_BRANDT`` (``projection_parameters:
+  {k2, k3, k4, k5, mu, mv, u0, v0}``: ``theta_d = theta + k2 theta^3 + ... + k5 theta^9``, i.e. OpenCV's fisheye
+  ``k1..k4``), ``image_width``, ``image_height``; the mounting from ``body_T_cam0`` (VINS-Fusion, camera -> IMU)
+  or ``extrinsicRotation``/``extrinsicTranslation`` (VINS-Mono, camera -> IMU) when the same file holds it.
 * **Kalibr** camchain YAML: ``cam0: {camera_model: pinhole, intrinsics: [fu, fv, pu, pv],
-  distortion_model: radtan | equidistant, distortion_coeffs, resolution: [w, h], T_cam_imu}``.
+  distortion_model: radtan | equidistant | none, distortion_coeffs, resolution: [w, h], T_cam_imu}``.
   ``T_cam_imu`` maps IMU-frame points to the camera frame (``p_C = R_cam_imu p_I + t_cam_imu``), so the
   mounting on the body (= the IMU frame) is ``R_BC = R_cam_imu^T``, ``p_BC = -R_cam_imu^T t_cam_imu``.
 """
@@ -34,7 +40,10 @@ except ImportError:  # pragma: no cover - only without relnav.errors
 __all__ = ["read_calibration"]
 
 _ROS_MODELS = {"plumb_bob": "pinhole", "rational_polynomial": "pinhole", "radtan": "pinhole",
-               "equidistant": "fisheye", "fisheye": "fisheye", "kannala_brandt": "fisheye"}
+               "equidistant": "fisheye", "fisheye": "fisheye", "kannala_brandt": "fisheye",
+               "none": "pinhole", "": "pinhole"}
+#: models that declare no distortion (Kalibr's ``none``; ROS writes an empty name for an undistorted camera)
+_NO_DISTORTION = ("none", "")
 
 
 def _err(path: Path, msg: str, where: str | None = None) -> ConfigError:
@@ -75,8 +84,13 @@ def _model(path: Path, name: Any, where: str) -> str:
     return _ROS_MODELS[key]
 
 
-def _dist(path: Path, values: Any, model: str, where: str) -> np.ndarray | None:
+def _dist(path: Path, values: Any, model: str, where: str, declared: Any = None) -> np.ndarray | None:
     d = _num(path, values if values is not None else [], None, where)
+    if declared is not None and str(declared).strip().lower() in _NO_DISTORTION:
+        if np.any(d):
+            raise _err(path, f"distortion model {declared!r} declares no distortion, but the coefficients are not zero",
+                       where)
+        return None
     if model == "fisheye":
         if d.size not in (0, 4):
             raise _err(path, f"an equidistant (fisheye) model has 4 coefficients, got {d.size}", where)
@@ -97,8 +111,9 @@ def _ros(path: Path, y: dict) -> dict[str, Any]:
         K = _num(path, kk, 9, "K").reshape(3, 3)
         dvals = y.get("D", y.get("d"))
         size = _size(path, y.get("width"), y.get("height"), "width/height")
-    model = _model(path, y.get("distortion_model", "plumb_bob"), "distortion_model")
-    return {"K": K, "distortion": _dist(path, dvals, model, "distortion_coefficients"), "size": size,
+    name = y.get("distortion_model", "plumb_bob")
+    model = _model(path, name, "distortion_model")
+    return {"K": K, "distortion": _dist(path, dvals, model, "distortion_coefficients", name), "size": size,
             "model": model}
 
 
@@ -116,27 +131,33 @@ def _kalibr(path: Path, y: dict, camera: str | int | None) -> dict[str, Any]:
         raise _err(path, f"{key}: camera_model {cm!r} is not supported (pinhole only)", f"{key}.camera_model")
     fu, fv, pu, pv = _num(path, c.get("intrinsics"), 4, f"{key}.intrinsics")
     K = np.array([[fu, 0.0, pu], [0.0, fv, pv], [0.0, 0.0, 1.0]])
-    model = _model(path, c.get("distortion_model", "radtan"), f"{key}.distortion_model")
+    name = c.get("distortion_model", "radtan")
+    model = _model(path, name, f"{key}.distortion_model")
     res = c.get("resolution")
     if not isinstance(res, (list, tuple)) or len(res) != 2:
         raise _err(path, "resolution must be [width, height]", f"{key}.resolution")
     out: dict[str, Any] = {"K": K, "distortion": _dist(path, c.get("distortion_coeffs"), model,
-                                                      f"{key}.distortion_coeffs"),
+                                                      f"{key}.distortion_coeffs", name),
                            "size": _size(path, res[0], res[1], f"{key}.resolution"), "model": model}
     if "T_cam_imu" in c:
         T = _num(path, c["T_cam_imu"], 16, f"{key}.T_cam_imu").reshape(4, 4)
-        R_ci, t_ci = T[:3, :3], T[:3, 3]
-        if not np.allclose(T[3], [0, 0, 0, 1]) or not np.allclose(R_ci.T @ R_ci, np.eye(3), atol=1e-6) \
-                or np.linalg.det(R_ci) < 0:
-            raise _err(path, "T_cam_imu must be a rigid transform [[R, t], [0, 0, 0, 1]]", f"{key}.T_cam_imu")
-        U, _, Vt = np.linalg.svd(R_ci)  # re-orthonormalise the printed digits
-        R_ci = U @ Vt
+        R_ci, t_ci = _rigid(path, T[:3, :3], T[:3, 3], T[3], f"{key}.T_cam_imu")
         out["R_BC"] = R_ci.T
         out["p_BC"] = -R_ci.T @ t_ci
     return out
 
 
-def _filestorage(path: Path) -> dict[str, Any]:
+def _rigid(path: Path, R: np.ndarray, t: np.ndarray, last_row: np.ndarray | None,
+           where: str) -> tuple[np.ndarray, np.ndarray]:
+    """``(R, t)`` of a printed rigid transform, ``R`` re-orthonormalised (the file's digits are rounded)."""
+    if (last_row is not None and not np.allclose(last_row, [0, 0, 0, 1])) \
+            or not np.allclose(R.T @ R, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
+        raise _err(path, "must be a rigid transform [[R, t], [0, 0, 0, 1]]", where)
+    U, _, Vt = np.linalg.svd(R)
+    return U @ Vt, t
+
+
+def _filestorage(path: Path, camera: str | int | None = None, depth: int = 0) -> dict[str, Any]:
     cv = cv2()
     # OpenCV raises cv2.error, or a SystemError from its bindings, on a malformed file or matrix node (e.g. fewer
     # data values than rows x cols, or a non-numeric one)
@@ -145,7 +166,7 @@ def _filestorage(path: Path) -> dict[str, Any]:
     except (cv.error, SystemError) as exc:
         raise _err(path, f"OpenCV cannot parse it: {_cv_message(exc)}") from None
     try:
-        return _filestorage_nodes(path, fs)
+        return _filestorage_nodes(path, fs, camera, depth)
     except (cv.error, SystemError) as exc:
         raise _err(path, f"OpenCV cannot read a value: {_cv_message(exc)}") from None
     finally:
@@ -161,7 +182,7 @@ def _cv_message(exc: BaseException) -> str:
     return (m.group(1) if m else text) or "malformed file"
 
 
-def _filestorage_nodes(path: Path, fs: Any) -> dict[str, Any]:
+def _filestorage_nodes(path: Path, fs: Any, camera: str | int | None = None, depth: int = 0) -> dict[str, Any]:
     """The calibration fields of an open ``cv2.FileStorage``."""
     if not fs.isOpened():
         raise _err(path, "OpenCV cannot open it")
@@ -173,6 +194,23 @@ def _filestorage_nodes(path: Path, fs: Any) -> dict[str, Any]:
                 return nd
         return None
 
+    mt = node("model_type")
+    if mt is not None and mt.isString():
+        return _camodocal(path, node, mt.string(), 0)
+    try:
+        index = 0 if camera is None else int(str(camera).removeprefix("cam"))
+    except ValueError:
+        raise _err(path, f"camera must be an index or 'cam<i>', got {camera!r}", "camera") from None
+    ref = node(f"cam{index}_calib")
+    if ref is not None and ref.isString() and depth == 0:
+        # a VINS-Fusion configuration: the intrinsics in the camera file it names, the mounting here
+        target = path.parent / ref.string()
+        if not target.is_file():
+            raise _err(path, f"cam{index}_calib names {ref.string()!r}, which is not a file next to it",
+                       f"cam{index}_calib")
+        out = _filestorage(target, None, depth + 1)
+        out.update(_vins_mounting(path, node, index))
+        return out
     k = node("camera_matrix", "cameraMatrix", "K", "intrinsic_matrix")
     if k is None or not k.isMap() and k.mat() is None:
         raise _err(path, "no camera_matrix", "camera_matrix")
@@ -190,7 +228,7 @@ def _filestorage_nodes(path: Path, fs: Any) -> dict[str, Any]:
     if w is not None and h is not None:
         size = _size(path, w.real(), h.real(), "image_width/image_height")
     else:
-        sz = node("image_size", "imageSize")
+        sz = node("image_size", "imageSize", "cameraResolution")
         if sz is None:
             raise _err(path, "no image size (image_width/image_height or image_size)", "image_width")
         s = sz.mat() if sz.isSeq() is False else np.array([sz.at(i).real() for i in range(sz.size())])
@@ -198,6 +236,61 @@ def _filestorage_nodes(path: Path, fs: Any) -> dict[str, Any]:
         size = _size(path, s[0], s[1], "image_size")
     return {"K": K, "distortion": _dist(path, dvals, model, "distortion_coefficients"), "size": size,
             "model": model}
+
+
+#: camodocal's parameter names per model: (intrinsic names fx fy cx cy, distortion names in OpenCV's order)
+_CAMODOCAL = {"PINHOLE": ("pinhole", ("fx", "fy", "cx", "cy"), ("k1", "k2", "p1", "p2")),
+              "KANNALA_BRANDT": ("fisheye", ("mu", "mv", "u0", "v0"), ("k2", "k3", "k4", "k5"))}
+
+
+def _camodocal(path: Path, node: Any, model_type: str, index: int) -> dict[str, Any]:
+    """A camodocal (VINS-Mono / VINS-Fusion) camera file, already open as ``FileStorage`` nodes."""
+    key = model_type.strip().upper()
+    if key not in _CAMODOCAL:
+        raise _err(path, f"model_type {model_type!r} is not supported (use one of {sorted(_CAMODOCAL)})", "model_type")
+    model, fnames, dnames = _CAMODOCAL[key]
+    proj = node("projection_parameters")
+    # PINHOLE keeps its distortion in its own map; KANNALA_BRANDT in projection_parameters
+    dmap = node("distortion_parameters") if key == "PINHOLE" else proj
+
+    def values(m: Any, names: tuple[str, ...], where: str) -> np.ndarray:
+        if m is None or not m.isMap():
+            raise _err(path, f"no {where} map", where)
+        out = []
+        for n in names:
+            v = m.getNode(n)
+            if v.empty() or not v.isReal() and not v.isInt():
+                raise _err(path, f"{where}.{n} must be a number", f"{where}.{n}")
+            out.append(v.real())
+        return _num(path, out, len(names), where)
+
+    fx, fy, cx, cy = values(proj, fnames, "projection_parameters")
+    d = values(dmap, dnames, "distortion_parameters" if key == "PINHOLE" else "projection_parameters")
+    w, h = node("image_width"), node("image_height")
+    if w is None or h is None:
+        raise _err(path, "no image_width/image_height", "image_width")
+    out: dict[str, Any] = {"K": np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]]),
+                           "distortion": _dist(path, d, model, "distortion_parameters"),
+                           "size": _size(path, w.real(), h.real(), "image_width/image_height"), "model": model}
+    out.update(_vins_mounting(path, node, index))
+    return out
+
+
+def _vins_mounting(path: Path, node: Any, index: int) -> dict[str, Any]:
+    """``R_BC``, ``p_BC`` from VINS-Fusion's ``body_T_cam<i>`` or VINS-Mono's ``extrinsicRotation`` /
+    ``extrinsicTranslation``: both are the camera -> IMU transform (``p_I = R p_C + t``), i.e. ``R_BC``, ``p_BC``."""
+    name = f"body_T_cam{index}"
+    T = node(name)
+    if T is not None and T.mat() is not None:
+        M = _num(path, T.mat(), 16, name).reshape(4, 4)
+        R, t = _rigid(path, M[:3, :3], M[:3, 3], M[3], name)
+        return {"R_BC": R, "p_BC": t}
+    Rn, tn = node("extrinsicRotation"), node("extrinsicTranslation")
+    if Rn is not None and tn is not None and Rn.mat() is not None and tn.mat() is not None:
+        R, t = _rigid(path, _num(path, Rn.mat(), 9, "extrinsicRotation").reshape(3, 3),
+                      _num(path, tn.mat(), 3, "extrinsicTranslation"), None, "extrinsicRotation")
+        return {"R_BC": R, "p_BC": t}
+    return {}
 
 
 def read_calibration(path: str | os.PathLike, *, camera: str | int | None = None) -> dict[str, Any]:
@@ -216,7 +309,7 @@ def read_calibration(path: str | os.PathLike, *, camera: str | int | None = None
     head = text.lstrip()[:64]
     if head.startswith("%YAML") or head.startswith("<?xml") or head.startswith("<opencv_storage") \
             or "!!opencv-matrix" in text:
-        return _filestorage(p)
+        return _filestorage(p, camera)
     try:
         import yaml  # noqa: PLC0415 - PyYAML, part of the [vision] extra
     except ImportError as exc:  # pragma: no cover - depends on the environment
@@ -237,4 +330,5 @@ def read_calibration(path: str | os.PathLike, *, camera: str | int | None = None
             return _kalibr(p, y, camera)
     except (AttributeError, TypeError, KeyError) as exc:
         raise _err(p, f"malformed calibration ({type(exc).__name__}: {exc})") from exc
-    raise _err(p, "unknown calibration format (expected ROS camera_info, OpenCV FileStorage or Kalibr camchain)")
+    raise _err(p, "unknown calibration format (expected ROS camera_info, OpenCV FileStorage, camodocal/VINS or "
+                  "Kalibr camchain)")

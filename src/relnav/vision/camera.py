@@ -101,11 +101,13 @@ class Camera:
     @classmethod
     def from_file(cls, path: str | Any, *, camera: str | int | None = None, **kw: Any) -> "Camera":
         """Read a calibration file: ROS ``camera_info`` YAML, OpenCV ``FileStorage`` YAML/XML (as written
-        by OpenCV's calibration tools) or a Kalibr camchain YAML (pinhole-radtan / pinhole-equidistant).
+        by OpenCV's calibration tools), a camodocal / VINS-Mono / VINS-Fusion camera file or configuration
+        (``PINHOLE``, ``KANNALA_BRANDT``) or a Kalibr camchain YAML (pinhole-radtan / -equidistant / -none).
 
         ``camera`` picks the camera of a multi-camera camchain (``"cam1"`` or ``1``; default the first).
         With a camchain's ``T_cam_imu`` the mounting is ``R_BC = R_cam_imu^T``, ``p_BC = -R_cam_imu^T
-        t_cam_imu`` (the IMU frame is the body frame B). ``kw`` (``R_BC``, ``p_BC``...) override what the
+        t_cam_imu`` (the IMU frame is the body frame B); with VINS' ``body_T_cam0`` or ``extrinsicRotation`` /
+        ``extrinsicTranslation`` (camera -> IMU) they are ``R_BC``, ``p_BC`` as written. ``kw`` (``R_BC``, ``p_BC``...) override what the
         file gives. Unreadable files, unknown formats or models and inconsistent values raise
         :class:`relnav.errors.ConfigError` naming the file and the field.
         """
