@@ -35,6 +35,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ._util import InputError, angle_between, cv2, relative_pose_at, unit
+from ._pose_nb import pixel_information, refine_pose
 from .camera import Camera
 from .pad import Pad
 
@@ -96,7 +97,8 @@ class MeasureConfig:
     ransac_threshold_px:
         A marker is an inlier of a pose when its corners' RMS reprojection error is at most this (px).
     refine:
-        Refine each IPPE branch by Levenberg-Marquardt (:func:`cv2.solvePnPRefineLM`).
+        Refine each IPPE branch by Levenberg-Marquardt (the cost of :func:`cv2.solvePnPRefineLM`, compiled:
+        :mod:`relnav.vision._pose_nb`).
     bearing_from:
         ``"pose"`` (default): the bearing of the chosen branch's pose whenever a pose is computed
         (``n >= 4``, not collinear), the maximum-likelihood ray, consistent with its covariance (the two
@@ -406,6 +408,11 @@ def _residuals(cam: Camera, R_CT: np.ndarray, t: np.ndarray, X: np.ndarray, uv: 
     return sq
 
 
+#: the pose refinement's stopping rule: at most this many LM iterations, or a step below this (rad, and m relative
+#: to |t|); OpenCV's solvePnPRefineLM ran to 50 / 1e-14 here, and the refined poses agree to ~1e-12
+LM_MAX_ITERATIONS, LM_TOLERANCE = 50, 1e-12
+
+
 def _ippe(cam: Camera, X: np.ndarray, uv: np.ndarray, xy: np.ndarray, refine: bool,
           notes: list[str]) -> list[_Branch]:
     """Both IPPE branches of the planar pose (each refined by LM on the normalised points)."""
@@ -420,7 +427,6 @@ def _ippe(cam: Camera, X: np.ndarray, uv: np.ndarray, xy: np.ndarray, refine: bo
         notes.append(f"opencv solvePnPGeneric: {str(exc).strip().splitlines()[-1]}")
         return []
     out: list[_Branch] = []
-    crit = (cv.TERM_CRITERIA_COUNT | cv.TERM_CRITERIA_EPS, 50, 1e-14)
     starts = [(np.asarray(rvecs[k], dtype=np.float64).reshape(3, 1), np.asarray(tvecs[k], dtype=np.float64).reshape(3, 1))
               for k in range(int(n))]
     starts = [(r, t) for r, t in starts if np.all(np.isfinite(r)) and np.all(np.isfinite(t))]
@@ -432,15 +438,10 @@ def _ippe(cam: Camera, X: np.ndarray, uv: np.ndarray, xy: np.ndarray, refine: bo
             notes.append("IPPE returned no finite pose; used the homography decomposition")
             starts = [_pose_from_homography(H, X[:, :2])]
     for rvec, tvec in starts:
-        if refine:
-            try:
-                r2, t2 = cv.solvePnPRefineLM(obj, img, K, dist, rvec.copy(), tvec.copy(), criteria=crit)
-                if np.all(np.isfinite(r2)) and np.all(np.isfinite(t2)):
-                    rvec, tvec = r2.reshape(3, 1), t2.reshape(3, 1)
-            except cv.error as exc:
-                notes.append(f"opencv solvePnPRefineLM: {str(exc).strip().splitlines()[-1]}")
         R_CT, _ = cv.Rodrigues(rvec)
         t = tvec.ravel()
+        if refine:  # the compiled LM (the cost of solvePnPRefineLM with K = I); it keeps a finite start finite
+            R_CT, t, _ = refine_pose(obj.reshape(-1, 3), img.reshape(-1, 2), R_CT, t, LM_MAX_ITERATIONS, LM_TOLERANCE)
         sq = _residuals(cam, R_CT, t, X, uv)
         rss = float(np.sum(sq))
         err = float(np.sqrt(rss / len(X)))
@@ -534,17 +535,24 @@ def _softmax(logw: np.ndarray) -> np.ndarray:
 def _pose_cov(cam: Camera, R_CT: np.ndarray, t: np.ndarray, X: np.ndarray, sigma: float) -> np.ndarray | None:
     """``sigma^2 (J^T J)^-1`` (6x6) of ``(delta, delta_t)``: the pad pose perturbed as
     ``X_C = exp(delta^) R_CT X + t + delta_t`` (rotation in C, rad; translation in C, m)."""
-    RX = X @ R_CT.T
-    _, front, Jp = cam.project_jacobian(RX + t)
-    if Jp is None or not np.all(front) or not np.all(np.isfinite(Jp)):
-        return None
-    n = len(X)
-    H = np.zeros((n, 3, 3))  # -hat(RX): d X_C / d delta
-    H[:, 0, 1], H[:, 0, 2] = RX[:, 2], -RX[:, 1]
-    H[:, 1, 0], H[:, 1, 2] = -RX[:, 2], RX[:, 0]
-    H[:, 2, 0], H[:, 2, 1] = RX[:, 1], -RX[:, 0]
-    J = np.concatenate([Jp @ H, Jp], axis=2).reshape(2 * n, 6)
-    A = J.T @ J
+    if cam.distortion is None and cam.model == "pinhole":  # compiled, without the (N, 2, 6) Jacobian
+        K = cam.K
+        A = pixel_information(np.ascontiguousarray(X, dtype=np.float64), R_CT, np.ascontiguousarray(t, dtype=np.float64),
+                              float(K[0, 0]), float(K[0, 1]), float(K[1, 1]))
+        if not np.all(np.isfinite(A)):
+            return None
+    else:
+        RX = X @ R_CT.T
+        _, front, Jp = cam.project_jacobian(RX + t)
+        if Jp is None or not np.all(front) or not np.all(np.isfinite(Jp)):
+            return None
+        n = len(X)
+        H = np.zeros((n, 3, 3))  # -hat(RX): d X_C / d delta
+        H[:, 0, 1], H[:, 0, 2] = RX[:, 2], -RX[:, 1]
+        H[:, 1, 0], H[:, 1, 2] = -RX[:, 2], RX[:, 0]
+        H[:, 2, 0], H[:, 2, 1] = RX[:, 1], -RX[:, 0]
+        J = np.concatenate([Jp @ H, Jp], axis=2).reshape(2 * n, 6)
+        A = J.T @ J
     try:
         ev, V = np.linalg.eigh(A)  # one decomposition: the conditioning test and the inverse
     except np.linalg.LinAlgError:
