@@ -127,6 +127,13 @@ def detect_markers(
     ``fast``: OpenCV backend: ArUco 3 detection (candidates on a decimated image; about half the time on
     large cluttered images, misses some markers under ~25 px); apriltag backend: ``quad_decimate = 2``.
     """
+    return _detect_markers(image, dictionary, backend, refine, fast)[0]
+
+
+def _detect_markers(image: np.ndarray, dictionary: str, backend: str, refine: str, fast: bool
+                    ) -> tuple[tuple[MarkerDetection, ...], Any, np.ndarray]:
+    """:func:`detect_markers`, with OpenCV's rejected candidates (``()`` for the apriltag backend) and the grey
+    image."""
     if not isinstance(fast, (bool, np.bool_)):
         raise InputError("fast must be True or False", where="fast")
     if backend not in BACKENDS:
@@ -136,12 +143,13 @@ def detect_markers(
     dictionary = _canonical_dict(dictionary)
     img = _grey(image)
     out: list[MarkerDetection] = []
+    rejected: Any = ()
     if backend == "opencv":
         cv = cv2()
         try:
-            corners, ids, _ = _opencv_detector(dictionary, refine, bool(fast)).detectMarkers(img)
+            corners, ids, rejected = _opencv_detector(dictionary, refine, bool(fast)).detectMarkers(img)
         except cv.error:  # pragma: no cover - OpenCV only fails on invalid images, checked above
-            return ()
+            return (), (), img
         if ids is not None:
             # OpenCV's CORNER_REFINE_APRILTAG keeps AprilTag's pixel convention (centres at i + 0.5)
             off = _APRILTAG_PIXEL_OFFSET if refine == "apriltag" else 0.0
@@ -165,11 +173,12 @@ def detect_markers(
             # (TL, TR, BR, BL) with pixel centres at i.
             out.append(MarkerDetection(int(det.tag_id), c[[1, 0, 3, 2]] - _APRILTAG_PIXEL_OFFSET))
     out.sort(key=lambda m: (m.marker_id, float(m.centre[1]), float(m.centre[0])))
-    return tuple(out)
+    return tuple(out), rejected, img
 
 
 def detect(
-    image: np.ndarray, pad: Pad | str, *, backend: str = "opencv", refine: str = "subpix", fast: bool = False
+    image: np.ndarray, pad: Pad | str, *, backend: str = "opencv", refine: str = "subpix", fast: bool = False,
+    rescue: bool = True,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Corners of the pad's markers in ``image``: ``(image_points (N, 2), ids (N,))``.
 
@@ -178,7 +187,15 @@ def detect(
     seen twice is dropped, being ambiguous) or a dictionary name such as ``"DICT_APRILTAG_36h11"`` to
     get every detection of that dictionary (repeated ids are then kept). Finds nothing -> empty arrays.
     ``fast`` as in :func:`detect_markers`.
+
+    ``rescue`` (OpenCV backend, marker pads with nested markers such as :meth:`Pad.landing`): when no marker
+    of the pad is read, OpenCV's rejected quads are matched against the pad's host markers as printed (with
+    the nested markers, whose darkening of the host's white cells is what made OpenCV reject them), by
+    normalised cross-correlation in the four corner orders (``relnav.vision._rescue``). It costs nothing on
+    frames where a marker is read.
     """
+    if not isinstance(rescue, (bool, np.bool_)):
+        raise InputError("rescue must be True or False", where="rescue")
     if isinstance(pad, Pad):
         if not pad.is_marker_pad:
             raise InputError("detect needs a marker pad (Pad.aruco_grid) or a dictionary name", where="pad")
@@ -187,16 +204,20 @@ def detect(
         dictionary, wanted = pad, None
     else:
         raise InputError(f"pad must be a Pad or a dictionary name, got {type(pad).__name__}", where="pad")
-    dets = detect_markers(image, dictionary, backend=backend, refine=refine, fast=fast)
+    dets, rejected, img = _detect_markers(image, dictionary, backend, refine, fast)
     if wanted is not None:
         seen: dict[int, int] = {}
         for d in dets:
             seen[d.marker_id] = seen.get(d.marker_id, 0) + 1
         dets = tuple(d for d in dets if d.marker_id in wanted and seen[d.marker_id] == 1)
+        if not dets and rescue and backend == "opencv" and len(rejected):
+            from ._rescue import host_markers, rescue_hosts  # noqa: PLC0415
+
+            hosts = host_markers(pad)
+            if hosts:
+                dets = tuple(MarkerDetection(m, c) for m, c in rescue_hosts(img, pad, rejected, hosts))
     if not dets:
         return np.zeros((0, 2)), np.zeros(0, dtype=np.int64)
     pts = np.concatenate([d.corners for d in dets])
     ids = np.array([corner_id(d.marker_id, k) for d in dets for k in range(4)], dtype=np.int64)
     return pts, ids
-
-

@@ -409,7 +409,8 @@ def _residuals(cam: Camera, R_CT: np.ndarray, t: np.ndarray, X: np.ndarray, uv: 
 
 
 #: the pose refinement's stopping rule: at most this many LM iterations, or a step below this (rad, and m relative
-#: to |t|); OpenCV's solvePnPRefineLM ran to 50 / 1e-14 here, and the refined poses agree to ~1e-12
+#: to |t|). Where the minimum near the start is unique it ends at least as low as solvePnPRefineLM run to 50 / 1e-14
+#: (which stops early on some far 4-corner frames, up to 9 % higher; tests/test_vision_pose_refine.py)
 LM_MAX_ITERATIONS, LM_TOLERANCE = 50, 1e-12
 
 
