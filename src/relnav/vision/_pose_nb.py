@@ -91,8 +91,9 @@ def refine_pose(X: Array, xy: Array, R0: Array, t0: Array, max_iter: int, tol: f
     """``(R, t, iterations)``: the pose minimising the normalised reprojection error, from ``(R0, t0)``.
 
     Stops when a step changes the pose by less than ``tol`` (relative, rad and m) or the cost by less than
-    ``COST_TOLERANCE`` relative, after ``max_iter`` iterations, or when no damping up to 1e10 lowers the cost (the start is then
-    returned if nothing better was found). A start with a point behind the camera is returned unchanged."""
+    ``COST_TOLERANCE`` relative, after ``max_iter`` iterations, or when no damping up to 1e10 lowers the cost
+    (the start is then returned if nothing better was found). A start with a point behind the camera is returned
+    unchanged. A singular system raises ``np.linalg.LinAlgError`` (the caller keeps its start)."""
     R, t = R0.copy(), t0.copy()
     cost = _cost(X, xy, R, t)
     if not np.isfinite(cost):

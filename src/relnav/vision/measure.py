@@ -442,7 +442,11 @@ def _ippe(cam: Camera, X: np.ndarray, uv: np.ndarray, xy: np.ndarray, refine: bo
         R_CT, _ = cv.Rodrigues(rvec)
         t = tvec.ravel()
         if refine:  # the compiled LM (the cost of solvePnPRefineLM with K = I); it keeps a finite start finite
-            R_CT, t, _ = refine_pose(obj.reshape(-1, 3), img.reshape(-1, 2), R_CT, t, LM_MAX_ITERATIONS, LM_TOLERANCE)
+            try:
+                R_CT, t, _ = refine_pose(obj.reshape(-1, 3), img.reshape(-1, 2), R_CT, t, LM_MAX_ITERATIONS,
+                                         LM_TOLERANCE)
+            except np.linalg.LinAlgError:  # a degenerate configuration: keep IPPE's pose, and say so
+                notes.append("pose refinement: singular normal equations; IPPE's pose kept")
         sq = _residuals(cam, R_CT, t, X, uv)
         rss = float(np.sum(sq))
         err = float(np.sqrt(rss / len(X)))
