@@ -52,38 +52,61 @@ def _cost(X: Array, xy: Array, R: Array, t: Array) -> float:
     return s
 
 
+@njit(cache=True, error_model="numpy", inline="always")
+def _point_jacobian(X: Array, i: int, R: Array, t: Array, J: Array) -> tuple[float, float, float]:
+    """Writes the (2, 6) Jacobian of ``pi(R X_i + t)`` for ``(delta, delta_t)`` into ``J``; returns the projection
+    ``(u, v)`` and ``z`` (``z <= 0``: not in front, ``J`` then undefined)."""
+    # RX = R X_i, X_C = RX + t
+    r0 = R[0, 0] * X[i, 0] + R[0, 1] * X[i, 1] + R[0, 2] * X[i, 2]
+    r1 = R[1, 0] * X[i, 0] + R[1, 1] * X[i, 1] + R[1, 2] * X[i, 2]
+    r2 = R[2, 0] * X[i, 0] + R[2, 1] * X[i, 1] + R[2, 2] * X[i, 2]
+    z = r2 + t[2]
+    if not z > 1e-12:
+        return 0.0, 0.0, z
+    iz = 1.0 / z
+    u, v = (r0 + t[0]) * iz, (r1 + t[1]) * iz
+    # d pi / d X_C = [[1, 0, -u], [0, 1, -v]] / z; d X_C / d delta = -hat(RX), whose rows are
+    # (0, r2, -r1), (-r2, 0, r0), (r1, -r0, 0); d X_C / d delta_t = I
+    J[0, 0] = iz * (-u * r1)
+    J[0, 1] = iz * (r2 + u * r0)
+    J[0, 2] = iz * (-r1)
+    J[1, 0] = iz * (-r2 - v * r1)
+    J[1, 1] = iz * (v * r0)
+    J[1, 2] = iz * r0
+    J[0, 3], J[0, 4], J[0, 5] = iz, 0.0, -u * iz
+    J[1, 3], J[1, 4], J[1, 5] = 0.0, iz, -v * iz
+    return u, v, z
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _accumulate(J: Array, A: Array) -> None:
+    """``A += J^T J`` (upper triangle)."""
+    for a in range(6):
+        for b in range(a, 6):
+            A[a, b] += J[0, a] * J[0, b] + J[1, a] * J[1, b]
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _symmetrise(A: Array) -> None:
+    for a in range(6):
+        for b in range(a):
+            A[a, b] = A[b, a]
+
+
 @njit(cache=True, error_model="numpy")
 def _normal_equations(X: Array, xy: Array, R: Array, t: Array, A: Array, g: Array) -> None:
-    """``A = J^T J`` and ``g = J^T r`` of the residuals at ``(R, t)``, for ``(delta, delta_t)``."""
+    """``A = J^T J`` and ``g = J^T r`` of the residuals at ``(R, t)``, for ``(delta, delta_t)`` (every point in
+    front: the callers keep to poses of finite cost)."""
     A[:, :] = 0.0
     g[:] = 0.0
     J = np.empty((2, 6))
     for i in range(X.shape[0]):
-        # RX = R X_i, X_C = RX + t
-        r0 = R[0, 0] * X[i, 0] + R[0, 1] * X[i, 1] + R[0, 2] * X[i, 2]
-        r1 = R[1, 0] * X[i, 0] + R[1, 1] * X[i, 1] + R[1, 2] * X[i, 2]
-        r2 = R[2, 0] * X[i, 0] + R[2, 1] * X[i, 1] + R[2, 2] * X[i, 2]
-        x, y, z = r0 + t[0], r1 + t[1], r2 + t[2]
-        iz = 1.0 / z
-        u, v = x * iz, y * iz
+        u, v, _ = _point_jacobian(X, i, R, t, J)
         e0, e1 = u - xy[i, 0], v - xy[i, 1]
-        # d pi / d X_C = [[1, 0, -u], [0, 1, -v]] / z; d X_C / d delta = -hat(RX), whose rows are
-        # (0, r2, -r1), (-r2, 0, r0), (r1, -r0, 0); d X_C / d delta_t = I
-        J[0, 0] = iz * (-u * r1)
-        J[0, 1] = iz * (r2 + u * r0)
-        J[0, 2] = iz * (-r1)
-        J[1, 0] = iz * (-r2 - v * r1)
-        J[1, 1] = iz * (v * r0)
-        J[1, 2] = iz * r0
-        J[0, 3], J[0, 4], J[0, 5] = iz, 0.0, -u * iz
-        J[1, 3], J[1, 4], J[1, 5] = 0.0, iz, -v * iz
         for a in range(6):
             g[a] += J[0, a] * e0 + J[1, a] * e1
-            for b in range(a, 6):
-                A[a, b] += J[0, a] * J[0, b] + J[1, a] * J[1, b]
-    for a in range(6):
-        for b in range(a):
-            A[a, b] = A[b, a]
+        _accumulate(J, A)
+    _symmetrise(A)
 
 
 @njit(cache=True, error_model="numpy")
@@ -141,30 +164,13 @@ def pixel_information(X: Array, R: Array, t: Array, fx: float, skew: float, fy: 
     Jn = np.empty((2, 6))
     J = np.empty((2, 6))
     for i in range(X.shape[0]):
-        r0 = R[0, 0] * X[i, 0] + R[0, 1] * X[i, 1] + R[0, 2] * X[i, 2]
-        r1 = R[1, 0] * X[i, 0] + R[1, 1] * X[i, 1] + R[1, 2] * X[i, 2]
-        r2 = R[2, 0] * X[i, 0] + R[2, 1] * X[i, 1] + R[2, 2] * X[i, 2]
-        z = r2 + t[2]
+        _, _, z = _point_jacobian(X, i, R, t, Jn)
         if not z > 1e-12:
             A[:, :] = np.nan
             return A
-        iz = 1.0 / z
-        u, v = (r0 + t[0]) * iz, (r1 + t[1]) * iz
-        Jn[0, 0] = iz * (-u * r1)
-        Jn[0, 1] = iz * (r2 + u * r0)
-        Jn[0, 2] = iz * (-r1)
-        Jn[1, 0] = iz * (-r2 - v * r1)
-        Jn[1, 1] = iz * (v * r0)
-        Jn[1, 2] = iz * r0
-        Jn[0, 3], Jn[0, 4], Jn[0, 5] = iz, 0.0, -u * iz
-        Jn[1, 3], Jn[1, 4], Jn[1, 5] = 0.0, iz, -v * iz
         for a in range(6):
             J[0, a] = fx * Jn[0, a] + skew * Jn[1, a]
             J[1, a] = fy * Jn[1, a]
-        for a in range(6):
-            for b in range(a, 6):
-                A[a, b] += J[0, a] * J[0, b] + J[1, a] * J[1, b]
-    for a in range(6):
-        for b in range(a):
-            A[a, b] = A[b, a]
+        _accumulate(J, A)
+    _symmetrise(A)
     return A
