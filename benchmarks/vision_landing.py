@@ -1,7 +1,7 @@
 """The built-in landing pad through the whole front end (issue 14): availability and error against range
 (with and without motion blur / rolling shutter), against speed, the covariances' NEES, and timing.
 
-    python benchmarks/vision_landing.py range  [--trials 40] [--size 1.0] [--out docs/bench/vision_landing_range.json]
+    python benchmarks/vision_landing.py range  [--trials 40] [--size 1.0] [--rescue] [--out docs/bench/vision_landing_range.json]
     python benchmarks/vision_landing.py speed  [--trials 30] [--out docs/bench/vision_landing_speed.json]
     python benchmarks/vision_landing.py nees   [--trials 400] [--out docs/bench/vision_nees.json]
     python benchmarks/vision_landing.py timing [--trials 200] [--out docs/bench/vision_timing.json]
@@ -31,6 +31,8 @@ import relnav.vision as V
 from relnav.vision._util import angle_between
 
 CAM = None
+#: keyword arguments of every V.detect call (``--rescue`` adds ``rescue=True``)
+DETECT_KW: dict = {}
 
 
 def _rot(axis: np.ndarray, angle: float) -> np.ndarray:
@@ -82,7 +84,7 @@ def frame(cam, pad, rng, r, motion: dict | None, prior_deg: float = 5.0, look: d
         cm = V.CameraMotion(v=motion.get("v", (0.0, 0.0, 0.0)), omega_B=motion.get("omega_B", (0.0, 0.0, 0.0)),
                             omega_T=motion.get("omega_T", (0.0, 0.0, 0.0)), line_time=motion.get("line_time", 0.0))
     c0, t0 = time.process_time(), time.perf_counter()
-    pts, ids = V.detect(img, pad)
+    pts, ids = V.detect(img, pad, **DETECT_KW)
     c1, t1 = time.process_time(), time.perf_counter()
     m = V.measure(cam, pad, pts, ids, prior, normal_prior_sigma=np.deg2rad(5.0), motion=cm)
     c2, t2 = time.process_time(), time.perf_counter()
@@ -90,7 +92,7 @@ def frame(cam, pad, rng, r, motion: dict | None, prior_deg: float = 5.0, look: d
     best_d, best_m = times[0], times[1]
     for _ in range(repeats - 1):
         t0 = time.perf_counter()
-        V.detect(img, pad)
+        V.detect(img, pad, **DETECT_KW)
         t1 = time.perf_counter()
         V.measure(cam, pad, pts, ids, prior, normal_prior_sigma=np.deg2rad(5.0), motion=cm)
         t2 = time.perf_counter()
@@ -334,14 +336,19 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--size", type=float, default=1.0, help="Pad.landing size (m), range only")
+    ap.add_argument("--rescue", action="store_true", help="detect(..., rescue=True): read the far centre marker "
+                    "from OpenCV's rejected quads (opt-in: see relnav.vision._rescue)")
     a = ap.parse_args()
+    if a.rescue:
+        DETECT_KW["rescue"] = True
     t0 = time.perf_counter()
     default = {"range": 40, "speed": 30, "nees": 400, "timing": 200, "bound": 200}[a.what]
     fn = {"range": run_range, "speed": run_speed, "nees": run_nees, "timing": run_timing, "bound": run_bound}[a.what]
     res = fn(a.trials or default, a.seed, a.size) if a.what == "range" else fn(a.trials or default, a.seed)
     res["wall_s"] = time.perf_counter() - t0
     res["command"] = (f"python benchmarks/vision_landing.py {a.what} --trials {a.trials or default} --seed {a.seed}"
-                      + (f" --size {a.size:g}" if a.what == "range" and a.size != 1.0 else ""))
+                      + (f" --size {a.size:g}" if a.what == "range" and a.size != 1.0 else "")
+                      + (" --rescue" if a.rescue else ""))
     print(f"wall {res['wall_s']:.0f} s")
     if a.out:
         a.out.parent.mkdir(parents=True, exist_ok=True)

@@ -212,3 +212,31 @@ def test_bad_camodocal_files(tmp_path, text, match):
     p.write_text(text)
     with pytest.raises(ConfigError, match=match):
         V.Camera.from_file(p)
+
+
+def test_vins_mounting_variants(tmp_path):
+    """Rounded rotations are accepted (re-orthonormalised); a rotation without its translation, a non-rotation and
+    estimate_extrinsic: 2 (VINS calibrates from no prior: the numbers are no calibration) are handled explicitly."""
+    base = (DATA / "vins_mono_pinhole.yaml").read_text()
+    rounded = base.replace("0.0148655429818, -0.999880929698, 0.00414029679422", "0.0149, -0.9999, 0.0041")
+    p = tmp_path / "rounded.yaml"
+    p.write_text(rounded)
+    c = V.Camera.from_file(p)
+    assert np.allclose(c.R_BC.T @ c.R_BC, np.eye(3), atol=1e-12)
+    assert np.allclose(c.R_BC, V.Camera.from_file(DATA / "vins_mono_pinhole.yaml").R_BC, atol=2e-4)
+    cut = base[:base.index("#Translation from camera frame")]
+    p.write_text(cut)
+    with pytest.raises(ConfigError, match="go together"):
+        V.Camera.from_file(p)
+    p.write_text(base.replace("data: [0.0148655429818, -0.999880929698", "data: [0.5, -0.999880929698"))
+    with pytest.raises(ConfigError, match="not a rotation matrix"):
+        V.Camera.from_file(p)
+    p.write_text(base.replace("estimate_extrinsic: 0", "estimate_extrinsic: 2"))
+    c2 = V.Camera.from_file(p)
+    assert np.allclose(c2.R_BC, np.eye(3)) and np.allclose(c2.p_BC, 0)
+
+
+def test_a_camera_name_on_a_single_camera_file_is_ignored():
+    """``camera=`` picks among cameras; on a single-camera OpenCV file a name is not an error (as before)."""
+    a = V.Camera.from_file(DATA / "opencv_calibration.yaml", camera="left")
+    assert np.array_equal(a.K, V.Camera.from_file(DATA / "opencv_calibration.yaml").K)

@@ -1,10 +1,11 @@
-"""Host markers read from OpenCV's rejected quads by their printed appearance (relnav.vision._rescue): what it
-recovers on far frames of Pad.landing, and what it must not take for the pad (another dictionary's landing layout,
-textured photos, frames where the pad is read anyway)."""
+"""Host markers read from OpenCV's rejected quads by their printed appearance (relnav.vision._rescue, opt-in
+``detect(..., rescue=True)``): what it recovers on far frames of Pad.landing, and what it must not take for the pad
+(another dictionary's landing layout, textured photos, frames where the pad is read anyway)."""
 
 from __future__ import annotations
 
 import importlib
+import inspect
 from pathlib import Path
 
 import numpy as np
@@ -32,18 +33,22 @@ def _frames(pad: V.Pad, ranges: tuple[float, float], n: int, seed: int):
 
 def test_hosts_are_the_markers_with_nested_ones():
     assert rescue_mod.host_markers(PAD) == (0,)
+    assert inspect.signature(V.detect).parameters["rescue"].default is False  # opt-in: see _rescue's docstring
     assert rescue_mod.host_markers(V.Pad.aruco_grid(2, 2, 0.2, 0.05)) == ()
     with pytest.raises(InputError):
         V.detect(np.zeros((48, 64), np.uint8), PAD, rescue=1)  # type: ignore[arg-type]
 
 
-def test_far_landing_frames_are_read_and_their_corners_are_right():
+@pytest.mark.parametrize("refine", ["subpix", "apriltag"])
+def test_far_landing_frames_are_read_and_their_corners_are_right(refine):
     """At 18-25 m OpenCV finds marker 0's quad but misreads its bits in part of the frames (the nested markers darken
-    its white cells); the rescue reads it, in the printed corner order, within a pixel of the true corners."""
+    its white cells); the rescue reads it, in the printed corner order, within a pixel of the true corners (worst
+    measured 0.86 px; 1.68 px without the sub-pixel refinement). With AprilTag's corner refinement OpenCV's rejected
+    quads are in its +0.5 px pixel convention, which the rescue must undo."""
     missed = rescued = 0
     for R, xi, img in _frames(PAD, (18.0, 25.0), 40, seed=3):
-        pts0, ids0 = V.detect(img, PAD, rescue=False)
-        pts, ids = V.detect(img, PAD)
+        pts0, ids0 = V.detect(img, PAD, refine=refine)
+        pts, ids = V.detect(img, PAD, refine=refine, rescue=True)
         if len(ids0):
             assert np.array_equal(ids, ids0) and np.array_equal(pts, pts0)  # read: the rescue does not run
             continue
@@ -52,18 +57,18 @@ def test_far_landing_frames_are_read_and_their_corners_are_right():
             rescued += 1
             assert list(ids) == [V.corner_id(0, k) for k in range(4)]
             uv, _ = V.project(CAM, PAD, R, xi)
-            assert np.max(np.abs(pts - uv[PAD.lookup(ids)])) < 1.5
-    assert missed >= 4  # the case exists in this sample (measured: 11 of 40, all 11 rescued)
+            assert np.max(np.abs(pts - uv[PAD.lookup(ids)])) < 1.0
+    assert missed >= 4  # the case exists in this sample (measured with subpix: 11 of 40, all 11 rescued)
     assert rescued >= 0.9 * missed
 
 
 def test_another_dictionarys_landing_pad_is_not_taken_for_this_one():
     """The same layout printed in DICT_5X5_50: its quads reach NCC 0.78 against marker 0 but lead the other corner
     orders by <= 0.37 (measured over 2040 quads), under MIN_MARGIN. Whatever OpenCV's own reader does, the rescue
-    adds nothing."""
+    adds nothing (40 frames here; 300 measured)."""
     other = V.Pad.landing(dictionary="DICT_5X5_50")
     for _, _, img in _frames(other, (2.0, 25.0), 40, seed=4):
-        a, b = V.detect(img, PAD, rescue=False), V.detect(img, PAD)
+        a, b = V.detect(img, PAD), V.detect(img, PAD, rescue=True)
         assert np.array_equal(a[1], b[1]) and np.array_equal(a[0], b[0])
 
 
@@ -72,5 +77,5 @@ def test_textured_photos_give_no_landing_pad():
     assert photos
     for p in photos:
         img = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
-        pts, ids = V.detect(img, PAD)
+        pts, ids = V.detect(img, PAD, rescue=True)
         assert len(ids) == 0

@@ -131,7 +131,7 @@ def _kalibr(path: Path, y: dict, camera: str | int | None) -> dict[str, Any]:
         raise _err(path, f"{key}: camera_model {cm!r} is not supported (pinhole only)", f"{key}.camera_model")
     fu, fv, pu, pv = _num(path, c.get("intrinsics"), 4, f"{key}.intrinsics")
     K = np.array([[fu, 0.0, pu], [0.0, fv, pv], [0.0, 0.0, 1.0]])
-    name = c.get("distortion_model", "radtan")
+    name = c.get("distortion_model") or "radtan"  # absent or null: Kalibr's default
     model = _model(path, name, f"{key}.distortion_model")
     res = c.get("resolution")
     if not isinstance(res, (list, tuple)) or len(res) != 2:
@@ -147,12 +147,19 @@ def _kalibr(path: Path, y: dict, camera: str | int | None) -> dict[str, Any]:
     return out
 
 
+#: how far from orthonormal a printed rotation may be (max |R^T R - I|): hand-written files round to 4 decimals
+#: (8.8e-5 for EuRoC's); the rotation is re-orthonormalised anyway
+ROTATION_TOLERANCE = 1e-3
+
+
 def _rigid(path: Path, R: np.ndarray, t: np.ndarray, last_row: np.ndarray | None,
            where: str) -> tuple[np.ndarray, np.ndarray]:
     """``(R, t)`` of a printed rigid transform, ``R`` re-orthonormalised (the file's digits are rounded)."""
-    if (last_row is not None and not np.allclose(last_row, [0, 0, 0, 1])) \
-            or not np.allclose(R.T @ R, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
+    if last_row is not None and not np.allclose(last_row, [0, 0, 0, 1]):
         raise _err(path, "must be a rigid transform [[R, t], [0, 0, 0, 1]]", where)
+    if not np.allclose(R.T @ R, np.eye(3), atol=ROTATION_TOLERANCE) or np.linalg.det(R) < 0:
+        raise _err(path, f"rotation part is not a rotation matrix (|R^T R - I| up to "
+                         f"{float(np.max(np.abs(R.T @ R - np.eye(3)))):.2g}, det {float(np.linalg.det(R)):.3g})", where)
     U, _, Vt = np.linalg.svd(R)
     return U @ Vt, t
 
@@ -199,8 +206,10 @@ def _filestorage_nodes(path: Path, fs: Any, camera: str | int | None = None, dep
         return _camodocal(path, node, mt.string(), 0)
     try:
         index = 0 if camera is None else int(str(camera).removeprefix("cam"))
-    except ValueError:
-        raise _err(path, f"camera must be an index or 'cam<i>', got {camera!r}", "camera") from None
+    except ValueError:  # not a camera index: only a multi-camera VINS-Fusion file has a choice to make
+        if node("cam0_calib") is not None:
+            raise _err(path, f"camera must be an index or 'cam<i>', got {camera!r}", "camera") from None
+        index = 0
     ref = node(f"cam{index}_calib")
     if ref is not None and ref.isString() and depth == 0:
         # a VINS-Fusion configuration: the intrinsics in the camera file it names, the mounting here
@@ -278,17 +287,34 @@ def _camodocal(path: Path, node: Any, model_type: str, index: int) -> dict[str, 
 
 def _vins_mounting(path: Path, node: Any, index: int) -> dict[str, Any]:
     """``R_BC``, ``p_BC`` from VINS-Fusion's ``body_T_cam<i>`` or VINS-Mono's ``extrinsicRotation`` /
-    ``extrinsicTranslation``: both are the camera -> IMU transform (``p_I = R p_C + t``), i.e. ``R_BC``, ``p_BC``."""
+    ``extrinsicTranslation``: both are the camera -> IMU transform (``p_I = R p_C + t``), i.e. ``R_BC``, ``p_BC``.
+    None with ``estimate_extrinsic: 2`` (VINS then calibrates them online from no prior, so the file's values are
+    not a calibration); a rotation without its translation (or the reverse) is an error."""
+    est = node("estimate_extrinsic")
+    if est is not None and (est.isInt() or est.isReal()) and int(est.real()) == 2:
+        return {}
+
+    def values(nd: Any, n: int, where: str) -> np.ndarray:
+        if nd.isSeq():  # a plain list instead of an !!opencv-matrix
+            return _num(path, [nd.at(i).real() for i in range(nd.size())], n, where)
+        m = nd.mat()
+        if m is None:
+            raise _err(path, "must be a matrix (!!opencv-matrix) or a list of numbers", where)
+        return _num(path, m, n, where)
+
     name = f"body_T_cam{index}"
     T = node(name)
-    if T is not None and T.mat() is not None:
-        M = _num(path, T.mat(), 16, name).reshape(4, 4)
+    if T is not None:
+        M = values(T, 16, name).reshape(4, 4)
         R, t = _rigid(path, M[:3, :3], M[:3, 3], M[3], name)
         return {"R_BC": R, "p_BC": t}
     Rn, tn = node("extrinsicRotation"), node("extrinsicTranslation")
-    if Rn is not None and tn is not None and Rn.mat() is not None and tn.mat() is not None:
-        R, t = _rigid(path, _num(path, Rn.mat(), 9, "extrinsicRotation").reshape(3, 3),
-                      _num(path, tn.mat(), 3, "extrinsicTranslation"), None, "extrinsicRotation")
+    if (Rn is None) != (tn is None):
+        raise _err(path, "extrinsicRotation and extrinsicTranslation go together: one of them is missing",
+                   "extrinsicRotation" if Rn is None else "extrinsicTranslation")
+    if Rn is not None and tn is not None:
+        R, t = _rigid(path, values(Rn, 9, "extrinsicRotation").reshape(3, 3),
+                      values(tn, 3, "extrinsicTranslation"), None, "extrinsicRotation")
         return {"R_BC": R, "p_BC": t}
     return {}
 

@@ -11,8 +11,15 @@ the four corner orders. A host is accepted when the best order correlates at lea
 other three by :data:`MIN_MARGIN`: a border alone, the same in every order, cannot pass the margin. Measured on
 rendered frames (blur 0.7 px, read and shot noise): marker 0's true quads at 8-25 m score 0.70-0.88 with a lead of
 at least 0.42; the quads of the same layout printed in DICT_5X5_50 reach 0.78 but lead by at most 0.37 (2040
-quads); those of the textured AprilTag photos at most 0.60. The gap in the lead is small (0.42 against 0.37): the
-rescue runs only on frames where OpenCV reads no marker of the pad.
+quads); those of the textured AprilTag photos at most 0.60. The gap in the lead is small (0.42 against 0.37).
+
+What it cannot do: tell the host from a marker of another dictionary whose code differs from the host's in 2-3
+cells. DICT_4X4_1000 holds such codes for DICT_4X4_50's marker 0 (ids 499, 931, 745, 540, 856, 702; AprilTag
+16h5 id 27): alone in view, a 0.54 m id 499 is taken for the host in 13 of 40 frames at 20-30 m. A test against
+every other marker of the predefined dictionaries did not separate them either: at 2.5 px per cell the true host
+correlates with some other code about as well as with its own print (lead -0.10 to +0.01 without a blur model,
+-0.007 to +0.10 with one, against -0.02 and below for the foreign codes: too thin a margin to rely on). Hence
+``detect(..., rescue=False)`` by default: the caller decides whether such markers can be in view.
 """
 
 from __future__ import annotations

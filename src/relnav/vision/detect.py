@@ -178,7 +178,7 @@ def _detect_markers(image: np.ndarray, dictionary: str, backend: str, refine: st
 
 def detect(
     image: np.ndarray, pad: Pad | str, *, backend: str = "opencv", refine: str = "subpix", fast: bool = False,
-    rescue: bool = True,
+    rescue: bool = False,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Corners of the pad's markers in ``image``: ``(image_points (N, 2), ids (N,))``.
 
@@ -188,11 +188,15 @@ def detect(
     get every detection of that dictionary (repeated ids are then kept). Finds nothing -> empty arrays.
     ``fast`` as in :func:`detect_markers`.
 
-    ``rescue`` (OpenCV backend, marker pads with nested markers such as :meth:`Pad.landing`): when no marker
-    of the pad is read, OpenCV's rejected quads are matched against the pad's host markers as printed (with
-    the nested markers, whose darkening of the host's white cells is what made OpenCV reject them), by
-    normalised cross-correlation in the four corner orders (``relnav.vision._rescue``). It costs nothing on
-    frames where a marker is read.
+    ``rescue`` (opt-in; OpenCV backend, marker pads with nested markers such as :meth:`Pad.landing`): when no
+    marker of the pad is read, OpenCV's rejected quads are matched against the pad's host markers as printed
+    (with the nested markers, whose darkening of the host's white cells is what made OpenCV reject them), by
+    normalised cross-correlation in the four corner orders (``relnav.vision._rescue``). It reads the far pad in
+    more frames, but it cannot tell the host from a marker of another dictionary whose code differs from it in
+    2-3 cells (DICT_4X4_1000 ids 499, 931...: taken for it in up to a third of the frames at 20-30 m), so use it
+    only where no such marker is in view. The rescued corners are always refined by ``cv2.cornerSubPix``; with
+    ``fast=True`` the rejected quads are too coarse and it finds nothing. It costs nothing on frames where a
+    marker is read.
     """
     if not isinstance(rescue, (bool, np.bool_)):
         raise InputError("rescue must be True or False", where="rescue")
@@ -215,7 +219,10 @@ def detect(
 
             hosts = host_markers(pad)
             if hosts:
-                dets = tuple(MarkerDetection(m, c) for m, c in rescue_hosts(img, pad, rejected, hosts))
+                # the rejected quads keep the pixel convention of the corner refinement (AprilTag's: +0.5 px)
+                off = _APRILTAG_PIXEL_OFFSET if refine == "apriltag" else 0.0
+                quads = np.asarray(rejected, dtype=np.float64).reshape(-1, 4, 2) - off
+                dets = tuple(MarkerDetection(m, c) for m, c in rescue_hosts(img, pad, quads, hosts))
     if not dets:
         return np.zeros((0, 2)), np.zeros(0, dtype=np.int64)
     pts = np.concatenate([d.corners for d in dets])

@@ -443,8 +443,8 @@ def _ippe(cam: Camera, X: np.ndarray, uv: np.ndarray, xy: np.ndarray, refine: bo
         t = tvec.ravel()
         if refine:  # the compiled LM (the cost of solvePnPRefineLM with K = I); it keeps a finite start finite
             try:
-                R_CT, t, _ = refine_pose(obj.reshape(-1, 3), img.reshape(-1, 2), R_CT, t, LM_MAX_ITERATIONS,
-                                         LM_TOLERANCE)
+                R_CT, t, _ = refine_pose(obj.reshape(-1, 3), img.reshape(-1, 2), np.ascontiguousarray(R_CT),
+                                         np.ascontiguousarray(t), LM_MAX_ITERATIONS, LM_TOLERANCE)
             except np.linalg.LinAlgError:  # a degenerate configuration: keep IPPE's pose, and say so
                 notes.append("pose refinement: singular normal equations; IPPE's pose kept")
         sq = _residuals(cam, R_CT, t, X, uv)
@@ -542,8 +542,9 @@ def _pose_cov(cam: Camera, R_CT: np.ndarray, t: np.ndarray, X: np.ndarray, sigma
     ``X_C = exp(delta^) R_CT X + t + delta_t`` (rotation in C, rad; translation in C, m)."""
     if cam.distortion is None and cam.model == "pinhole":  # compiled, without the (N, 2, 6) Jacobian
         K = cam.K
-        A = pixel_information(np.ascontiguousarray(X, dtype=np.float64), R_CT, np.ascontiguousarray(t, dtype=np.float64),
-                              float(K[0, 0]), float(K[0, 1]), float(K[1, 1]))
+        # contiguous float64 arguments: another layout would make numba compile a new specialisation mid-flight
+        A = pixel_information(np.ascontiguousarray(X, dtype=np.float64), np.ascontiguousarray(R_CT, dtype=np.float64),
+                              np.ascontiguousarray(t, dtype=np.float64), float(K[0, 0]), float(K[0, 1]), float(K[1, 1]))
         if not np.all(np.isfinite(A)):
             return None
     else:
