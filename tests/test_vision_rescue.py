@@ -79,3 +79,21 @@ def test_textured_photos_give_no_landing_pad():
         img = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
         pts, ids = V.detect(img, PAD, rescue=True)
         assert len(ids) == 0
+
+
+def test_a_counter_clockwise_quad_is_read_in_the_printed_order():
+    """OpenCV lists its rejected quads clockwise; a quad given the other way round (as another detector may) is
+    reversed first, so it is read as the same marker with the same corners."""
+    for R, xi, img in _frames(PAD, (18.0, 25.0), 40, seed=3):
+        if len(V.detect(img, PAD)[1]):
+            continue
+        found = V.detect(img, PAD, rescue=True)
+        assert len(found[1])
+        uv, _ = V.project(CAM, PAD, R, xi)
+        true = uv[PAD.lookup(np.array([V.corner_id(0, k) for k in range(4)]))]
+        for quad in (true, true[::-1]):  # clockwise on the image (the printed order), and reversed
+            out = rescue_mod.rescue_hosts(img, PAD, quad[None], (0,))
+            assert [m for m, _ in out] == [0]
+            assert np.max(np.abs(out[0][1] - true)) < 1.0
+        return
+    pytest.fail("no frame where OpenCV misread marker 0")

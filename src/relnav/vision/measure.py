@@ -35,7 +35,6 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ._util import InputError, angle_between, cv2, relative_pose_at, unit
-from ._pose_nb import pixel_information, refine_pose
 from .camera import Camera
 from .pad import Pad
 
@@ -442,6 +441,8 @@ def _ippe(cam: Camera, X: np.ndarray, uv: np.ndarray, xy: np.ndarray, refine: bo
         R_CT, _ = cv.Rodrigues(rvec)
         t = tvec.ravel()
         if refine:  # the compiled LM (the cost of solvePnPRefineLM with K = I); it keeps a finite start finite
+            from ._pose_nb import refine_pose  # noqa: PLC0415 - numba only when a pose is refined
+
             try:
                 R_CT, t, _ = refine_pose(obj.reshape(-1, 3), img.reshape(-1, 2), np.ascontiguousarray(R_CT),
                                          np.ascontiguousarray(t), LM_MAX_ITERATIONS, LM_TOLERANCE)
@@ -542,6 +543,8 @@ def _pose_cov(cam: Camera, R_CT: np.ndarray, t: np.ndarray, X: np.ndarray, sigma
     ``X_C = exp(delta^) R_CT X + t + delta_t`` (rotation in C, rad; translation in C, m)."""
     if cam.distortion is None and cam.model == "pinhole":  # compiled, without the (N, 2, 6) Jacobian
         K = cam.K
+        from ._pose_nb import pixel_information  # noqa: PLC0415 - numba only when a covariance is computed
+
         # contiguous float64 arguments: another layout would make numba compile a new specialisation mid-flight
         A = pixel_information(np.ascontiguousarray(X, dtype=np.float64), np.ascontiguousarray(R_CT, dtype=np.float64),
                               np.ascontiguousarray(t, dtype=np.float64), float(K[0, 0]), float(K[0, 1]), float(K[1, 1]))
