@@ -219,6 +219,7 @@ def test_vins_mounting_variants(tmp_path):
     estimate_extrinsic: 2 (VINS calibrates from no prior: the numbers are no calibration) are handled explicitly."""
     base = (DATA / "vins_mono_pinhole.yaml").read_text()
     rounded = base.replace("0.0148655429818, -0.999880929698, 0.00414029679422", "0.0149, -0.9999, 0.0041")
+    assert rounded != base
     p = tmp_path / "rounded.yaml"
     p.write_text(rounded)
     c = V.Camera.from_file(p)
@@ -240,3 +241,33 @@ def test_a_camera_name_on_a_single_camera_file_is_ignored():
     """``camera=`` picks among cameras; on a single-camera OpenCV file a name is not an error (as before)."""
     a = V.Camera.from_file(DATA / "opencv_calibration.yaml", camera="left")
     assert np.array_equal(a.K, V.Camera.from_file(DATA / "opencv_calibration.yaml").K)
+
+
+def test_vins_plain_lists_camera_choice_and_declared_models(tmp_path):
+    """Plain-list matrices are read, and a non-number in them is an error (OpenCV would read it as 1.8e308); a
+    VINS-Fusion configuration names its cameras (an index it lacks is an error, a name is ignored with one camera);
+    a FileStorage file declaring 'none' must not carry coefficients."""
+    base = (DATA / "vins_mono_pinhole.yaml").read_text()
+    i = base.index("extrinsicTranslation: !!opencv-matrix")
+    listed = base[:i] + "extrinsicTranslation: [-0.0216401454975, -0.064676986768, 0.00981073058949]\n"
+    p = tmp_path / "vins.yaml"
+    p.write_text(listed)
+    assert np.allclose(V.Camera.from_file(p).p_BC, V.Camera.from_file(DATA / "vins_mono_pinhole.yaml").p_BC)
+    p.write_text(base[:i] + "extrinsicTranslation: [a, -0.06, 0.01]\n")
+    with pytest.raises(ConfigError, match="entry 0 must be a number"):
+        V.Camera.from_file(p)
+    cfg = tmp_path / "vins_fusion.yaml"
+    cfg.write_text((DATA / "vins_fusion.yaml").read_text())
+    (tmp_path / "vins_fusion_cam0_kb.yaml").write_text((DATA / "vins_fusion_cam0_kb.yaml").read_text())
+    assert V.Camera.from_file(cfg, camera="left").K[0, 0] == V.Camera.from_file(cfg).K[0, 0]
+    for cam in (1, "cam2"):
+        with pytest.raises(ConfigError, match="no cam"):
+            V.Camera.from_file(cfg, camera=cam)
+    ocv = tmp_path / "none.yaml"
+    ocv.write_text("%YAML:1.0\n---\nimage_width: 640\nimage_height: 480\ndistortion_model: none\n"
+                   "camera_matrix: !!opencv-matrix\n   rows: 3\n   cols: 3\n   dt: d\n"
+                   "   data: [500., 0., 320., 0., 500., 240., 0., 0., 1.]\n"
+                   "distortion_coefficients: !!opencv-matrix\n   rows: 1\n   cols: 5\n   dt: d\n"
+                   "   data: [0.1, 0., 0., 0., 0.]\n")
+    with pytest.raises(ConfigError, match="declares no distortion"):
+        V.Camera.from_file(ocv)

@@ -97,3 +97,13 @@ def test_a_counter_clockwise_quad_is_read_in_the_printed_order():
             assert np.max(np.abs(out[0][1] - true)) < 1.0
         return
     pytest.fail("no frame where OpenCV misread marker 0")
+
+
+def test_the_documented_hazard_a_nearby_code_of_another_dictionary_is_taken_for_the_host():
+    """Why the rescue is opt-in (docs/vision.md, *Detector*): DICT_4X4_1000 id 499 differs from DICT_4X4_50's marker 0
+    in 2 cells of one orientation, and far away it is taken for it (measured 13-19 of 40 frames at 20-30 m; 9 of these 20). If this
+    test fails, the rescue has learnt to tell them apart and its default and docs should be revisited."""
+    other = V.Pad.from_markers([(499, 0.54, 0.0, 0.0)], "DICT_4X4_1000")
+    taken = sum(len(V.detect(img, PAD, rescue=True)[1]) > 0 for _, _, img in _frames(other, (20.0, 30.0), 20, seed=1))
+    assert taken >= 2
+    assert not any(len(V.detect(img, PAD)[1]) for _, _, img in _frames(other, (20.0, 30.0), 20, seed=1))

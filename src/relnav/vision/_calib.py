@@ -189,6 +189,17 @@ def _cv_message(exc: BaseException) -> str:
     return (m.group(1) if m else text) or "malformed file"
 
 
+def _seq_numbers(path: Path, nd: Any, where: str) -> list[float]:
+    """The numbers of a FileStorage sequence node (OpenCV reads a string entry as 1.8e308: checked here)."""
+    out = []
+    for i in range(nd.size()):
+        v = nd.at(i)
+        if not (v.isReal() or v.isInt()):
+            raise _err(path, f"entry {i} must be a number", where)
+        out.append(v.real())
+    return out
+
+
 def _filestorage_nodes(path: Path, fs: Any, camera: str | int | None = None, depth: int = 0) -> dict[str, Any]:
     """The calibration fields of an open ``cv2.FileStorage``."""
     if not fs.isOpened():
@@ -206,10 +217,12 @@ def _filestorage_nodes(path: Path, fs: Any, camera: str | int | None = None, dep
         return _camodocal(path, node, mt.string(), 0)
     try:
         index = 0 if camera is None else int(str(camera).removeprefix("cam"))
-    except ValueError:  # not a camera index: only a multi-camera VINS-Fusion file has a choice to make
-        if node("cam0_calib") is not None:
+    except ValueError:  # a name: only a VINS-Fusion file with several cameras has a choice to make
+        if node("cam1_calib") is not None:
             raise _err(path, f"camera must be an index or 'cam<i>', got {camera!r}", "camera") from None
         index = 0
+    if node("cam0_calib") is not None and node(f"cam{index}_calib") is None:
+        raise _err(path, f"no cam{index}_calib in this VINS-Fusion configuration", "camera")
     ref = node(f"cam{index}_calib")
     if ref is not None and ref.isString() and depth == 0:
         # a VINS-Fusion configuration: the intrinsics in the camera file it names, the mounting here
@@ -226,10 +239,11 @@ def _filestorage_nodes(path: Path, fs: Any, camera: str | int | None = None, dep
     K = _num(path, k.mat(), 9, "camera_matrix").reshape(3, 3)
     d = node("distortion_coefficients", "dist_coeffs", "distCoeffs", "D", "distortion")
     dvals = None if d is None else d.mat()
-    model = "pinhole"
+    model, declared = "pinhole", None
     dm = node("distortion_model")
     if dm is not None and dm.isString():
-        model = _model(path, dm.string(), "distortion_model")
+        declared = dm.string()
+        model = _model(path, declared, "distortion_model")
     fm = node("fisheye_model")
     if fm is not None and fm.isInt() and int(fm.real()):
         model = "fisheye"
@@ -240,10 +254,9 @@ def _filestorage_nodes(path: Path, fs: Any, camera: str | int | None = None, dep
         sz = node("image_size", "imageSize", "cameraResolution")
         if sz is None:
             raise _err(path, "no image size (image_width/image_height or image_size)", "image_width")
-        s = sz.mat() if sz.isSeq() is False else np.array([sz.at(i).real() for i in range(sz.size())])
-        s = _num(path, s, 2, "image_size")
+        s = _num(path, _seq_numbers(path, sz, "image_size") if sz.isSeq() else sz.mat(), 2, "image_size")
         size = _size(path, s[0], s[1], "image_size")
-    return {"K": K, "distortion": _dist(path, dvals, model, "distortion_coefficients"), "size": size,
+    return {"K": K, "distortion": _dist(path, dvals, model, "distortion_coefficients", declared), "size": size,
             "model": model}
 
 
@@ -291,12 +304,13 @@ def _vins_mounting(path: Path, node: Any, index: int) -> dict[str, Any]:
     None with ``estimate_extrinsic: 2`` (VINS then calibrates them online from no prior, so the file's values are
     not a calibration); a rotation without its translation (or the reverse) is an error."""
     est = node("estimate_extrinsic")
-    if est is not None and (est.isInt() or est.isReal()) and int(est.real()) == 2:
+    if est is not None and ((est.isInt() or est.isReal()) and est.real() == 2
+                            or est.isString() and est.string().strip() == "2"):
         return {}
 
     def values(nd: Any, n: int, where: str) -> np.ndarray:
         if nd.isSeq():  # a plain list instead of an !!opencv-matrix
-            return _num(path, [nd.at(i).real() for i in range(nd.size())], n, where)
+            return _num(path, _seq_numbers(path, nd, where), n, where)
         m = nd.mat()
         if m is None:
             raise _err(path, "must be a matrix (!!opencv-matrix) or a list of numbers", where)

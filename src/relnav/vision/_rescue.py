@@ -15,7 +15,7 @@ quads); those of the textured AprilTag photos at most 0.60. The gap in the lead 
 
 What it cannot do: tell the host from a marker of another dictionary whose code differs from the host's in 2-3
 cells. DICT_4X4_1000 holds such codes for DICT_4X4_50's marker 0 (ids 499, 931, 745, 540, 856, 702; AprilTag
-16h5 id 27): alone in view, a 0.54 m id 499 is taken for the host in 13 of 40 frames at 20-30 m. A test against
+16h5 id 27): alone in view, a 0.54 m id 499 is taken for the host in 13-19 of 40 frames at 20-30 m. A test against
 every other marker of the predefined dictionaries did not separate them either: at 2.5 px per cell the true host
 correlates with some other code about as well as with its own print (lead -0.10 to +0.01 without a blur model,
 -0.007 to +0.10 with one, against -0.02 and below for the foreign codes: too thin a margin to rely on). Hence

@@ -193,7 +193,7 @@ def detect(
     (with the nested markers, whose darkening of the host's white cells is what made OpenCV reject them), by
     normalised cross-correlation in the four corner orders (``relnav.vision._rescue``). It reads the far pad in
     more frames, but it cannot tell the host from a marker of another dictionary whose code differs from it in
-    2-3 cells (DICT_4X4_1000 ids 499, 931...: taken for it in up to a third of the frames at 20-30 m), so use it
+    2-3 cells (DICT_4X4_1000 ids 499, 931...: taken for it in up to half the frames at 20-30 m), so use it
     only where no such marker is in view. The rescued corners are always refined by ``cv2.cornerSubPix``; with
     ``fast=True`` the rejected quads are too coarse and it finds nothing. It costs nothing on frames where a
     marker is read.
