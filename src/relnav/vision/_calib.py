@@ -189,15 +189,16 @@ def _cv_message(exc: BaseException) -> str:
     return (m.group(1) if m else text) or "malformed file"
 
 
+def _real(path: Path, v: Any, what: str, where: str) -> float:
+    """A FileStorage number node's value (OpenCV reads a string or an empty node as 1.8e308: checked here)."""
+    if v.empty() or not (v.isReal() or v.isInt()):
+        raise _err(path, f"{what} must be a number", where)
+    return float(v.real())
+
+
 def _seq_numbers(path: Path, nd: Any, where: str) -> list[float]:
-    """The numbers of a FileStorage sequence node (OpenCV reads a string entry as 1.8e308: checked here)."""
-    out = []
-    for i in range(nd.size()):
-        v = nd.at(i)
-        if not (v.isReal() or v.isInt()):
-            raise _err(path, f"entry {i} must be a number", where)
-        out.append(v.real())
-    return out
+    """The numbers of a FileStorage sequence node."""
+    return [_real(path, nd.at(i), f"entry {i}", where) for i in range(nd.size())]
 
 
 def _filestorage_nodes(path: Path, fs: Any, camera: str | int | None = None, depth: int = 0) -> dict[str, Any]:
@@ -214,7 +215,7 @@ def _filestorage_nodes(path: Path, fs: Any, camera: str | int | None = None, dep
 
     mt = node("model_type")
     if mt is not None and mt.isString():
-        return _camodocal(path, node, mt.string(), 0)
+        return _camodocal(path, node, mt.string())
     try:
         index = 0 if camera is None else int(str(camera).removeprefix("cam"))
     except ValueError:  # a name: only a VINS-Fusion file with several cameras has a choice to make
@@ -265,7 +266,7 @@ _CAMODOCAL = {"PINHOLE": ("pinhole", ("fx", "fy", "cx", "cy"), ("k1", "k2", "p1"
               "KANNALA_BRANDT": ("fisheye", ("mu", "mv", "u0", "v0"), ("k2", "k3", "k4", "k5"))}
 
 
-def _camodocal(path: Path, node: Any, model_type: str, index: int) -> dict[str, Any]:
+def _camodocal(path: Path, node: Any, model_type: str) -> dict[str, Any]:
     """A camodocal (VINS-Mono / VINS-Fusion) camera file, already open as ``FileStorage`` nodes."""
     key = model_type.strip().upper()
     if key not in _CAMODOCAL:
@@ -278,13 +279,8 @@ def _camodocal(path: Path, node: Any, model_type: str, index: int) -> dict[str, 
     def values(m: Any, names: tuple[str, ...], where: str) -> np.ndarray:
         if m is None or not m.isMap():
             raise _err(path, f"no {where} map", where)
-        out = []
-        for n in names:
-            v = m.getNode(n)
-            if v.empty() or not v.isReal() and not v.isInt():
-                raise _err(path, f"{where}.{n} must be a number", f"{where}.{n}")
-            out.append(v.real())
-        return _num(path, out, len(names), where)
+        return _num(path, [_real(path, m.getNode(n), f"{where}.{n}", f"{where}.{n}") for n in names], len(names),
+                    where)
 
     fx, fy, cx, cy = values(proj, fnames, "projection_parameters")
     d = values(dmap, dnames, "distortion_parameters" if key == "PINHOLE" else "projection_parameters")
@@ -294,7 +290,7 @@ def _camodocal(path: Path, node: Any, model_type: str, index: int) -> dict[str, 
     out: dict[str, Any] = {"K": np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]]),
                            "distortion": _dist(path, d, model, "distortion_parameters"),
                            "size": _size(path, w.real(), h.real(), "image_width/image_height"), "model": model}
-    out.update(_vins_mounting(path, node, index))
+    out.update(_vins_mounting(path, node, 0))  # a camera file describes one camera
     return out
 
 
@@ -326,7 +322,7 @@ def _vins_mounting(path: Path, node: Any, index: int) -> dict[str, Any]:
     if (Rn is None) != (tn is None):
         raise _err(path, "extrinsicRotation and extrinsicTranslation go together: one of them is missing",
                    "extrinsicRotation" if Rn is None else "extrinsicTranslation")
-    if Rn is not None and tn is not None:
+    if Rn is not None:
         R, t = _rigid(path, values(Rn, 9, "extrinsicRotation").reshape(3, 3),
                       values(tn, 3, "extrinsicTranslation"), None, "extrinsicRotation")
         return {"R_BC": R, "p_BC": t}
