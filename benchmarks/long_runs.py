@@ -70,9 +70,16 @@ def _base(name: str) -> scenarios.Scenario:
 def one(name: str, gains: str, seed: int, duration: float, observer: str | None = None) -> dict[str, object]:
     base = _base(name)
     normal_noise = 0.01 if name == "ship-deck" else 0.005
-    sens = dataclasses.replace(base.sensors, uav_imu=preset("consumer", GB, AB), target_imu=preset("consumer", GT, AT),
-                               bearing_noise=0.005, normal_noise=normal_noise, outlier_rate=0.0, flip_rate=0.0,
-                               dropouts=())
+    sens = dataclasses.replace(
+        base.sensors,
+        uav_imu=preset("consumer", GB, AB),
+        target_imu=preset("consumer", GT, AT),
+        bearing_noise=0.005,
+        normal_noise=normal_noise,
+        outlier_rate=0.0,
+        flip_rate=0.0,
+        dropouts=(),
+    )
     sc = dataclasses.replace(base, duration=duration, sensors=sens)
     d = sc.simulate(seed)
     obs = observer or sc.observer
@@ -80,28 +87,60 @@ def one(name: str, gains: str, seed: int, duration: float, observer: str | None 
     if gains == "declared":  # the paper's gains, the bearing noise declared: the compensated pseudo-linear update
         kw.update(bearing_noise=0.005, linearize_deg=0.0)
     elif gains == "tuned":
-        kw.update(tuned_gains(obs, estimate_bias=True, gyro_noise=sens.uav_imu.gyro_density,
-                              accel_noise=sens.uav_imu.accel_density,
-                              bearing_noise=0.005, normal_noise=normal_noise, vision_rate=sens.vision_rate))
+        kw.update(
+            tuned_gains(
+                obs,
+                estimate_bias=True,
+                gyro_noise=sens.uav_imu.gyro_density,
+                accel_noise=sens.uav_imu.accel_density,
+                bearing_noise=0.005,
+                normal_noise=normal_noise,
+                vision_rate=sens.vision_rate,
+            )
+        )
     p = (ObserverParams.coupled_default if obs == "coupled" else ObserverParams.cascade)(**kw)
     t0 = time.perf_counter()
-    h = run_offline(p, d.t, d.omega_B, d.a_B, d.omega_T, d.a_T, d.t_vis, d.bearing, d.normal, R0=d.R[0],
-                    xi0=d.xi[0] + np.array([1.0, -1.0, 0.5]), v0=d.v[0], record_every=EVERY)
+    h = run_offline(
+        p,
+        d.t,
+        d.omega_B,
+        d.a_B,
+        d.omega_T,
+        d.a_T,
+        d.t_vis,
+        d.bearing,
+        d.normal,
+        R0=d.R[0],
+        xi0=d.xi[0] + np.array([1.0, -1.0, 0.5]),
+        v0=d.v[0],
+        record_every=EVERY,
+    )
     wall = time.perf_counter() - t0
     R, xi = d.R[::EVERY][: len(h.t)], d.xi[::EVERY][: len(h.t)]
     tilt, yaw = _tilt_yaw(h.R, R)
     pos = np.linalg.norm(h.xi - xi, axis=-1)
     m2, last = (h.t >= 60) & (h.t < 120), h.t >= duration - 60
-    rms = lambda x, m: float(np.sqrt(np.mean(x[m] ** 2)))  # noqa: E731
+    rms = lambda x, m: float(np.sqrt(np.mean(x[m] ** 2)))
     half = h.t >= duration / 2
     drift = float(np.polyfit(h.t[half] / 60.0, np.unwrap(np.radians(yaw[half])), 1)[0] / DEG)
-    return {"scenario": name, "observer": obs, "gains": gains, "seed": seed,
-            "tilt_deg": [rms(tilt, m2), rms(tilt, last)], "yaw_deg": [rms(yaw, m2), rms(yaw, last)],
-            "position_m": [rms(pos, m2), rms(pos, last)], "yaw_drift_deg_per_min": drift,
-            "true_yaw_rate_bias_deg_per_min": _yaw_rate_bias(sc, d, seed),
-            **dict(zip(("yaw_observable_fraction", "range_observable_fraction", "range_observable_fraction_30s"),
-                       _observable(d, obs, duration))),
-            "wall_s": wall}
+    return {
+        "scenario": name,
+        "observer": obs,
+        "gains": gains,
+        "seed": seed,
+        "tilt_deg": [rms(tilt, m2), rms(tilt, last)],
+        "yaw_deg": [rms(yaw, m2), rms(yaw, last)],
+        "position_m": [rms(pos, m2), rms(pos, last)],
+        "yaw_drift_deg_per_min": drift,
+        "true_yaw_rate_bias_deg_per_min": _yaw_rate_bias(sc, d, seed),
+        **dict(
+            zip(
+                ("yaw_observable_fraction", "range_observable_fraction", "range_observable_fraction_30s"),
+                _observable(d, obs, duration),
+            )
+        ),
+        "wall_s": wall,
+    }
 
 
 def _observable(d: object, observer: str, duration: float) -> tuple[float, float, float]:
@@ -129,8 +168,15 @@ def _yaw_rate_bias(sc: scenarios.Scenario, d: object, seed: int) -> float:
     level platform), mean over the second half [deg/min]: what an estimator that leaves it at its prior drifts by.
     The biases (turn-on plus random walk) are the measured rates minus those of the same run without IMU errors,
     averaged over 300 s, so the white noise is below 0.01 deg/min."""
-    clean_imu = dataclasses.replace(sc.sensors.uav_imu, gyro_density=0.0, accel_density=0.0, gyro_bias=(0.0, 0.0, 0.0),
-                                    accel_bias=(0.0, 0.0, 0.0), gyro_bias_rw=0.0, accel_bias_rw=0.0)
+    clean_imu = dataclasses.replace(
+        sc.sensors.uav_imu,
+        gyro_density=0.0,
+        accel_density=0.0,
+        gyro_bias=(0.0, 0.0, 0.0),
+        accel_bias=(0.0, 0.0, 0.0),
+        gyro_bias_rw=0.0,
+        accel_bias_rw=0.0,
+    )
     clean = dataclasses.replace(sc, sensors=dataclasses.replace(sc.sensors, uav_imu=clean_imu, target_imu=clean_imu))
     d0 = clean.simulate(seed)
     half = d.t >= d.t[-1] / 2
@@ -146,21 +192,34 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path)
     a = ap.parse_args(argv)
     # each scenario with its own observer; the two without one of the paper's (level-static, the ship deck) with both
-    cases = [("paper-cascade", "cascade"), ("paper-coupled", "coupled"), ("level-static", "cascade"),
-             ("level-static", "coupled"), ("ship-deck", "cascade"), ("ship-deck", "coupled")]
+    cases = [
+        ("paper-cascade", "cascade"),
+        ("paper-coupled", "coupled"),
+        ("level-static", "cascade"),
+        ("level-static", "coupled"),
+        ("ship-deck", "cascade"),
+        ("ship-deck", "coupled"),
+    ]
     cases += [(n, scenarios.get(n).observer) for n in scenarios.BUILTIN if n not in {c[0] for c in cases}]
     # the steady circles with the UAV's heading held: its specific force then turns in its own frame
-    cases += [("paper-cascade" + FIXED_HEADING, "cascade"), ("level-static" + FIXED_HEADING, "cascade"),
-              ("level-static" + FIXED_HEADING, "coupled")]
+    cases += [
+        ("paper-cascade" + FIXED_HEADING, "cascade"),
+        ("level-static" + FIXED_HEADING, "cascade"),
+        ("level-static" + FIXED_HEADING, "coupled"),
+    ]
     rows = [one(n, g, s, a.duration, o) for n, o in cases for g in ("paper", "declared", "tuned") for s in a.seeds]
-    print(f"{'scenario':<29}{'observer':<9}{'gains':<9}{'seed':>5}  {'tilt [deg]':>14}{'yaw [deg]':>16}"
-          f"{'position [m]':>16}{'yaw drift':>11}{'bias':>11}{'yaw obs.':>9}{'range obs.':>11}{'30 s':>6}")
+    print(
+        f"{'scenario':<29}{'observer':<9}{'gains':<9}{'seed':>5}  {'tilt [deg]':>14}{'yaw [deg]':>16}"
+        f"{'position [m]':>16}{'yaw drift':>11}{'bias':>11}{'yaw obs.':>9}{'range obs.':>11}{'30 s':>6}"
+    )
     for r in rows:
-        f = lambda k: f"{r[k][0]:.2f} -> {r[k][1]:.2f}"  # noqa: E731
-        print(f"{r['scenario']:<29}{r['observer']:<9}{r['gains']:<9}{r['seed']:>5}  {f('tilt_deg'):>14}"
-              f"{f('yaw_deg'):>16}{f('position_m'):>16}{r['yaw_drift_deg_per_min']:>8.2f}/min"
-              f"{r['true_yaw_rate_bias_deg_per_min']:>7.2f}/min{r['yaw_observable_fraction']:>8.0%}"
-              f"{r['range_observable_fraction']:>10.0%}{r['range_observable_fraction_30s']:>6.0%}")
+        f = lambda k, r=r: f"{r[k][0]:.2f} -> {r[k][1]:.2f}"
+        print(
+            f"{r['scenario']:<29}{r['observer']:<9}{r['gains']:<9}{r['seed']:>5}  {f('tilt_deg'):>14}"
+            f"{f('yaw_deg'):>16}{f('position_m'):>16}{r['yaw_drift_deg_per_min']:>8.2f}/min"
+            f"{r['true_yaw_rate_bias_deg_per_min']:>7.2f}/min{r['yaw_observable_fraction']:>8.0%}"
+            f"{r['range_observable_fraction']:>10.0%}{r['range_observable_fraction_30s']:>6.0%}"
+        )
     if a.out:
         a.out.parent.mkdir(parents=True, exist_ok=True)
         a.out.write_text(json.dumps({"benchmark": "long_runs", "duration_s": a.duration, "rows": rows}, indent=1))

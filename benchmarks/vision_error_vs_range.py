@@ -29,8 +29,9 @@ def _rot(axis: np.ndarray, angle: float) -> np.ndarray:
     return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * K @ K
 
 
-def random_pose(cam: V.Camera, rng: np.random.Generator, rng_m: float, max_tilt: float = 30.0,
-                max_off_axis: float = 15.0) -> tuple[np.ndarray, np.ndarray]:
+def random_pose(
+    cam: V.Camera, rng: np.random.Generator, rng_m: float, max_tilt: float = 30.0, max_off_axis: float = 15.0
+) -> tuple[np.ndarray, np.ndarray]:
     """(R, xi) with the pad centre at range rng_m, within max_off_axis of the optical axis, tilted up to
     max_tilt deg from facing the camera."""
     off = np.deg2rad(rng.uniform(0, max_off_axis))
@@ -97,13 +98,24 @@ def run(ranges, trials, image, pixel_noise, seed, img_noise=2.0, blur=0.8, grid=
             v = np.rad2deg(np.asarray(v))
             return (float(np.median(v)), float(np.percentile(v, 90))) if len(v) else (None, None)
 
-        rows.append(dict(range_m=r, trials=trials, median_points=float(np.median(npts)),
-                         bearing_rate=nbear / trials,
-                         bearing_err_deg_median=stats(eb)[0], bearing_err_deg_p90=stats(eb)[1],
-                         normal_rate=n_ok / trials, normal_err_deg_median=stats(en)[0],
-                         normal_err_deg_p90=stats(en)[1], wrong_branch=int(wrong),
-                         normal_rate_prior=n_okp / trials, normal_err_deg_median_prior=stats(enp)[0],
-                         normal_err_deg_p90_prior=stats(enp)[1], wrong_branch_prior=int(wrongp)))
+        rows.append(
+            dict(
+                range_m=r,
+                trials=trials,
+                median_points=float(np.median(npts)),
+                bearing_rate=nbear / trials,
+                bearing_err_deg_median=stats(eb)[0],
+                bearing_err_deg_p90=stats(eb)[1],
+                normal_rate=n_ok / trials,
+                normal_err_deg_median=stats(en)[0],
+                normal_err_deg_p90=stats(en)[1],
+                wrong_branch=int(wrong),
+                normal_rate_prior=n_okp / trials,
+                normal_err_deg_median_prior=stats(enp)[0],
+                normal_err_deg_p90_prior=stats(enp)[1],
+                wrong_branch_prior=int(wrongp),
+            )
+        )
     return rows
 
 
@@ -138,24 +150,35 @@ def ambiguity_study(seed: int = 3, noise: float = 0.5, trials: int = 300) -> dic
             if q.decided_by == "reprojection":
                 default[0] += 1
                 default[1] += not best_is_true
-    return dict(poses=poses, distinct_branches=distinct, plain_ratio2_decided=plain[0], plain_ratio2_wrong=plain[1],
-                default_decided=default[0], default_wrong=default[1], noise_px=noise)
+    return dict(
+        poses=poses,
+        distinct_branches=distinct,
+        plain_ratio2_decided=plain[0],
+        plain_ratio2_wrong=plain[1],
+        default_decided=default[0],
+        default_wrong=default[1],
+        noise_px=noise,
+    )
 
 
 def show(title, rows):
     print(title)
-    print(f"{'range':>6} {'pts':>4} {'bear%':>6} {'b_med':>7} {'b_p90':>7} | {'n%':>5} {'n_med':>6} {'n_p90':>6} "
-          f"{'wrong':>5} | {'n%pr':>5} {'n_med':>6} {'n_p90':>6} {'wrong':>5}   (errors in deg)")
+    print(
+        f"{'range':>6} {'pts':>4} {'bear%':>6} {'b_med':>7} {'b_p90':>7} | {'n%':>5} {'n_med':>6} {'n_p90':>6} "
+        f"{'wrong':>5} | {'n%pr':>5} {'n_med':>6} {'n_p90':>6} {'wrong':>5}   (errors in deg)"
+    )
 
     def f(x, w=7, p=3):
         return f"{'-':>{w}}" if x is None else f"{x:>{w}.{p}f}"
 
     for r in rows:
-        print(f"{r['range_m']:>6.1f} {r['median_points']:>4.0f} {100 * r['bearing_rate']:>6.0f} "
-              f"{f(r['bearing_err_deg_median'])} {f(r['bearing_err_deg_p90'])} | {100 * r['normal_rate']:>5.0f} "
-              f"{f(r['normal_err_deg_median'], 6, 2)} {f(r['normal_err_deg_p90'], 6, 2)} {r['wrong_branch']:>5} | "
-              f"{100 * r['normal_rate_prior']:>5.0f} {f(r['normal_err_deg_median_prior'], 6, 2)} "
-              f"{f(r['normal_err_deg_p90_prior'], 6, 2)} {r['wrong_branch_prior']:>5}")
+        print(
+            f"{r['range_m']:>6.1f} {r['median_points']:>4.0f} {100 * r['bearing_rate']:>6.0f} "
+            f"{f(r['bearing_err_deg_median'])} {f(r['bearing_err_deg_p90'])} | {100 * r['normal_rate']:>5.0f} "
+            f"{f(r['normal_err_deg_median'], 6, 2)} {f(r['normal_err_deg_p90'], 6, 2)} {r['wrong_branch']:>5} | "
+            f"{100 * r['normal_rate_prior']:>5.0f} {f(r['normal_err_deg_median_prior'], 6, 2)} "
+            f"{f(r['normal_err_deg_p90_prior'], 6, 2)} {r['wrong_branch_prior']:>5}"
+        )
 
 
 def main(argv=None) -> None:
@@ -167,8 +190,11 @@ def main(argv=None) -> None:
     ap.add_argument("--grid", type=int, default=2, help="pad = grid x grid markers")
     ap.add_argument("--marker", type=float, default=0.25, help="marker side (m)")
     ap.add_argument("--gap", type=float, default=0.05, help="gap between markers (m)")
-    ap.add_argument("--ambiguity-study", action="store_true",
-                    help="also count wrong-branch decisions of a plain ratio test vs the default (single marker)")
+    ap.add_argument(
+        "--ambiguity-study",
+        action="store_true",
+        help="also count wrong-branch decisions of a plain ratio test vs the default (single marker)",
+    )
     ap.add_argument("--out", help="write the results as JSON")
     a = ap.parse_args(argv)
     ranges = [1, 2, 3, 5, 7, 10, 15, 20, 30]
@@ -181,8 +207,11 @@ def main(argv=None) -> None:
         t1 = time.time()
         img = run(ranges, a.image_trials, True, 0.0, a.seed, **pad_kw)
         per_frame = (time.time() - t1) / (a.image_trials * len(ranges))
-        show(f"rendered 640x480 images (blur 0.8 px, noise 2 grey levels) -> detect (OpenCV) -> measure, "
-             f"{a.image_trials} poses per range ({1000 * per_frame:.0f} ms per frame incl. render)", img)
+        show(
+            f"rendered 640x480 images (blur 0.8 px, noise 2 grey levels) -> detect (OpenCV) -> measure, "
+            f"{a.image_trials} poses per range ({1000 * per_frame:.0f} ms per frame incl. render)",
+            img,
+        )
     study = None
     if a.ambiguity_study:
         study = ambiguity_study()
@@ -190,9 +219,19 @@ def main(argv=None) -> None:
     print(f"({time.time() - t0:.1f} s)")
     if a.out:
         with open(a.out, "w") as fh:
-            json.dump(dict(setup=__doc__, pad=pad_kw, pixel_noise_px=a.pixel_noise, seed=a.seed, points=pts, images=img,
-                           ambiguity_study=study), fh,
-                      indent=1)
+            json.dump(
+                dict(
+                    setup=__doc__,
+                    pad=pad_kw,
+                    pixel_noise_px=a.pixel_noise,
+                    seed=a.seed,
+                    points=pts,
+                    images=img,
+                    ambiguity_study=study,
+                ),
+                fh,
+                indent=1,
+            )
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
 """The attitude-error covariance ``P_att`` of the fixed-gain attitude filter (core.propagate, core.normal_update):
 exact transport by the platform's rotation, the flow's Joseph form, and a Monte Carlo consistency check of the
-tilt variance ``p_tilt`` on a rolling platform (issue 11 item 4: "P and the tilt variance honest")."""
+tilt variance ``p_tilt`` on a rolling platform (P and the tilt variance honest)."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import pytest
 from scipy.stats import chi2
 
 from relnav.bench import accuracy as A
-from relnav.bench._common import ACCEL_DENSITY, GYRO_DENSITY, VISION_NOISE, realistic_sensors, with_
+from relnav.bench.common import ACCEL_DENSITY, GYRO_DENSITY, VISION_NOISE, realistic_sensors, with_
 from relnav.lie import exp_so3
 from relnav.observers import core
 from relnav.observers.params import ObserverParams
@@ -20,8 +20,9 @@ from relnav.tuning import tuned_gains
 
 
 def _still_imu(omega_T):
-    return core.ImuSample(np.zeros(3), np.array([0.0, 0.0, 9.81]), np.asarray(omega_T, float),
-                          np.array([0.0, 0.0, 9.81]))
+    return core.ImuSample(
+        np.zeros(3), np.array([0.0, 0.0, 9.81]), np.asarray(omega_T, float), np.array([0.0, 0.0, 9.81])
+    )
 
 
 @pytest.mark.parametrize("axis", [np.array([1.0, 0.0, 0.0]), np.array([0.3, -0.8, 0.5])])
@@ -57,7 +58,7 @@ def test_normal_flow_joseph_form():
     out = core.normal_update(st, p, np.array([0.0, 0.0, 1.0]), dt)
     kap = 1.0 - math.exp(-2.0 * p.k_R * dt)
     M = np.diag([1.0 - kap, 1.0 - kap, 1.0])
-    expect = M @ P0 @ M + kap ** 2 * 1e-4 * np.diag([1.0, 1.0, 0.0])
+    expect = M @ P0 @ M + kap**2 * 1e-4 * np.diag([1.0, 1.0, 0.0])
     np.testing.assert_allclose(out.P_att, expect, rtol=1e-12, atol=1e-18)
     assert math.isclose(float(out.p_tilt), 0.5 * (expect[0, 0] + expect[1, 1]), rel_tol=1e-12)
 
@@ -77,12 +78,17 @@ def test_tilt_variance_is_consistent(name, observer):
     rng = np.random.default_rng([3000, 7])
     e0 = rng.normal(size=(M, 9)) * np.asarray([A.P0_STD[0]] * 3 + [A.P0_STD[1]] * 3 + [A.P0_STD[2]] * 3)
     R0 = exp_so3(-e0[:, 0:3]) @ truth.R[0]
-    tg = dict(gyro_noise=GYRO_DENSITY, accel_noise=ACCEL_DENSITY, bearing_noise=VISION_NOISE,
-              normal_noise=VISION_NOISE, vision_rate=sc.sensors.vision_rate)
+    tg = dict(
+        gyro_noise=GYRO_DENSITY,
+        accel_noise=ACCEL_DENSITY,
+        bearing_noise=VISION_NOISE,
+        normal_noise=VISION_NOISE,
+        vision_rate=sc.sensors.vision_rate,
+    )
     make = ObserverParams.cascade if observer == "cascade" else ObserverParams.coupled_default
     prm = make(p_BC=sc.sensors.p_BC, **tuned_gains(observer, **tg))
     times = (0.5, 0.75, 1.0)
-    r = A._nees_tilt(prm, runs, R0, truth.xi[0] - e0[:, 3:6], truth.v[0] - e0[:, 6:9], T, times)
+    r = A.nees_tilt(prm, runs, R0, truth.xi[0] - e0[:, 3:6], truth.v[0] - e0[:, 6:9], T, times)
     K = len(times)
     lo, hi = chi2.ppf([0.005, 0.995], 2 * M * K) / (M * K)
     assert lo < r["pooled_mean"] < hi, (r["mean_at_time"], lo, hi)

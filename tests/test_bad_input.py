@@ -38,8 +38,7 @@ def fed_observer(cls=CascadeObserver, n=N_FED, **kw):
 def snapshot(obs):
     st = dataclasses.asdict(obs.status)
     rejected = st.pop("rejected")
-    return dict(R=obs.R, xi=obs.xi, v=obs.v, P=obs.P, t=obs.t, status=st, rejected=dict(rejected),
-                state=obs.state)
+    return dict(R=obs.R, xi=obs.xi, v=obs.v, P=obs.P, t=obs.t, status=st, rejected=dict(rejected), state=obs.state)
 
 
 def assert_unchanged(before, obs, rejected_delta=None):
@@ -49,8 +48,7 @@ def assert_unchanged(before, obs, rejected_delta=None):
     assert after["t"] == before["t"]
     assert after["status"] == before["status"]
     for f in dataclasses.fields(after["state"]):  # every field of the resident state, bit for bit (NaN == NaN)
-        np.testing.assert_array_equal(getattr(after["state"], f.name), getattr(before["state"], f.name),
-                                      err_msg=f.name)
+        np.testing.assert_array_equal(getattr(after["state"], f.name), getattr(before["state"], f.name), err_msg=f.name)
     expected = dict(before["rejected"])
     if rejected_delta is not None:
         expected[rejected_delta] += 1
@@ -232,7 +230,7 @@ def test_add_vision_non_unit_within_ten_percent_normalised(kind, scale):
 
 
 def test_vision_just_after_the_latest_imu_waits(obs):
-    """A camera frame between two IMU samples (issue 12 item 6) is held, state untouched, then fused at its own
+    """A camera frame between two IMU samples is held, state untouched, then fused at its own
     time once both IMU streams pass it."""
     t_latest = max(obs.status.t_latest_uav, obs.status.t_latest_target)
     _, y, eta = _vision_at_horizon(obs)
@@ -311,7 +309,7 @@ def test_vision_before_any_imu_is_rejected_not_crashing():
     d = data()
     assert o.add_vision(0.0, bearing=d.bearing[0]) == FusionStatus.REJECTED_FUTURE
     with pytest.raises(InputError):
-        o.R  # no estimate yet
+        _ = o.R  # no estimate yet
     with pytest.raises(InputError):
         o.estimate_at(0.0)
 
@@ -348,9 +346,23 @@ def test_unknown_gain_keyword_in_observer(cls):
         cls(kR=2.5)
 
 
-@pytest.mark.parametrize("kw", [dict(k_R=0.0), dict(k_R=-1.0), dict(D=np.nan), dict(D=np.inf), dict(s_xi=-1e-3),
-                                dict(p0_xi=0.0), dict(max_imu_gap=0.0), dict(k_R="2.5"), dict(k_R=True),
-                                dict(p_BC=(0.1, 0.0)), dict(p_BC=(np.nan, 0, 0)), dict(max_vision_dt=-0.1)])
+@pytest.mark.parametrize(
+    "kw",
+    [
+        dict(k_R=0.0),
+        dict(k_R=-1.0),
+        dict(D=np.nan),
+        dict(D=np.inf),
+        dict(s_xi=-1e-3),
+        dict(p0_xi=0.0),
+        dict(max_imu_gap=0.0),
+        dict(k_R="2.5"),
+        dict(k_R=True),
+        dict(p_BC=(0.1, 0.0)),
+        dict(p_BC=(np.nan, 0, 0)),
+        dict(max_vision_dt=-0.1),
+    ],
+)
 def test_invalid_gain_values(kw):
     with pytest.raises(InputError):
         ObserverParams.cascade(**kw)
@@ -358,15 +370,25 @@ def test_invalid_gain_values(kw):
         CascadeObserver(**kw)
 
 
-@pytest.mark.parametrize("R0", [np.eye(3) * 1.1, np.diag([1.0, 1.0, -1.0]), np.ones((3, 3)), np.eye(2),
-                                np.full((3, 3), np.nan), "I"])
+@pytest.mark.parametrize(
+    "R0", [np.eye(3) * 1.1, np.diag([1.0, 1.0, -1.0]), np.ones((3, 3)), np.eye(2), np.full((3, 3), np.nan), "I"]
+)
 def test_invalid_initial_rotation(R0):
     with pytest.raises(InputError):
         CascadeObserver(R0=R0)
 
 
-@pytest.mark.parametrize("kw", [dict(xi0=NAN3), dict(v0=(1.0, 2.0)), dict(max_delay=-1.0), dict(valid_timeout=0.0),
-                                dict(target_extrapolation="cubic"), dict(max_delay=np.nan)])
+@pytest.mark.parametrize(
+    "kw",
+    [
+        dict(xi0=NAN3),
+        dict(v0=(1.0, 2.0)),
+        dict(max_delay=-1.0),
+        dict(valid_timeout=0.0),
+        dict(target_extrapolation="cubic"),
+        dict(max_delay=np.nan),
+    ],
+)
 def test_invalid_constructor_arguments(kw):
     with pytest.raises(InputError):
         CoupledObserver(**kw)
@@ -390,12 +412,31 @@ def _offline(**over):
     from relnav.observers.offline import run_offline
 
     d = data()
-    kw = dict(t_imu=d.t, omega_B=d.omega_B, a_B=d.a_B, omega_T=d.omega_T, a_T=d.a_T, t_vis=d.t_vis,
-              bearing=d.bearing, normal=d.normal)
+    kw = dict(
+        t_imu=d.t,
+        omega_B=d.omega_B,
+        a_B=d.a_B,
+        omega_T=d.omega_T,
+        a_T=d.a_T,
+        t_vis=d.t_vis,
+        bearing=d.bearing,
+        normal=d.normal,
+    )
     kw.update(over)
-    return run_offline(ObserverParams.cascade(), kw.pop("t_imu"), kw.pop("omega_B"), kw.pop("a_B"),
-                       kw.pop("omega_T"), kw.pop("a_T"), kw.pop("t_vis"), kw.pop("bearing"), kw.pop("normal"),
-                       R0=d.R[0], xi0=d.xi[0], v0=d.v[0])
+    return run_offline(
+        ObserverParams.cascade(),
+        kw.pop("t_imu"),
+        kw.pop("omega_B"),
+        kw.pop("a_B"),
+        kw.pop("omega_T"),
+        kw.pop("a_T"),
+        kw.pop("t_vis"),
+        kw.pop("bearing"),
+        kw.pop("normal"),
+        R0=d.R[0],
+        xi0=d.xi[0],
+        v0=d.v[0],
+    )
 
 
 def test_offline_good_input_runs():
@@ -438,8 +479,20 @@ def test_offline_non_unit_within_ten_percent_is_normalised():
     np.testing.assert_allclose(h1.final.R, h0.final.R, atol=1e-12)
 
 
-@pytest.mark.parametrize("case", ["inf_a_T", "short_a_B", "t_2d", "t_vis_after_imu", "t_vis_before_imu",
-                                  "t_vis_not_increasing", "bearing_rows", "normal_inf", "zero_bearing"])
+@pytest.mark.parametrize(
+    "case",
+    [
+        "inf_a_T",
+        "short_a_B",
+        "t_2d",
+        "t_vis_after_imu",
+        "t_vis_before_imu",
+        "t_vis_not_increasing",
+        "bearing_rows",
+        "normal_inf",
+        "zero_bearing",
+    ],
+)
 def test_offline_other_bad_input(case):
     d = data()
     over = {}
@@ -493,10 +546,22 @@ def _tangent(y, var):
     return var * (np.eye(3) - np.outer(y, y))
 
 
-@pytest.mark.parametrize("extra", [
-    dict(bearing_cov=0.0), dict(bearing_cov=1e308), dict(bearing_cov=10.0), dict(normal_cov=0.0),
-    dict(normal_cov=1e308), dict(range=1e300), dict(range=2e5), dict(range=5.0, range_sigma=1e300),
-    dict(range_sigma=0.1), dict(range_sigma=-1.0)], ids=str)
+@pytest.mark.parametrize(
+    "extra",
+    [
+        dict(bearing_cov=0.0),
+        dict(bearing_cov=1e308),
+        dict(bearing_cov=10.0),
+        dict(normal_cov=0.0),
+        dict(normal_cov=1e308),
+        dict(range=1e300),
+        dict(range=2e5),
+        dict(range=5.0, range_sigma=1e300),
+        dict(range_sigma=0.1),
+        dict(range_sigma=-1.0),
+    ],
+    ids=str,
+)
 def test_degenerate_frame_extras_are_rejected_before_any_state_is_touched(obs, extra):
     """A zero or huge frame covariance, an absurd range or range_sigma, or a range_sigma without a range: a typed
     error when added (they used to be queued and then make every later step non-finite)."""
@@ -519,11 +584,15 @@ def test_degenerate_offline_extras_are_rejected():
 
     d = data()
     M = len(d.t_vis)
-    for kw in (dict(bearing_cov=np.zeros((M, 3, 3))), dict(range=np.full(M, 1e300)),
-               dict(range=np.full(M, 5.0), range_sigma=np.full(M, 1e300))):
+    for kw in (
+        dict(bearing_cov=np.zeros((M, 3, 3))),
+        dict(range=np.full(M, 1e300)),
+        dict(range=np.full(M, 5.0), range_sigma=np.full(M, 1e300)),
+    ):
         with pytest.raises(InputError):
-            run_offline(ObserverParams.cascade(), d.t, d.omega_B, d.a_B, d.omega_T, d.a_T, d.t_vis, d.bearing,
-                        d.normal, **kw)
+            run_offline(
+                ObserverParams.cascade(), d.t, d.omega_B, d.a_B, d.omega_T, d.a_T, d.t_vis, d.bearing, d.normal, **kw
+            )
 
 
 def test_a_frame_that_makes_the_step_non_finite_is_dropped_not_kept(obs, monkeypatch):
@@ -535,7 +604,7 @@ def test_a_frame_that_makes_the_step_non_finite_is_dropped_not_kept(obs, monkeyp
     d = data()
     real_step = kernel.stream_step
 
-    def refuse_bearings(*a):  # noqa: ANN002, ANN202
+    def refuse_bearings(*a):
         return False if a[7] else real_step(*a)
 
     monkeypatch.setattr(streaming.kernel, "stream_step", refuse_bearings)
@@ -621,9 +690,26 @@ def test_the_finite_check_covers_the_attitude_covariance():
         assert not kernel._finite(bad[0], p.n), field
 
 
-@pytest.mark.parametrize("name", ["normal_noise", "bearing_noise", "gate_bearing_noise", "gyro_noise_density", "s_xi",
-                                  "s_v", "s_theta", "s_theta_adapt", "s_bg", "s_ba", "range_sigma",
-                                  "attitude_noise_tau", "D", "gamma_floor", "init_range"])
+@pytest.mark.parametrize(
+    "name",
+    [
+        "normal_noise",
+        "bearing_noise",
+        "gate_bearing_noise",
+        "gyro_noise_density",
+        "s_xi",
+        "s_v",
+        "s_theta",
+        "s_theta_adapt",
+        "s_bg",
+        "s_ba",
+        "range_sigma",
+        "attitude_noise_tau",
+        "D",
+        "gamma_floor",
+        "init_range",
+    ],
+)
 def test_absurd_noise_figures_are_rejected(name):
     """A noise figure of 1e300 used to be accepted and then made every step non-finite (every sample refused)."""
     with pytest.raises(InputError, match=name):

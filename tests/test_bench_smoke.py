@@ -20,7 +20,7 @@ def test_roa(tmp_path: Path) -> None:
 def test_accuracy(tmp_path: Path) -> None:
     r = accuracy.run(True, tmp_path, runs=2, duration=1.0, burn_in=0.5, scenario_names=("paper-cascade",))
     s = r["scenarios"]["paper-cascade"]
-    assert {"cascade", "coupled", "ekf"} <= set(s["estimators"])  # plus the noise-tuned rows (issue 11)
+    assert {"cascade", "coupled", "ekf"} <= set(s["estimators"])  # plus the noise-tuned rows
     assert any(k.endswith("-tuned") for k in s["estimators"])
     assert all(v > 0 for v in s["crlb_rms"].values())
     assert json.loads((tmp_path / "accuracy.json").read_text())["runs"] == 2

@@ -1,5 +1,5 @@
-"""The excitation gate of the gyro-bias adaptation (core.bias_excitation, core.excitation_projector; issue 11 item 1:
-"adapting a combination only while the excitation monitor says it is observable"): the projector's algebra, the
+"""The excitation gate of the gyro-bias adaptation (core.bias_excitation, core.excitation_projector), which adapts
+a combination of the biases only while the excitation monitor says it is observable: the projector's algebra, the
 weights' limits, and the property the gate exists for -- an unexcited direction is neither moved nor taught,
 whatever correlations ``P_bg`` carries (the Schmidt-Kalman "consider" update in the basis of those directions)."""
 
@@ -81,15 +81,30 @@ def test_unexcited_directions_are_neither_moved_nor_taught(seed):
     P = 1e-4 * (A @ A.T + 0.1 * np.eye(6))
     ups = rng.normal(scale=0.5, size=(3, 6))
     b0 = rng.normal(scale=0.01, size=6)
-    kw = dict(t=0.0, R=R, xi=np.array([1.0, 2.0, -5.0]), v=np.zeros(3), P=np.eye(6), normal_err=np.array(0.0),
-              t0=0.0, b_gB=b0[:3], b_gT=b0[3:], b_aB=np.zeros(3), b_aT=np.zeros(3), P_att=1e-4 * np.eye(3),
-              gate=np.zeros(5, dtype=np.int64), ups=ups, P_bg=P, w_exc=np.zeros((3, 3)))
+    kw = dict(
+        t=0.0,
+        R=R,
+        xi=np.array([1.0, 2.0, -5.0]),
+        v=np.zeros(3),
+        P=np.eye(6),
+        normal_err=np.array(0.0),
+        t0=0.0,
+        b_gB=b0[:3],
+        b_gT=b0[3:],
+        b_aB=np.zeros(3),
+        b_aT=np.zeros(3),
+        P_att=1e-4 * np.eye(3),
+        gate=np.zeros(5, dtype=np.int64),
+        ups=ups,
+        P_bg=P,
+        w_exc=np.zeros((3, 3)),
+    )
     state = core.ObserverState(**kw)
     s_inn = np.array([0.01, -0.02, 0.0])
     D = _directions(R)
     for gate in (True, False):
         p = ObserverParams.cascade(estimate_bias=True, bias_excitation_gate=gate)
-        att_IKH = np.diag([0.9 ** 0.5, 0.9 ** 0.5, 1.0])  # a tilt-only attitude correction
+        att_IKH = np.diag([0.9**0.5, 0.9**0.5, 1.0])  # a tilt-only attitude correction
         out = core.gyro_bias_update(state, p, s_inn, np.array(1e-5), np.array(True), R, att_IKH)
         b1 = np.concatenate([out["b_gB"], out["b_gT"]])
         moved = np.abs(D @ (b1 - b0))
@@ -147,8 +162,23 @@ def test_recorded_excitation_columns(backend):
 
     d = dataclasses.replace(scenarios.get("level-static"), duration=10.0).simulate(0)
     p = ObserverParams.cascade(estimate_bias=True)
-    h = run_offline(p, d.t, d.omega_B, d.a_B, d.omega_T, d.a_T, d.t_vis, d.bearing, d.normal, R0=d.R[0],
-                    xi0=d.xi[0], v0=d.v[0], record_every=200, record_health=True, backend=backend)
+    h = run_offline(
+        p,
+        d.t,
+        d.omega_B,
+        d.a_B,
+        d.omega_T,
+        d.a_T,
+        d.t_vis,
+        d.bearing,
+        d.normal,
+        R0=d.R[0],
+        xi0=d.xi[0],
+        v0=d.v[0],
+        record_every=200,
+        record_health=True,
+        backend=backend,
+    )
     cols = np.stack([h.health[f"b_excitation_{k}"] for k in ("yaw", "tilt_null", "yaw_null")], axis=-1)
     assert np.all((cols >= 0) & (cols <= 1))
     assert np.all(cols[1:, 0] < 0.01)
@@ -170,22 +200,35 @@ def test_accel_bias_null_space_is_neither_moved_nor_taught(seed):
     A = rng.normal(size=(n, n))
     P = 1e-2 * (A @ A.T + 0.1 * np.eye(n))
     xi = np.array([0.5, -1.0, -6.0])
-    st = core.ObserverState(t=0.0, R=R, xi=xi, v=np.zeros(3), P=P, normal_err=np.array(0.0), t0=0.0,
-                            b_gB=np.zeros(3), b_gT=np.zeros(3), b_aB=rng.normal(scale=0.05, size=3),
-                            b_aT=rng.normal(scale=0.05, size=3), P_att=1e-4 * np.eye(3),
-                            gate=np.zeros(5, dtype=np.int64), ups=np.zeros((3, 6)), P_bg=1e-4 * np.eye(6),
-                            w_exc=np.zeros((3, 3)))
+    st = core.ObserverState(
+        t=0.0,
+        R=R,
+        xi=xi,
+        v=np.zeros(3),
+        P=P,
+        normal_err=np.array(0.0),
+        t0=0.0,
+        b_gB=np.zeros(3),
+        b_gT=np.zeros(3),
+        b_aB=rng.normal(scale=0.05, size=3),
+        b_aT=rng.normal(scale=0.05, size=3),
+        P_att=1e-4 * np.eye(3),
+        gate=np.zeros(5, dtype=np.int64),
+        ups=np.zeros((3, 6)),
+        P_bg=1e-4 * np.eye(6),
+        w_exc=np.zeros((3, 3)),
+    )
     y = -(xi + rng.normal(scale=0.05, size=3))
     y /= np.linalg.norm(y)
     D = np.zeros((3, n))
     for k in range(3):
-        D[k, i:i + 3], D[k, i + 3 + k] = R[k] / np.sqrt(2.0), 1.0 / np.sqrt(2.0)
+        D[k, i : i + 3], D[k, i + 3 + k] = R[k] / np.sqrt(2.0), 1.0 / np.sqrt(2.0)
     for gate in (True, False):
         p = ObserverParams.coupled_default(**kw, bias_excitation_gate=gate)
         out = core.bearing_update(st, p, y, 1 / 30)
         b0 = np.concatenate([st.b_aB, st.b_aT])
         b1 = np.concatenate([out.b_aB, out.b_aT])
-        moved = np.abs(D[:, i:i + 6] @ (b1 - b0))
+        moved = np.abs(D[:, i : i + 6] @ (b1 - b0))
         taught = np.abs(np.einsum("ki,ij,kj->k", D, out.P, D) - np.einsum("ki,ij,kj->k", D, P, D))
         if gate:
             assert np.all(moved < 1e-15) and np.all(taught < 1e-15), (moved, taught)
@@ -199,7 +242,7 @@ def test_accel_bias_vertical_pair_stays_at_its_prior_on_a_still_pad():
     ``(R^T e3, e3)`` of the accelerometer biases is not observable (only ``b_aB,z - b_aT,z`` acts), so its estimate
     must stay at the prior.  Measured seeds 0-3: within 0.0012 m/s^2 with the gate, -0.35 to -0.37 m/s^2 after
     300 s without (the second-order regressors of the gyro case, here in the Riccati part)."""
-    import test_bias_outliers as T
+    from helpers import run_offline_on, scenario_with_sensors
 
     from relnav.sim.sensors import ImuNoise
     from relnav.tuning import tuned_gains
@@ -210,17 +253,29 @@ def test_accel_bias_vertical_pair_stays_at_its_prior_on_a_still_pad():
     def imu(gb, ab):
         return ImuNoise(gyro_density=g_d, accel_density=a_d, gyro_bias=gb, accel_bias=ab)
 
-    sc = T._scenario("level-static", duration=300.0,
-                     uav_imu=imu((0.3 * deg, -0.4 * deg, 0.4 * deg), (0.05, -0.05, 0.05)),
-                     target_imu=imu((-0.5 * deg, 0.3 * deg, 0.5 * deg), (-0.05, 0.05, 0.05)),
-                     bearing_noise=0.005, normal_noise=0.005)
+    sc = scenario_with_sensors(
+        "level-static",
+        duration=300.0,
+        uav_imu=imu((0.3 * deg, -0.4 * deg, 0.4 * deg), (0.05, -0.05, 0.05)),
+        target_imu=imu((-0.5 * deg, 0.3 * deg, 0.5 * deg), (-0.05, 0.05, 0.05)),
+        bearing_noise=0.005,
+        normal_noise=0.005,
+    )
     d = sc.simulate(0)
     pairs = []
     for gate in (True, False):
         kw = dict(estimate_bias=True, bias_excitation_gate=gate)
-        kw.update(tuned_gains("coupled", gyro_noise=g_d, accel_noise=a_d, bearing_noise=0.005, normal_noise=0.005,
-                              vision_rate=sc.sensors.vision_rate))
-        f = T._run(d, ObserverParams.coupled_default(**kw), d.R[0], d.xi[0], d.v[0], every=20).final
+        kw.update(
+            tuned_gains(
+                "coupled",
+                gyro_noise=g_d,
+                accel_noise=a_d,
+                bearing_noise=0.005,
+                normal_noise=0.005,
+                vision_rate=sc.sensors.vision_rate,
+            )
+        )
+        f = run_offline_on(d, ObserverParams.coupled_default(**kw), d.R[0], d.xi[0], d.v[0], every=20).final
         eta = np.asarray(f.R)[2, :]
         pairs.append(float(eta @ np.asarray(f.b_aB) + np.asarray(f.b_aT)[2]) / np.sqrt(2.0))
     assert abs(pairs[0]) < 0.01, pairs

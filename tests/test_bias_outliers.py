@@ -1,4 +1,4 @@
-"""Issue 5 (real-world sensors): IMU biases, outliers and gating, excitation margins, noise consistency, and a
+"""Real-world sensors: IMU biases, outliers and gating, excitation margins, noise consistency, and a
 real-data check of the attitude filter on RepoIMU (Vicon truth).
 
 Figures printed by these tests (run with ``-s``) are collected in docs/notes-issue4-5-measurements.md.
@@ -17,7 +17,7 @@ from scipy.stats import chi2
 
 from relnav import CascadeObserver
 from relnav.lie import angle
-from relnav.observers.core import G_BEARING_OUTLIER, G_NORMAL_FLIPPED, G_NORMAL_OUTLIER
+from relnav.observers.layout import G_BEARING_OUTLIER, G_NORMAL_FLIPPED, G_NORMAL_OUTLIER
 from relnav.observers.offline import run_offline
 from relnav.observers.params import ObserverParams
 from relnav.observers.replay import replay
@@ -50,8 +50,21 @@ def _errors(h, d, every):
 
 
 def _run(d, params, R0, xi0, v0, every=10):
-    return run_offline(params, d.t, d.omega_B, d.a_B, d.omega_T, d.a_T, d.t_vis, d.bearing, d.normal,
-                       R0=R0, xi0=xi0, v0=v0, record_every=every)
+    return run_offline(
+        params,
+        d.t,
+        d.omega_B,
+        d.a_B,
+        d.omega_T,
+        d.a_T,
+        d.t_vis,
+        d.bearing,
+        d.normal,
+        R0=R0,
+        xi0=xi0,
+        v0=v0,
+        record_every=every,
+    )
 
 
 # ----------------------------------------------------------------------------------- bias acceptance
@@ -59,8 +72,12 @@ def _run(d, params, R0, xi0, v0, every=10):
 
 @functools.lru_cache(maxsize=None)
 def _acceptance(estimate_bias: bool):
-    sc = _scenario(uav_imu=preset("consumer", G_B, A_B), target_imu=preset("consumer", G_T, A_T),
-                   bearing_noise=0.005, normal_noise=0.005)
+    sc = _scenario(
+        uav_imu=preset("consumer", G_B, A_B),
+        target_imu=preset("consumer", G_T, A_T),
+        bearing_noise=0.005,
+        normal_noise=0.005,
+    )
     d = sc.simulate(0)
     p = ObserverParams.cascade(estimate_bias=estimate_bias)
     # started at the true attitude, 1.5 m position error (see the notes: a large initial attitude error with
@@ -74,11 +91,12 @@ def _acceptance(estimate_bias: bool):
 def test_bias_acceptance_attitude():
     att_on, pos_on, f = _acceptance(True)
     att_off, pos_off, _ = _acceptance(False)
-    print(f"\n[issue5 bias acceptance, mean over 55-60 s] estimate_bias=True: att {att_on:.3f} deg, pos {pos_on:.3f} m;"
-          f" False: att {att_off:.3f} deg, pos {pos_off:.3f} m; b_gB {np.round(f.b_gB / DEG, 3)} deg/s "
-          f"b_gT {np.round(f.b_gT / DEG, 3)} deg/s b_aB {np.round(f.b_aB, 3)} b_aT {np.round(f.b_aT, 3)} m/s^2")
-    # measured: 0.101 deg with (0.087 before the shrunk transport, 0.224 before issue 11), 0.728 deg without
-    # (seed 0); position 1.11 m with, 0.41 m without (xfail below)
+    print(
+        f"\n[biases/outliers bias acceptance, mean over 55-60 s] estimate_bias=True: att {att_on:.3f} deg, pos {pos_on:.3f} m;"
+        f" False: att {att_off:.3f} deg, pos {pos_off:.3f} m; b_gB {np.round(f.b_gB / DEG, 3)} deg/s "
+        f"b_gT {np.round(f.b_gT / DEG, 3)} deg/s b_aB {np.round(f.b_aB, 3)} b_aT {np.round(f.b_aT, 3)} m/s^2"
+    )
+    # bias estimation must at least halve the attitude error the biases cause (position: the xfail below)
     assert att_on < 0.5
     assert att_on < 0.6 * att_off
     # the gyro biases are recovered to ~0.05 deg/s; b_aT and the x, z components of b_aB to ~0.02 m/s^2
@@ -88,17 +106,20 @@ def test_bias_acceptance_attitude():
     assert abs(f.b_aB[0] - A_B[0]) < 0.05 and abs(f.b_aB[2] - A_B[2]) < 0.05
 
 
-@pytest.mark.xfail(strict=True, reason="issue 5 asks for < 10 cm; re-measured after issue 11: 1.11 m with the "
-                   "paper's gains (1.01-1.14 m over seeds 0-3; 0.41 m with estimate_bias=False; attitude 0.10 deg "
-                   "against 0.73) and 0.48 m with tuned_gains (bias-compensated bearing update, attitude gain from "
-                   "P_att; 0.22-0.48 m over seeds 0-3; 0.33-0.47 m with its fixed attitude gain). On "
-                   "paper-cascade the relative specific force a_B - R^T a_T is constant in the UAV frame (steady "
-                   "circle, platform fixed in space), so a constant b_aB along it trades against the range: "
-                   "(xi, v, b_aB) -> (l xi, l v, b_aB + (l-1) a_rel) leaves the bearings unchanged; the body-y "
-                   "(radial) component of b_aB is unobservable: the paper's form pulls it to +0.08, the compensated "
-                   "one leaves it at -0.04 (true -0.1); 10 cm would need that bias known. The mode is the "
-                   "trajectory's: with the UAV holding its heading on the same circle the same run gives 0.05-0.13 m "
-                   "(seeds 0-3; test_fixed_heading_separates_the_range_from_the_accelerometer_bias)")
+@pytest.mark.xfail(
+    strict=True,
+    reason="the target is < 10 cm; 1.11 m with the "
+    "paper's gains (1.01-1.14 m over seeds 0-3; 0.41 m with estimate_bias=False; attitude 0.10 deg "
+    "against 0.73) and 0.48 m with tuned_gains (bias-compensated bearing update, attitude gain from "
+    "P_att; 0.22-0.48 m over seeds 0-3; 0.33-0.47 m with its fixed attitude gain). On "
+    "paper-cascade the relative specific force a_B - R^T a_T is constant in the UAV frame (steady "
+    "circle, platform fixed in space), so a constant b_aB along it trades against the range: "
+    "(xi, v, b_aB) -> (l xi, l v, b_aB + (l-1) a_rel) leaves the bearings unchanged; the body-y "
+    "(radial) component of b_aB is unobservable: the paper's form pulls it to +0.08, the compensated "
+    "one leaves it at -0.04 (true -0.1); 10 cm would need that bias known. The mode is the "
+    "trajectory's: with the UAV holding its heading on the same circle the same run gives 0.05-0.13 m "
+    "(seeds 0-3; test_fixed_heading_separates_the_range_from_the_accelerometer_bias)",
+)
 def test_bias_acceptance_position_10cm():
     _, pos_on, _ = _acceptance(True)
     assert pos_on < 0.10
@@ -107,8 +128,12 @@ def test_bias_acceptance_position_10cm():
 def _acceptance_position(fixed_heading: bool, seed: int) -> float:
     """Mean position error over 55-60 s of the acceptance run (paper's gains, bias estimation on), the UAV turning
     its heading with its velocity (the paper's scenario) or holding it."""
-    sc = _scenario(uav_imu=preset("consumer", G_B, A_B), target_imu=preset("consumer", G_T, A_T),
-                   bearing_noise=0.005, normal_noise=0.005)
+    sc = _scenario(
+        uav_imu=preset("consumer", G_B, A_B),
+        target_imu=preset("consumer", G_T, A_T),
+        bearing_noise=0.005,
+        normal_noise=0.005,
+    )
     if fixed_heading:
         sc = dataclasses.replace(sc, uav=dataclasses.replace(sc.uav, yaw_follows_velocity=False))
     d = sc.simulate(seed)
@@ -138,20 +163,28 @@ def test_gyro_biases_converge_under_pe_noise_free():
     eB0, eT0 = np.linalg.norm(G_B), np.linalg.norm(G_T)
     eB, eT = np.linalg.norm(f.b_gB - np.array(G_B)), np.linalg.norm(f.b_gT - np.array(G_T))
     att, pos = _errors(h, d, 200)
-    print(f"\n[issue5 gyro bias PE, noise free 60 s] |b_gB err| {eB0 / DEG:.3f} -> {eB / DEG:.4f} deg/s, "
-          f"|b_gT err| {eT0 / DEG:.3f} -> {eT / DEG:.4f} deg/s; final att {att[-1]:.4f} deg")
+    print(
+        f"\n[biases/outliers gyro bias PE, noise free 60 s] |b_gB err| {eB0 / DEG:.3f} -> {eB / DEG:.4f} deg/s, "
+        f"|b_gT err| {eT0 / DEG:.3f} -> {eT / DEG:.4f} deg/s; final att {att[-1]:.4f} deg"
+    )
     assert eB < 0.05 * eB0 and eT < 0.05 * eT0
 
 
-# ---------------------------------------------------------- issue 11: bounded without excitation, tuned gains
+# ---------------------------------------------------------- bounded without excitation, tuned gains
 
 
 @functools.lru_cache(maxsize=None)
 def _unexcited(observer: str):
     """level-static (platform level and still: the relative yaw-rate bias is unobservable), consumer noise and
     biases, 120 s, bias estimation on."""
-    sc = _scenario("level-static", duration=120.0, uav_imu=preset("consumer", G_B, A_B),
-                   target_imu=preset("consumer", G_T, A_T), bearing_noise=0.005, normal_noise=0.005)
+    sc = _scenario(
+        "level-static",
+        duration=120.0,
+        uav_imu=preset("consumer", G_B, A_B),
+        target_imu=preset("consumer", G_T, A_T),
+        bearing_noise=0.005,
+        normal_noise=0.005,
+    )
     d = sc.simulate(2)
     mk = ObserverParams.coupled_default if observer == "coupled" else ObserverParams.cascade
     p = mk(estimate_bias=True)
@@ -176,19 +209,24 @@ def test_bias_estimates_and_sensitivity_bounded_without_excitation(observer):
     b_hat = np.concatenate([f.b_gB, f.b_gT])
     assert np.all(np.abs(b_hat - b_true) <= 4.0 * np.sqrt(np.diagonal(f.P_bg)))
     att, pos = _errors(h, d, 200)
-    print(f"\n[issue11 level-static {observer}, 120 s] |ups_yaw| {np.linalg.norm(f.ups[2]):.1f}, "
-          f"max |b err| {np.abs(b_hat - b_true).max() / DEG:.3f} deg/s, att {att[-1]:.2f} deg, pos {pos[-1]:.2f} m")
+    print(
+        f"\n[bias without excitation level-static {observer}, 120 s] |ups_yaw| {np.linalg.norm(f.ups[2]):.1f}, "
+        f"max |b err| {np.abs(b_hat - b_true).max() / DEG:.3f} deg/s, att {att[-1]:.2f} deg, pos {pos[-1]:.2f} m"
+    )
     # the tilt part of the attitude stays converged
     E = h.R[-1] @ d.R[::200][len(h.t) - 1].T
     assert math.degrees(math.acos(min(1.0, E[2, 2]))) < 0.5
 
 
-def test_issue11_estimate_bias_no_longer_diverges_on_noise():
+def test_estimate_bias_does_not_diverge_on_noise():
     """Ship deck, consumer noise, no bias at all: bias estimation on must not be much worse than off
-    (before issue 11: 27 deg attitude RMSE over 60-90 s against 0.36 deg)."""
+    (a fixed-gain adaptation reached 27 deg attitude RMSE over 60-90 s against 0.36 deg)."""
     base = scenarios.get(str(Path(__file__).parents[1] / "examples" / "ship_deck.toml"))
-    sc = dataclasses.replace(base, duration=90.0, sensors=dataclasses.replace(
-        base.sensors, uav_imu=preset("consumer"), target_imu=preset("consumer")))
+    sc = dataclasses.replace(
+        base,
+        duration=90.0,
+        sensors=dataclasses.replace(base.sensors, uav_imu=preset("consumer"), target_imu=preset("consumer")),
+    )
     d = sc.simulate(0)
     out = []
     for eb in (False, True):
@@ -196,7 +234,9 @@ def test_issue11_estimate_bias_no_longer_diverges_on_noise():
         h = _run(d, p, d.R[0], d.xi[0], d.v[0], every=20)
         att, _ = _errors(h, d, 20)
         out.append(float(np.sqrt(np.mean(att[h.t >= 60.0] ** 2))))
-    print(f"\n[issue11 ship deck, consumer noise, no bias] att RMSE 60-90 s: off {out[0]:.3f}, on {out[1]:.3f} deg")
+    print(
+        f"\n[bias without excitation ship deck, consumer noise, no bias] att RMSE 60-90 s: off {out[0]:.3f}, on {out[1]:.3f} deg"
+    )
     assert out[1] < 1.0 and out[1] < 2.0 * out[0] + 0.1
 
 
@@ -206,7 +246,7 @@ def test_tuned_gains_nees_in_band(name, observer):
     and the scored times inside the 95 % band of a 12-run average (measured 3.2 cascade, 2.1 coupled; band
     1.68-4.7 for 10 runs)."""
     from relnav.bench import accuracy as A
-    from relnav.bench._common import ACCEL_DENSITY, GYRO_DENSITY, VISION_NOISE, errors, realistic_sensors
+    from relnav.bench.common import ACCEL_DENSITY, GYRO_DENSITY, VISION_NOISE, errors, realistic_sensors
     from relnav.lie import exp_so3
     from relnav.tuning import tuned_gains
 
@@ -219,21 +259,35 @@ def test_tuned_gains_nees_in_band(name, observer):
     d0 = data[0]
     R0 = exp_so3(-e0[:, 0:3]) @ d0.R[0]
     mk = ObserverParams.coupled_default if observer == "coupled" else ObserverParams.cascade
-    p = mk(p_BC=sc.sensors.p_BC, **tuned_gains(observer, gyro_noise=GYRO_DENSITY, accel_noise=ACCEL_DENSITY,
-                                               bearing_noise=VISION_NOISE, normal_noise=VISION_NOISE,
-                                               vision_rate=sc.sensors.vision_rate))
+    p = mk(
+        p_BC=sc.sensors.p_BC,
+        **tuned_gains(
+            observer,
+            gyro_noise=GYRO_DENSITY,
+            accel_noise=ACCEL_DENSITY,
+            bearing_noise=VISION_NOISE,
+            normal_noise=VISION_NOISE,
+            vision_rate=sc.sensors.vision_rate,
+        ),
+    )
     h = A._run_observers(p, data, R0, d0.xi[0] - e0[:, 3:6], d0.v[0] - e0[:, 6:9], 20)
     idx = np.arange(0, len(d0.t), 20)
-    ang, ex, ev = errors(h, np.stack([d.R[idx] for d in data], 1), np.stack([d.xi[idx] for d in data], 1),
-                         np.stack([d.v[idx] for d in data], 1))
-    nees = A._nees_position(h, ex, h.t >= 5.0, M)
-    print(f"\n[issue11 tuned {observer} on {name}] position NEES {nees['mean']:.2f} "
-          f"(band {nees['band95_lo']:.2f}-{nees['band95_hi']:.2f})")
+    ang, ex, ev = errors(
+        h,
+        np.stack([d.R[idx] for d in data], 1),
+        np.stack([d.xi[idx] for d in data], 1),
+        np.stack([d.v[idx] for d in data], 1),
+    )
+    nees = A.nees_position(h, ex, h.t >= 5.0, M)
+    print(
+        f"\n[bias without excitation tuned {observer} on {name}] position NEES {nees['mean']:.2f} "
+        f"(band {nees['band95_lo']:.2f}-{nees['band95_hi']:.2f})"
+    )
     assert nees["band95_lo"] <= nees["mean"] <= nees["band95_hi"]
 
 
 def test_noise_aware_bearing_does_not_collapse_the_range():
-    """Issue 12 item 14: with bearing_noise > 0 and §5-size initial errors the pseudo-linear update with the
+    """With bearing_noise > 0 and §5-size initial errors the pseudo-linear update with the
     range-scaled covariance let the range estimate collapse towards the pad (final error 6.8 m on paper-cascade;
     6.7 m worst of 8 with tuned gains); far from convergence the paper's (D dt)^-1 is used now."""
     from relnav.lie import exp_so3
@@ -248,8 +302,22 @@ def test_noise_aware_bearing_does_not_collapse_the_range():
     v0 = d.v[0] + rng.normal(scale=1.0, size=(M, 3))
     for kw in (dict(bearing_noise=0.005, linearize_deg=0.0), dict(bearing_noise=0.005)):
         p = ObserverParams.cascade(**kw)
-        h = run_offline(p, d.t, d.omega_B, d.a_B, d.omega_T, d.a_T, d.t_vis, d.bearing, d.normal, R0=R0, xi0=xi0,
-                        v0=v0, batch_shape=(M,), record_every=200)
+        h = run_offline(
+            p,
+            d.t,
+            d.omega_B,
+            d.a_B,
+            d.omega_T,
+            d.a_T,
+            d.t_vis,
+            d.bearing,
+            d.normal,
+            R0=R0,
+            xi0=xi0,
+            v0=v0,
+            batch_shape=(M,),
+            record_every=200,
+        )
         pos = np.linalg.norm(h.xi[-1] - d.xi[::200][len(h.t) - 1], axis=-1)
         assert pos.max() < 1.0, (kw, pos)
 
@@ -289,19 +357,40 @@ def test_pseudo_linear_bias_compensation_removes_the_range_pull(sigma):
 
 
 def _long_cascade(tuned: bool, seed: int, duration: float):
-    sc = _scenario(duration=duration, uav_imu=preset("consumer", G_B, A_B), target_imu=preset("consumer", G_T, A_T),
-                   bearing_noise=0.005, normal_noise=0.005)
+    sc = _scenario(
+        duration=duration,
+        uav_imu=preset("consumer", G_B, A_B),
+        target_imu=preset("consumer", G_T, A_T),
+        bearing_noise=0.005,
+        normal_noise=0.005,
+    )
     d = sc.simulate(seed)
-    kw = (tuned_gains("cascade", gyro_noise=0.014 * DEG, accel_noise=175e-6 * 9.81, bearing_noise=0.005,
-                      normal_noise=0.005, vision_rate=sc.sensors.vision_rate) if tuned else {})
-    h = _run(d, ObserverParams.cascade(estimate_bias=True, **kw), d.R[0], d.xi[0] + np.array([1.0, -1.0, 0.5]),
-             d.v[0], every=20)
+    kw = (
+        tuned_gains(
+            "cascade",
+            gyro_noise=0.014 * DEG,
+            accel_noise=175e-6 * 9.81,
+            bearing_noise=0.005,
+            normal_noise=0.005,
+            vision_rate=sc.sensors.vision_rate,
+        )
+        if tuned
+        else {}
+    )
+    h = _run(
+        d,
+        ObserverParams.cascade(estimate_bias=True, **kw),
+        d.R[0],
+        d.xi[0] + np.array([1.0, -1.0, 0.5]),
+        d.v[0],
+        every=20,
+    )
     _, pos = _errors(h, d, 20)
     return h.t, pos
 
 
 def test_long_run_range_holds_with_the_compensated_bearing():
-    """Issue 11 item 6 on paper-cascade (10 minutes, consumer IMUs with turn-on biases and random walks, bias
+    """Long run without drift on paper-cascade (10 minutes, consumer IMUs with turn-on biases and random walks, bias
     estimation on): the (range, radial accelerometer bias) mode is unobservable on the steady circle, so any bias
     of the bearing update moves the range along it.  With the paper's gains (noise undeclared, no compensation)
     the range shrinks (measured seed 0: 0.80 m in minute 1 -> 4.10 m in minute 10, |xi| 6.4 -> 2.2 m); with
@@ -309,14 +398,15 @@ def test_long_run_range_holds_with_the_compensated_bearing():
     0.15-0.5 m in every minute)."""
     t, pos = _long_cascade(True, 0, 600.0)
     first, last = (t >= 60) & (t < 120), t >= 540
-    rms = lambda m: float(np.sqrt(np.mean(pos[m] ** 2)))  # noqa: E731
+    rms = lambda m: float(np.sqrt(np.mean(pos[m] ** 2)))
     assert rms(last) < 0.6 and rms(last) < 1.5 * rms(first) + 0.1, (rms(first), rms(last))
     t, pos = _long_cascade(False, 0, 600.0)
     assert rms(last) > 2.0  # the paper's uncompensated form: the drift this guards against (measured 4.1 m)
 
 
-def _level_static_yaw(seed: int, *, shrink: bool = True, gate: bool = True, tuned: str | None = None,
-                      observer: str = "cascade") -> tuple[float, float, float]:
+def _level_static_yaw(
+    seed: int, *, shrink: bool = True, gate: bool = True, tuned: str | None = None, observer: str = "cascade"
+) -> tuple[float, float, float]:
     """level-static, 300 s, gyro noise and constant turn-on biases (no random walk, so the truth is a constant
     rate): (slope of the yaw error over 60-300 s, the run's relative yaw-rate bias e3^T(R b_gB - b_gT) there
     [deg/min], the estimate of that combination at the end [deg/s]).  ``tuned``: ``relnav.tuned_gains`` of that
@@ -327,13 +417,22 @@ def _level_static_yaw(seed: int, *, shrink: bool = True, gate: bool = True, tune
     def imu(b):
         return ImuNoise(gyro_density=g_d, accel_density=a_d, gyro_bias=b)
 
-    sc = _scenario("level-static", duration=300.0, uav_imu=imu(g_b), target_imu=imu(g_t), bearing_noise=0.005,
-                   normal_noise=0.005)
+    sc = _scenario(
+        "level-static", duration=300.0, uav_imu=imu(g_b), target_imu=imu(g_t), bearing_noise=0.005, normal_noise=0.005
+    )
     d = sc.simulate(seed)
     kw: dict = dict(estimate_bias=True, ups_transport_shrink=shrink, bias_excitation_gate=gate)
     if tuned:
-        kw.update(tuned_gains(tuned, gyro_noise=g_d, accel_noise=a_d, bearing_noise=0.005, normal_noise=0.005,
-                              vision_rate=sc.sensors.vision_rate))
+        kw.update(
+            tuned_gains(
+                tuned,
+                gyro_noise=g_d,
+                accel_noise=a_d,
+                bearing_noise=0.005,
+                normal_noise=0.005,
+                vision_rate=sc.sensors.vision_rate,
+            )
+        )
     make = ObserverParams.coupled_default if observer == "coupled" else ObserverParams.cascade
     h = _run(d, make(**kw), d.R[0], d.xi[0], d.v[0], every=20)
     R = d.R[::20][: len(h.t)]
@@ -348,7 +447,7 @@ def _level_static_yaw(seed: int, *, shrink: bool = True, gate: bool = True, tune
 
 
 def test_unobservable_yaw_rate_bias_stays_at_its_prior():
-    """Issue 11 items 1 and 6: on a level platform at rest the relative yaw-rate bias ``e3^T (R b_gB - b_gT)`` is
+    """The relative yaw-rate bias: on a level platform at rest the relative yaw-rate bias ``e3^T (R b_gB - b_gT)`` is
     not observable from the normal (docs/biases.md), so the estimator must leave it at its prior and the yaw must
     drift at exactly that bias (-6 deg/min here).  The transport of Upsilon by the *estimated* platform rate (whose
     tilt part is the target's unobservable gyro-bias error, ~0.3 deg/s here) used to make it look observable;
@@ -366,7 +465,7 @@ def test_unobservable_yaw_rate_bias_stays_at_its_prior():
 
 @pytest.mark.parametrize("observer", ["cascade", "coupled"])
 def test_excitation_gate_keeps_unobservable_yaw_rate_bias_with_tuned_gains(observer):
-    """Issue 11 items 1 and 6 with ``relnav.tuned_gains`` (a small declared normal noise, so each normal carries
+    """The relative yaw-rate bias with ``relnav.tuned_gains`` (a small declared normal noise, so each normal carries
     ~16 times the paper gains' information): the spurious second-order regressors that remain with the shrunk
     transport alone (the tilt error of ``R_hat`` in ``[R_hat, -I]``, gyro noise in the transport) are then enough
     for the Kalman gain to move the unexcited combinations, and the yaw drifts at a rate unrelated to the bias.
@@ -403,10 +502,12 @@ def _report_outliers():
     d, att_g, pos_g, fg = _outlier_case(True, True)
     _, att_u, pos_u, _ = _outlier_case(True, False)
     g = fg.gate
-    print(f"\n[issue5 outliers 5% random + 3% flipped, mean 25-30 s, paper gains D=50] clean: att {att0:.3f} deg "
-          f"pos {pos0:.3f} m; gated: att {att_g:.3f} deg pos {pos_g:.3f} m; ungated: att {att_u:.3f} deg "
-          f"pos {pos_u:.3f} m; {len(d.outliers)} injected of {len(d.t_vis)}; gate counts bearing "
-          f"{g[G_BEARING_OUTLIER]} normal {g[G_NORMAL_OUTLIER]} flipped {g[G_NORMAL_FLIPPED]}")
+    print(
+        f"\n[biases/outliers outliers 5% random + 3% flipped, mean 25-30 s, paper gains D=50] clean: att {att0:.3f} deg "
+        f"pos {pos0:.3f} m; gated: att {att_g:.3f} deg pos {pos_g:.3f} m; ungated: att {att_u:.3f} deg "
+        f"pos {pos_u:.3f} m; {len(d.outliers)} injected of {len(d.t_vis)}; gate counts bearing "
+        f"{g[G_BEARING_OUTLIER]} normal {g[G_NORMAL_OUTLIER]} flipped {g[G_NORMAL_FLIPPED]}"
+    )
     return att0, pos0, att_g, pos_g, att_u, pos_u
 
 
@@ -429,17 +530,18 @@ def test_flipped_normals_counted_as_flipped():
     h = _run(d, p, d.R[0], d.xi[0], d.v[0])
     att, pos = _errors(h, d, 10)
     g = h.final.gate
-    print(f"\n[issue5 flipped normals 5%] injected {len(d.outliers)}, counted flipped {g[G_NORMAL_FLIPPED]}, "
-          f"normal outliers {g[G_NORMAL_OUTLIER]}, bearing outliers {g[G_BEARING_OUTLIER]}; "
-          f"final att {att[-1]:.3f} deg pos {pos[-1]:.3f} m")
+    print(
+        f"\n[biases/outliers flipped normals 5%] injected {len(d.outliers)}, counted flipped {g[G_NORMAL_FLIPPED]}, "
+        f"normal outliers {g[G_NORMAL_OUTLIER]}, bearing outliers {g[G_BEARING_OUTLIER]}; "
+        f"final att {att[-1]:.3f} deg pos {pos[-1]:.3f} m"
+    )
     assert g[G_NORMAL_FLIPPED] >= 0.9 * len(d.outliers)
     assert g[G_NORMAL_OUTLIER] <= 0.01 * len(d.t_vis) and g[G_BEARING_OUTLIER] <= 0.01 * len(d.t_vis)
     assert att[-1] < 0.3 and pos[-1] < 0.05
 
 
 def test_gate_counts_in_streaming_status():
-    d = _scenario(duration=8.0, bearing_noise=0.005, normal_noise=0.005, outlier_rate=0.05,
-                  flip_rate=0.03).simulate(5)
+    d = _scenario(duration=8.0, bearing_noise=0.005, normal_noise=0.005, outlier_rate=0.05, flip_rate=0.03).simulate(5)
     obs = CascadeObserver(d.R[0], d.xi[0], d.v[0], gating=True, normal_noise=0.005, p0_xi=0.01, p0_v=0.01)
     replay(obs, d.t, d.omega_B, d.a_B, d.t, d.omega_T, d.a_T, d.t_vis, d.bearing, d.normal, record=False)
     st, g = obs.status, obs.state.gate
@@ -455,9 +557,11 @@ def test_gating_reacquires_after_large_position_error():
     h = _run(d, p, d.R[0], d.xi[0] + np.array([6.0, -5.0, 4.0]), d.v[0] + np.array([1.0, 1.0, 0.0]))
     att, pos = _errors(h, d, 10)
     g = h.final.gate
-    print(f"\n[issue5 re-acquisition, 8.8 m initial error, gate_reacquire=20] bearing rejections "
-          f"{g[G_BEARING_OUTLIER]} of {len(d.t_vis)}; pos error 0 s {pos[0]:.2f} m, 10 s {pos[h.t <= 10][-1]:.3f} m, "
-          f"30 s {pos[-1]:.3f} m")
+    print(
+        f"\n[biases/outliers re-acquisition, 8.8 m initial error, gate_reacquire=20] bearing rejections "
+        f"{g[G_BEARING_OUTLIER]} of {len(d.t_vis)}; pos error 0 s {pos[0]:.2f} m, 10 s {pos[h.t <= 10][-1]:.3f} m, "
+        f"30 s {pos[-1]:.3f} m"
+    )
     assert g[G_BEARING_OUTLIER] < 0.2 * len(d.t_vis)  # does not reject everything forever
     assert pos[-1] < 0.1
 
@@ -469,9 +573,14 @@ def _repoimu():
     raw = np.genfromtxt(DATA, delimiter=";", skip_header=2)
     t, q, acc, gyr = raw[:, 0], raw[:, 1:5], raw[:, 5:8], raw[:, 8:11]
     w, x, y, z = q.T
-    Q = np.stack([np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-                  np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-                  np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1)], -2)
+    Q = np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+            np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+            np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+        ],
+        -2,
+    )
     return t, Q, acc, gyr
 
 
@@ -495,10 +604,12 @@ def test_repoimu_real_data_inclination_rmse():
                 obs.add_vision(t[k], None, eta_meas[k])
                 down[k] = obs.state.R[2, :]  # R_hat^T e3
             e = np.degrees(np.arccos(np.clip(np.sum(down * down_true, 1), -1.0, 1.0)))
-            res[(k_R, eb)] = (float(np.sqrt(np.mean(e ** 2))), float(e.max()))
-    print("\n[issue5 RepoIMU inclination RMSE / max vs Vicon] " + "; ".join(
-        f"k_R={k} bias={'on' if eb else 'off'}: {r:.2f} / {m:.2f} deg" for (k, eb), (r, m) in res.items())
-        + " (ahrs Mahony k_P=0.5: 1.67 deg)")
+            res[(k_R, eb)] = (float(np.sqrt(np.mean(e**2))), float(e.max()))
+    print(
+        "\n[biases/outliers RepoIMU inclination RMSE / max vs Vicon] "
+        + "; ".join(f"k_R={k} bias={'on' if eb else 'off'}: {r:.2f} / {m:.2f} deg" for (k, eb), (r, m) in res.items())
+        + " (ahrs Mahony k_P=0.5: 1.67 deg)"
+    )
     # bounds: measured value + 0.3 deg (the figures are deterministic on this file; the margin absorbs
     # round-off and small discretisation changes, and keeps the k_R=0.25 filter at the Mahony reference level)
     MEASURED = {(2.5, False): 1.54, (2.5, True): 1.51, (0.25, False): 1.84, (0.25, True): 1.70}
@@ -516,8 +627,10 @@ def test_excitation_margin_pe_eta_in_status(name, excited):
     obs = CascadeObserver(d.R[0], d.xi[0], d.v[0], excitation_window=5.0)
     replay(obs, d.t, d.omega_B, d.a_B, d.t, d.omega_T, d.a_T, d.t_vis, d.bearing, d.normal, record=False)
     ex = obs.status.excitation
-    print(f"\n[issue5 excitation {name}, window 5 s at t={ex.t:.2f}] pe_eta {ex.pe_eta:.3e} "
-          f"(ok {ex.pe_eta_ok}), pe_pv {ex.pe_pv:.3e}, coverage {ex.coverage:.2f}")
+    print(
+        f"\n[biases/outliers excitation {name}, window 5 s at t={ex.t:.2f}] pe_eta {ex.pe_eta:.3e} "
+        f"(ok {ex.pe_eta_ok}), pe_pv {ex.pe_pv:.3e}, coverage {ex.coverage:.2f}"
+    )
     assert ex.covered
     if excited:
         assert ex.pe_eta > 0.05 and ex.pe_eta_ok
@@ -538,10 +651,10 @@ def test_nees_consistent_kalman_bucy_reading():
     """
     N, sig_a, sig_y, p0_xi, p0_v = 30, 0.02, 0.005, 0.25, 0.04
     imu = ImuNoise(accel_density=sig_a)
-    sc = _scenario(duration=12.0, imu_rate=100.0, vision_rate=25.0, uav_imu=imu, target_imu=imu,
-                   bearing_noise=sig_y)
-    p = ObserverParams.cascade(bearing_noise=sig_y, gamma_rule=False, s_v=2 * sig_a ** 2, s_xi=1e-10,
-                               p0_xi=p0_xi, p0_v=p0_v)
+    sc = _scenario(duration=12.0, imu_rate=100.0, vision_rate=25.0, uav_imu=imu, target_imu=imu, bearing_noise=sig_y)
+    p = ObserverParams.cascade(
+        bearing_noise=sig_y, gamma_rule=False, s_v=2 * sig_a**2, s_xi=1e-10, p0_xi=p0_xi, p0_v=p0_v
+    )
     t_eval = (4.0, 8.0, 10.0, 11.0, 12.0)
     nees = np.zeros((N, len(t_eval)))
     rng = np.random.default_rng(123)
@@ -555,8 +668,22 @@ def test_nees_consistent_kalman_bucy_reading():
             if s.t in t_eval:
                 got[s.t] = s
 
-        run_offline(p, d.t, d.omega_B, d.a_B, d.omega_T, d.a_T, d.t_vis, d.bearing, d.normal,
-                    R0=d.R[0], xi0=xi0, v0=v0, record_every=10_000, callback=cb)
+        run_offline(
+            p,
+            d.t,
+            d.omega_B,
+            d.a_B,
+            d.omega_T,
+            d.a_T,
+            d.t_vis,
+            d.bearing,
+            d.normal,
+            R0=d.R[0],
+            xi0=xi0,
+            v0=v0,
+            record_every=10_000,
+            callback=cb,
+        )
         for j, te in enumerate(t_eval):
             s = got[te]
             i = np.searchsorted(d.t, te)
@@ -564,7 +691,9 @@ def test_nees_consistent_kalman_bucy_reading():
             nees[r, j] = e @ np.linalg.solve(s.P[:6, :6], e)
     avg = nees.mean(axis=0)
     lo, hi = chi2.ppf([0.005, 0.995], 6 * N) / N
-    print(f"\n[issue5 NEES, N={N}, 6 dof] band [{lo:.2f}, {hi:.2f}]; average NEES at t={t_eval}: "
-          f"{np.round(avg, 2).tolist()}")
+    print(
+        f"\n[biases/outliers NEES, N={N}, 6 dof] band [{lo:.2f}, {hi:.2f}]; average NEES at t={t_eval}: "
+        f"{np.round(avg, 2).tolist()}"
+    )
     late = [j for j, te in enumerate(t_eval) if te >= 10.0]
     assert np.all((avg[late] > lo) & (avg[late] < hi)), avg

@@ -91,15 +91,19 @@ def _corrupt(src: Path, tmp_path: Path, column: str, row: int, value: str) -> Pa
     return _write(tmp_path / "bad.csv", header, rows)
 
 
-@pytest.mark.parametrize("column,value,expect", [
-    ("omega_B_x", "nan", "row 7, column omega_B_x"),
-    ("a_T_z", "inf", "row 7, column a_T_z"),
-    ("a_B_y", "abc", "row 7, column a_B_y: not a number"),
-    ("t", "0.0", "row 7, column t"),
-    ("bearing_x", "5.0", "row 7, column bearing_x"),
-])
-def test_bad_cells_exit_2_with_row_and_column(simulated: tuple[Path, Path], tmp_path: Path, column: str,
-                                              value: str, expect: str) -> None:
+@pytest.mark.parametrize(
+    "column,value,expect",
+    [
+        ("omega_B_x", "nan", "row 7, column omega_B_x"),
+        ("a_T_z", "inf", "row 7, column a_T_z"),
+        ("a_B_y", "abc", "row 7, column a_B_y: not a number"),
+        ("t", "0.0", "row 7, column t"),
+        ("bearing_x", "5.0", "row 7, column bearing_x"),
+    ],
+)
+def test_bad_cells_exit_2_with_row_and_column(
+    simulated: tuple[Path, Path], tmp_path: Path, column: str, value: str, expect: str
+) -> None:
     src, _ = simulated
     header, rows = _rows(src)
     if column == "bearing_x":  # a vision row: index 2 + 4k holds a vision sample (50 Hz of 200 Hz)
@@ -135,12 +139,17 @@ def test_gap_beyond_limit(simulated: tuple[Path, Path], tmp_path: Path) -> None:
     assert code == 2 and "row 52, column t" in err and "gap" in err
 
 
-@pytest.mark.parametrize("content,expect", [
-    ("", "empty file"),
-    ("t,omega_B_x\n0,1\n", "missing column"),
-    ("t,omega_B_x,omega_B_y,omega_B_z,a_B_x,a_B_y,a_B_z,omega_T_x,omega_T_y,omega_T_z,a_T_x,a_T_y,a_T_z\n",
-     "no data rows"),
-])
+@pytest.mark.parametrize(
+    "content,expect",
+    [
+        ("", "empty file"),
+        ("t,omega_B_x\n0,1\n", "missing column"),
+        (
+            "t,omega_B_x,omega_B_y,omega_B_z,a_B_x,a_B_y,a_B_z,omega_T_x,omega_T_y,omega_T_z,a_T_x,a_T_y,a_T_z\n",
+            "no data rows",
+        ),
+    ],
+)
 def test_malformed_files(tmp_path: Path, content: str, expect: str) -> None:
     p = tmp_path / "m.csv"
     p.write_text(content)
@@ -160,10 +169,12 @@ def test_missing_file_and_bad_options(tmp_path: Path, simulated: tuple[Path, Pat
 
 
 def test_toml_errors_name_the_key(tmp_path: Path) -> None:
-    for body, key in (('base = "paper-cascade"\n[uav]\nradius = 3\n', "uav.radius"),
-                      ('base = "paper-cascade"\nduration = "long"\n', "duration"),
-                      ('base = "paper-cascade"\n[gains]\nk_R = "x"\n', "gains.k_R"),
-                      ('base = "paper-cascade"\n[sensors]\nimu_rate = true\n', "sensors.imu_rate")):
+    for body, key in (
+        ('base = "paper-cascade"\n[uav]\nradius = 3\n', "uav.radius"),
+        ('base = "paper-cascade"\nduration = "long"\n', "duration"),
+        ('base = "paper-cascade"\n[gains]\nk_R = "x"\n', "gains.k_R"),
+        ('base = "paper-cascade"\n[sensors]\nimu_rate = true\n', "sensors.imu_rate"),
+    ):
         p = tmp_path / "bad.toml"
         p.write_text(body)
         code, _, err = run("reproduce", "--scenario", str(p), "--out", str(tmp_path), "--runs", "1")
@@ -172,8 +183,10 @@ def test_toml_errors_name_the_key(tmp_path: Path) -> None:
 
 def test_asynchronous_log(tmp_path: Path) -> None:
     toml = tmp_path / "async.toml"
-    toml.write_text('base = "paper-cascade"\nname = "async"\nduration = 6.0\n[sensors]\nimu_rate = 400.0\n'
-                    'target_imu_rate = 100.0\nvision_rate = 30.0\nvision_latency = [0.03, 0.15]\n')
+    toml.write_text(
+        'base = "paper-cascade"\nname = "async"\nduration = 6.0\n[sensors]\nimu_rate = 400.0\n'
+        "target_imu_rate = 100.0\nvision_rate = 30.0\nvision_latency = [0.03, 0.15]\n"
+    )
     src, truth = tmp_path / "a.csv", tmp_path / "t.csv"
     assert main(["simulate", "--scenario", str(toml), "-o", str(src), "--truth", str(truth)]) == 0
     header, rows = _rows(src)
@@ -190,8 +203,10 @@ def test_asynchronous_log(tmp_path: Path) -> None:
     # started at the truth, the estimate stays there (first-order hold of a 100 Hz target IMU: a few mm)
     assert np.max(np.linalg.norm(est[:, 10:13] - tru[k, 10:13], axis=1)) < 0.02
     # the default merged offline run equals the streaming observer fed in arrival order (late vision replayed)
-    assert main(["estimate", str(src), "-o", str(tmp_path / "s.csv"), "--R0", R0, "--xi0", xi0, "--v0", v0,
-                 "--streaming"]) == 0
+    assert (
+        main(["estimate", str(src), "-o", str(tmp_path / "s.csv"), "--R0", R0, "--xi0", xi0, "--v0", v0, "--streaming"])
+        == 0
+    )
     _, est_s = read_table(tmp_path / "s.csv")
     assert est_s.shape == est.shape and np.array_equal(est_s[:, 0], est[:, 0])
     assert np.abs(est_s[:, 1:16] - est[:, 1:16]).max() < 1e-9
@@ -202,12 +217,28 @@ def test_typed_gains_and_truth_mismatch(simulated: tuple[Path, Path], tmp_path: 
     header, rows = _rows(src)
     small = _write(tmp_path / "small.csv", header, rows[:200])
     out = tmp_path / "o.csv"
-    assert main(["estimate", str(small), "-o", str(out), "--gain", "gate_reacquire=5", "--gain", "gating=true",
-                 "--gain", "p_BC=0.1,0,0.05", "--gain", "k_R=3"]) == 0
+    assert (
+        main(
+            [
+                "estimate",
+                str(small),
+                "-o",
+                str(out),
+                "--gain",
+                "gate_reacquire=5",
+                "--gain",
+                "gating=true",
+                "--gain",
+                "p_BC=0.1,0,0.05",
+                "--gain",
+                "k_R=3",
+            ]
+        )
+        == 0
+    )
     th, tt = read_table(truth)
     shifted = tmp_path / "shifted.csv"
-    np.savetxt(shifted, np.column_stack([tt[:, 0] + 1e-7, tt[:, 1:]]), delimiter=",", header=",".join(th),
-               comments="")
+    np.savetxt(shifted, np.column_stack([tt[:, 0] + 1e-7, tt[:, 1:]]), delimiter=",", header=",".join(th), comments="")
     code, _, err = run("estimate", str(small), "-o", str(out), "--truth", str(shifted))
     assert code == 2 and "no output time matches" in err and "Traceback" not in err
     code, _, err = run("reproduce", "--runs", "0", "--no-plot", "--out", str(tmp_path))
@@ -224,7 +255,7 @@ def test_missing_value_tokens_do_not_depend_on_pandas(simulated: tuple[Path, Pat
     assert code == 2 and f"row {i + 2}, column bearing_x" in err
 
 
-# ------------------------------------------------------------------------------------------ issue 12 items 8-10, 13
+# ------------------------------------------------------------- bad files, runtime warnings, atomic outputs, formats
 
 
 def _one_line(err: str) -> str:
@@ -252,10 +283,10 @@ def _put(path: Path, lines: list[str], gz: bool = False, prefix: bytes = b"") ->
     return path
 
 
-@pytest.mark.parametrize("case", ["huge", "bom", "gz", "utf8", "quote", "dup", "overflow", "imu_bound", "ragged",
-                                  "underscore"])
-def test_bad_files_give_one_line_naming_row_and_column(simulated: tuple[Path, Path], tmp_path: Path,
-                                                       case: str) -> None:
+@pytest.mark.parametrize(
+    "case", ["huge", "bom", "gz", "utf8", "quote", "dup", "overflow", "imu_bound", "ragged", "underscore"]
+)
+def test_bad_files_give_one_line_naming_row_and_column(simulated: tuple[Path, Path], tmp_path: Path, case: str) -> None:
     src, _ = simulated
     base = _lines(src)
     f = tmp_path / "bad.csv"
@@ -289,7 +320,7 @@ def test_bad_files_give_one_line_naming_row_and_column(simulated: tuple[Path, Pa
     elif case == "ragged":
         _put(f, base[:5] + [base[5] + ",1,2"] + base[6:])
         expect = "row 6:"
-    else:  # issue 12 item 10: `1_0` is not the number 10
+    else:  # `1_0` is not the number 10 (docs/io.md, cells)
         _put(f, _set(base, 8, "a_B_z", "1_0"))
         expect = "row 8, column a_B_z: not a number: '1_0'"
     code, _, err = run("estimate", str(f), "-o", str(tmp_path / "o.csv"))
@@ -309,8 +340,9 @@ def test_no_runtime_warning_escapes(simulated: tuple[Path, Path], tmp_path: Path
     _one_line(err)
 
 
-def test_internal_errors_are_not_usage_errors(simulated: tuple[Path, Path], tmp_path: Path,
-                                              monkeypatch: pytest.MonkeyPatch) -> None:
+def test_internal_errors_are_not_usage_errors(
+    simulated: tuple[Path, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     import relnav.pipeline
 
     def boom(*a: object, **k: object) -> None:
@@ -367,8 +399,13 @@ def test_full_disk_leaves_previous_output(simulated: tuple[Path, Path], tmp_path
         signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
         resource.setrlimit(resource.RLIMIT_FSIZE, (200_000, 200_000))
 
-    p = subprocess.run([sys.executable, "-m", "relnav.cli", "estimate", str(src), "-o", str(out)],
-                       capture_output=True, text=True, timeout=300, preexec_fn=limit)
+    p = subprocess.run(
+        [sys.executable, "-m", "relnav.cli", "estimate", str(src), "-o", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        preexec_fn=limit,
+    )
     assert p.returncode == 2, p.stderr
     line = _one_line(p.stderr)
     assert "cannot write" in line and "too large" in line.lower()
@@ -395,8 +432,7 @@ def test_parquet_and_npz_give_the_csv_numbers(simulated: tuple[Path, Path], tmp_
     log = read_log(small)
     for ext in (".parquet", ".npz", ".csv.gz"):
         write_log(tmp_path / f"in{ext}", log)
-        assert main(["estimate", str(tmp_path / f"in{ext}"), "-o", str(tmp_path / f"o{ext}"), "--columns",
-                     "cov"]) == 0
+        assert main(["estimate", str(tmp_path / f"in{ext}"), "-o", str(tmp_path / f"o{ext}"), "--columns", "cov"]) == 0
         got = read_table(tmp_path / f"o{ext}")
         assert got[0] == ref[0] and np.array_equal(got[1], ref[1], equal_nan=True), ext
 
@@ -416,8 +452,9 @@ def test_time_unit_and_relative_time(simulated: tuple[Path, Path], tmp_path: Pat
     t_s = read_table(tmp_path / "s_out.csv")[1][:, 0]
     assert t_ms[0] == pytest.approx(5000.0) and t_rel[0] == 0.0
     assert np.allclose(t_rel, t_s, atol=1e-9) and np.allclose(t_ms - 5000.0, t_s, atol=1e-9)
-    assert np.allclose(read_table(tmp_path / "ms_out.csv")[1][:, 1:16], read_table(tmp_path / "s_out.csv")[1][:, 1:16],
-                       atol=1e-6)
+    assert np.allclose(
+        read_table(tmp_path / "ms_out.csv")[1][:, 1:16], read_table(tmp_path / "s_out.csv")[1][:, 1:16], atol=1e-6
+    )
 
 
 def test_column_groups(simulated: tuple[Path, Path], tmp_path: Path) -> None:
@@ -428,14 +465,27 @@ def test_column_groups(simulated: tuple[Path, Path], tmp_path: Path) -> None:
     out = tmp_path / "o.parquet"
     assert main(["estimate", str(small), "-o", str(out)]) == 0
     lean = read_columns(out)
-    assert list(lean) == ["t", *(f"R_{i}{j}" for i in (1, 2, 3) for j in (1, 2, 3)), "xi_x", "xi_y", "xi_z",
-                          "v_x", "v_y", "v_z", "valid"]
+    assert list(lean) == [
+        "t",
+        *(f"R_{i}{j}" for i in (1, 2, 3) for j in (1, 2, 3)),
+        "xi_x",
+        "xi_y",
+        "xi_z",
+        "v_x",
+        "v_y",
+        "v_z",
+        "valid",
+    ]
     assert main(["estimate", str(small), "-o", str(out), "--columns", "cov,health", "--columns", "excitation"]) == 0
     full = read_columns(out)
     assert {"P_xi_x", "P_v_z", "dt_bearing", "nis_normal", "fused_bearing", "rejected", "exc_pe_eta"} <= set(full)
     # every fused sample is counted once: bearings in the log = bearings fused + rejected ones
-    n_b = int(np.sum(read_table(small)[1][:, read_table(small)[0].index("bearing_x")] == read_table(small)[1][
-        :, read_table(small)[0].index("bearing_x")]))
+    n_b = int(
+        np.sum(
+            read_table(small)[1][:, read_table(small)[0].index("bearing_x")]
+            == read_table(small)[1][:, read_table(small)[0].index("bearing_x")]
+        )
+    )
     rejected_b = int(np.sum(np.char.startswith(full["rejected"], "bearing")))
     assert int(full["fused_bearing"].sum()) + rejected_b == n_b
     assert np.isnan(full["nis_bearing"][full["fused_bearing"] == 0]).all()
@@ -443,8 +493,9 @@ def test_column_groups(simulated: tuple[Path, Path], tmp_path: Path) -> None:
     assert code == 2 and "unknown column group 'nope'" in _one_line(err)
 
 
-def test_health_needs_an_observer_that_records_it(simulated: tuple[Path, Path], tmp_path: Path,
-                                                  monkeypatch: pytest.MonkeyPatch) -> None:
+def test_health_needs_an_observer_that_records_it(
+    simulated: tuple[Path, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     import dataclasses
 
     import relnav.observers.offline as offline
@@ -468,8 +519,9 @@ def test_simulate_writes_vision_at_its_own_times(tmp_path: Path) -> None:
     from relnav.sim.scenarios import get
 
     toml = tmp_path / "offgrid.toml"
-    toml.write_text('base = "paper-cascade"\nname = "offgrid"\nduration = 4.0\n[sensors]\nimu_rate = 1000.0\n'
-                    'vision_rate = 30.0\n')
+    toml.write_text(
+        'base = "paper-cascade"\nname = "offgrid"\nduration = 4.0\n[sensors]\nimu_rate = 1000.0\nvision_rate = 30.0\n'
+    )
     src = tmp_path / "in.csv"
     assert main(["simulate", "--scenario", str(toml), "-o", str(src)]) == 0
     d = get(str(toml)).simulate(None)
@@ -522,11 +574,18 @@ def test_negative_values_with_equals(simulated: tuple[Path, Path], tmp_path: Pat
 
 
 def test_unobservable_warning_and_mcap_output(tmp_path: Path) -> None:
-    pytest.importorskip("relnav.logs")
     (tmp_path / "s.toml").write_text('base = "level-static"\nname = "s"\nduration = 12.0\n')
     assert main(["simulate", "--scenario", str(tmp_path / "s.toml"), "-o", str(tmp_path / "in.csv")]) == 0
-    code, _, err = run("estimate", str(tmp_path / "in.csv"), "-o", str(tmp_path / "o.parquet"), "--excitation", "2",
-                       "--min-unobservable", "3")
+    code, _, err = run(
+        "estimate",
+        str(tmp_path / "in.csv"),
+        "-o",
+        str(tmp_path / "o.parquet"),
+        "--excitation",
+        "2",
+        "--min-unobservable",
+        "3",
+    )
     assert code == 0
     assert err.startswith("relnav: warning: yaw cannot be estimated over") and len(err.strip().splitlines()) == 1
     from relnav.io import read_columns
@@ -545,14 +604,16 @@ def test_unobservable_warning_and_mcap_output(tmp_path: Path) -> None:
 def test_range_scale_warning_on_a_constant_velocity_pass(tmp_path: Path) -> None:
     """``relnav estimate`` says the range cannot be estimated on a straight pass at constant velocity although PE pv
     holds (tests/test_range_scale.py), with the column ``unobservable_range_scale``."""
-    pytest.importorskip("relnav.logs")
-    (tmp_path / "s.toml").write_text('base = "paper-cascade"\nname = "pass"\nduration = 16.0\n[uav]\n'
-                                     'p0 = [-14.0, 3.0, -4.0]\nv0 = [2.0, 0.0, 0.0]\ncircle_radius = 0.0\n'
-                                     'circle_rate = 0.0\nyaw_follows_velocity = false\n')
+    (tmp_path / "s.toml").write_text(
+        'base = "paper-cascade"\nname = "pass"\nduration = 16.0\n[uav]\n'
+        "p0 = [-14.0, 3.0, -4.0]\nv0 = [2.0, 0.0, 0.0]\ncircle_radius = 0.0\n"
+        "circle_rate = 0.0\nyaw_follows_velocity = false\n"
+    )
     assert main(["simulate", "--scenario", str(tmp_path / "s.toml"), "-o", str(tmp_path / "in.csv")]) == 0
     out = tmp_path / "o.parquet"
-    code, _, err = run("estimate", str(tmp_path / "in.csv"), "-o", str(out), "--excitation", "5",
-                       "--min-unobservable", "3")
+    code, _, err = run(
+        "estimate", str(tmp_path / "in.csv"), "-o", str(out), "--excitation", "5", "--min-unobservable", "3"
+    )
     assert code == 0
     assert "range cannot be estimated" in err and "a straight pass at constant velocity" in err, err
     from relnav.io import read_columns
@@ -566,13 +627,22 @@ def test_range_bias_mode_warning(tmp_path: Path, heading: str) -> None:
     """With bias estimation, ``relnav estimate`` warns where the range and the UAV accelerometer's bias are one mode
     (a steady circle with the heading along the velocity: ``pe_pv_ab / pe_pv`` ~1e-12 over 30 s) and not where the
     heading is held (0.066); without bias estimation there is nothing to warn about."""
-    pytest.importorskip("relnav.logs")
     held = "\n[uav]\nyaw_follows_velocity = false\n" if heading == "held" else "\n"
     (tmp_path / "s.toml").write_text('base = "level-static"\nname = "s"\nduration = 70.0' + held)
     assert main(["simulate", "--scenario", str(tmp_path / "s.toml"), "-o", str(tmp_path / "in.csv")]) == 0
     out = tmp_path / "o.parquet"
-    code, _, err = run("estimate", str(tmp_path / "in.csv"), "-o", str(out), "--observer", "coupled",
-                       "--gain", "estimate_bias=true", "--excitation", "5")
+    code, _, err = run(
+        "estimate",
+        str(tmp_path / "in.csv"),
+        "-o",
+        str(out),
+        "--observer",
+        "coupled",
+        "--gain",
+        "estimate_bias=true",
+        "--excitation",
+        "5",
+    )
     assert code == 0
     from relnav.io import read_columns
 
@@ -612,8 +682,10 @@ def test_health_on_asynchronous_logs_counts_every_vision_sample(tmp_path: Path) 
     from relnav.pipeline import estimate_log
 
     toml = tmp_path / "async.toml"
-    toml.write_text('base = "paper-cascade"\nname = "async"\nduration = 4.0\n[sensors]\nimu_rate = 400.0\n'
-                    'target_imu_rate = 100.0\nvision_rate = 30.0\nvision_latency = [0.03, 0.15]\n')
+    toml.write_text(
+        'base = "paper-cascade"\nname = "async"\nduration = 4.0\n[sensors]\nimu_rate = 400.0\n'
+        "target_imu_rate = 100.0\nvision_rate = 30.0\nvision_latency = [0.03, 0.15]\n"
+    )
     assert main(["simulate", "--scenario", str(toml), "-o", str(tmp_path / "a.csv")]) == 0
     for max_delay in (0.5, 0.1):
         r = estimate_log(tmp_path / "a.csv", columns="health", max_delay=max_delay)

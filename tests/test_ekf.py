@@ -63,8 +63,10 @@ def test_transition_is_the_jacobian_of_the_mean_map() -> None:
     for j in range(9):
         d = np.zeros(9)
         d[j] = 1e-6
-        Phi_fd[:, j] = (_error(E.propagate(_retract(s, d), p, h, i0, i1), ref)
-                        - _error(E.propagate(_retract(s, -d), p, h, i0, i1), ref)) / 2e-6
+        Phi_fd[:, j] = (
+            _error(E.propagate(_retract(s, d), p, h, i0, i1), ref)
+            - _error(E.propagate(_retract(s, -d), p, h, i0, i1), ref)
+        ) / 2e-6
     # recover Phi from the covariance map: P1 = Phi P Phi^T + Qd; use P = I and P = 0 (Qd small with floors)
     P_I = E.propagate(s.replace(P=np.eye(9)), zero, h, i0, i1).P
     P_0 = E.propagate(s.replace(P=np.zeros((9, 9))), zero, h, i0, i1).P
@@ -100,7 +102,7 @@ def test_measurement_jacobians(which: str) -> None:
     p = EKFParams()
     s = _rand_state(RNG, p)
     model = E.bearing_model if which == "bearing" else E.normal_model
-    u = ((s.xi / np.linalg.norm(s.xi)) if which == "bearing" else s.R.T[:, 2])
+    u = (s.xi / np.linalg.norm(s.xi)) if which == "bearing" else s.R.T[:, 2]
     _, H, _ = model(s, p, u)
     Eb = E.tangent_basis(u)
     fd = np.zeros((2, 9))
@@ -124,8 +126,21 @@ def test_converges_from_small_errors(name: str) -> None:
     p = EKFParams.from_sensors(sc.sensors, initial=(np.deg2rad(5.0), 0.5, 0.2))
     u = np.array([1.0, -2.0, 0.5]) / np.linalg.norm([1.0, -2.0, 0.5])
     R0 = exp_so3(np.deg2rad(5.0) * u) @ d.R[0]
-    h = run_ekf_offline(p, d.t, d.omega_B, d.a_B, d.omega_T, d.a_T, d.t_vis, d.bearing, d.normal,
-                        R0=R0, xi0=d.xi[0] + 0.5 * u, v0=d.v[0] - 0.2 * u, record_every=100)
+    h = run_ekf_offline(
+        p,
+        d.t,
+        d.omega_B,
+        d.a_B,
+        d.omega_T,
+        d.a_T,
+        d.t_vis,
+        d.bearing,
+        d.normal,
+        R0=R0,
+        xi0=d.xi[0] + 0.5 * u,
+        v0=d.v[0] - 0.2 * u,
+        record_every=100,
+    )
     k = -1
     assert np.rad2deg(angle(h.R[k] @ d.R[::100][k].T)) < 0.01
     assert np.linalg.norm(h.xi[k] - d.xi[::100][k]) < 0.01
@@ -137,8 +152,7 @@ def test_streaming_equals_offline() -> None:
     d = sc.simulate(0)
     p = EKFParams.from_sensors(sc.sensors)
     R0, xi0, v0 = exp_so3([0.05, -0.03, 0.02]) @ d.R[0], d.xi[0] + 0.3, d.v[0] - 0.1
-    h = run_ekf_offline(p, d.t, d.omega_B, d.a_B, d.omega_T, d.a_T, d.t_vis, d.bearing, d.normal,
-                        R0=R0, xi0=xi0, v0=v0)
+    h = run_ekf_offline(p, d.t, d.omega_B, d.a_B, d.omega_T, d.a_T, d.t_vis, d.bearing, d.normal, R0=R0, xi0=xi0, v0=v0)
     f = EKF(R0, xi0, v0, sensors=sc.sensors)
     vis = {float(t): j for j, t in enumerate(d.t_vis)}
     for k, t in enumerate(d.t):
@@ -160,8 +174,18 @@ def test_same_data_as_the_observers() -> None:
     args = (d.t, d.omega_B, d.a_B, d.omega_T, d.a_T, d.t_vis, d.bearing, d.normal)
     h1 = run_ekf_offline(p, *args, R0=d.R[0], xi0=d.xi[0], v0=d.v[0])
     stack = [x[:, None] for x in args[1:5]]
-    hb = run_ekf_offline(p, d.t, *stack, d.t_vis, d.bearing[:, None], d.normal[:, None], R0=d.R[0][None],
-                         xi0=d.xi[0][None], v0=d.v[0][None], batch_shape=(1,))
+    hb = run_ekf_offline(
+        p,
+        d.t,
+        *stack,
+        d.t_vis,
+        d.bearing[:, None],
+        d.normal[:, None],
+        R0=d.R[0][None],
+        xi0=d.xi[0][None],
+        v0=d.v[0][None],
+        batch_shape=(1,),
+    )
     assert np.allclose(hb.xi[:, 0], h1.xi, atol=1e-12) and np.allclose(hb.R[:, 0], h1.R, atol=1e-12)
     from relnav.observers.offline import run_offline
 
@@ -184,9 +208,23 @@ def test_nees_consistent_on_noisy_data() -> None:
     p = EKFParams.from_sensors(sc.sensors, initial=(np.deg2rad(5.0), 0.5, 0.2))
     e0 = np.random.default_rng(7).normal(size=(N, 9)) * np.sqrt(np.diag(p.P0))
     R0 = exp_so3(-e0[:, 0:3]) @ d.R[0]  # R = exp(dth) R_hat
-    h = run_ekf_offline(p, d.t, st("omega_B"), st("a_B"), st("omega_T"), st("a_T"), d.t_vis, st("bearing"),
-                        st("normal"), R0=R0, xi0=d.xi[0] - e0[:, 3:6], v0=d.v[0] - e0[:, 6:9], batch_shape=(N,),
-                        record_every=every, record_cov=True)
+    h = run_ekf_offline(
+        p,
+        d.t,
+        st("omega_B"),
+        st("a_B"),
+        st("omega_T"),
+        st("a_T"),
+        d.t_vis,
+        st("bearing"),
+        st("normal"),
+        R0=R0,
+        xi0=d.xi[0] - e0[:, 3:6],
+        v0=d.v[0] - e0[:, 6:9],
+        batch_shape=(N,),
+        record_every=every,
+        record_cov=True,
+    )
     assert h.P is not None
     idx = np.arange(0, len(d.t), every)
     R, xi, v = st("R")[idx], st("xi")[idx], st("v")[idx]
@@ -201,7 +239,8 @@ def test_nees_consistent_on_noisy_data() -> None:
 def test_reset_carries_the_covariance_by_the_left_jacobian() -> None:
     """After an update ``R_hat <- exp(dth) R_hat`` the error is ``e' = log(exp(e) exp(-dth))``.  Sampled errors
     ``e ~ N(dth, P)`` mapped exactly have the covariance ``J_l(dth) P J_l(dth)^T`` (to sampling error), which the
-    filter's reset now applies; the former ``I - dth^x/2`` had the wrong sign (issue 15: EKF 15-30 deg bin)."""
+    filter's reset now applies; the former ``I - dth^x/2`` had the wrong sign (the EKF's failures in the 15-30 deg
+    bin of the region of attraction)."""
     rng = np.random.default_rng(0)
     dth = np.array([0.6, -0.3, 0.2])
     L = rng.normal(size=(3, 3)) * 0.01
@@ -214,8 +253,7 @@ def test_reset_carries_the_covariance_by_the_left_jacobian() -> None:
     wrong = np.eye(3) - 0.5 * E.hat(dth)
     assert np.abs(wrong @ P @ wrong.T - C).max() > 0.3 * np.abs(C).max()  # the test can tell the two apart
     # series branch and first order: J_l(phi) = I + phi^x / 2 + O(|phi|^2), continuous at the switch
-    assert np.allclose(E.left_jacobian(np.array([1e-5, 0, 0])), E.left_jacobian(np.array([1.0001e-4, 0, 0])),
-                       atol=1e-4)
+    assert np.allclose(E.left_jacobian(np.array([1e-5, 0, 0])), E.left_jacobian(np.array([1.0001e-4, 0, 0])), atol=1e-4)
     small = np.array([1e-3, -2e-3, 5e-4])
     assert np.allclose(E.left_jacobian(small), np.eye(3) + 0.5 * E.hat(small), atol=1e-5)
     # the filter's update uses it: a Kalman update's P equals J_l (I-KH) P (I-KH)^T J_l^T (+ K R K^T) by hand
@@ -240,7 +278,7 @@ def test_reset_carries_the_covariance_by_the_left_jacobian() -> None:
 
 
 def test_bearing_residuals_are_shortened_to_the_trust_region() -> None:
-    """A bearing 170 deg from its prediction moves xi_hat as a 0.5 rad residual would (issue 15: the linear
+    """A bearing 170 deg from its prediction moves xi_hat as a 0.5 rad residual would (the linear
     correction of a residual near pi threw xi_hat tens of metres off, the EKF's failures in the 15-30 deg bin)."""
     p = EKFParams()
     s = _rand_state(RNG, p).replace(R_init=True, xi_init=True)

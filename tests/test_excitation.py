@@ -319,8 +319,18 @@ def test_online_monitor_agrees_with_batch() -> None:
         if j in eval_at:
             s, r = mon.margins, m.at(k)
             assert s is not None
-            for name in ("pe_eta", "pe_pv", "assumption1", "b0_norm", "b1_proj_rms", "mu_a1", "yaw_info", "yaw_info_ab",
-                         "pe_pv_ab", "coverage"):
+            for name in (
+                "pe_eta",
+                "pe_pv",
+                "assumption1",
+                "b0_norm",
+                "b1_proj_rms",
+                "mu_a1",
+                "yaw_info",
+                "yaw_info_ab",
+                "pe_pv_ab",
+                "coverage",
+            ):
                 a, b = getattr(s, name), getattr(r, name)
                 # yaw_info_ab is the sqrt of a Schur complement that cancels to ~0 on some of these windows (W's
                 # entries up to ~1e2, its nuisance block conditioned ~1e8): the two anchorings' rounding leaves
@@ -387,8 +397,9 @@ def _straight_pass(t: np.ndarray, accel: float = 0.0) -> dict[str, np.ndarray]:
     d = np.stack([-10.0 + 2.0 * t + 0.5 * accel * t**2, 3.0 * np.ones(n), -4.0 * np.ones(n)], axis=1)
     y = d / np.linalg.norm(d, axis=1, keepdims=True)
     eye = np.broadcast_to(np.eye(3), (n, 3, 3)).copy()
-    return dict(omega_B=np.zeros((n, 3)), omega_T=np.zeros((n, 3)), a_T=np.tile([0.0, 0.0, -G], (n, 1)), bearing=y,
-                R=eye)
+    return dict(
+        omega_B=np.zeros((n, 3)), omega_T=np.zeros((n, 3)), a_T=np.tile([0.0, 0.0, -G], (n, 1)), bearing=y, R=eye
+    )
 
 
 @pytest.mark.parametrize("uav", ["straight_pass", "circling", "circling_bobbing"])

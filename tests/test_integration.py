@@ -52,8 +52,14 @@ def errors(h):
     w1, a1 = W0 + h * WD, A0 + h * AD
     Gm, G, dV, dX = preintegrate(h, W0, w1, A0, a1)
     rGm, rG, rdV, rdX = reference(h, W0, w1, A0, a1)
-    return np.array([np.linalg.norm(log_so3(G.T @ rG)), np.linalg.norm(log_so3(Gm.T @ rGm)),
-                     np.linalg.norm(dV - rdV), np.linalg.norm(dX - rdX)])
+    return np.array(
+        [
+            np.linalg.norm(log_so3(G.T @ rG)),
+            np.linalg.norm(log_so3(Gm.T @ rGm)),
+            np.linalg.norm(dV - rdV),
+            np.linalg.norm(dX - rdX),
+        ]
+    )
 
 
 def test_magnus_matches_preintegrate_rotation():

@@ -10,8 +10,18 @@ import numpy as np
 import pytest
 
 from relnav.errors import InputError
-from relnav.io import (IMU_COLUMNS, Log, VISION_COLUMNS, atomic_output, read_columns, read_log, read_table,
-                       streams_log, write_log, write_table)
+from relnav.io import (
+    IMU_COLUMNS,
+    Log,
+    VISION_COLUMNS,
+    atomic_output,
+    read_columns,
+    read_log,
+    read_table,
+    streams_log,
+    write_log,
+    write_table,
+)
 
 FORMATS = (".csv", ".csv.gz", ".parquet", ".npz")
 
@@ -19,8 +29,18 @@ FORMATS = (".csv", ".csv.gz", ".parquet", ".npz")
 def _awkward_doubles(n: int, seed: int) -> np.ndarray:
     rng = np.random.default_rng(seed)
     x = rng.standard_normal(n) * 10.0 ** rng.integers(-308, 308, n)
-    special = [5e-324, -5e-324, 2.2250738585072014e-308, 1.7976931348623157e308, 0.1, 1 / 3, -0.0, 1e16,
-               123456789012345678.0, 0.30000000000000004]
+    special = [
+        5e-324,
+        -5e-324,
+        2.2250738585072014e-308,
+        1.7976931348623157e308,
+        0.1,
+        1 / 3,
+        -0.0,
+        1e16,
+        123456789012345678.0,
+        0.30000000000000004,
+    ]
     return np.concatenate([x, special])
 
 
@@ -96,8 +116,15 @@ def _log(n: int = 50, seed: int = 0) -> Log:
     b[1::2] = np.nan
     nrm = np.tile([0.0, 0.0, 1.0], (n, 1))
     nrm[1::2] = np.nan
-    return Log(t=t, omega_B=rng.normal(size=(n, 3)), a_B=rng.normal(size=(n, 3)) + [0, 0, -9.81],
-               omega_T=rng.normal(size=(n, 3)), a_T=rng.normal(size=(n, 3)) + [0, 0, -9.81], bearing=b, normal=nrm)
+    return Log(
+        t=t,
+        omega_B=rng.normal(size=(n, 3)),
+        a_B=rng.normal(size=(n, 3)) + [0, 0, -9.81],
+        omega_T=rng.normal(size=(n, 3)),
+        a_T=rng.normal(size=(n, 3)) + [0, 0, -9.81],
+        bearing=b,
+        normal=nrm,
+    )
 
 
 def _same(a: Log, b: Log) -> None:
@@ -140,8 +167,10 @@ def test_time_units(tmp_path: Path, unit: str, scale: float) -> None:
     log = _log(40, 3)
     # integer counts in a binary file, exact decimals in a CSV: both give the same seconds
     ticks = np.round(log.t * scale).astype(np.int64)
-    cols = {"t": ticks, **{c: v for c, v in zip(IMU_COLUMNS, np.column_stack(
-        [log.omega_B, log.a_B, log.omega_T, log.a_T]).T)}}
+    cols = {
+        "t": ticks,
+        **{c: v for c, v in zip(IMU_COLUMNS, np.column_stack([log.omega_B, log.a_B, log.omega_T, log.a_T]).T)},
+    }
     write_table(tmp_path / "a.npz", cols)
     write_table(tmp_path / "a.csv", {**cols, "t": ticks.astype(float)})
     a = read_log(tmp_path / "a.npz", time_unit=unit)
@@ -171,8 +200,23 @@ def _bad_cell(tmp_path: Path, cell: str, row: int = 5, col: str = "a_B_y") -> Pa
     return p
 
 
-@pytest.mark.parametrize("cell", ["1_0", "0x10", "1,5".replace(",", ";"), "NA", "null", "\u0661\u0662", "1.5d0",
-                                  "1e", "--1", "1.2.3", "infinity", "-inf"])
+@pytest.mark.parametrize(
+    "cell",
+    [
+        "1_0",
+        "0x10",
+        "1,5".replace(",", ";"),
+        "NA",
+        "null",
+        "\u0661\u0662",
+        "1.5d0",
+        "1e",
+        "--1",
+        "1.2.3",
+        "infinity",
+        "-inf",
+    ],
+)
 def test_cells_that_are_not_numbers(tmp_path: Path, cell: str) -> None:
     with pytest.raises(InputError) as e:
         read_log(_bad_cell(tmp_path, cell))
@@ -180,8 +224,9 @@ def test_cells_that_are_not_numbers(tmp_path: Path, cell: str) -> None:
     assert len(str(e.value)) < 120
 
 
-@pytest.mark.parametrize("cell,value", [(" 1.5 ", 1.5), ("+1.5", 1.5), (".5", 0.5), ("5.", 5.0), ("1E3", 1e3),
-                                        ("-2.5e-3", -2.5e-3)])
+@pytest.mark.parametrize(
+    "cell,value", [(" 1.5 ", 1.5), ("+1.5", 1.5), (".5", 0.5), ("5.", 5.0), ("1E3", 1e3), ("-2.5e-3", -2.5e-3)]
+)
 def test_cells_that_are_numbers(tmp_path: Path, cell: str, value: float) -> None:
     log = read_log(_bad_cell(tmp_path, cell))
     assert log.a_B[3, 1] == value
@@ -258,9 +303,13 @@ def test_p_columns_name_every_riccati_state_of_every_observer():
     from relnav.io import p_columns
     from relnav.observers.params import ObserverParams
 
-    for p in (ObserverParams.cascade(), ObserverParams.coupled_default(), ObserverParams.cascade(estimate_bias=True),
-              ObserverParams.coupled_default(estimate_bias=True, yaw_rate_bias_state=False),
-              ObserverParams.coupled_default(estimate_bias=True)):
+    for p in (
+        ObserverParams.cascade(),
+        ObserverParams.coupled_default(),
+        ObserverParams.cascade(estimate_bias=True),
+        ObserverParams.coupled_default(estimate_bias=True, yaw_rate_bias_state=False),
+        ObserverParams.coupled_default(estimate_bias=True),
+    ):
         names = p_columns(p.n)
         assert len(names) == len(set(names)) == p.n
         assert all(not n[2:].isdigit() for n in names)  # no placeholder names

@@ -1,4 +1,4 @@
-"""``ObserverParams.kalman_attitude`` (cascade observer, issue 11 item 4): the normal's gain from the attitude-error
+"""``ObserverParams.kalman_attitude`` (cascade observer): the normal's gain from the attitude-error
 covariance ``P_att`` -- the tilt's Kalman fraction in the paper's exact flow and, near convergence, the yaw row of
 the Kalman gain.  Checked: ``P_att`` stays a symmetric positive-definite covariance and is honest (tilt and yaw
 NEES within their bands, bounds from the sample size), the attitude beats the fixed gain under noise, Lemma 1's
@@ -15,7 +15,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 from scipy.stats import chi2
 
-from relnav.bench._common import ACCEL_DENSITY, GYRO_DENSITY, VISION_NOISE, realistic_sensors, stack_runs
+from relnav.bench.common import ACCEL_DENSITY, GYRO_DENSITY, VISION_NOISE, realistic_sensors, stack_runs
 from relnav.errors import InputError
 from relnav.lie import exp_so3, log_so3
 from relnav.observers import core
@@ -29,8 +29,14 @@ T = 20.0
 
 
 def _tuned(**kw: object) -> ObserverParams:
-    g = tuned_gains("cascade", gyro_noise=GYRO_DENSITY, accel_noise=ACCEL_DENSITY, bearing_noise=VISION_NOISE,
-                    normal_noise=VISION_NOISE, vision_rate=30.0)
+    g = tuned_gains(
+        "cascade",
+        gyro_noise=GYRO_DENSITY,
+        accel_noise=ACCEL_DENSITY,
+        bearing_noise=VISION_NOISE,
+        normal_noise=VISION_NOISE,
+        vision_rate=30.0,
+    )
     return ObserverParams.cascade(**{**g, **kw})
 
 
@@ -44,15 +50,29 @@ def _runs() -> tuple[list, np.ndarray]:
     return runs, R0
 
 
-def _run(p: ObserverParams):  # noqa: ANN202
+def _run(p: ObserverParams):
     runs, R0 = _runs()
     d = runs[0]
     st = {f: stack_runs(runs, f) for f in ("omega_B", "a_B", "omega_T", "a_T", "bearing", "normal")}
-    return run_offline(p, d.t, st["omega_B"], st["a_B"], st["omega_T"], st["a_T"], d.t_vis, st["bearing"],
-                       st["normal"], R0=R0, xi0=d.xi[0], v0=d.v[0], batch_shape=(M,), record_every=20)
+    return run_offline(
+        p,
+        d.t,
+        st["omega_B"],
+        st["a_B"],
+        st["omega_T"],
+        st["a_T"],
+        d.t_vis,
+        st["bearing"],
+        st["normal"],
+        R0=R0,
+        xi0=d.xi[0],
+        v0=d.v[0],
+        batch_shape=(M,),
+        record_every=20,
+    )
 
 
-def _att_errors(h) -> np.ndarray:  # noqa: ANN001
+def _att_errors(h) -> np.ndarray:
     """Final attitude errors ``eps = log(R_hat R^T)`` (target frame), (M, 3)."""
     runs, _ = _runs()
     R = np.stack([d.R[-1] for d in runs])
@@ -104,8 +124,12 @@ def test_far_from_convergence_the_flow_keeps_lemma_1(seed):
     for _ in range(50):
         R_true = Rotation.random(random_state=rng).as_matrix()
         eta = R_true.T @ np.array([0.0, 0.0, 1.0])  # noise-free normal in B
-        R_hat = Rotation.from_rotvec(rng.uniform(0.2, 3.0) * Rotation.random(random_state=rng).as_rotvec()
-                                     / np.pi).as_matrix() @ R_true
+        R_hat = (
+            Rotation.from_rotvec(
+                rng.uniform(0.2, 3.0) * Rotation.random(random_state=rng).as_rotvec() / np.pi
+            ).as_matrix()
+            @ R_true
+        )
         tilt = np.arccos(np.clip((R_hat @ eta)[2], -1.0, 1.0))
         A = rng.normal(size=(3, 3))
         s = core.initial_state(p, 0.0).replace(R=R_hat, P_att=A @ A.T + 1e-3 * np.eye(3), w_exc=w_exc)
@@ -129,8 +153,9 @@ def test_no_yaw_learning_without_the_platforms_rotation():
     d = sc.simulate(0)
     R0 = exp_so3(np.array([0.0, 0.0, np.deg2rad(20.0)])) @ d.R[0]
     p = ObserverParams.cascade(kalman_attitude=True)
-    h = run_offline(p, d.t, d.omega_B, d.a_B, d.omega_T, d.a_T, d.t_vis, d.bearing, d.normal, R0=R0, xi0=d.xi[0],
-                    v0=d.v[0])
+    h = run_offline(
+        p, d.t, d.omega_B, d.a_B, d.omega_T, d.a_T, d.t_vis, d.bearing, d.normal, R0=R0, xi0=d.xi[0], v0=d.v[0]
+    )
     eps = log_so3(np.asarray(h.final.R) @ d.R[-1].T)
     assert abs(np.rad2deg(eps[2]) - 20.0) < 1e-6
     assert np.max(np.abs(np.asarray(h.final.P_att)[2, 0:2])) == 0.0
@@ -145,8 +170,21 @@ def test_yaw_converges_with_the_platforms_rotation():
     yaw = {}
     for kal in (False, True):
         p = _tuned(kalman_attitude=kal, k_R=1.0)
-        h = run_offline(p, d.t, d.omega_B, d.a_B, d.omega_T, d.a_T, d.t_vis, d.bearing, d.normal, R0=R0,
-                        xi0=d.xi[0], v0=d.v[0], record_every=10)
+        h = run_offline(
+            p,
+            d.t,
+            d.omega_B,
+            d.a_B,
+            d.omega_T,
+            d.a_T,
+            d.t_vis,
+            d.bearing,
+            d.normal,
+            R0=R0,
+            xi0=d.xi[0],
+            v0=d.v[0],
+            record_every=10,
+        )
         k = np.arange(0, len(d.t), 10)[: len(h.t)]
         err = np.rad2deg(np.linalg.norm(log_so3(h.R @ np.swapaxes(d.R[k], -1, -2)), axis=-1))
         yaw[kal] = err[h.t >= 5.0][0], err[-1]
@@ -172,8 +210,12 @@ def test_attitude_noise_follows_the_geometry():
     a_T = np.array([1.0, -2.0, 9.5])
     eps = rng.multivariate_normal(np.zeros(3), s.P_att, size=200_000)
     dv = (R.T @ np.cross(eps, a_T).T).T
-    np.testing.assert_allclose(core.attitude_noise(s, p, a_T), 2 * 0.4 * np.cov(dv.T), rtol=0.02,
-                               atol=0.02 * 2 * 0.4 * np.abs(np.cov(dv.T)).max())
+    np.testing.assert_allclose(
+        core.attitude_noise(s, p, a_T),
+        2 * 0.4 * np.cov(dv.T),
+        rtol=0.02,
+        atol=0.02 * 2 * 0.4 * np.abs(np.cov(dv.T)).max(),
+    )
     yaw_only = s.replace(P_att=np.diag([0.0, 0.0, 1e-2]))
     np.testing.assert_allclose(core.attitude_noise(yaw_only, p, np.array([0.0, 0.0, 9.81])), 0.0, atol=1e-15)
     assert np.trace(core.attitude_noise(yaw_only, p, np.array([3.0, 0.0, 9.3]))) > 1e-3
@@ -191,6 +233,21 @@ def test_noise_free_declarations_and_shared_imu_batches(backend):
     assert np.all(np.isfinite(h.R)) and np.all(np.isfinite(np.asarray(h.final.P_att)))
     pb = ObserverParams.cascade(kalman_attitude=True)
     R0 = np.stack([d.R[0], exp_so3(np.array([0.0, 0.0, 0.2])) @ d.R[0]])
-    runs = [run_offline(pb, d.t, d.omega_B, d.a_B, d.omega_T, d.a_T, d.t_vis, d.bearing, d.normal, R0=R0,
-                        batch_shape=(2,), backend=b) for b in ("numpy", "numba")]
+    runs = [
+        run_offline(
+            pb,
+            d.t,
+            d.omega_B,
+            d.a_B,
+            d.omega_T,
+            d.a_T,
+            d.t_vis,
+            d.bearing,
+            d.normal,
+            R0=R0,
+            batch_shape=(2,),
+            backend=b,
+        )
+        for b in ("numpy", "numba")
+    ]
     np.testing.assert_allclose(runs[0].R, runs[1].R, atol=1e-10)

@@ -8,7 +8,7 @@ numpy twin on random states and inputs (hypothesis), rarely taken branches inclu
 ObserverParams field changes the result of both paths alike.
 
 Measured (numpy 2.4.6, numba 0.68.1, x86-64): largest difference 7e-14 relative (bearing_noise > 0; ~1e-14
-elsewhere), 5e-14 over a 60 s, 1 kHz run; gate counters identical.  The bound is 1e-12 (the contract of issue 6).  Differences come only from the order of floating-point
+elsewhere), 5e-14 over a 60 s, 1 kHz run; gate counters identical.  The bound is 1e-12 (the twins' contract).  Differences come only from the order of floating-point
 operations (numpy's products go through BLAS, its solves through LAPACK); the observers contract errors, so
 they do not grow with the horizon on these scenarios.
 """
@@ -69,8 +69,17 @@ def _close(a, b, what):
 
 
 def _compare(params, d, **kw):
-    args = (params, d.t, d.omega_B, d.a_B, d.omega_T, d.a_T, d.t_vis, kw.pop("bearing", d.bearing),
-            kw.pop("normal", d.normal))
+    args = (
+        params,
+        d.t,
+        d.omega_B,
+        d.a_B,
+        d.omega_T,
+        d.a_T,
+        d.t_vis,
+        kw.pop("bearing", d.bearing),
+        kw.pop("normal", d.normal),
+    )
     ref = run_offline(*args, backend="numpy", record_health=True, **kw)
     fast = run_offline(*args, backend="numba", record_health=True, **kw)
     np.testing.assert_array_equal(ref.t, fast.t)
@@ -133,8 +142,14 @@ def test_estimate_bias(name):
 
 @pytest.mark.parametrize("name", ["paper-cascade", "paper-coupled"])
 def test_gating_with_outliers_and_flips(name):
-    p, d = _sim(name, (("gating", True), ("gate_reacquire", 3)), outlier_rate=0.1, flip_rate=0.05,
-                bearing_noise=0.003, normal_noise=0.01)
+    p, d = _sim(
+        name,
+        (("gating", True), ("gate_reacquire", 3)),
+        outlier_rate=0.1,
+        flip_rate=0.05,
+        bearing_noise=0.003,
+        normal_noise=0.01,
+    )
     R0, xi0, v0 = _initial(d)
     ref, fast, _ = _compare(p, d, R0=R0, xi0=xi0, v0=v0)
     g = fast.final.gate
@@ -213,10 +228,17 @@ def test_unknown_option_is_an_error_not_a_fallback(monkeypatch):
 
 
 def test_compiled_path_reads_every_field():
-    """The source scan that finds the fields the kernel reads covers every ObserverParams field."""
+    """The declared fields the kernel reads, with the validated ones, cover every ObserverParams field, and the
+    declaration is exactly what the kernel's source reads (``p.<field>``): a field read but not declared, or
+    declared but no longer read, fails here."""
+    import inspect
+    import re
+
     names = {f.name for f in dataclasses.fields(ObserverParams)}
     assert kernel.unsupported_fields(names) == []
-    assert kernel.PARAMS_READ <= names  # the scan finds only real fields
+    assert kernel.PARAMS_READ <= names  # only real fields are declared
+    read = set(re.findall(r"\bp\.([A-Za-z]\w*)", inspect.getsource(kernel)))
+    assert read == kernel.PARAMS_READ
 
 
 @pytest.mark.parametrize("name", ["paper-cascade", "paper-coupled"])
@@ -226,15 +248,40 @@ def test_per_member_imu_matches_separate_runs(name):
     p, d = _sim(name, (("estimate_bias", True),), vision_rate=30.0)
     B = 3
     rng = np.random.default_rng(7)
-    imu = [x[:, None, :] + rng.normal(scale=s, size=(len(d.t), B, 3))
-           for x, s in ((d.omega_B, 0.003), (d.a_B, 0.03), (d.omega_T, 0.003), (d.a_T, 0.03))]
+    imu = [
+        x[:, None, :] + rng.normal(scale=s, size=(len(d.t), B, 3))
+        for x, s in ((d.omega_B, 0.003), (d.a_B, 0.03), (d.omega_T, 0.003), (d.a_T, 0.03))
+    ]
     R0, xi0, v0 = _initial(d, runs=B)
     for backend in ("numpy", "numba"):
-        h = run_offline(p, d.t, *imu, d.t_vis, d.bearing, d.normal, R0=R0, xi0=xi0, v0=v0, batch_shape=(B,),
-                        backend=backend, record_every=5)
+        h = run_offline(
+            p,
+            d.t,
+            *imu,
+            d.t_vis,
+            d.bearing,
+            d.normal,
+            R0=R0,
+            xi0=xi0,
+            v0=v0,
+            batch_shape=(B,),
+            backend=backend,
+            record_every=5,
+        )
         for b in range(B):
-            one = run_offline(p, d.t, *(x[:, b] for x in imu), d.t_vis, d.bearing, d.normal, R0=R0[b],
-                              xi0=xi0[b], v0=v0[b], backend="numba", record_every=5)
+            one = run_offline(
+                p,
+                d.t,
+                *(x[:, b] for x in imu),
+                d.t_vis,
+                d.bearing,
+                d.normal,
+                R0=R0[b],
+                xi0=xi0[b],
+                v0=v0[b],
+                backend="numba",
+                record_every=5,
+            )
             for f in ("R", "xi", "v", "P_diag"):
                 _close(getattr(one, f), getattr(h, f)[:, b], f"{backend} member {b} {f}")
     with pytest.raises(InputError, match="omega_B"):

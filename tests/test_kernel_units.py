@@ -1,5 +1,5 @@
 """Each compiled step function against its numpy twin, on random states and inputs, and every ObserverParams field
-honoured by both paths alike (issue 10 item 1).
+honoured by both paths alike.
 
 Tolerance 1e-12 relative to the quantity's magnitude: the two paths evaluate the same formulas in a different
 order (numpy's products go through BLAS, its solves through LAPACK), so they differ by rounding only; one step of
@@ -30,22 +30,22 @@ HYP = settings(max_examples=60, deadline=None, derandomize=True)  # derandomized
 
 
 @njit
-def _k_propagate(S, P, t1, i0, i1, W):  # noqa: ANN001, ANN202
+def _k_propagate(S, P, t1, i0, i1, W):
     kernel.propagate(S[0], P[0], t1, i0, i1, W[0])
 
 
 @njit
-def _k_normal(S, P, eta, dt, W):  # noqa: ANN001, ANN202
+def _k_normal(S, P, eta, dt, W):
     kernel.normal_update(S[0], P[0], eta, dt, W[0])
 
 
 @njit
-def _k_bearing(S, P, y, dt, W, bc):  # noqa: ANN001, ANN202
+def _k_bearing(S, P, y, dt, W, bc):
     kernel.bearing_update(S[0], P[0], y, dt, W[0], bc)
 
 
 @njit
-def _k_fuse(S, P, has_b, y, has_n, eta, W, ext):  # noqa: ANN001, ANN202
+def _k_fuse(S, P, has_b, y, has_n, eta, W, ext):
     kernel.fuse_vision(S[0], P[0], has_b, y, has_n, eta, W[0], ext)
 
 
@@ -55,8 +55,7 @@ NO_EXT = np.full(kernel.N_EXT, np.nan)
 
 def _params(coupled: bool, bias: bool, gating: bool, bnoise: float, reacq: int = 20) -> ObserverParams:
     base = ObserverParams.coupled_default if coupled else ObserverParams.cascade
-    return base(estimate_bias=bias, gating=gating, bearing_noise=bnoise, gate_reacquire=reacq,
-                p_BC=(0.1, -0.05, 0.08))
+    return base(estimate_bias=bias, gating=gating, bearing_noise=bnoise, gate_reacquire=reacq, p_BC=(0.1, -0.05, 0.08))
 
 
 def _unit(rng: np.random.Generator) -> np.ndarray:
@@ -64,31 +63,48 @@ def _unit(rng: np.random.Generator) -> np.ndarray:
     return u / np.linalg.norm(u)
 
 
-
 def _spd3(rng: np.random.Generator, scale: float) -> np.ndarray:
     """A random symmetric positive definite attitude-error covariance of about ``scale`` per axis."""
     A = rng.normal(size=(3, 3))
     return scale * (A @ A.T / 3.0 + 0.2 * np.eye(3))
 
-def _state(p: ObserverParams, rng: np.random.Generator, R_init: bool = True, xi_init: bool = True
-           ) -> core.ObserverState:
+
+def _state(
+    p: ObserverParams, rng: np.random.Generator, R_init: bool = True, xi_init: bool = True
+) -> core.ObserverState:
     n = p.n
     A = rng.normal(size=(n, n))
     P = A @ A.T / n + 0.05 * np.eye(n)  # SPD, condition number ~1e2
-    s = core.initial_state(p, rng.uniform(0, 10), exp_so3(rng.normal(size=3)), rng.normal(scale=5, size=3),
-                           rng.normal(size=3))
+    s = core.initial_state(
+        p, rng.uniform(0, 10), exp_so3(rng.normal(size=3)), rng.normal(scale=5, size=3), rng.normal(size=3)
+    )
     t_b = s.t - rng.uniform(0.0, 0.3) if rng.uniform() < 0.8 else float("nan")
     t_n = s.t - rng.uniform(0.0, 0.3) if rng.uniform() < 0.8 else float("nan")
-    return s.replace(P=P, normal_err=np.array(rng.uniform(0, 2)), b_gB=rng.normal(scale=0.01, size=3),
-                     b_gT=rng.normal(scale=0.01, size=3), b_aB=rng.normal(scale=0.05, size=3),
-                     b_aT=rng.normal(scale=0.05, size=3), P_att=_spd3(rng, rng.uniform(1e-4, 0.3)),
-                     gate=rng.integers(0, 25, size=5), ups=rng.normal(scale=0.3, size=(3, 6)),
-                     t_bearing=t_b, t_normal=t_n, t0=s.t - 1.0, R_init=R_init, xi_init=xi_init)
+    return s.replace(
+        P=P,
+        normal_err=np.array(rng.uniform(0, 2)),
+        b_gB=rng.normal(scale=0.01, size=3),
+        b_gT=rng.normal(scale=0.01, size=3),
+        b_aB=rng.normal(scale=0.05, size=3),
+        b_aT=rng.normal(scale=0.05, size=3),
+        P_att=_spd3(rng, rng.uniform(1e-4, 0.3)),
+        gate=rng.integers(0, 25, size=5),
+        ups=rng.normal(scale=0.3, size=(3, 6)),
+        t_bearing=t_b,
+        t_normal=t_n,
+        t0=s.t - 1.0,
+        R_init=R_init,
+        xi_init=xi_init,
+    )
 
 
 def _imu(rng: np.random.Generator) -> core.ImuSample:
-    return core.ImuSample(rng.normal(scale=1.0, size=3), rng.normal(scale=3.0, size=3) - [0, 0, 9.81],
-                          rng.normal(scale=1.0, size=3), rng.normal(scale=3.0, size=3) - [0, 0, 9.81])
+    return core.ImuSample(
+        rng.normal(scale=1.0, size=3),
+        rng.normal(scale=3.0, size=3) - [0, 0, 9.81],
+        rng.normal(scale=1.0, size=3),
+        rng.normal(scale=3.0, size=3) - [0, 0, 9.81],
+    )
 
 
 def _as_array(s: core.ImuSample) -> np.ndarray:
@@ -109,8 +125,13 @@ def _assert_same(ref: core.ObserverState, rec: np.ndarray, n: int) -> None:
         assert err <= TOL * scale, f"{f.name}: {err:.3g} (scale {scale:.3g})"
 
 
-flags = dict(seed=st.integers(0, 2**32 - 1), coupled=st.booleans(), bias=st.booleans(), gating=st.booleans(),
-             bnoise=st.sampled_from([0.0, 0.004]))
+flags = dict(
+    seed=st.integers(0, 2**32 - 1),
+    coupled=st.booleans(),
+    bias=st.booleans(),
+    gating=st.booleans(),
+    bnoise=st.sampled_from([0.0, 0.004]),
+)
 
 
 @HYP
@@ -169,10 +190,17 @@ def test_bearing_update_matches_numpy(seed, coupled, bias, gating, bnoise, outli
 
 
 @HYP
-@given(**flags, R_init=st.booleans(), xi_init=st.booleans(), antipodal=st.booleans(),
-       has_b=st.booleans(), has_n=st.booleans())
-def test_fuse_vision_and_initialisation_match_numpy(seed, coupled, bias, gating, bnoise, R_init, xi_init, antipodal,
-                                                    has_b, has_n):
+@given(
+    **flags,
+    R_init=st.booleans(),
+    xi_init=st.booleans(),
+    antipodal=st.booleans(),
+    has_b=st.booleans(),
+    has_n=st.booleans(),
+)
+def test_fuse_vision_and_initialisation_match_numpy(
+    seed, coupled, bias, gating, bnoise, R_init, xi_init, antipodal, has_b, has_n
+):
     rng = np.random.default_rng(seed)
     p = _params(coupled, bias, gating, bnoise)
     s = _state(p, rng, R_init=R_init, xi_init=xi_init)
@@ -188,11 +216,19 @@ def test_fuse_vision_and_initialisation_match_numpy(seed, coupled, bias, gating,
 
 
 @HYP
-@given(**flags, has_b=st.booleans(), has_n=st.booleans(), with_range=st.booleans(), with_bc=st.booleans(),
-       with_nc=st.booleans(), with_sigma=st.booleans())
-def test_fuse_vision_with_frame_covariances_and_range_matches_numpy(seed, coupled, bias, gating, bnoise, has_b, has_n,
-                                                                    with_range, with_bc, with_nc, with_sigma):
-    """The per-frame extras (issue 14 covariances, issue 13 range) through both twins."""
+@given(
+    **flags,
+    has_b=st.booleans(),
+    has_n=st.booleans(),
+    with_range=st.booleans(),
+    with_bc=st.booleans(),
+    with_nc=st.booleans(),
+    with_sigma=st.booleans(),
+)
+def test_fuse_vision_with_frame_covariances_and_range_matches_numpy(
+    seed, coupled, bias, gating, bnoise, has_b, has_n, with_range, with_bc, with_nc, with_sigma
+):
+    """The per-frame extras (bearing/normal covariances, a measured range) through both twins."""
     rng = np.random.default_rng(seed)
     p = _params(coupled, bias, gating, bnoise)
     s = _state(p, rng)
@@ -242,39 +278,85 @@ def test_range_fusion_recovers_the_range_where_bearings_cannot():
 
 # ---------------------------------------------------------------------------- every field is honoured
 
+
 @functools.lru_cache(maxsize=None)
 def _data():
     sc = scenarios.get("paper-coupled")
-    sens = dataclasses.replace(sc.sensors, vision_rate=30.0, bearing_noise=0.003, normal_noise=0.01,
-                               outlier_rate=0.1, flip_rate=0.05, dropouts=((0.6, 0.95),), p_BC=(0.1, -0.05, 0.08))
+    sens = dataclasses.replace(
+        sc.sensors,
+        vision_rate=30.0,
+        bearing_noise=0.003,
+        normal_noise=0.01,
+        outlier_rate=0.1,
+        flip_rate=0.05,
+        dropouts=((0.6, 0.95),),
+        p_BC=(0.1, -0.05, 0.08),
+    )
     sc = dataclasses.replace(sc, duration=1.5, sensors=sens)
     return sc.simulate(4)
 
 
 #: the perturbed value of each field (the defaults are the bases below)
-PERTURB = {"coupled": False, "k_R": 1.7, "D": 80.0, "p0_xi": 3.0, "p0_v": 1.1, "p0_theta": 0.3, "s_xi": 0.05,
-           "s_v": 0.08, "s_theta": 0.02, "gamma_rule": False, "gamma_floor": 0.3, "init_range": 9.0,
-           "max_vision_dt": 0.05, "max_imu_gap": 1e-4, "p_BC": (0.0, 0.0, 0.3), "estimate_bias": False,
-           "p0_bg": 1e-3, "s_bg": 1e-4, "ups_leak": 2.0, "p0_ba": 0.3, "s_ba": 0.01, "bearing_noise": 0.01, "linearize_deg": 0.5,
-           "bearing_bias_compensation": False, "ups_transport_shrink": False, "bias_excitation_gate": False,
-           "bias_excitation_tau": 0.05, "s_theta_adapt": 3e-3, "nis_tau": 0.3,
-           "gating": False, "gate_chi2": 3.0, "gate_reacquire": 2, "gate_bearing_noise": 0.001,
-           "normal_noise": 0.002, "gyro_noise_density": 0.2, "range_sigma": 0.5, "range_gate_chi2": 0.5,
-           "kalman_attitude": True, "attitude_noise_tau": 0.3, "yaw_rate_bias_state": False}
+PERTURB = {
+    "coupled": False,
+    "k_R": 1.7,
+    "D": 80.0,
+    "p0_xi": 3.0,
+    "p0_v": 1.1,
+    "p0_theta": 0.3,
+    "s_xi": 0.05,
+    "s_v": 0.08,
+    "s_theta": 0.02,
+    "gamma_rule": False,
+    "gamma_floor": 0.3,
+    "init_range": 9.0,
+    "max_vision_dt": 0.05,
+    "max_imu_gap": 1e-4,
+    "p_BC": (0.0, 0.0, 0.3),
+    "estimate_bias": False,
+    "p0_bg": 1e-3,
+    "s_bg": 1e-4,
+    "ups_leak": 2.0,
+    "p0_ba": 0.3,
+    "s_ba": 0.01,
+    "bearing_noise": 0.01,
+    "linearize_deg": 0.5,
+    "bearing_bias_compensation": False,
+    "ups_transport_shrink": False,
+    "bias_excitation_gate": False,
+    "bias_excitation_tau": 0.05,
+    "s_theta_adapt": 3e-3,
+    "nis_tau": 0.3,
+    "gating": False,
+    "gate_chi2": 3.0,
+    "gate_reacquire": 2,
+    "gate_bearing_noise": 0.001,
+    "normal_noise": 0.002,
+    "gyro_noise_density": 0.2,
+    "range_sigma": 0.5,
+    "range_gate_chi2": 0.5,
+    "kalman_attitude": True,
+    "attitude_noise_tau": 0.3,
+    "yaw_rate_bias_state": False,
+}
 
 
 def _bases() -> list[ObserverParams]:
     common = dict(estimate_bias=True, gating=True, p_BC=(0.1, -0.05, 0.08), gate_reacquire=5)
-    return [ObserverParams.coupled_default(bearing_noise=0.003, **common),  # declared bearing noise
-            ObserverParams.coupled_default(bearing_noise=0.0, **common),  # the paper's D
-            # tuned_gains("cascade"): declared noise with the compensated pseudo-linear output everywhere
-            ObserverParams.cascade(bearing_noise=0.003, linearize_deg=0.0, D=100.0, **common),
-            # the same with the normal's gain from P_att (tuned_gains("cascade") now)
-            ObserverParams.cascade(bearing_noise=0.003, linearize_deg=0.0, D=100.0, kalman_attitude=True,
-                                   attitude_noise_tau=0.1, **common),
-            # tuned_gains("coupled") without bias estimation: the NIS-adaptive yaw noise (core.yaw_noise) acts
-            ObserverParams.coupled_default(bearing_noise=0.003, s_theta=1e-6, s_theta_adapt=2e-3,
-                                           **{**common, "estimate_bias": False})]
+    return [
+        ObserverParams.coupled_default(bearing_noise=0.003, **common),  # declared bearing noise
+        ObserverParams.coupled_default(bearing_noise=0.0, **common),  # the paper's D
+        # tuned_gains("cascade"): declared noise with the compensated pseudo-linear output everywhere
+        ObserverParams.cascade(bearing_noise=0.003, linearize_deg=0.0, D=100.0, **common),
+        # the same with the normal's gain from P_att (tuned_gains("cascade") now)
+        ObserverParams.cascade(
+            bearing_noise=0.003, linearize_deg=0.0, D=100.0, kalman_attitude=True, attitude_noise_tau=0.1, **common
+        ),
+        # tuned_gains("coupled") without bias estimation: the NIS-adaptive yaw noise (core.yaw_noise) acts
+        ObserverParams.coupled_default(
+            bearing_noise=0.003, s_theta=1e-6, s_theta_adapt=2e-3, **{**common, "estimate_bias": False}
+        ),
+    ]
 
 
 def _outputs(p: ObserverParams, backend: str) -> list[np.ndarray]:
@@ -282,8 +364,20 @@ def _outputs(p: ObserverParams, backend: str) -> list[np.ndarray]:
     k = np.minimum(np.searchsorted(d.t, d.t_vis), len(d.t) - 1)
     rng = np.linalg.norm(d.xi[k] + np.asarray(d.p_BC), axis=1) * (1.0 + 0.02 * np.sin(7.0 * d.t_vis))
     rng[1::2] = np.nan  # a measured range on every other frame, with the default range_sigma
-    h = run_offline(p, d.t, d.omega_B, d.a_B, d.omega_T, d.a_T, d.t_vis, d.bearing, d.normal, backend=backend,
-                    record_health=True, range=rng)
+    h = run_offline(
+        p,
+        d.t,
+        d.omega_B,
+        d.a_B,
+        d.omega_T,
+        d.a_T,
+        d.t_vis,
+        d.bearing,
+        d.normal,
+        backend=backend,
+        record_health=True,
+        range=rng,
+    )
     out = [h.R, h.xi, h.v, h.P_diag] + [h.health[k] for k in sorted(h.health)]
     return out + [np.asarray(getattr(h.final, f.name), float) for f in dataclasses.fields(h.final)]
 

@@ -1,4 +1,4 @@
-"""Closed-loop landing (issue 16): vehicle model, onboard attitude filter, deck motion, scenarios, a short seeded
+"""Closed-loop landing: vehicle model, onboard attitude filter, deck motion, scenarios, a short seeded
 landing with truth feedback and with the relnav observer in the loop, summary.json, CLI errors."""
 
 from __future__ import annotations
@@ -28,8 +28,9 @@ ZERO = np.zeros(3)
 
 
 def _hover_state(p: VehicleParams) -> VehicleState:
-    return VehicleState(t=0.0, p=np.array([1.0, 2.0, -3.0]), v=np.zeros(3), Q=np.eye(3), omega=np.zeros(3),
-                        thrust=p.hover_thrust)
+    return VehicleState(
+        t=0.0, p=np.array([1.0, 2.0, -3.0]), v=np.zeros(3), Q=np.eye(3), omega=np.zeros(3), thrust=p.hover_thrust
+    )
 
 
 # ------------------------------------------------------------------------------------------ vehicle
@@ -154,21 +155,28 @@ def test_lever_arm_transfer_recovers_pad_specific_force() -> None:
 def _short(name: str = "ship-ss4", **guidance: float) -> object:
     sc = BUILTIN[name]
     g = dataclasses.replace(GuidanceParams(), hover_height=3.0, hover_hold=0.5, **guidance)
-    ic = InitialCondition(position=(-2.0, 0.0, -4.0), position_std=(0.3, 0.3, 0.2), xi_std=0.3, v_std=0.1,
-                          attitude_std_deg=2.0)
+    ic = InitialCondition(
+        position=(-2.0, 0.0, -4.0), position_std=(0.3, 0.3, 0.2), xi_std=0.3, v_std=0.1, attitude_std_deg=2.0
+    )
     return dataclasses.replace(sc, name="short", guidance=g, initial=ic, time_limit=30.0)
 
 
 def test_toml_scenario_and_errors(tmp_path: Path) -> None:
     f = tmp_path / "my.toml"
-    f.write_text('base = "truck"\ntime_limit = 20.0\n[deck]\nspeed = 8.0\n[deck.roll]\namp = [0.01]\n'
-                 'freq = [2.0]\n[sensors]\nvision_rate = 20.0\n[gains]\nk_R = 2.0\n')
+    f.write_text(
+        'base = "truck"\ntime_limit = 20.0\n[deck]\nspeed = 8.0\n[deck.roll]\namp = [0.01]\n'
+        "freq = [2.0]\n[sensors]\nvision_rate = 20.0\n[gains]\nk_R = 2.0\n"
+    )
     sc = load_toml(f)
     assert sc.name == "my" and sc.deck.speed == 8.0 and sc.sensors.vision_rate == 20.0
     assert sc.deck.roll.amp == (0.01,) and sc.gains == {"k_R": 2.0} and sc.time_limit == 20.0
     assert sc.deck.imu_position == BUILTIN["truck"].deck.imu_position  # untouched keys come from the base
-    for body, key in [("[deck]\nsped = 1.0\n", "deck.sped"), ("[sensors]\nvision_rate = 'x'\n", "sensors.vision_rate"),
-                      ("[gains]\nkR = 1.0\n", "gains.kR"), ("[ekf]\nfoo = 1.0\n", "ekf.foo")]:
+    for body, key in [
+        ("[deck]\nsped = 1.0\n", "deck.sped"),
+        ("[sensors]\nvision_rate = 'x'\n", "sensors.vision_rate"),
+        ("[gains]\nkR = 1.0\n", "gains.kR"),
+        ("[ekf]\nfoo = 1.0\n", "ekf.foo"),
+    ]:
         f.write_text('base = "ship-ss4"\n' + body)
         with pytest.raises(ConfigError) as e:
             load_toml(f)
@@ -203,8 +211,10 @@ def test_pad_out_of_view_holds_and_climbs(phase: str) -> None:
     pos = np.array([3.0, -2.0, -4.0])
     c = _controller_at(pos, phase)
     for k in range(400):  # 8 s, longer than the climb takes
-        c.update(Feedback(t=0.02 * k, R=np.eye(3), xi=pos, v=ZERO, valid=True,
-                          time_since_bearing=g.lost_timeout + 0.1), np.eye(3))
+        c.update(
+            Feedback(t=0.02 * k, R=np.eye(3), xi=pos, v=ZERO, valid=True, time_since_bearing=g.lost_timeout + 0.1),
+            np.eye(3),
+        )
     assert np.allclose(c.ref[:2], pos[:2]) and c.ref[2] == pytest.approx(-g.search_height)
     assert c.wave_offs == 0
     c.update(Feedback(t=8.0, R=np.eye(3), xi=pos, v=ZERO, valid=True, time_since_bearing=0.0), np.eye(3))
@@ -284,8 +294,9 @@ def test_campaign_summary_keys_and_worker_independence(tmp_path: Path) -> None:
 
 
 def _cli(*argv: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "relnav.cli", "land", *argv], capture_output=True, text=True,
-                          timeout=120)
+    return subprocess.run(
+        [sys.executable, "-m", "relnav.cli", "land", *argv], capture_output=True, text=True, timeout=120
+    )
 
 
 def test_cli_list_and_errors(tmp_path: Path) -> None:
@@ -293,9 +304,13 @@ def test_cli_list_and_errors(tmp_path: Path) -> None:
     assert r.returncode == 0 and all(n in r.stdout for n in ("ship-ss4", "truck", "rover-turning"))
     bad = tmp_path / "bad.toml"
     bad.write_text('base = "ship-ss4"\n[vehicle]\nmass = "heavy"\n')
-    for argv, needle in [(("--runs", "0"), "--runs"), (("--scenario", "nope"), "nope"),
-                         (("--scenario", str(bad)), "vehicle.mass"), (("--estimator", "kalman"), "kalman"),
-                         (("--workers", "0"), "--workers")]:
+    for argv, needle in [
+        (("--runs", "0"), "--runs"),
+        (("--scenario", "nope"), "nope"),
+        (("--scenario", str(bad)), "vehicle.mass"),
+        (("--estimator", "kalman"), "kalman"),
+        (("--workers", "0"), "--workers"),
+    ]:
         r = _cli(*argv, "--out", str(tmp_path / "o"))
         assert r.returncode == 2, argv
         lines = r.stderr.strip().splitlines()
@@ -332,8 +347,9 @@ def test_image_capture_corrects_the_rolling_shutter_with_the_onboard_motion() ->
         R = np.eye(3)
         _, eta = true_bearing_normal(cam, R, xi)
         plain = _image_capture(cam, pad, R, xi, v, wB, wT, eta, np.random.default_rng(100 + seed), 0.02)
-        fixed = _image_capture(cam, pad, R, xi, v, wB, wT, eta, np.random.default_rng(100 + seed), 0.02,
-                               onboard=(v, wB, wT))
+        fixed = _image_capture(
+            cam, pad, R, xi, v, wB, wT, eta, np.random.default_rng(100 + seed), 0.02, onboard=(v, wB, wT)
+        )
         assert plain is not None and fixed is not None and plain[1] is not None and fixed[1] is not None
         e0.append(math.degrees(math.acos(min(1.0, float(plain[1] @ eta)))))
         e1.append(math.degrees(math.acos(min(1.0, float(fixed[1] @ eta)))))

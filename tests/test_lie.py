@@ -14,8 +14,7 @@ from scipy.spatial.transform import Rotation
 
 from relnav.lie import angle, exp_so3, hat, log_so3, orthonormalize, proj, rotation_between, vee
 
-SETTINGS = settings(derandomize=True, max_examples=150, deadline=None,
-                    suppress_health_check=[HealthCheck.too_slow])
+SETTINGS = settings(derandomize=True, max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 finite = st.floats(min_value=-10.0, max_value=10.0, allow_nan=False, allow_infinity=False)
 vec3 = st.tuples(finite, finite, finite).map(np.array)
@@ -150,8 +149,16 @@ def test_log_near_pi(u, d):
         assert min(np.linalg.norm(w - th * u), np.linalg.norm(w + th * u)) < 1e-8
 
 
-@pytest.mark.parametrize("axis", [np.array([1.0, 0, 0]), np.array([0, 1.0, 0]), np.array([0, 0, 1.0]),
-                                  np.array([1.0, 1.0, 1.0]) / np.sqrt(3), np.array([1.0, -2.0, 0.5]) / np.sqrt(5.25)])
+@pytest.mark.parametrize(
+    "axis",
+    [
+        np.array([1.0, 0, 0]),
+        np.array([0, 1.0, 0]),
+        np.array([0, 0, 1.0]),
+        np.array([1.0, 1.0, 1.0]) / np.sqrt(3),
+        np.array([1.0, -2.0, 0.5]) / np.sqrt(5.25),
+    ],
+)
 def test_log_at_exactly_pi(axis):
     R = 2.0 * np.outer(axis, axis) - np.eye(3)  # rotation by pi, skew part exactly 0
     w = log_so3(R)
@@ -259,8 +266,16 @@ def test_rotation_between_antipodal_and_equal(a):
     np.testing.assert_allclose(rotation_between(a, a), np.eye(3), atol=1e-15, rtol=0)
 
 
-@pytest.mark.parametrize("a", [np.array([1.0, 0, 0]), np.array([0, 1.0, 0]), np.array([0, 0, 1.0]),
-                               np.array([0, 0, -1.0]), np.array([0.95, 0.3122499, 0.0])])
+@pytest.mark.parametrize(
+    "a",
+    [
+        np.array([1.0, 0, 0]),
+        np.array([0, 1.0, 0]),
+        np.array([0, 0, 1.0]),
+        np.array([0, 0, -1.0]),
+        np.array([0.95, 0.3122499, 0.0]),
+    ],
+)
 def test_rotation_between_antipodal_axes(a):
     a = a / np.linalg.norm(a)
     Q = rotation_between(a, -a)

@@ -41,22 +41,25 @@ def test_flu_to_frd_is_a_rotation_by_pi_about_x() -> None:
 def test_lever_arm_transport_recovers_the_pad_centre() -> None:
     """A ship rolling +-5 deg at 0.1 Hz with its IMU 20 m from the pad: the IMU's specific force, computed from
     finite differences of its own inertial position, is transported back to the pad centre's."""
-    ship = BodyMotion(roll=Signal(amp=(np.deg2rad(5.0),), freq=(2 * np.pi * 0.1,)),
-                      pitch=Signal(amp=(np.deg2rad(2.0),), freq=(2 * np.pi * 0.07,), phase=(0.3,)),
-                      v0=(3.0, 0.0, 0.0))
+    ship = BodyMotion(
+        roll=Signal(amp=(np.deg2rad(5.0),), freq=(2 * np.pi * 0.1,)),
+        pitch=Signal(amp=(np.deg2rad(2.0),), freq=(2 * np.pi * 0.07,), phase=(0.3,)),
+        v0=(3.0, 0.0, 0.0),
+    )
     t = np.arange(0, 20, 0.005)
     k = ship.sample(t)
     r = np.array([-12.0, 16.0, 0.0])  # |r| = 20 m
     R_TI = Rotation.from_euler("z", 30, degrees=True).as_matrix()  # IMU mounted yawed by 30 deg
 
     h = 1e-3
-    def acc_at(tt: np.ndarray) -> np.ndarray:  # noqa: E306
-        p = lambda s: ship.sample(s).p + np.einsum("nij,j->ni", ship.sample(s).Q, r)  # noqa: E731
+
+    def acc_at(tt: np.ndarray) -> np.ndarray:
+        p = lambda s: ship.sample(s).p + np.einsum("nij,j->ni", ship.sample(s).Q, r)
         return (p(tt + h) - 2 * p(tt) + p(tt - h)) / h**2
 
     f_I = np.einsum("nji,nj->ni", k.Q, acc_at(t) - np.array([0, 0, 9.81]))  # specific force at the IMU, in T
     lever = np.linalg.norm(f_I - k.specific_force, axis=1)
-    assert 0.5 < lever.max() < 1.0  # ~0.7 m/s^2 of lever-arm acceleration (issue 13)
+    assert 0.5 < lever.max() < 1.0  # ~0.7 m/s^2 of lever-arm acceleration
     imu_w = k.omega @ R_TI  # R_TI^T omega: in the IMU's axes
     imu_a = f_I @ R_TI
     wT, aT = target_in_pad_frame(t, imu_w, imu_a, "frd", R_TI, r)
@@ -125,7 +128,9 @@ def test_corners_kind_through_vision_measure(tmp_path: Path) -> None:
     (tmp_path / "imu.csv").write_text("\n".join(imu) + "\n")
     (tmp_path / "cam.yaml").write_text(
         "image_width: 640\nimage_height: 480\ncamera_matrix:\n  rows: 3\n  cols: 3\n  data: ["
-        + ", ".join(repr(float(x)) for x in cam.K.ravel()) + "]\ndistortion_coefficients:\n  data: []\n")
+        + ", ".join(repr(float(x)) for x in cam.K.ravel())
+        + "]\ndistortion_coefficients:\n  data: []\n"
+    )
     rows = "[" + ",".join("[" + ",".join(repr(float(x)) for x in r) + "]" for r in R_BC) + "]"
     (tmp_path / "m.toml").write_text(f"""[target_imu]
 source = "static"
@@ -159,12 +164,17 @@ def _r(x: float) -> str:
 
 def _two_logs(tmp: Path, offset: float, drift_ppm: float, seed: int = 1) -> tuple[Path, Path]:
     sc = get("paper-cascade")
-    sc = dataclasses.replace(sc, duration=40.0,
-                             sensors=dataclasses.replace(sc.sensors, normal_noise=np.deg2rad(0.5),
-                                                         bearing_noise=np.deg2rad(0.2), vision_rate=30.0))
+    sc = dataclasses.replace(
+        sc,
+        duration=40.0,
+        sensors=dataclasses.replace(
+            sc.sensors, normal_noise=np.deg2rad(0.5), bearing_noise=np.deg2rad(0.2), vision_rate=30.0
+        ),
+    )
     d = sc.simulate(seed)
-    main = ["t,omega_B_x,omega_B_y,omega_B_z,a_B_x,a_B_y,a_B_z,"
-            "bearing_x,bearing_y,bearing_z,normal_x,normal_y,normal_z"]
+    main = [
+        "t,omega_B_x,omega_B_y,omega_B_z,a_B_x,a_B_y,a_B_z,bearing_x,bearing_y,bearing_z,normal_x,normal_y,normal_z"
+    ]
     kv = {round(x, 9): j for j, x in enumerate(d.t_vis)}
     for i, t in enumerate(d.t):
         j = kv.get(round(t, 9))
@@ -192,8 +202,10 @@ def test_clock_offset_and_drift_recovered(tmp_path: Path) -> None:
     data = logs.read_full(uav, tmp_path / "m.toml")
     c = data.clock
     assert c is not None and c.source.startswith("the pad's tilt rate")
-    print(f"clock: offset error {1e3 * (c.offset - offset):+.3f} ms (sigma {1e3 * c.offset_sigma:.3f} ms), "
-          f"drift error {c.drift_ppm - drift:+.2f} ppm (sigma {c.drift_sigma_ppm:.2f} ppm)")
+    print(
+        f"clock: offset error {1e3 * (c.offset - offset):+.3f} ms (sigma {1e3 * c.offset_sigma:.3f} ms), "
+        f"drift error {c.drift_ppm - drift:+.2f} ppm (sigma {c.drift_sigma_ppm:.2f} ppm)"
+    )
     assert abs(c.offset - offset) < 2e-3 and abs(c.offset - offset) < 5 * c.offset_sigma + 2e-4
     assert abs(c.drift_ppm - drift) < 30.0
     assert any("estimated from" in n for n in data.notes)
@@ -202,8 +214,9 @@ def test_clock_offset_and_drift_recovered(tmp_path: Path) -> None:
     kin = get("paper-cascade").target.sample(log.t[log.has_target])
     assert np.abs(log.omega_T[log.has_target] - kin.omega).max() < 0.01
     # fixed by the map instead: exactly what it says
-    (tmp_path / "m2.toml").write_text('[target_imu]\nsource = "T"\nlog = "pad.csv"\nclock_offset = 0.37\n'
-                                      "clock_drift_ppm = 40.0\n")
+    (tmp_path / "m2.toml").write_text(
+        '[target_imu]\nsource = "T"\nlog = "pad.csv"\nclock_offset = 0.37\nclock_drift_ppm = 40.0\n'
+    )
     d2 = logs.read_full(uav, tmp_path / "m2.toml")
     assert d2.clock.source == "map" and d2.clock.offset == 0.37
     k2 = get("paper-cascade").target.sample(d2.log.t[d2.log.has_target])
@@ -213,7 +226,7 @@ def test_clock_offset_and_drift_recovered(tmp_path: Path) -> None:
 def test_estimate_clock_on_synthetic_signals() -> None:
     rng = np.random.default_rng(3)
     dt = 0.01
-    f = lambda x: np.abs(np.sin(1.3 * x)) + 0.3 * np.sin(0.37 * x + 1)  # noqa: E731
+    f = lambda x: np.abs(np.sin(1.3 * x)) + 0.3 * np.sin(0.37 * x + 1)
     s = np.arange(0, 60, dt)
     off, dr = -0.62, -25e-6
     t_ref = np.arange(1, 59, dt)
@@ -238,8 +251,14 @@ def test_range_scale_spans() -> None:
 
     t = np.arange(0, 30, 0.1)
     ok = (t < 20).astype(int)
-    cols = {"t": t, "exc_coverage": np.ones(len(t)), "exc_pe_eta_ok": np.ones(len(t), int), "exc_pe_pv_ok": ok,
-            "exc_pe_pv": np.full(len(t), 0.2), "exc_pe_pv_v": np.where(t >= 10, 0.1 * RANGE_V_RATIO_MIN * 0.2, 0.01)}
+    cols = {
+        "t": t,
+        "exc_coverage": np.ones(len(t)),
+        "exc_pe_eta_ok": np.ones(len(t), int),
+        "exc_pe_pv_ok": ok,
+        "exc_pe_pv": np.full(len(t), 0.2),
+        "exc_pe_pv_v": np.where(t >= 10, 0.1 * RANGE_V_RATIO_MIN * 0.2, 0.01),
+    }
     cols["exc_pe_pv_v"][(t >= 2) & (t < 4)] = np.nan  # not evaluated: not flagged
     found, flags = unobservable(cols, "cascade", min_duration=5.0)
     assert [(s.what, round(s.t0, 1)) for s in found] == [("range", 20.0), ("range_scale", 10.0)]
@@ -262,11 +281,13 @@ def test_range_bias_mode_spans() -> None:
     ab = np.where((t >= 25) & (t < 70), 0.1 * RANGE_AB_RATIO_MIN * 0.3, 0.05)  # low from 25 s, covered from 30 s
     ab[(t >= 60) & (t < 65)] = np.nan
     ok = np.where((t >= 45) & (t < 50), 0, 1)
-    cols = {"t": t, "exc_coverage": np.where(t < 30, 0.5, 1.0), "exc_pe_pv": pv, "exc_pe_pv_ab": ab,
-            "exc_pe_pv_ok": ok}
+    cols = {"t": t, "exc_coverage": np.where(t < 30, 0.5, 1.0), "exc_pe_pv": pv, "exc_pe_pv_ab": ab, "exc_pe_pv_ok": ok}
     found, flag = range_bias_mode(cols, min_duration=5.0)
-    assert [(s.what, s.t0, s.t1) for s in found] == [("range_bias", 30.0, 45.0), ("range_bias", 50.0, 60.0),
-                                                     ("range_bias", 65.0, 70.0)]
+    assert [(s.what, s.t0, s.t1) for s in found] == [
+        ("range_bias", 30.0, 45.0),
+        ("range_bias", 50.0, 60.0),
+        ("range_bias", 65.0, 70.0),
+    ]
     assert flag.sum() == 15 + 10 + 5
     line = warning_lines(found)[0]
     assert line.startswith("warning: range (with the accelerometer biases estimated) cannot be estimated over")
@@ -274,8 +295,13 @@ def test_range_bias_mode_spans() -> None:
 
 def test_unobservable_spans_and_warning() -> None:
     t = np.arange(0, 30, 0.1)
-    cols = {"t": t, "exc_coverage": np.where(t < 2, 0.5, 1.0), "exc_pe_eta_ok": (t > 20).astype(int),
-            "exc_pe_pv_ok": ((t < 10) | (t > 13)).astype(int), "exc_assumption1_ok": np.zeros(len(t), int)}
+    cols = {
+        "t": t,
+        "exc_coverage": np.where(t < 2, 0.5, 1.0),
+        "exc_pe_eta_ok": (t > 20).astype(int),
+        "exc_pe_pv_ok": ((t < 10) | (t > 13)).astype(int),
+        "exc_assumption1_ok": np.zeros(len(t), int),
+    }
     found, flags = unobservable(cols, "cascade", min_duration=5.0)
     assert [(s.what, round(s.t0, 1), round(s.t1, 1)) for s in found] == [("yaw", 2.0, 20.1)]
     assert flags["unobservable_yaw"].sum() == np.sum((t >= 2) & (t <= 20))
@@ -290,7 +316,7 @@ def test_unobservable_spans_and_warning() -> None:
 
 
 def test_level_static_yaw_warning_from_excitation() -> None:
-    """The level-static scenario of issue 13: the excitation margins say the yaw is unobservable throughout."""
+    """The level-static scenario: the excitation margins say the yaw is unobservable throughout."""
     from relnav.excitation import margins
 
     d = dataclasses.replace(get("level-static"), duration=20.0).simulate(0)
@@ -324,7 +350,7 @@ def test_mcap_output_round_trip(tmp_path: Path) -> None:
         summ = r.get_summary()
         assert {s.name for s in summ.schemas.values()} == {"foxglove.PoseInFrame", "relnav.Health"}
         poses, hs = [], []
-        for schema, ch, msg in r.iter_messages():
+        for _schema, ch, msg in r.iter_messages():
             (poses if ch.topic == "/relnav/pose" else hs).append((msg.log_time, json.loads(msg.data)))
     assert len(poses) == n and len(hs) == n
     for k, (lt, p) in enumerate(poses):
@@ -341,11 +367,36 @@ def test_plot_command(tmp_path: Path) -> None:
     from relnav.cli import main
 
     (tmp_path / "short.toml").write_text('base = "level-static"\nname = "short"\nduration = 8.0\n')
-    assert main(["simulate", "--scenario", str(tmp_path / "short.toml"), "-o", str(tmp_path / "in.csv"), "--truth",
-                 str(tmp_path / "truth.csv")]) == 0
+    assert (
+        main(
+            [
+                "simulate",
+                "--scenario",
+                str(tmp_path / "short.toml"),
+                "-o",
+                str(tmp_path / "in.csv"),
+                "--truth",
+                str(tmp_path / "truth.csv"),
+            ]
+        )
+        == 0
+    )
     assert main(["estimate", str(tmp_path / "in.csv"), "-o", str(tmp_path / "out.csv"), "--excitation", "2"]) == 0
-    assert main(["plot", str(tmp_path / "out.csv"), "--truth", str(tmp_path / "truth.csv"), "--log",
-                 str(tmp_path / "in.csv"), "-o", str(tmp_path / "fig.png")]) == 0
+    assert (
+        main(
+            [
+                "plot",
+                str(tmp_path / "out.csv"),
+                "--truth",
+                str(tmp_path / "truth.csv"),
+                "--log",
+                str(tmp_path / "in.csv"),
+                "-o",
+                str(tmp_path / "fig.png"),
+            ]
+        )
+        == 0
+    )
     png = (tmp_path / "fig.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 30_000
     pd = pytest.importorskip("pandas")

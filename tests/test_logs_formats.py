@@ -15,6 +15,8 @@ from relnav.errors import ConfigError, InputError
 from relnav.observers.offline import run_offline
 from relnav.observers.params import ObserverParams
 
+from helpers import write_dataflash
+
 DATA = Path(__file__).parent / "data" / "px4"
 ULOG = DATA / "sample.ulg"
 
@@ -46,9 +48,10 @@ def test_ulog_static_pad_against_pyulog() -> None:
     assert 9.0 < np.median(np.linalg.norm(log.a_B, axis=1)) < 10.6
     assert np.percentile(np.abs(log.omega_B), 99) < 5.0
     assert np.all(log.omega_T == 0.0) and np.all(log.a_T == [0.0, 0.0, -9.81])
-    # IMU-only propagation with the static pad runs (no vision: the crash of issue 13 must not happen)
-    h = run_offline(ObserverParams.cascade(), log.t, log.omega_B, log.a_B, log.omega_T, log.a_T,
-                    xi0=np.zeros(3), R0=np.eye(3))
+    # IMU-only propagation with the static pad runs (no vision: this once crashed)
+    h = run_offline(
+        ObserverParams.cascade(), log.t, log.omega_B, log.a_B, log.omega_T, log.a_T, xi0=np.zeros(3), R0=np.eye(3)
+    )
     assert h.R.shape == (n, 3, 3) and np.all(np.isfinite(h.R))
 
 
@@ -75,26 +78,6 @@ def test_ulog_truncated_and_bad_topic(tmp_path: Path) -> None:
 
 
 # ------------------------------------------------------------------------------------ ArduPilot DataFlash
-
-
-def write_dataflash(path: Path, t: np.ndarray, gyro: np.ndarray, acc: np.ndarray, *, second: bool = True) -> None:
-    """A minimal DataFlash .bin: FMT records then IMU records (instances 0 and 1), packed with the structs
-    pymavlink's own DFFormat derives from the format strings."""
-    from pymavlink.DFReader import DFFormat
-
-    fmt_fmt = DFFormat(0x80, "FMT", 89, "BBnNZ", "Type,Length,Name,Format,Columns")
-    imu_fmt = DFFormat(0x81, "IMU", 0, "QBffffff", "TimeUS,I,GyrX,GyrY,GyrZ,AccX,AccY,AccZ")
-    imu_len = 3 + struct.calcsize(imu_fmt.msg_struct)
-    head = bytes([0xA3, 0x95])
-    out = bytearray()
-    for typ, name, ln, f, cols in ((0x80, b"FMT", 89, b"BBnNZ", b"Type,Length,Name,Format,Columns"),
-                                   (0x81, b"IMU", imu_len, b"QBffffff", b"TimeUS,I,GyrX,GyrY,GyrZ,AccX,AccY,AccZ")):
-        out += head + bytes([0x80]) + struct.pack(fmt_fmt.msg_struct, typ, ln, name, f, cols)
-    for k in range(len(t)):
-        for inst in ((0, 1) if second else (0,)):
-            g = gyro[k] + (0.5 if inst else 0.0)
-            out += head + bytes([0x81]) + struct.pack(imu_fmt.msg_struct, int(round(t[k] * 1e6)), inst, *g, *acc[k])
-    path.write_bytes(bytes(out))
 
 
 def test_dataflash_imu(tmp_path: Path) -> None:
@@ -150,8 +133,22 @@ def test_landing_target_tlog(tmp_path: Path) -> None:
     buf = bytearray()
     for k in range(m):
         q = [q_xyzw[k, 3], *q_xyzw[k, :3]]  # MAVLink order w, x, y, z
-        msg = mav.MAVLink_landing_target_message(int(round(t_v[k] * 1e6)), 0, mav.MAV_FRAME_BODY_FRD,
-                                                 ax[k], ay[k], dist[k], 0.1, 0.1, 0.0, 0.0, 0.0, q, 0, k % 2)
+        msg = mav.MAVLink_landing_target_message(
+            int(round(t_v[k] * 1e6)),
+            0,
+            mav.MAV_FRAME_BODY_FRD,
+            ax[k],
+            ay[k],
+            dist[k],
+            0.1,
+            0.1,
+            0.0,
+            0.0,
+            0.0,
+            q,
+            0,
+            k % 2,
+        )
         buf += struct.pack(">Q", int((1.7e9 + t_v[k]) * 1e6)) + msg.pack(mv)
     (tmp_path / "lt.tlog").write_bytes(bytes(buf))
     # IMU log in a ;-separated CSV with times in ms
@@ -168,7 +165,7 @@ log = "lt.tlog"
 kind = "landing_target"
 [camera]
 R_BC = {rows}
-p_BC = [{', '.join(repr(float(x)) for x in p_BC)}]
+p_BC = [{", ".join(repr(float(x)) for x in p_BC)}]
 """)
     data = _quiet_read_full(tmp_path / "imu.csv", tmp_path / "m.toml")
     log = data.log
@@ -181,7 +178,7 @@ p_BC = [{', '.join(repr(float(x)) for x in p_BC)}]
     np.testing.assert_allclose(data.range[vis], dist, rtol=1e-6)
     np.testing.assert_allclose(data.xi_meas[vis], -(d_C @ R_BC.T) * dist[:, None] - p_BC, atol=1e-5)
     valid = np.arange(m) % 2 == 1
-    eta = (R_BC @ quat_to_matrix(q_xyzw) @ np.array([0, 0, 1.0]))
+    eta = R_BC @ quat_to_matrix(q_xyzw) @ np.array([0, 0, 1.0])
     np.testing.assert_allclose(log.normal[vis][valid], eta[valid], atol=1e-6)
     assert np.all(np.isnan(log.normal[vis][~valid]))
 
@@ -189,14 +186,18 @@ p_BC = [{', '.join(repr(float(x)) for x in p_BC)}]
 # ------------------------------------------------------------------------------------------ tables
 
 
-@pytest.mark.parametrize("sep,unit,scale", [(",", "s", 1.0), (";", "us", 1e6), ("\t", "ns", 1e9),
-                                            (" ", "ms", 1e3)])
+@pytest.mark.parametrize("sep,unit,scale", [(",", "s", 1.0), (";", "us", 1e6), ("\t", "ns", 1e9), (" ", "ms", 1e3)])
 def test_table_time_units_and_delimiters(tmp_path: Path, sep: str, unit: str, scale: float) -> None:
     rng = np.random.default_rng(2)
     t = 100.0 + 0.01 * np.arange(50)
     w, a = rng.normal(size=(50, 3)), rng.normal(size=(50, 3))
-    head = ["t", *(f"omega_B_{c}" for c in "xyz"), *(f"a_B_{c}" for c in "xyz"), *(f"omega_T_{c}" for c in "xyz"),
-            *(f"a_T_{c}" for c in "xyz")]
+    head = [
+        "t",
+        *(f"omega_B_{c}" for c in "xyz"),
+        *(f"a_B_{c}" for c in "xyz"),
+        *(f"omega_T_{c}" for c in "xyz"),
+        *(f"a_T_{c}" for c in "xyz"),
+    ]
     rows = [sep.join(head)]
     for k in range(50):
         tk = round(t[k] * scale) if scale > 1 else t[k]
@@ -264,8 +265,16 @@ def test_ulog_frames_against_px4_attitude() -> None:
         errs = []
         for t0 in np.arange(log.t[0] + 1, log.t[-1] - 5, 5.0):
             m = (log.t >= t0) & (log.t <= t0 + 5)
-            h = run_offline(ObserverParams.cascade(), log.t[m], w[m], log.a_B[m], log.omega_T[m], log.a_T[m],
-                            R0=Ra[np.searchsorted(ta, log.t[m][0])], xi0=np.zeros(3))
+            h = run_offline(
+                ObserverParams.cascade(),
+                log.t[m],
+                w[m],
+                log.a_B[m],
+                log.omega_T[m],
+                log.a_T[m],
+                R0=Ra[np.searchsorted(ta, log.t[m][0])],
+                xi0=np.zeros(3),
+            )
             idx = np.clip(np.searchsorted(ta, h.t), 0, len(ta) - 1)
             errs.append(np.rad2deg(angle(h.R @ np.swapaxes(Ra[idx], 1, 2))).max())
         worst[name] = max(errs)
@@ -284,24 +293,26 @@ def test_table_pad_pose_columns_and_kind_without_source(tmp_path: Path) -> None:
     p_BC = np.array([0.05, 0.1, 0.02])
     p = rng.normal(size=(n, 3)) + [0, 0, 4]
     q = Rotation.random(n, random_state=3).as_quat()
-    head = ("t,omega_B_x,omega_B_y,omega_B_z,a_B_x,a_B_y,a_B_z,"
-            "p_CT_x,p_CT_y,p_CT_z,q_CT_x,q_CT_y,q_CT_z,q_CT_w,t_arrival")
+    head = (
+        "t,omega_B_x,omega_B_y,omega_B_z,a_B_x,a_B_y,a_B_z,p_CT_x,p_CT_y,p_CT_z,q_CT_x,q_CT_y,q_CT_z,q_CT_w,t_arrival"
+    )
     lines = [head]
     for k in range(n):
         vis = [*p[k], *q[k], t[k] + 25.0] if k % 4 == 0 else [""] * 8
         lines.append(",".join(str(x) for x in [t[k], 0, 0, 0, 0, 0, -9.81, *vis]))
     (tmp_path / "log.csv").write_text("\n".join(lines) + "\n")
     rows = "[" + ",".join("[" + ",".join(repr(float(x)) for x in r) + "]" for r in R_BC) + "]"
-    (tmp_path / "m.toml").write_text(f'time_unit = "ms"\n[target_imu]\nsource = "static"\n[camera]\nR_BC = {rows}\n'
-                                     f"p_BC = [{', '.join(map(str, p_BC))}]\n")
+    (tmp_path / "m.toml").write_text(
+        f'time_unit = "ms"\n[target_imu]\nsource = "static"\n[camera]\nR_BC = {rows}\n'
+        f"p_BC = [{', '.join(map(str, p_BC))}]\n"
+    )
     data = logs.read_full(tmp_path / "log.csv", tmp_path / "m.toml")
     vis = data.vision_rows
     k = np.arange(0, n, 4)
     np.testing.assert_allclose(data.log.t[vis], t[k] * 1e-3)
     np.testing.assert_allclose(data.log.t_arrival[vis] - data.log.t[vis], 0.025, atol=1e-12)
     pk = p[k]
-    np.testing.assert_allclose(data.log.bearing[vis], -(pk @ R_BC.T) / np.linalg.norm(pk, axis=1)[:, None],
-                               atol=1e-12)
+    np.testing.assert_allclose(data.log.bearing[vis], -(pk @ R_BC.T) / np.linalg.norm(pk, axis=1)[:, None], atol=1e-12)
     np.testing.assert_allclose(data.xi_meas[vis], -(pk @ R_BC.T) - p_BC, atol=1e-12)
     eta = R_BC @ Rotation.from_quat(q[k]).as_matrix() @ np.array([0, 0, 1.0])
     np.testing.assert_allclose(data.log.normal[vis], eta, atol=1e-12)

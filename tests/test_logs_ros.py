@@ -4,9 +4,7 @@ reproduce the run on the original arrays to 1e-9; bad and damaged bags."""
 
 from __future__ import annotations
 
-import dataclasses
 import warnings
-from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
@@ -15,127 +13,17 @@ import pytest
 
 pytest.importorskip("rosbags")
 
-from rosbags.rosbag1 import Writer as Writer1  # noqa: E402
-from rosbags.rosbag2 import StoragePlugin, Writer as Writer2  # noqa: E402
-from rosbags.typesys import Stores, get_typestore  # noqa: E402
-from scipy.spatial.transform import Rotation  # noqa: E402
+from rosbags.rosbag1 import Writer as Writer1
+from rosbags.rosbag2 import StoragePlugin, Writer as Writer2
+from rosbags.typesys import Stores, get_typestore
+from scipy.spatial.transform import Rotation
 
-import relnav.logs as logs  # noqa: E402
-from relnav.errors import InputError  # noqa: E402
-from relnav.observers.offline import run_offline  # noqa: E402
-from relnav.observers.params import ObserverParams  # noqa: E402
-from relnav.sim.scenarios import get  # noqa: E402
+import relnav.logs as logs
+from relnav.errors import InputError
+from relnav.observers.offline import run_offline
+from relnav.observers.params import ObserverParams
 
-R_BC = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])  # image top = forward, looking down
-R_BC = R_BC @ Rotation.from_euler("x", 10, degrees=True).as_matrix()  # and tilted by 10 deg
-P_BC = np.array([0.12, -0.03, 0.08])
-FLU = np.array([1.0, -1.0, -1.0])
-
-
-@lru_cache(maxsize=1)
-def scenario() -> Any:
-    sc = dataclasses.replace(get("paper-cascade"), duration=8.0)
-    return sc.simulate(3)
-
-
-def _ns(t: float) -> int:
-    return int(round(t * 1e9))
-
-
-def _pose_arrays(d: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    k = np.searchsorted(d.t, d.t_vis)
-    assert np.all(d.t[k] == d.t_vis)
-    R, xi = d.R[k], d.xi[k]
-    p_CT = (-xi - P_BC) @ R_BC  # R_BC^T (-xi - p_BC)
-    R_CT = R_BC.T @ np.swapaxes(R, 1, 2)  # R_BC^T R^T
-    return k, p_CT, Rotation.from_matrix(R_CT).as_quat()
-
-
-def write_bag(path: Path, kind: str, *, delays: bool = True, skip: tuple[str, ...] = (),
-              pose_type: str = "geometry_msgs/msg/PoseStamped", lz4: bool = False) -> Path:
-    d = scenario()
-    store = get_typestore(Stores.ROS1_NOETIC if kind == "ros1" else Stores.LATEST)
-    T = store.types
-    Time, Header = T["builtin_interfaces/msg/Time"], T["std_msgs/msg/Header"]
-    V3, Q = T["geometry_msgs/msg/Vector3"], T["geometry_msgs/msg/Quaternion"]
-    Imu, Pose, PoseSt = T["sensor_msgs/msg/Imu"], T["geometry_msgs/msg/Pose"], T["geometry_msgs/msg/PoseStamped"]
-    Pt = T["geometry_msgs/msg/Point"]
-    rng = np.random.default_rng(7)
-
-    def header(t: float, frame: str) -> Any:
-        sec, nsec = divmod(_ns(t), 10**9)
-        kw = {"seq": 0} if kind == "ros1" else {}
-        return Header(stamp=Time(sec=sec, nanosec=nsec), frame_id=frame, **kw)
-
-    def imu(t: float, w: np.ndarray, a: np.ndarray, frame: str) -> Any:
-        z = np.zeros(9)
-        return Imu(header=header(t, frame), orientation=Q(x=0.0, y=0.0, z=0.0, w=1.0), orientation_covariance=z,
-                   angular_velocity=V3(x=w[0], y=w[1], z=w[2]), angular_velocity_covariance=z,
-                   linear_acceleration=V3(x=a[0], y=a[1], z=a[2]), linear_acceleration_covariance=z)
-
-    msgs: list[tuple[int, str, str, Any]] = []
-    for i, t in enumerate(d.t):
-        msgs.append((_ns(t), "/uav/imu", "sensor_msgs/msg/Imu", imu(t, d.omega_B[i] * FLU, d.a_B[i] * FLU, "uav")))
-        msgs.append((_ns(t) + 1000, "/pad/imu", "sensor_msgs/msg/Imu",
-                     imu(t, d.omega_T[i] * FLU, d.a_T[i] * FLU, "pad")))
-    _, p, q = _pose_arrays(d)
-    for j, t in enumerate(d.t_vis):
-        delay = float(rng.uniform(0.01, 0.04)) if delays else 0.0
-        pose = Pose(position=Pt(x=p[j, 0], y=p[j, 1], z=p[j, 2]), orientation=Q(x=q[j, 0], y=q[j, 1], z=q[j, 2],
-                                                                                   w=q[j, 3]))
-        if pose_type == "geometry_msgs/msg/PoseStamped":
-            m = PoseSt(header=header(t, "camera"), pose=pose)
-        elif pose_type == "geometry_msgs/msg/PoseWithCovarianceStamped":  # sigma 1 cm + 1 % of the range
-            sd = 0.01 + 0.01 * float(np.linalg.norm(p[j]))
-            cov = np.diag([sd**2] * 3 + [1e-4] * 3).ravel()
-            m = T[pose_type](header=header(t, "camera"),
-                             pose=T["geometry_msgs/msg/PoseWithCovariance"](pose=pose, covariance=cov))
-        else:  # a wrong type on the pose topic
-            m = imu(t, np.zeros(3), np.zeros(3), "camera")
-        msgs.append((_ns(t + delay), "/camera/pad_pose", pose_type, m))
-    msgs = [x for x in msgs if x[1] not in skip]
-    msgs.sort(key=lambda x: x[0])
-    types = {}
-    for _, topic, ty, _ in msgs:
-        types[topic] = ty
-    if kind == "ros1":
-        w1 = Writer1(path)
-        if lz4:
-            w1.set_compression(Writer1.CompressionFormat.LZ4)
-        with w1 as w:
-            conns = {tp: w.add_connection(tp, ty, typestore=store) for tp, ty in types.items()}
-            for ts, tp, ty, m in msgs:
-                w.write(conns[tp], ts, store.serialize_ros1(m, ty))
-    else:
-        plugin = StoragePlugin.MCAP if kind == "mcap" else StoragePlugin.SQLITE3
-        with Writer2(path, version=9, storage_plugin=plugin) as w:
-            conns = {tp: w.add_connection(tp, ty, typestore=store) for tp, ty in types.items()}
-            for ts, tp, ty, m in msgs:
-                w.write(conns[tp], ts, store.serialize_cdr(m, ty))
-    return path
-
-
-def write_map(path: Path, **extra: str) -> Path:
-    rows = lambda M: "[" + ", ".join("[" + ", ".join(repr(float(x)) for x in r) + "]" for r in M) + "]"  # noqa: E731
-    text = f"""
-[uav_imu]
-source = "/uav/imu"
-frame = "flu"
-[target_imu]
-source = "/pad/imu"
-frame = "flu"
-[vision]
-source = "/camera/pad_pose"
-kind = "pad_pose"
-use_range = true
-[camera]
-R_BC = {rows(R_BC)}
-p_BC = [{', '.join(repr(float(x)) for x in P_BC)}]
-"""
-    for k, v in extra.items():
-        text = text.replace(k, v)
-    path.write_text(text)
-    return path
+from helpers import P_BC, R_BC, bag_scenario, ros_ns, write_bag, write_map
 
 
 def _bag_path(tmp: Path, kind: str) -> Path:
@@ -143,7 +31,7 @@ def _bag_path(tmp: Path, kind: str) -> Path:
 
 
 def _original_run(params: ObserverParams) -> Any:
-    d = scenario()
+    d = bag_scenario()
     k = np.searchsorted(d.t, d.t_vis)
     cam = d.xi[k] + P_BC
     bearing = cam / np.linalg.norm(cam, axis=1, keepdims=True)
@@ -155,7 +43,7 @@ def _original_run(params: ObserverParams) -> Any:
 def test_bag_matches_original_arrays(tmp_path: Path, kind: str) -> None:
     bag = write_bag(_bag_path(tmp_path, kind), kind)
     data = logs.read_full(bag, write_map(tmp_path / "map.toml"))
-    log, d = data.log, scenario()
+    log, d = data.log, bag_scenario()
     assert data.format == "ros" and data.target == "imu"
     assert len(log.t) == len(d.t) and bool(log.has_uav.all()) and bool(log.has_target.all())
     np.testing.assert_allclose(log.t, d.t, atol=1e-12, rtol=0)
@@ -173,8 +61,9 @@ def test_bag_matches_original_arrays(tmp_path: Path, kind: str) -> None:
     assert data.use_range and np.all(data.range_sigma[vis] > 0)
     np.testing.assert_allclose(data.p_BC, P_BC)
     params = ObserverParams.cascade(p_BC=tuple(data.p_BC))
-    h = run_offline(params, log.t, log.omega_B, log.a_B, log.omega_T, log.a_T, log.t[vis], log.bearing[vis],
-                    log.normal[vis])
+    h = run_offline(
+        params, log.t, log.omega_B, log.a_B, log.omega_T, log.a_T, log.t[vis], log.bearing[vis], log.normal[vis]
+    )
     ref = _original_run(params)
     assert np.abs(h.R - ref.R).max() < 1e-9
     assert np.abs(h.xi - ref.xi).max() < 1e-9
@@ -212,8 +101,11 @@ def test_bad_bags_name_the_stream(tmp_path: Path) -> None:
     empty = tmp_path / "empty.bag"
     store = get_typestore(Stores.ROS1_NOETIC)
     with Writer1(empty) as w:
-        for tp, ty in (("/uav/imu", "sensor_msgs/msg/Imu"), ("/pad/imu", "sensor_msgs/msg/Imu"),
-                       ("/camera/pad_pose", "geometry_msgs/msg/PoseStamped")):
+        for tp, ty in (
+            ("/uav/imu", "sensor_msgs/msg/Imu"),
+            ("/pad/imu", "sensor_msgs/msg/Imu"),
+            ("/camera/pad_pose", "geometry_msgs/msg/PoseStamped"),
+        ):
             w.add_connection(tp, ty, typestore=store)
     with pytest.raises(InputError, match=r"uav_imu.source: no messages on topic '/uav/imu'"):
         logs.read(empty, write_map(tmp_path / "m.toml"))
@@ -235,7 +127,7 @@ def test_truncated_bag_read_up_to_damage(tmp_path: Path, kind: str, lz4: bool) -
         data = logs.read_full(bag, write_map(tmp_path / "map.toml"))
     msg = [str(x.message) for x in w if issubclass(x.category, logs.LogWarning)]
     assert len(msg) == 1 and "damaged bag" in msg[0] and "stopping at" in msg[0] and "\n" not in msg[0]
-    d = scenario()
+    d = bag_scenario()
     t = data.log.t[data.log.has_uav]
     assert 0.3 * d.t[-1] < t[-1] < (0.9 if lz4 else 0.8) * d.t[-1]  # about 60 % of the file (of the bytes, lz4)
     k = np.searchsorted(d.t, t)
@@ -299,32 +191,50 @@ def test_image_kind_from_mcap_bag(tmp_path: Path) -> None:
                     ok, png = cv2.imencode(".png", img)
                     msg = T[ty](header=h, format="png", data=np.frombuffer(png.tobytes(), np.uint8))
                 else:
-                    msg = T[ty](header=h, height=img.shape[0], width=img.shape[1], encoding="mono8", is_bigendian=0,
-                                step=img.shape[1], data=np.ascontiguousarray(img).ravel())
-                w.write(ci, _ns(t) + 5_000_000, store.serialize_cdr(msg, ty))
+                    msg = T[ty](
+                        header=h,
+                        height=img.shape[0],
+                        width=img.shape[1],
+                        encoding="mono8",
+                        is_bigendian=0,
+                        step=img.shape[1],
+                        data=np.ascontiguousarray(img).ravel(),
+                    )
+                w.write(ci, ros_ns(t) + 5_000_000, store.serialize_cdr(msg, ty))
             for j in range(201):
                 t = 0.01 * j
                 Imu, V3, Q = T["sensor_msgs/msg/Imu"], T["geometry_msgs/msg/Vector3"], T["geometry_msgs/msg/Quaternion"]
                 z = np.zeros(9)
-                m = Imu(header=Header(stamp=Time(sec=int(t), nanosec=int(round((t % 1) * 1e9))), frame_id="u"),
-                        orientation=Q(x=0.0, y=0.0, z=0.0, w=1.0), orientation_covariance=z,
-                        angular_velocity=V3(x=0.0, y=0.0, z=0.0), angular_velocity_covariance=z,
-                        linear_acceleration=V3(x=0.0, y=0.0, z=9.81), linear_acceleration_covariance=z)
-                w.write(cu, _ns(t), store.serialize_cdr(m, "sensor_msgs/msg/Imu"))
+                m = Imu(
+                    header=Header(stamp=Time(sec=int(t), nanosec=int(round((t % 1) * 1e9))), frame_id="u"),
+                    orientation=Q(x=0.0, y=0.0, z=0.0, w=1.0),
+                    orientation_covariance=z,
+                    angular_velocity=V3(x=0.0, y=0.0, z=0.0),
+                    angular_velocity_covariance=z,
+                    linear_acceleration=V3(x=0.0, y=0.0, z=9.81),
+                    linear_acceleration_covariance=z,
+                )
+                w.write(cu, ros_ns(t), store.serialize_cdr(m, "sensor_msgs/msg/Imu"))
                 imu_msgs.append(t)
         (tmp_path / "cam.yaml").write_text(
             "image_width: 640\nimage_height: 480\ncamera_matrix:\n  data: ["
-            + ", ".join(repr(float(x)) for x in cam.K.ravel()) + "]\n")
-        mp = write_map(tmp_path / "m.toml", **{'source = "/camera/pad_pose"\nkind = "pad_pose"':
-                                               'source = "/cam/image"\nkind = "image"',
-                                               'source = "/pad/imu"\nframe = "flu"': 'source = "static"'})
+            + ", ".join(repr(float(x)) for x in cam.K.ravel())
+            + "]\n"
+        )
+        mp = write_map(
+            tmp_path / "m.toml",
+            **{
+                'source = "/camera/pad_pose"\nkind = "pad_pose"': 'source = "/cam/image"\nkind = "image"',
+                'source = "/pad/imu"\nframe = "flu"': 'source = "static"',
+            },
+        )
         with mp.open("a") as f:
             f.write('file = "cam.yaml"\n[pad]\nlayout = "aruco_grid"\n')
         data = logs.read_full(bag, mp)
         vis = data.vision_rows
         assert int(vis.sum()) == 3
         np.testing.assert_allclose(data.log.t_arrival[vis] - data.log.t[vis], 0.005, atol=1e-9)
-        for j, (t, R, xi) in enumerate(truth):
+        for j, (_t, R, xi) in enumerate(truth):
             c = xi + P_BC
             b_err = np.rad2deg(np.arccos(min(1.0, float(data.log.bearing[vis][j] @ (c / np.linalg.norm(c))))))
             n_err = np.rad2deg(np.arccos(min(1.0, float(data.log.normal[vis][j] @ R[2]))))
@@ -341,10 +251,12 @@ def test_cli_estimate_on_bags(tmp_path: Path, capsys: pytest.CaptureFixture[str]
     mp = write_map(tmp_path / "m.toml")
     assert main(["estimate", str(bag), "--map", str(mp), "-o", str(tmp_path / "o.csv")]) == 0
     header, tab = read_table(tmp_path / "o.csv")
-    np.testing.assert_allclose(tab[:, header.index("t")], scenario().t, atol=1e-9)  # ROS time, one row per sample
+    np.testing.assert_allclose(tab[:, header.index("t")], bag_scenario().t, atol=1e-9)  # ROS time, one row per sample
     capsys.readouterr()
-    for b, what in ((write_bag(tmp_path / "nopad.bag", "ros1", skip=("/pad/imu",)), "target_imu.source"),
-                    (write_bag(tmp_path / "wrong.bag", "ros1", pose_type="sensor_msgs/msg/Imu"), "vision.source")):
+    for b, what in (
+        (write_bag(tmp_path / "nopad.bag", "ros1", skip=("/pad/imu",)), "target_imu.source"),
+        (write_bag(tmp_path / "wrong.bag", "ros1", pose_type="sensor_msgs/msg/Imu"), "vision.source"),
+    ):
         assert main(["estimate", str(b), "--map", str(mp), "-o", str(tmp_path / "x.csv")]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("relnav: error: ") and what in err[0]
@@ -356,8 +268,9 @@ def test_pose_covariance_gives_range_sigma(tmp_path: Path) -> None:
     vis = data.vision_rows
     r = data.range[vis]
     np.testing.assert_allclose(data.range_sigma[vis], 0.01 + 0.01 * r, rtol=1e-9)  # isotropic: u^T C u = sd^2
-    np.testing.assert_allclose(data.xi_meas[vis], scenario().xi[np.searchsorted(scenario().t, scenario().t_vis)],
-                               atol=1e-12)
+    np.testing.assert_allclose(
+        data.xi_meas[vis], bag_scenario().xi[np.searchsorted(bag_scenario().t, bag_scenario().t_vis)], atol=1e-12
+    )
     fixed = logs.read_full(bag, write_map(tmp_path / "m2.toml", **{"use_range = true": "range_sigma = 0.3"}))
     assert np.all(fixed.range_sigma[vis] == 0.3) and not fixed.use_range
 
@@ -366,11 +279,15 @@ def test_target_imu_in_a_second_bag(tmp_path: Path) -> None:
     """The pad's IMU in its own ROS 2 bag: read with the map's fixed clock (offset 0 here and 0.25 s)."""
     main_bag = write_bag(tmp_path / "uav_bag", "mcap", skip=("/pad/imu",))
     write_bag(tmp_path / "pad_bag", "sqlite3", skip=("/uav/imu", "/camera/pad_pose"))
-    d = scenario()
+    d = bag_scenario()
     for off in (0.0, 0.25):
-        mp = write_map(tmp_path / "m.toml", **{'source = "/pad/imu"\nframe = "flu"':
-                                               f'source = "/pad/imu"\nframe = "flu"\nlog = "pad_bag"\n'
-                                               f"clock_offset = {off}"})
+        mp = write_map(
+            tmp_path / "m.toml",
+            **{
+                'source = "/pad/imu"\nframe = "flu"': f'source = "/pad/imu"\nframe = "flu"\nlog = "pad_bag"\n'
+                f"clock_offset = {off}"
+            },
+        )
         data = logs.read_full(main_bag, mp)
         log = data.log
         assert data.clock is not None and data.clock.source == "map"

@@ -1,4 +1,4 @@
-"""Monte Carlo engine of `relnav reproduce` (issue: reproduce the paper's §5)."""
+"""Monte Carlo engine of `relnav reproduce` (the paper's §5)."""
 
 from __future__ import annotations
 
@@ -11,8 +11,18 @@ import pytest
 
 from relnav.cli import main
 from relnav.lie import angle
-from relnav.montecarlo import (CONVERGED_DEG, CONVERGED_M, MonteCarloResult, convergence_time, draw_initial,
-                               run_batch, run_montecarlo, run_seed, run_sensors, uniform_so3_fraction)
+from relnav.montecarlo import (
+    CONVERGED_DEG,
+    CONVERGED_M,
+    MonteCarloResult,
+    convergence_time,
+    draw_initial,
+    run_batch,
+    run_montecarlo,
+    run_seed,
+    run_sensors,
+    uniform_so3_fraction,
+)
 from relnav.sim.scenarios import BUILTIN, InitialError, get, scenario_from_dict, with_overrides
 from relnav.sim.sensors import clean_streams
 
@@ -40,8 +50,14 @@ def test_percentile_bands_on_a_hand_made_example() -> None:
     t = np.array([0.0, 1.0])
     err = np.array([[0.0, 1.0, 2.0, 3.0, 4.0], [4.0, 3.0, 2.0, 1.0, 0.0]]) * 10.0
     errors = {k: err for k in ("normal", "attitude", "position", "velocity", "attitude_deg")}
-    r = MonteCarloResult(scenario=get("paper-cascade"), t=t, errors=errors, initial=None, seed=0,  # type: ignore
-                         wall_time=0.0)
+    r = MonteCarloResult(
+        scenario=get("paper-cascade"),
+        t=t,
+        errors=errors,
+        initial=None,
+        seed=0,  # type: ignore
+        wall_time=0.0,
+    )
     lo, med, hi = r.bands("position")
     assert np.allclose(lo, [2.0, 2.0]) and np.allclose(med, [20.0, 20.0]) and np.allclose(hi, [38.0, 38.0])
 
@@ -142,13 +158,16 @@ def test_builtin_scenarios_are_physically_consistent() -> None:
 def test_example_scenario_files_load() -> None:
     from relnav.sim.scenarios import load_toml
 
+    # examples/ also holds a log map and a sweep spec; the scenario files are those the README and docs name
     root = Path(__file__).resolve().parents[1] / "examples"
-    for p in sorted(root.glob("*.toml")):
+    scenarios = [p for p in sorted(root.glob("*.toml")) if p.name not in ("log_map.toml", "sweep.toml")]
+    assert scenarios
+    for p in scenarios:
         sc = load_toml(p)
         assert sc.runs >= 1 and sc.duration > 0
 
 
-# ----------------------------------------------------------------------- per-run sensors (issue 11, item 3)
+# ---------------------------------------------------------------------------------------------- per-run sensors
 
 
 def test_each_run_draws_its_own_sensors_from_its_seed() -> None:
@@ -165,9 +184,16 @@ def test_each_run_draws_its_own_sensors_from_its_seed() -> None:
     assert np.array_equal(a.omega_B, b.omega_B) and np.array_equal(a.bearing, b.bearing)
 
 
-@pytest.mark.parametrize("kw", [{}, {"bearing_noise": 0.004, "normal_noise": 0.004, "outlier_rate": 0.05},
-                                {"dropout_rate": 0.2}, {"uav_imu": {"gyro_density": 1e-3}}],
-                         ids=["noise-free", "vision-noise", "random-dropouts", "imu-noise"])
+@pytest.mark.parametrize(
+    "kw",
+    [
+        {},
+        {"bearing_noise": 0.004, "normal_noise": 0.004, "outlier_rate": 0.05},
+        {"dropout_rate": 0.2},
+        {"uav_imu": {"gyro_density": 1e-3}},
+    ],
+    ids=["noise-free", "vision-noise", "random-dropouts", "imu-noise"],
+)
 def test_a_run_does_not_depend_on_its_batch(kw: dict) -> None:
     """Every batching path (one shared data set, per-member vision, one call per run) gives each run the numbers
     of its seed alone: a sub-batch equals the same columns of the whole batch, bit for bit."""
@@ -185,8 +211,9 @@ def test_turn_on_biases_are_drawn_per_run_with_the_stated_spread() -> None:
     from scipy.stats import chi2
 
     g, a, N = 0.01, 0.1, 300
-    sc = with_overrides(short("paper-cascade", 0.5),
-                        {"sensors.uav_imu.gyro_bias_std": g, "sensors.target_imu.accel_bias_std": a})
+    sc = with_overrides(
+        short("paper-cascade", 0.5), {"sensors.uav_imu.gyro_bias_std": g, "sensors.target_imu.accel_bias_std": a}
+    )
     clean = clean_streams(sc.uav, sc.target, sc.duration, sc.sensors)
     bg = np.array([(run_sensors(sc, run_seed(1, r)).omega_B - clean.omega_B)[0] for r in range(N)])
     ba = np.array([(run_sensors(sc, run_seed(1, r)).a_T - clean.a_T)[0] for r in range(N)])
@@ -195,7 +222,7 @@ def test_turn_on_biases_are_drawn_per_run_with_the_stated_spread() -> None:
     lo, hi = chi2.ppf([0.0005, 0.9995], N - 1) / (N - 1)
     for x, std in ((bg, g), (ba, a)):
         assert np.all(np.abs(x.mean(0)) < 3.3 * std / np.sqrt(N))
-        assert np.all((x.var(0, ddof=1) / std ** 2 > lo) & (x.var(0, ddof=1) / std ** 2 < hi))
+        assert np.all((x.var(0, ddof=1) / std**2 > lo) & (x.var(0, ddof=1) / std**2 < hi))
 
 
 def test_noisy_monte_carlo_has_spread_and_noise_free_has_none_without_initial_spread() -> None:
@@ -204,9 +231,17 @@ def test_noisy_monte_carlo_has_spread_and_noise_free_has_none_without_initial_sp
     r = run_montecarlo(noisy, runs=8, seed=2, workers=1, progress=False)
     fin = r.errors["position"][-1]
     assert len(np.unique(fin)) == 8 and np.all(np.isfinite(fin))
-    clean = with_overrides(noisy, {"sensors.bearing_noise": 0.0, "sensors.normal_noise": 0.0,
-                                   "sensors.uav_imu.gyro_density": 0.0, "sensors.uav_imu.accel_density": 0.0,
-                                   "sensors.target_imu.gyro_density": 0.0, "sensors.target_imu.accel_density": 0.0})
+    clean = with_overrides(
+        noisy,
+        {
+            "sensors.bearing_noise": 0.0,
+            "sensors.normal_noise": 0.0,
+            "sensors.uav_imu.gyro_density": 0.0,
+            "sensors.uav_imu.accel_density": 0.0,
+            "sensors.target_imu.gyro_density": 0.0,
+            "sensors.target_imu.accel_density": 0.0,
+        },
+    )
     c = run_montecarlo(clean, runs=4, seed=2, workers=1, progress=False)
     assert len(np.unique(c.errors["position"][-1])) == 1
     # the spread is the noise's: the noisy final errors scatter around the noise-free one by more than round-off
@@ -216,12 +251,17 @@ def test_noisy_monte_carlo_has_spread_and_noise_free_has_none_without_initial_sp
 def test_scenario_files_state_the_turn_on_bias_spread_or_take_the_presets() -> None:
     from relnav.sim.noise import TURN_ON_BIAS_STD
 
-    sc = scenario_from_dict({"base": "paper-cascade", "sensors": {"uav_imu": {"preset": "consumer"},
-                                                                  "target_imu": {"gyro_bias_std": 0.002}}})
+    sc = scenario_from_dict(
+        {
+            "base": "paper-cascade",
+            "sensors": {"uav_imu": {"preset": "consumer"}, "target_imu": {"gyro_bias_std": 0.002}},
+        }
+    )
     assert (sc.sensors.uav_imu.gyro_bias_std, sc.sensors.uav_imu.accel_bias_std) == TURN_ON_BIAS_STD["consumer"]
     assert sc.sensors.uav_imu.gyro_density > 0 and sc.sensors.target_imu.gyro_bias_std == 0.002
-    over = scenario_from_dict({"base": "paper-cascade",
-                               "sensors": {"uav_imu": {"preset": "tactical", "gyro_bias_std": 0.0}}})
+    over = scenario_from_dict(
+        {"base": "paper-cascade", "sensors": {"uav_imu": {"preset": "tactical", "gyro_bias_std": 0.0}}}
+    )
     assert over.sensors.uav_imu.gyro_bias_std == 0.0 and over.sensors.uav_imu.accel_bias_std > 0
     from relnav.errors import ConfigError
 
@@ -241,6 +281,7 @@ def test_stratified_attitude_draws_follow_the_conditional_uniform_law() -> None:
     d = draw_initial(init, np.eye(3), n, np.random.default_rng(4))
     th = d.attitude_error_deg
     assert np.all((th >= 15.0) & (th <= 30.0))
+
     def cdf(x: np.ndarray) -> np.ndarray:
         return np.vectorize(uniform_so3_fraction)(15.0, x) / uniform_so3_fraction(15.0, 30.0)
 

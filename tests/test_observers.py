@@ -37,10 +37,16 @@ DEG = np.pi / 180
 
 
 @functools.lru_cache(maxsize=None)
-def sim(target: str, duration: float, vision_rate: float, imu_rate: float = 200.0,
-        p_BC: tuple[float, float, float] = (0.0, 0.0, 0.0)):
-    return simulate(UAV, TARGETS[target], duration,
-                    SensorConfig(imu_rate=imu_rate, vision_rate=vision_rate, p_BC=p_BC), seed=0)
+def sim(
+    target: str,
+    duration: float,
+    vision_rate: float,
+    imu_rate: float = 200.0,
+    p_BC: tuple[float, float, float] = (0.0, 0.0, 0.0),
+):
+    return simulate(
+        UAV, TARGETS[target], duration, SensorConfig(imu_rate=imu_rate, vision_rate=vision_rate, p_BC=p_BC), seed=0
+    )
 
 
 def initial_errors(angles_deg, seed):
@@ -60,8 +66,23 @@ def run(params, d, Rerr, xi0, v0, batch=None, keep=False, **kw):
     states = []
     cb = (lambda k, s: states.append((s.t, s.R, s.P))) if keep else None
     R0 = Rerr @ d.R[0]
-    h = run_offline(params, d.t, d.omega_B, d.a_B, d.omega_T, d.a_T, d.t_vis, d.bearing, d.normal,
-                    R0=R0, xi0=xi0, v0=v0, batch_shape=() if batch is None else (batch,), callback=cb, **kw)
+    h = run_offline(
+        params,
+        d.t,
+        d.omega_B,
+        d.a_B,
+        d.omega_T,
+        d.a_T,
+        d.t_vis,
+        d.bearing,
+        d.normal,
+        R0=R0,
+        xi0=xi0,
+        v0=v0,
+        batch_shape=() if batch is None else (batch,),
+        callback=cb,
+        **kw,
+    )
     return h, states
 
 
@@ -189,7 +210,7 @@ def _P_stats(states):
     P = np.array([p for _, _, p in states])  # (K, B, n, n)
     asym = np.abs(P - np.swapaxes(P, -1, -2)).max() / np.abs(P).max()
     ev = np.linalg.eigvalsh(P)
-    return asym, ev.min(), ev.max(), ev[len(ev) // 2:].max()
+    return asym, ev.min(), ev.max(), ev[len(ev) // 2 :].max()
 
 
 def test_riccati_P_spd_and_bounded_cascade():
@@ -256,16 +277,32 @@ def test_riccati_matches_continuous_equation(kind):
     (ratio 1.99 per doubling).  Bounds: every doubling divides it by 1.7..2.3, 400 Hz below 2e-3 / 5e-3.
     """
     T = 5.0
-    params = (ObserverParams.cascade(gamma_rule=False) if kind == "cascade"
-              else ObserverParams.coupled_default(gamma_rule=False))
+    params = (
+        ObserverParams.cascade(gamma_rule=False)
+        if kind == "cascade"
+        else ObserverParams.coupled_default(gamma_rule=False)
+    )
     target = "roll" if kind == "cascade" else "yaw"
     sol = _continuous_riccati(params, target, T)
     rel = []
     for rate in (50.0, 100.0, 200.0, 400.0):
         d = sim(target, T, rate, imu_rate=400.0)
         Ps = {}
-        run_offline(params, d.t, d.omega_B, d.a_B, d.omega_T, d.a_T, d.t_vis, d.bearing, d.normal,
-                    R0=d.R[0], xi0=d.xi[0], v0=d.v[0], callback=lambda k, s: Ps.__setitem__(s.t, s.P))
+        run_offline(
+            params,
+            d.t,
+            d.omega_B,
+            d.a_B,
+            d.omega_T,
+            d.a_T,
+            d.t_vis,
+            d.bearing,
+            d.normal,
+            R0=d.R[0],
+            xi0=d.xi[0],
+            v0=d.v[0],
+            callback=lambda k, s, Ps=Ps: Ps.__setitem__(s.t, s.P),
+        )
         tv = d.t_vis[1:]
         Pd = np.array([Ps[t] for t in tv])
         Pc = sol.sol(tv).T.reshape(-1, params.n, params.n)
@@ -362,8 +399,11 @@ def test_convergence_speed_independent_of_vision_rate(kind):
     the gains keep their continuous-time meaning); rates within 10% for the cascade (measured 2.5%) and 15%
     for the coupled (measured 7.1% at 10 Hz, where the O(dt_v) splitting of the 7-state Riccati shows).
     """
-    target, params, T = (("roll", ObserverParams.cascade(), 30.0) if kind == "cascade"
-                         else ("yaw", ObserverParams.coupled_default(), 25.0))
+    target, params, T = (
+        ("roll", ObserverParams.cascade(), 30.0)
+        if kind == "cascade"
+        else ("yaw", ObserverParams.coupled_default(), 25.0)
+    )
     w = 70 * DEG * np.array([1.0, -1.0, 0.5]) / 1.5
     res = {}
     for rate in (10.0, 30.0, 200.0, 1000.0):  # 1 kHz vision lies between the 200 Hz IMU samples
@@ -406,8 +446,10 @@ def _feed(obs, d, delays=None, record=None):
     return statuses
 
 
-KINDS = {"cascade": (CascadeObserver, "roll", ObserverParams.cascade),
-         "coupled": (CoupledObserver, "yaw", ObserverParams.coupled_default)}
+KINDS = {
+    "cascade": (CascadeObserver, "roll", ObserverParams.cascade),
+    "coupled": (CoupledObserver, "yaw", ObserverParams.coupled_default),
+}
 
 
 @pytest.mark.parametrize("kind", ["cascade", "coupled"])
@@ -417,8 +459,7 @@ def test_streaming_matches_offline(kind):
     cls, target, pf = KINDS[kind]
     d = sim(target, 3.0, 30.0)
     R0 = exp_so3([0.5, -0.4, 0.7]) @ d.R[0]
-    h = run_offline(pf(), d.t, d.omega_B, d.a_B, d.omega_T, d.a_T, d.t_vis, d.bearing, d.normal,
-                    R0=R0, xi0=XI0, v0=V0)
+    h = run_offline(pf(), d.t, d.omega_B, d.a_B, d.omega_T, d.a_T, d.t_vis, d.bearing, d.normal, R0=R0, xi0=XI0, v0=V0)
     obs = cls(R0=R0, xi0=XI0, v0=V0)
     rec = []
     statuses = _feed(obs, d, record=rec)
@@ -475,9 +516,18 @@ def test_streaming_initialisation_from_measurements():
     for k in range(k_half + 1):
         obs.add_imu(d.t[k], d.omega_B[k], d.a_B[k], d.omega_T[k], d.a_T[k])
     # pure propagation from the default initial state
-    hp = run_offline(ObserverParams.cascade(), d.t[:k_half + 1], d.omega_B[:k_half + 1], d.a_B[:k_half + 1],
-                     d.omega_T[:k_half + 1], d.a_T[:k_half + 1], None, R0=np.eye(3), xi0=np.zeros(3),
-                     v0=np.zeros(3))
+    hp = run_offline(
+        ObserverParams.cascade(),
+        d.t[: k_half + 1],
+        d.omega_B[: k_half + 1],
+        d.a_B[: k_half + 1],
+        d.omega_T[: k_half + 1],
+        d.a_T[: k_half + 1],
+        None,
+        R0=np.eye(3),
+        xi0=np.zeros(3),
+        v0=np.zeros(3),
+    )
     for a, b in [(obs.R, hp.final.R), (obs.xi, hp.final.xi), (obs.v, hp.final.v), (obs.P, hp.final.P)]:
         np.testing.assert_allclose(a, b, atol=1e-12, rtol=0)
     st = obs.status
@@ -498,8 +548,7 @@ def test_streaming_initialisation_from_measurements():
 
 def test_streaming_initialisation_normal_and_bearing_separately_with_lever_arm():
     d = sim("roll", 1.0, 200.0)
-    obs = CascadeObserver(init_range=7.0, p_BC=(0.1, 0.0, 0.05), valid_position_sigma=10.0,
-                          valid_tilt_sigma_deg=90.0)
+    obs = CascadeObserver(init_range=7.0, p_BC=(0.1, 0.0, 0.05), valid_position_sigma=10.0, valid_tilt_sigma_deg=90.0)
     for k in range(2):
         obs.add_imu(d.t[k], d.omega_B[k], d.a_B[k], d.omega_T[k], d.a_T[k])
     eta = d.normal[1]
@@ -515,8 +564,18 @@ def test_streaming_initialisation_normal_and_bearing_separately_with_lever_arm()
 
 def test_offline_initialisation_from_measurements_batch():
     d = sim("roll", 1.0, 200.0)
-    h = run_offline(ObserverParams.cascade(), d.t, d.omega_B, d.a_B, d.omega_T, d.a_T, d.t_vis, d.bearing,
-                    d.normal, batch_shape=(2,))
+    h = run_offline(
+        ObserverParams.cascade(),
+        d.t,
+        d.omega_B,
+        d.a_B,
+        d.omega_T,
+        d.a_T,
+        d.t_vis,
+        d.bearing,
+        d.normal,
+        batch_shape=(2,),
+    )
     # vision at t = 0 is fused at the first record
     for b in range(2):
         np.testing.assert_allclose(h.R[0, b] @ d.normal[0], E3, atol=1e-12)

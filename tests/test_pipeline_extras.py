@@ -1,10 +1,8 @@
-"""relnav estimate with per-frame extras: the log map's camera lever arm and opt-in range reach the observer
-(issue 13 items 2-3), and the CSV columns ``bearing_cov_11..33``, ``normal_cov_11..33``, ``range``,
-``range_sigma`` are read and fused (issue 14 item 2)."""
+"""relnav estimate with per-frame extras: the log map's camera lever arm and opt-in range reach the observer,
+and the CSV columns ``bearing_cov_11..33``, ``normal_cov_11..33``, ``range``, ``range_sigma`` are read and fused."""
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -15,29 +13,39 @@ from relnav.observers.offline import run_offline
 from relnav.observers.params import ObserverParams
 from relnav.pipeline import estimate_log
 
-sys.path.insert(0, str(Path(__file__).parent))
+from helpers import bag_scenario, write_bag, write_map
 
 
 def test_bag_map_p_BC_and_range_reach_the_observer(tmp_path: Path) -> None:
     pytest.importorskip("rosbags")
-    import test_logs_ros as R
-
     from relnav import logs
 
-    bag = R.write_bag(tmp_path / "b.bag", "ros1")
-    mp = R.write_map(tmp_path / "m.toml")  # [camera] p_BC and use_range = true
+    bag = write_bag(tmp_path / "b.bag", "ros1")
+    mp = write_map(tmp_path / "m.toml")  # [camera] p_BC and use_range = true
     data = logs.read_full(bag, mp)
     res = estimate_log(bag, log_map=mp)
     log, vis = data.log, data.vision_rows
     params = ObserverParams.cascade(p_BC=tuple(data.p_BC))
-    ref = run_offline(params, log.t, log.omega_B, log.a_B, log.omega_T, log.a_T, log.t[vis], log.bearing[vis],
-                      log.normal[vis], range=data.range[vis], range_sigma=data.range_sigma[vis])
+    ref = run_offline(
+        params,
+        log.t,
+        log.omega_B,
+        log.a_B,
+        log.omega_T,
+        log.a_T,
+        log.t[vis],
+        log.bearing[vis],
+        log.normal[vis],
+        range=data.range[vis],
+        range_sigma=data.range_sigma[vis],
+    )
     xi = np.column_stack([res.columns[f"xi_{a}"] for a in "xyz"])
     assert np.abs(xi - ref.xi).max() < 1e-9
     # the range made a difference: without it the run differs (the bearing-only estimate converges slower)
-    bearing_only = run_offline(params, log.t, log.omega_B, log.a_B, log.omega_T, log.a_T, log.t[vis],
-                               log.bearing[vis], log.normal[vis])
-    d = R.scenario()
+    bearing_only = run_offline(
+        params, log.t, log.omega_B, log.a_B, log.omega_T, log.a_T, log.t[vis], log.bearing[vis], log.normal[vis]
+    )
+    d = bag_scenario()
     err_r = np.linalg.norm(ref.xi[-1] - d.xi[-1])
     err_b = np.linalg.norm(bearing_only.xi[-1] - d.xi[-1])
     assert err_r < err_b
@@ -57,7 +65,7 @@ def test_csv_extras_columns_are_fused(tmp_path: Path) -> None:
     Pb = np.eye(3) - bearing[rows][:, :, None] * bearing[rows][:, None, :]
     Pn = np.eye(3) - normal[rows][:, :, None] * normal[rows][:, None, :]
     bc, nc = np.full((n, 3, 3), np.nan), np.full((n, 3, 3), np.nan)
-    bc[rows], nc[rows] = 0.002 ** 2 * Pb, 0.01 ** 2 * Pn
+    bc[rows], nc[rows] = 0.002**2 * Pb, 0.01**2 * Pn
     rng = np.full(n, np.nan)
     rng[rows] = np.linalg.norm(d.xi[rows], axis=1)
     log = Log(t=d.t, omega_B=d.omega_B, a_B=d.a_B, omega_T=d.omega_T, a_T=d.a_T, bearing=bearing, normal=normal)
@@ -72,13 +80,26 @@ def test_csv_extras_columns_are_fused(tmp_path: Path) -> None:
     df = df.with_columns([pl.Series(c, v) for c, v in extra.items()])
     df.write_csv(path)
     res = estimate_log(path)
-    ref = run_offline(ObserverParams.cascade(), d.t, d.omega_B, d.a_B, d.omega_T, d.a_T, d.t[rows], bearing[rows],
-                      normal[rows], bearing_cov=bc[rows], normal_cov=nc[rows], range=rng[rows],
-                      range_sigma=np.full(len(rows), 0.05))
+    ref = run_offline(
+        ObserverParams.cascade(),
+        d.t,
+        d.omega_B,
+        d.a_B,
+        d.omega_T,
+        d.a_T,
+        d.t[rows],
+        bearing[rows],
+        normal[rows],
+        bearing_cov=bc[rows],
+        normal_cov=nc[rows],
+        range=rng[rows],
+        range_sigma=np.full(len(rows), 0.05),
+    )
     xi = np.column_stack([res.columns[f"xi_{a}"] for a in "xyz"])
     assert np.abs(xi - ref.xi).max() < 1e-9
-    plain = run_offline(ObserverParams.cascade(), d.t, d.omega_B, d.a_B, d.omega_T, d.a_T, d.t[rows],
-                        bearing[rows], normal[rows])
+    plain = run_offline(
+        ObserverParams.cascade(), d.t, d.omega_B, d.a_B, d.omega_T, d.a_T, d.t[rows], bearing[rows], normal[rows]
+    )
     assert np.abs(plain.xi - ref.xi).max() > 1e-3  # the extras were used
 
 
@@ -91,18 +112,26 @@ def test_bad_covariance_is_a_located_input_error(tmp_path: Path) -> None:
     y = np.tile([0, 0, 1.0], (5, 1))
     C = np.tile(np.eye(3) * 1e-4, (5, 1, 1))  # not in the tangent plane of y
     with pytest.raises(InputError, match="tangent"):
-        run_offline(ObserverParams.cascade(), t, one * [0, 0, 0], one * g, one * [0, 0, 0], one * g, t, y, y,
-                    bearing_cov=C)
+        run_offline(
+            ObserverParams.cascade(), t, one * [0, 0, 0], one * g, one * [0, 0, 0], one * g, t, y, y, bearing_cov=C
+        )
 
 
 def test_estimate_says_what_cannot_be_estimated(tmp_path: Path) -> None:
-    """Issue 13 item 6: on a level, still pad the yaw about the pad axis is unobservable; relnav estimate says so in
+    """On a level, still pad the yaw about the pad axis is unobservable; relnav estimate says so in
     one warning line with the time span, without being asked for the excitation columns."""
     from relnav.sim.scenarios import get
 
     d = get("level-static").simulate(0)
-    log = Log(t=d.t, omega_B=d.omega_B, a_B=d.a_B, omega_T=d.omega_T, a_T=d.a_T,
-              bearing=_on_rows(d, d.bearing), normal=_on_rows(d, d.normal))
+    log = Log(
+        t=d.t,
+        omega_B=d.omega_B,
+        a_B=d.a_B,
+        omega_T=d.omega_T,
+        a_T=d.a_T,
+        bearing=_on_rows(d, d.bearing),
+        normal=_on_rows(d, d.normal),
+    )
     res = estimate_log(log)
     yaw = [w for w in res.warnings if w.startswith("yaw cannot be estimated")]
     assert len(yaw) == 1 and "s (" in yaw[0]
@@ -123,5 +152,12 @@ def get_log_moving() -> Log:
     from relnav.sim.scenarios import get
 
     d = get("paper-cascade").simulate(0)
-    return Log(t=d.t, omega_B=d.omega_B, a_B=d.a_B, omega_T=d.omega_T, a_T=d.a_T,
-               bearing=_on_rows(d, d.bearing), normal=_on_rows(d, d.normal))
+    return Log(
+        t=d.t,
+        omega_B=d.omega_B,
+        a_B=d.a_B,
+        omega_T=d.omega_T,
+        a_T=d.a_T,
+        bearing=_on_rows(d, d.bearing),
+        normal=_on_rows(d, d.normal),
+    )

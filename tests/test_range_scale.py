@@ -39,8 +39,21 @@ def test_range_error_persists_on_a_constant_velocity_pass(observer: str) -> None
     end = {}
     for name, uav in (("pass", PASS), ("weave", WEAVE)):
         d = _data(uav)
-        h = run_offline(p, d.t, d.omega_B, d.a_B, d.omega_T, d.a_T, d.t_vis, d.bearing, d.normal, R0=d.R[0],
-                        xi0=1.3 * d.xi[0], v0=1.3 * d.v[0], record_every=10)
+        h = run_offline(
+            p,
+            d.t,
+            d.omega_B,
+            d.a_B,
+            d.omega_T,
+            d.a_T,
+            d.t_vis,
+            d.bearing,
+            d.normal,
+            R0=d.R[0],
+            xi0=1.3 * d.xi[0],
+            v0=1.3 * d.v[0],
+            record_every=10,
+        )
         xi = d.xi[::10][: len(h.t)]
         end[name] = float(np.linalg.norm(h.xi[-1]) / np.linalg.norm(xi[-1]) - 1.0)
     assert abs(end["pass"] - 0.3) < 0.01, end

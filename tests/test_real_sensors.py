@@ -1,4 +1,4 @@
-"""Issue 11: real IMUs.  Both observers on the BROAD pairs (real IMU samples, motion-capture truth, synthesised
+"""Real IMUs.  Both observers on the BROAD pairs (real IMU samples, motion-capture truth, synthesised
 vision; see the shared data README), bias estimation on and off; the rest detector; the bias read-out.
 
 Scoring (the data README's rule): attitude and position RMSE over ``valid`` rows from 30 s after both bodies move.
@@ -61,8 +61,19 @@ def _load(pair: str) -> tuple[np.ndarray, ...]:
     vis = df[["bearing_x", "normal_x"]].notna().any(axis=1).to_numpy()
     t = df.t.to_numpy()
     R = tr[[f"R_{i}{j}" for i in (1, 2, 3) for j in (1, 2, 3)]].to_numpy().reshape(-1, 3, 3)
-    return (t, c("omega_B"), c("a_B"), c("omega_T"), c("a_T"), t[vis], c("bearing")[vis], c("normal")[vis], R,
-            tr[["xi_x", "xi_y", "xi_z"]].to_numpy(), tr.valid.to_numpy() > 0)
+    return (
+        t,
+        c("omega_B"),
+        c("a_B"),
+        c("omega_T"),
+        c("a_T"),
+        t[vis],
+        c("bearing")[vis],
+        c("normal")[vis],
+        R,
+        tr[["xi_x", "xi_y", "xi_z"]].to_numpy(),
+        tr.valid.to_numpy() > 0,
+    )
 
 
 #: the bearing noise declared to the observer (the pairs' synthetic 0.2 deg) with the compensated pseudo-linear
@@ -79,14 +90,14 @@ def _score(pair: str, observer: str, bias: bool, declared: bool = False) -> tupl
     ok = valid & (h.t >= SCORE_FROM[pair])
     att = np.degrees(angle(h.R @ np.swapaxes(R, -1, -2)))[ok]
     pos = np.linalg.norm(h.xi - xi, axis=-1)[ok]
-    return float(np.sqrt(np.mean(att ** 2))), float(np.sqrt(np.mean(pos ** 2))), (h, p)
+    return float(np.sqrt(np.mean(att**2))), float(np.sqrt(np.mean(pos**2))), (h, p)
 
 
 # measured (numpy 2.4, numba 0.68): attitude deg / position m, bias off -> on
 #   16-09 cascade 1.78/0.42 -> 1.75/0.31, coupled 1.89/0.58 -> 1.76/0.50
 #   18-08 cascade 5.02/2.74 -> 1.45/1.19, coupled 4.91/3.12 -> 1.41/0.82
-# (before issue 11: bias on gave 32 deg / 2.7 m and 86 deg / 3.4 m for the coupled observer)
-ATT_ON_BOUND = 2.0  # the issue's target; measured at most 1.76 deg
+# (before the noise-aware bias adaptation: bias on gave 32 deg / 2.7 m and 86 deg / 3.4 m for the coupled observer)
+ATT_ON_BOUND = 2.0  # the target; measured at most 1.76 deg
 POS_ON_BOUND = {"16-09": 0.45, "18-08": 1.4}  # measured 0.31 (cascade) and 1.19 m, + ~20 %; coupled below
 
 
@@ -96,8 +107,9 @@ POS_ON_BOUND = {"16-09": 0.45, "18-08": 1.4}  # measured 0.31 (cascade) and 1.19
 def test_broad_bias_estimation_helps_and_meets_targets(pair, observer):
     att_off, pos_off, _ = _score(pair, observer, False)
     att_on, pos_on, (h, p) = _score(pair, observer, True)
-    print(f"\n[BROAD {pair} {observer}] bias off: {att_off:.2f} deg {pos_off:.2f} m; on: {att_on:.2f} deg "
-          f"{pos_on:.2f} m")
+    print(
+        f"\n[BROAD {pair} {observer}] bias off: {att_off:.2f} deg {pos_off:.2f} m; on: {att_on:.2f} deg {pos_on:.2f} m"
+    )
     assert att_on <= ATT_ON_BOUND
     # bias estimation is never worse than without it (2 % margin: rounding of a figure already equal)
     assert att_on <= 1.02 * att_off and pos_on <= 1.02 * pos_off
@@ -122,8 +134,10 @@ def test_broad_declared_bearing_noise(pair, observer):
     att_off, pos_off, _ = _score(pair, observer, False, True)
     att_on, pos_on, _ = _score(pair, observer, True, True)
     _, pos_paper, _ = _score(pair, observer, True)
-    print(f"\n[BROAD {pair} {observer}, declared noise] bias off: {att_off:.2f} deg {pos_off:.2f} m; on: "
-          f"{att_on:.2f} deg {pos_on:.2f} m (paper configuration {pos_paper:.2f} m)")
+    print(
+        f"\n[BROAD {pair} {observer}, declared noise] bias off: {att_off:.2f} deg {pos_off:.2f} m; on: "
+        f"{att_on:.2f} deg {pos_on:.2f} m (paper configuration {pos_paper:.2f} m)"
+    )
     assert att_on <= ATT_ON_BOUND
     assert att_on <= 1.02 * att_off and pos_on <= 1.02 * pos_off
     assert pos_on <= 1.06 * pos_paper  # 18-08 coupled: 0.85 against 0.81 m
@@ -204,10 +218,14 @@ def test_rest_detector_on_the_fixed_heading_circle_of_the_long_runs():
     from relnav.sim.noise import preset
 
     base = scenarios.get("level-static")
-    sens = dataclasses.replace(base.sensors, uav_imu=preset("consumer", (0.005, -0.007, 0.007), (0.05, -0.05, 0.05)),
-                               target_imu=preset("consumer", (-0.009, 0.005, 0.009), (-0.05, 0.05, 0.05)))
-    sc = dataclasses.replace(base, duration=60.0, sensors=sens,
-                             uav=dataclasses.replace(base.uav, yaw_follows_velocity=False))
+    sens = dataclasses.replace(
+        base.sensors,
+        uav_imu=preset("consumer", (0.005, -0.007, 0.007), (0.05, -0.05, 0.05)),
+        target_imu=preset("consumer", (-0.009, 0.005, 0.009), (-0.05, 0.05, 0.05)),
+    )
+    sc = dataclasses.replace(
+        base, duration=60.0, sensors=sens, uav=dataclasses.replace(base.uav, yaw_follows_velocity=False)
+    )
     d = sc.simulate(0)
     assert detect_rest(d.t, d.omega_B, d.a_B, d.omega_T, d.a_T) is None
     old = detect_rest(d.t, d.omega_B, d.a_B, d.omega_T, d.a_T, RestThresholds(gyro_drift=1e3, accel_drift=1e3))
@@ -223,10 +241,14 @@ def test_rest_detector_drift_test_tolerates_a_noisy_imu():
     for seed in range(20):
         rng = np.random.default_rng(seed)
         bg = np.array([0.004, -0.003, 0.002])
-        imu = [bg + rng.normal(scale=0.008, size=(len(t), 3)),
-               np.array([0.0, 0.0, -9.81]) + rng.normal(scale=0.1, size=(len(t), 3))]
-        imu += [bg + rng.normal(scale=0.008, size=(len(t), 3)),
-                np.array([0.0, 0.0, -9.81]) + rng.normal(scale=0.1, size=(len(t), 3))]
+        imu = [
+            bg + rng.normal(scale=0.008, size=(len(t), 3)),
+            np.array([0.0, 0.0, -9.81]) + rng.normal(scale=0.1, size=(len(t), 3)),
+        ]
+        imu += [
+            bg + rng.normal(scale=0.008, size=(len(t), 3)),
+            np.array([0.0, 0.0, -9.81]) + rng.normal(scale=0.1, size=(len(t), 3)),
+        ]
         r = detect_rest(t, *imu)
         assert r is not None and r.t_end == t[-1], (seed, r)
 

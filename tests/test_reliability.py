@@ -1,4 +1,4 @@
-"""Issue 12 (reliability): one regression test per numbered item of the observers' side, and a property-based fuzz
+"""Reliability: one regression test per item of the observers' input contract, and a property-based fuzz
 suite over the streaming classes and run_offline.
 
 Fuzz invariants: only ``relnav.InputError`` escapes; after an error the state is bit-identical; the state is always
@@ -23,8 +23,12 @@ from relnav.sim.sensors import SensorConfig, simulate
 from relnav.sim.trajectory import BodyMotion, Signal
 
 G = [0.0, 0.0, -9.81]
-FUZZ = settings(max_examples=int(os.environ.get("RELNAV_FUZZ_EXAMPLES", "40")), deadline=None, derandomize=True,
-                suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+FUZZ = settings(
+    max_examples=int(os.environ.get("RELNAV_FUZZ_EXAMPLES", "40")),
+    deadline=None,
+    derandomize=True,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
+)
 
 
 def _state_bits(obs):
@@ -47,15 +51,16 @@ def _assert_sound(obs):
 
 # ------------------------------------------------------------------------------- item 1: near-zero steps
 
+
 @pytest.mark.parametrize("cls", [CascadeObserver, CoupledObserver])
 def test_denormal_time_step_keeps_the_state_finite(cls):
     o = cls()
-    o.add_imu(0.0, [0, 0, .5], G, [.1, 0, 0], G)
-    o.add_imu(5e-324, [0, 0, .5], G, [.1, 0, 0], G)
+    o.add_imu(0.0, [0, 0, 0.5], G, [0.1, 0, 0], G)
+    o.add_imu(5e-324, [0, 0, 0.5], G, [0.1, 0, 0], G)
     assert o.add_vision(5e-324, bearing=[0, 0, 1.0]) == FusionStatus.FUSED
     _assert_sound(o)
     for k in range(1, 50):  # the observer stays alive
-        o.add_imu(0.005 * k, [0, 0, .5], G, [.1, 0, 0], G)
+        o.add_imu(0.005 * k, [0, 0, 0.5], G, [0.1, 0, 0], G)
         o.add_vision(0.005 * k, bearing=[0, 0.1, 0.995], normal=[0, 0, 1.0])
     _assert_sound(o)
     _ = o.status
@@ -64,30 +69,41 @@ def test_denormal_time_step_keeps_the_state_finite(cls):
 def test_run_offline_with_denormal_steps_is_finite():
     t = np.array([0.0, 5e-324, 1e-300, 0.005, 0.01])
     one = np.ones((5, 1))
-    h = run_offline(ObserverParams.coupled_default(), t, one * [0, 0, .5], one * G, one * [.1, 0, 0], one * G,
-                    t[1:4], np.tile([0, 0, 1.0], (3, 1)), np.tile([0, 0, 1.0], (3, 1)))
+    h = run_offline(
+        ObserverParams.coupled_default(),
+        t,
+        one * [0, 0, 0.5],
+        one * G,
+        one * [0.1, 0, 0],
+        one * G,
+        t[1:4],
+        np.tile([0, 0, 1.0], (3, 1)),
+        np.tile([0, 0, 1.0], (3, 1)),
+    )
     assert np.all(np.isfinite(h.xi)) and np.all(np.isfinite(h.P_diag)) and np.all(np.isfinite(h.R))
 
 
 # ----------------------------------------------------------------------------- item 2 and 10: types
 
-BAD_NUMBERS = [10**400, -10**400, "0.5", b"1", 1 + 2j, None, True, float("nan"), [1.0]]
+BAD_NUMBERS = [10**400, -(10**400), "0.5", b"1", 1 + 2j, None, True, float("nan"), [1.0]]
 
 
 @pytest.mark.parametrize("bad", BAD_NUMBERS, ids=[repr(b)[:12] for b in BAD_NUMBERS])
 def test_bad_numbers_at_every_entry_point_are_input_errors(bad):
     o = CoupledObserver()
     for k in range(3):
-        o.add_imu(0.01 * k, [0, 0, .5], G, [.1, 0, 0], G)
+        o.add_imu(0.01 * k, [0, 0, 0.5], G, [0.1, 0, 0], G)
     o.add_vision(0.02, bearing=[0, 0, 1.0], normal=[0, 0, 1.0])
     bits = _state_bits(o)
-    calls = [lambda: o.add_imu(bad, [0, 0, .5], G, [.1, 0, 0], G),
-             lambda: o.add_imu(0.03, [bad, 0, .5], G, [.1, 0, 0], G),
-             lambda: o.add_imu_uav(0.03, [0, 0, .5], [0, bad, -9.81]),
-             lambda: o.add_imu_target(0.03, [0, 0, bad], G),
-             lambda: o.add_vision(bad, bearing=[0, 0, 1.0]),
-             lambda: o.add_vision(0.02, bearing=[0, bad, 1.0]),
-             lambda: o.estimate_at(bad)]
+    calls = [
+        lambda: o.add_imu(bad, [0, 0, 0.5], G, [0.1, 0, 0], G),
+        lambda: o.add_imu(0.03, [bad, 0, 0.5], G, [0.1, 0, 0], G),
+        lambda: o.add_imu_uav(0.03, [0, 0, 0.5], [0, bad, -9.81]),
+        lambda: o.add_imu_target(0.03, [0, 0, bad], G),
+        lambda: o.add_vision(bad, bearing=[0, 0, 1.0]),
+        lambda: o.add_vision(0.02, bearing=[0, bad, 1.0]),
+        lambda: o.estimate_at(bad),
+    ]
     for call in calls:
         with pytest.raises(InputError):
             call()
@@ -101,20 +117,31 @@ def test_numpy_scalars_are_numbers_and_strings_are_not():
     o = CascadeObserver(k_R=np.int64(3), D=np.float32(40.0))
     assert o.params.k_R == 3.0 and type(o.params.k_R) is float
     with pytest.raises(InputError):
-        o.add_imu("0.0", ["0", "0", "0.5"], G, [.1, 0, 0], G)
+        o.add_imu("0.0", ["0", "0", "0.5"], G, [0.1, 0, 0], G)
     with pytest.raises(InputError):
-        o.add_imu(0.0, np.array([0, 0, 0.5j]), G, [.1, 0, 0], G)
+        o.add_imu(0.0, np.array([0, 0, 0.5j]), G, [0.1, 0, 0], G)
     with pytest.raises(InputError):  # complex arrays do not lose their imaginary part silently
-        run_offline(ObserverParams.cascade(), np.array([0.0, 0.01]), np.zeros((2, 3)) + 0j, np.tile(G, (2, 1)),
-                    np.zeros((2, 3)), np.tile(G, (2, 1)))
+        run_offline(
+            ObserverParams.cascade(),
+            np.array([0.0, 0.01]),
+            np.zeros((2, 3)) + 0j,
+            np.tile(G, (2, 1)),
+            np.zeros((2, 3)),
+            np.tile(G, (2, 1)),
+        )
 
 
 # ------------------------------------------------------------------------------- item 3: prediction bounds
 
+
 def _flying(cls=CascadeObserver, T=2.0, **kw):
-    d = simulate(BodyMotion(p0=(0, 0, -5), circle_radius=4, circle_rate=0.5, yaw_follows_velocity=True),
-                 BodyMotion(roll=Signal(amp=(0.3,), freq=(0.5,), phase=(0.0,))), T,
-                 SensorConfig(imu_rate=200.0, vision_rate=30.0), seed=1)
+    d = simulate(
+        BodyMotion(p0=(0, 0, -5), circle_radius=4, circle_rate=0.5, yaw_follows_velocity=True),
+        BodyMotion(roll=Signal(amp=(0.3,), freq=(0.5,), phase=(0.0,))),
+        T,
+        SensorConfig(imu_rate=200.0, vision_rate=30.0),
+        seed=1,
+    )
     o = cls(R0=d.R[0], xi0=d.xi[0], v0=d.v[0], **kw)
     vis = {float(t): j for j, t in enumerate(d.t_vis)}
     for k in range(len(d.t)):
@@ -143,22 +170,46 @@ def test_prediction_is_bounded_and_spd_within_the_bound():
 
 # ----------------------------------------------------------------------- items 4, 5: run_offline inputs
 
-@pytest.mark.parametrize("R0", [2 * np.eye(3), np.diag([1.0, 1.0, -1.0]), np.full((3, 3), np.nan), np.eye(2)],
-                         ids=["2I", "det-1", "nan", "2x2"])
+
+@pytest.mark.parametrize(
+    "R0",
+    [2 * np.eye(3), np.diag([1.0, 1.0, -1.0]), np.full((3, 3), np.nan), np.eye(2)],
+    ids=["2I", "det-1", "nan", "2x2"],
+)
 def test_run_offline_validates_R0(R0):
     t = np.arange(3) * 0.01
     with pytest.raises(InputError, match="R0"):
-        run_offline(ObserverParams.cascade(), t, np.zeros((3, 3)), np.tile(G, (3, 1)), np.zeros((3, 3)),
-                    np.tile(G, (3, 1)), R0=R0)
+        run_offline(
+            ObserverParams.cascade(),
+            t,
+            np.zeros((3, 3)),
+            np.tile(G, (3, 1)),
+            np.zeros((3, 3)),
+            np.tile(G, (3, 1)),
+            R0=R0,
+        )
     with pytest.raises(InputError, match="xi0"):
-        run_offline(ObserverParams.cascade(), t, np.zeros((3, 3)), np.tile(G, (3, 1)), np.zeros((3, 3)),
-                    np.tile(G, (3, 1)), xi0=[np.nan, 0, 0])
+        run_offline(
+            ObserverParams.cascade(),
+            t,
+            np.zeros((3, 3)),
+            np.tile(G, (3, 1)),
+            np.zeros((3, 3)),
+            np.tile(G, (3, 1)),
+            xi0=[np.nan, 0, 0],
+        )
 
 
 def test_run_offline_imu_only_log_with_empty_vision_arrays():
     t = np.arange(50) * 0.01
-    args = (ObserverParams.coupled_default(), t, np.tile([0, 0, .5], (50, 1)), np.tile(G, (50, 1)),
-            np.zeros((50, 3)), np.tile(G, (50, 1)))
+    args = (
+        ObserverParams.coupled_default(),
+        t,
+        np.tile([0, 0, 0.5], (50, 1)),
+        np.tile(G, (50, 1)),
+        np.zeros((50, 3)),
+        np.tile(G, (50, 1)),
+    )
     a = run_offline(*args, np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3)), record_health=True)
     b = run_offline(*args)
     np.testing.assert_array_equal(a.R, b.R)
@@ -167,10 +218,15 @@ def test_run_offline_imu_only_log_with_empty_vision_arrays():
 
 # ------------------------------------------------------------------ item 6: vision between IMU samples
 
+
 def test_vision_between_imu_samples_waits_and_equals_offline():
-    d = simulate(BodyMotion(p0=(0, 0, -5), circle_radius=4, circle_rate=0.5, yaw_follows_velocity=True),
-                 BodyMotion(roll=Signal(amp=(0.5,), freq=(0.5,), phase=(0.0,))), 3.0,
-                 SensorConfig(imu_rate=200.0, vision_rate=30.0), seed=2)
+    d = simulate(
+        BodyMotion(p0=(0, 0, -5), circle_radius=4, circle_rate=0.5, yaw_follows_velocity=True),
+        BodyMotion(roll=Signal(amp=(0.5,), freq=(0.5,), phase=(0.0,))),
+        3.0,
+        SensorConfig(imu_rate=200.0, vision_rate=30.0),
+        seed=2,
+    )
     assert not np.all(np.isin(d.t_vis, d.t))  # 30 Hz frames between the 200 Hz samples
     o = CoupledObserver(max_delay=0.0)  # no latency allowed at all: a frame is fused only by waiting
     j = 0
@@ -186,12 +242,14 @@ def test_vision_between_imu_samples_waits_and_equals_offline():
     assert not any(s.rejected for s in statuses)
     assert o.status.n_fused_bearing == int(np.sum(d.t_vis <= d.t[-1]))  # none lost
     assert o.status.n_vision_waited > 0.5 * len(d.t_vis)
-    h = run_offline(ObserverParams.coupled_default(), d.t, d.omega_B, d.a_B, d.omega_T, d.a_T, d.t_vis, d.bearing,
-                    d.normal)
+    h = run_offline(
+        ObserverParams.coupled_default(), d.t, d.omega_B, d.a_B, d.omega_T, d.a_T, d.t_vis, d.bearing, d.normal
+    )
     assert np.abs(o.xi - h.xi[-1]).max() < 1e-9 and np.abs(o.R - h.R[-1]).max() < 1e-9
 
 
 # ----------------------------------------------------------------------- item 7: a lost UAV IMU stream
+
 
 def test_lost_uav_stream_bounded_buffers_and_recovery():
     o, d = _flying(T=2.0)
@@ -229,6 +287,7 @@ def test_synchronous_add_imu_resumes_after_a_target_link_loss():
 
 # ------------------------------------------------------------- item 12: valid reflects the uncertainty
 
+
 def test_hovering_above_the_pad_is_not_valid():
     """Range is never observed (constant bearing along the line of sight): the estimate drifts and valid is False
     while P says so; observability reports the range as unobservable."""
@@ -265,12 +324,22 @@ def test_status_is_cheap_with_an_excitation_window():
 
 # ------------------------------------------------------------------------------------------- fuzz suite
 
-_num = st.one_of(st.floats(-50, 50), st.floats(allow_nan=True, allow_infinity=True), st.just(10**400),
-                 st.just("1.0"), st.integers(-3, 3))
-_vec = st.one_of(st.lists(st.floats(-20, 20), min_size=3, max_size=3), st.lists(_num, min_size=0, max_size=4),
-                 st.just("abc"), st.none())
-_op = st.tuples(st.sampled_from(["imu", "uav", "tgt", "vis", "pred", "status"]), st.floats(-0.02, 0.05),
-                _vec, _vec, st.booleans())
+_num = st.one_of(
+    st.floats(-50, 50),
+    st.floats(allow_nan=True, allow_infinity=True),
+    st.just(10**400),
+    st.just("1.0"),
+    st.integers(-3, 3),
+)
+_vec = st.one_of(
+    st.lists(st.floats(-20, 20), min_size=3, max_size=3),
+    st.lists(_num, min_size=0, max_size=4),
+    st.just("abc"),
+    st.none(),
+)
+_op = st.tuples(
+    st.sampled_from(["imu", "uav", "tgt", "vis", "pred", "status"]), st.floats(-0.02, 0.05), _vec, _vec, st.booleans()
+)
 
 
 @FUZZ
@@ -278,7 +347,7 @@ _op = st.tuples(st.sampled_from(["imu", "uav", "tgt", "vis", "pred", "status"]),
 def test_fuzz_streaming(ops, coupled, gating):
     o = (CoupledObserver if coupled else CascadeObserver)(gating=gating, max_imu_gap=0.05)
     t = 0.0
-    o.add_imu(t, [0, 0, .3], G, [.1, 0, 0], G)
+    o.add_imu(t, [0, 0, 0.3], G, [0.1, 0, 0], G)
     for kind, dt, v1, v2, good in ops:
         t_new = t + dt
         bits = _state_bits(o) if o.status.buffer_snapshots else None
@@ -306,11 +375,17 @@ def test_fuzz_streaming(ops, coupled, gating):
 
 
 @FUZZ
-@given(n=st.integers(1, 40), dts=st.lists(st.floats(1e-300, 0.02), min_size=40, max_size=40),
-       vis_every=st.integers(1, 7), noise=st.floats(0, 2), seed=st.integers(0, 2**31), coupled=st.booleans())
+@given(
+    n=st.integers(1, 40),
+    dts=st.lists(st.floats(1e-300, 0.02), min_size=40, max_size=40),
+    vis_every=st.integers(1, 7),
+    noise=st.floats(0, 2),
+    seed=st.integers(0, 2**31),
+    coupled=st.booleans(),
+)
 def test_fuzz_run_offline(n, dts, vis_every, noise, seed, coupled):
     rng = np.random.default_rng(seed)
-    t = np.concatenate([[0.0], np.cumsum(dts[:n - 1])]) if n > 1 else np.zeros(1)
+    t = np.concatenate([[0.0], np.cumsum(dts[: n - 1])]) if n > 1 else np.zeros(1)
     imu = [rng.normal(scale=s, size=(n, 3)) + off for s, off in ((1, 0), (3, G), (1, 0), (3, G))]
     tv = t[::vis_every]
     y = rng.normal(size=(len(tv), 3))

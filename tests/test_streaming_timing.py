@@ -1,4 +1,4 @@
-"""Issue 4 (real-world timing): asynchronous IMU streams, delayed vision and target IMU, dropouts, health.
+"""Real-world timing: asynchronous IMU streams, delayed vision and target IMU, dropouts, health.
 
 Figures printed by these tests (run with ``-s``) are collected in docs/notes-issue4-5-measurements.md.
 Simulations are short (<= 30 s, one 120 s memory run) so the file runs in well under a minute on one core.
@@ -44,9 +44,20 @@ def _errors(t_est, R_est, xi_est, d):
 def _replay(d, delayed=True, **obs_kw):
     obs = CascadeObserver(R_ERR @ d.R[0], d.xi[0] + XI_ERR, d.v[0], **obs_kw)
     t_T = d.t if d.t_T is None else d.t_T
-    r = replay(obs, d.t, d.omega_B, d.a_B, t_T, d.omega_T, d.a_T, d.t_vis, d.bearing, d.normal,
-               t_tgt_arrival=d.t_T_arrival if delayed else None,
-               t_vis_arrival=d.t_vis_arrival if delayed else None)
+    r = replay(
+        obs,
+        d.t,
+        d.omega_B,
+        d.a_B,
+        t_T,
+        d.omega_T,
+        d.a_T,
+        d.t_vis,
+        d.bearing,
+        d.normal,
+        t_tgt_arrival=d.t_T_arrival if delayed else None,
+        t_vis_arrival=d.t_vis_arrival if delayed else None,
+    )
     return obs, r
 
 
@@ -55,8 +66,14 @@ def _replay(d, delayed=True, **obs_kw):
 
 def test_async_imus_with_link_delay_converge_like_sync():
     sync = _scenario(duration=20.0).simulate(0)
-    asyn = _scenario(duration=20.0, imu_rate=400.0, target_imu_rate=100.0, imu_jitter=5e-4,
-                     target_link_delay=0.05, vision_latency=(0.03, 0.15)).simulate(0)
+    asyn = _scenario(
+        duration=20.0,
+        imu_rate=400.0,
+        target_imu_rate=100.0,
+        imu_jitter=5e-4,
+        target_link_delay=0.05,
+        vision_latency=(0.03, 0.15),
+    ).simulate(0)
     assert asyn.t_T is not None and len(asyn.t_T) < len(asyn.t) / 3  # own clock, 100 Hz vs 400 Hz
     out = {}
     for name, d in (("sync", sync), ("async", asyn)):
@@ -67,9 +84,11 @@ def test_async_imus_with_link_delay_converge_like_sync():
         st = obs.status
         assert st.rejected["stale"] == 0 and st.rejected["future"] == 0
         assert all(s is FusionStatus.FUSED or s is FusionStatus.QUEUED for s in r.vision_status)
-    print(f"\n[issue4 async] final (mean last 1 s of 20 s) sync: att {out['sync'][0]:.2e} deg, "
-          f"pos {out['sync'][1]:.2e} m; async 400/100 Hz, jitter 0.5 ms, link 50 ms, vision 30-150 ms: "
-          f"att {out['async'][0]:.2e} deg, pos {out['async'][1]:.2e} m")
+    print(
+        f"\n[streaming async] final (mean last 1 s of 20 s) sync: att {out['sync'][0]:.2e} deg, "
+        f"pos {out['sync'][1]:.2e} m; async 400/100 Hz, jitter 0.5 ms, link 50 ms, vision 30-150 ms: "
+        f"att {out['async'][0]:.2e} deg, pos {out['async'][1]:.2e} m"
+    )
     # measured (noise free, 23 deg / 1.6 m initial error, still converging at 20 s): sync 0.169 deg 0.069 m,
     # async 0.170 deg 0.070 m.  Bounds: ~1.8x the measurement; async within 1.5x of sync (or a small floor).
     for name in out:
@@ -83,19 +102,31 @@ def test_async_imus_with_link_delay_converge_like_sync():
 
 @pytest.mark.parametrize("latency", [(0.1, 0.1), (0.0, 0.3)], ids=["vision+0.1s", "vision+U(0,0.3)s"])
 def test_delayed_vision_and_target_equal_in_order_async(latency):
-    d = _scenario(duration=6.0, imu_rate=400.0, target_imu_rate=100.0, imu_jitter=5e-4,
-                  target_link_delay=0.05, vision_latency=latency,
-                  bearing_noise=0.003, normal_noise=0.003,
-                  uav_imu=preset("consumer"), target_imu=preset("consumer")).simulate(3)
+    d = _scenario(
+        duration=6.0,
+        imu_rate=400.0,
+        target_imu_rate=100.0,
+        imu_jitter=5e-4,
+        target_link_delay=0.05,
+        vision_latency=latency,
+        bearing_noise=0.003,
+        normal_noise=0.003,
+        uav_imu=preset("consumer"),
+        target_imu=preset("consumer"),
+    ).simulate(3)
     obs1, late = _replay(d, delayed=True)
     obs2, inorder = _replay(d, delayed=False)
     fused_span = d.t[d.t <= min(d.t[-1], d.t_T[-1])]  # the horizon ends where both IMU streams are known
     assert np.array_equal(late.t, inorder.t) and np.array_equal(late.t, fused_span)
     n_late = sum(s is FusionStatus.FUSED for s in late.vision_status)
     assert n_late > 0.5 * len(d.t_vis)  # really late: fused by replay at their capture time
-    dmax = max(np.abs(late.R - inorder.R).max(), np.abs(late.xi - inorder.xi).max(),
-               np.abs(late.v - inorder.v).max(), np.abs(late.P_diag - inorder.P_diag).max())
-    print(f"\n[issue4 delayed==in-order async, latency {latency}] max abs difference {dmax:.1e}")
+    dmax = max(
+        np.abs(late.R - inorder.R).max(),
+        np.abs(late.xi - inorder.xi).max(),
+        np.abs(late.v - inorder.v).max(),
+        np.abs(late.P_diag - inorder.P_diag).max(),
+    )
+    print(f"\n[streaming delayed==in-order async, latency {latency}] max abs difference {dmax:.1e}")
     assert dmax <= 1e-9
     n_in_span = int(np.sum(d.t_vis <= fused_span[-1]))  # later frames wait for IMU samples that never come
     assert obs1.status.n_fused_bearing == obs2.status.n_fused_bearing == n_in_span
@@ -108,8 +139,14 @@ T_LOSS, T_END = 15.0, 31.0
 
 
 def test_vision_dropout_5s_recovery():
-    d = _scenario(duration=T_END, dropouts=((T_LOSS, T_LOSS + 5.0),), bearing_noise=0.005, normal_noise=0.005,
-                  uav_imu=preset("consumer"), target_imu=preset("consumer")).simulate(1)
+    d = _scenario(
+        duration=T_END,
+        dropouts=((T_LOSS, T_LOSS + 5.0),),
+        bearing_noise=0.005,
+        normal_noise=0.005,
+        uav_imu=preset("consumer"),
+        target_imu=preset("consumer"),
+    ).simulate(1)
     obs = CascadeObserver(exp_so3(np.array([0.02, -0.02, 0.03])) @ d.R[0], d.xi[0] + 0.2 * XI_ERR, d.v[0])
     vis_at = {float(t): j for j, t in enumerate(d.t_vis)}
     n = len(d.t)
@@ -134,7 +171,7 @@ def test_vision_dropout_5s_recovery():
     # covariance grows during the loss
     i10, i15 = np.searchsorted(t, [L, L + 4.995])
     assert trP[i15] > 2.0 * trP[i10]
-    assert np.all(np.diff(trP[i10 + 1:i15]) >= 0)
+    assert np.all(np.diff(trP[i10 + 1 : i15]) >= 0)
     # valid turns False after valid_timeout (2 s) without a bearing, and True again on recovery
     assert valid[win(L - 5.0, L)].all()
     assert valid[win(L, L + 1.95)].all()
@@ -143,9 +180,11 @@ def test_vision_dropout_5s_recovery():
     pre = att[win(L - 1.0, L)].mean(), pos[win(L - 1.0, L)].mean()
     loss = att[win(L + 4.9, L + 5.0)].mean(), pos[win(L + 4.9, L + 5.0)].mean()
     post = att[win(L + 14.0, L + 15.0)].mean(), pos[win(L + 14.0, L + 15.0)].mean()
-    print(f"\n[issue4 dropout {L:g}-{L + 5:g} s] trace P {trP[i10]:.4f} -> {trP[i15]:.4f}; "
-          f"att/pos pre-loss (1 s before) {pre[0]:.3f} deg {pre[1]:.4f} m; end of loss {loss[0]:.3f} deg "
-          f"{loss[1]:.4f} m; 9-10 s after recovery {post[0]:.3f} deg {post[1]:.4f} m")
+    print(
+        f"\n[streaming dropout {L:g}-{L + 5:g} s] trace P {trP[i10]:.4f} -> {trP[i15]:.4f}; "
+        f"att/pos pre-loss (1 s before) {pre[0]:.3f} deg {pre[1]:.4f} m; end of loss {loss[0]:.3f} deg "
+        f"{loss[1]:.4f} m; 9-10 s after recovery {post[0]:.3f} deg {post[1]:.4f} m"
+    )
     assert post[0] <= max(2.0 * pre[0], 0.2)
     assert post[1] <= max(2.0 * pre[1], 0.05)
 
@@ -157,11 +196,26 @@ def test_bearing_without_normal_converges_when_attitude_known():
     d = _scenario(duration=20.0, normal_max_range=1.0).simulate(0)
     assert np.all(np.isnan(d.normal)) and not np.any(np.isnan(d.bearing))
     p = scenarios.get("paper-cascade").params()
-    h = run_offline(p, d.t, d.omega_B, d.a_B, d.omega_T, d.a_T, d.t_vis, d.bearing, d.normal,
-                    R0=d.R[0], xi0=d.xi[0] + XI_ERR, v0=d.v[0] + np.array([0.5, 0.0, -0.5]), record_every=20)
+    h = run_offline(
+        p,
+        d.t,
+        d.omega_B,
+        d.a_B,
+        d.omega_T,
+        d.a_T,
+        d.t_vis,
+        d.bearing,
+        d.normal,
+        R0=d.R[0],
+        xi0=d.xi[0] + XI_ERR,
+        v0=d.v[0] + np.array([0.5, 0.0, -0.5]),
+        record_every=20,
+    )
     att, pos = _errors(h.t, h.R, h.xi, d)
-    print(f"\n[issue4 bearing only, attitude known] pos error t=0 {pos[0]:.3f} m, 10 s {pos[h.t <= 10][-1]:.2e} m, "
-          f"20 s {pos[-1]:.2e} m; attitude {att[-1]:.1e} deg")
+    print(
+        f"\n[streaming bearing only, attitude known] pos error t=0 {pos[0]:.3f} m, 10 s {pos[h.t <= 10][-1]:.2e} m, "
+        f"20 s {pos[-1]:.2e} m; attitude {att[-1]:.1e} deg"
+    )
     assert att.max() < 1e-3  # no normal: the attitude is only propagated (measured 3.6e-4 deg discretisation drift)
     assert pos[-1] < 0.05 and pos[-1] < 0.05 * pos[0]  # measured 0.024 m at 20 s from 1.5 m
 
@@ -206,10 +260,12 @@ def test_stale_future_out_of_buffer_rejected_state_untouched():
     y, eta = d.bearing[0], d.normal[0]
     h = obs.status.t_horizon
     assert h == pytest.approx(2.0)
-    cases = [(h - 0.51, FusionStatus.REJECTED_STALE, "stale"),
-             (h - 5.0, FusionStatus.REJECTED_STALE, "stale"),
-             (h + obs.max_vision_wait + 0.01, FusionStatus.REJECTED_FUTURE, "future"),
-             (h + 100.0, FusionStatus.REJECTED_FUTURE, "future")]
+    cases = [
+        (h - 0.51, FusionStatus.REJECTED_STALE, "stale"),
+        (h - 5.0, FusionStatus.REJECTED_STALE, "stale"),
+        (h + obs.max_vision_wait + 0.01, FusionStatus.REJECTED_FUTURE, "future"),
+        (h + 100.0, FusionStatus.REJECTED_FUTURE, "future"),
+    ]
     expected = dict(obs.status.rejected)
     for t, want, key in cases:
         before = _frozen(obs)
@@ -253,10 +309,12 @@ def test_memory_bounded_over_long_run():
         if float(t) in (30.0, 120.0):
             snaps[float(t)] = obs.status
     a, b = snaps[30.0], snaps[120.0]
-    print(f"\n[issue4 memory] at 30 s: snapshots {a.buffer_snapshots}, uav {a.buffer_imu_uav}, "
-          f"target {a.buffer_imu_target}, vision {a.buffer_vision}, span {a.buffer_span:.3f} s; at 120 s: "
-          f"{b.buffer_snapshots}, {b.buffer_imu_uav}, {b.buffer_imu_target}, {b.buffer_vision}, "
-          f"span {b.buffer_span:.3f}; max over run {maxima.tolist()}")
+    print(
+        f"\n[streaming memory] at 30 s: snapshots {a.buffer_snapshots}, uav {a.buffer_imu_uav}, "
+        f"target {a.buffer_imu_target}, vision {a.buffer_vision}, span {a.buffer_span:.3f} s; at 120 s: "
+        f"{b.buffer_snapshots}, {b.buffer_imu_uav}, {b.buffer_imu_target}, {b.buffer_vision}, "
+        f"span {b.buffer_span:.3f}; max over run {maxima.tolist()}"
+    )
     lim_imu = int(0.5 * 200) + 3  # max_delay * rate + a sample kept for interpolation + margin
     lim_vis = int(0.5 * 50) + 3
     for st in (a, b):
@@ -264,8 +322,11 @@ def test_memory_bounded_over_long_run():
         assert st.buffer_imu_target <= lim_imu and st.buffer_vision <= lim_vis
         assert st.buffer_span <= 0.5 + 1e-9
     assert maxima[0] <= lim_imu and maxima[1] <= lim_imu and maxima[2] <= lim_vis
-    assert (a.buffer_snapshots, a.buffer_imu_uav, a.buffer_vision) == \
-        (b.buffer_snapshots, b.buffer_imu_uav, b.buffer_vision)
+    assert (a.buffer_snapshots, a.buffer_imu_uav, a.buffer_vision) == (
+        b.buffer_snapshots,
+        b.buffer_imu_uav,
+        b.buffer_vision,
+    )
 
 
 # ----------------------------------------------------------------------------------- target link lost
@@ -294,7 +355,7 @@ def _link_loss_run(gap=(5.0, 7.0), T=12.0, resume=True):
 
 def test_target_link_lost_horizon_follows_uav_memory_bounded():
     d, obs, log = _link_loss_run(resume=False, T=8.0)
-    for t, st, e, s, i in log:
+    for t, st, e, _s, _i in log:
         if 5.6 <= t <= 8.0:
             assert st.target_imu_held
             assert st.t_horizon == pytest.approx(t - 0.5)
@@ -309,10 +370,12 @@ def test_target_link_lost_horizon_follows_uav_memory_bounded():
     assert obs.add_imu_target(d.t[k], d.omega_T[k], d.a_T[k]) is FusionStatus.REJECTED_STALE
     _assert_untouched(obs, before)
     t, st, e, s, i = log[-1]
-    att, pos = _errors(d.t[i:i + 1], s.R[None], s.xi[None], d)
-    print(f"\n[issue4 target link lost 5 s -> 8 s, held target IMU] horizon {st.t_horizon:.2f} s, "
-          f"buffers snap/uav/tgt {st.buffer_snapshots}/{st.buffer_imu_uav}/{st.buffer_imu_target}; "
-          f"error at horizon {att[0]:.2f} deg, {pos[0]:.3f} m")
+    att, pos = _errors(d.t[i : i + 1], s.R[None], s.xi[None], d)
+    print(
+        f"\n[streaming target link lost 5 s -> 8 s, held target IMU] horizon {st.t_horizon:.2f} s, "
+        f"buffers snap/uav/tgt {st.buffer_snapshots}/{st.buffer_imu_uav}/{st.buffer_imu_target}; "
+        f"error at horizon {att[0]:.2f} deg, {pos[0]:.3f} m"
+    )
 
 
 def test_target_link_resumes_after_loss_and_recovers():
@@ -321,12 +384,14 @@ def test_target_link_resumes_after_loss_and_recovers():
     d, obs, log = _link_loss_run(resume=True, T=17.0)
     t, st, e, s, i = log[-1]
     assert not st.target_imu_held
-    att, pos = _errors(d.t[i:i + 1], s.R[None], s.xi[None], d)
+    att, pos = _errors(d.t[i : i + 1], s.R[None], s.xi[None], d)
     pre = [x for x in log if x[0] <= 5.0][-1]
-    att0, pos0 = _errors(d.t[pre[4]:pre[4] + 1], pre[3].R[None], pre[3].xi[None], d)
-    print(f"\n[issue4 target link lost 5-7 s, resumed] before loss {att0[0]:.3f} deg {pos0[0]:.3f} m; "
-          f"10 s after resumption {att[0]:.3f} deg {pos[0]:.3f} m")
-    # measured 0.033 deg / 0.11 m (from ~30 deg / ~20 m at resumption); the issue's dropout criterion (2x the
+    att0, pos0 = _errors(d.t[pre[4] : pre[4] + 1], pre[3].R[None], pre[3].xi[None], d)
+    print(
+        f"\n[streaming target link lost 5-7 s, resumed] before loss {att0[0]:.3f} deg {pos0[0]:.3f} m; "
+        f"10 s after resumption {att[0]:.3f} deg {pos[0]:.3f} m"
+    )
+    # measured 0.033 deg / 0.11 m (from ~30 deg / ~20 m at resumption); the dropout criterion (2x the
     # pre-loss 0.041 m) is not met 10 s after a 2 s loss of the target IMU itself (held_accel_density 0.5-4 gives
     # 0.09-0.12 m): the bound below is the measured value with margin, the shortfall is reported
     assert att[0] < 0.2 and pos[0] < 0.2

@@ -1,4 +1,4 @@
-"""``relnav.tuned_gains`` (issue 11 item 4): the tilt gain is the steady-state Kalman-Bucy gain (a Riccati residual
+"""``relnav.tuned_gains``: the tilt gain is the steady-state Kalman-Bucy gain (a Riccati residual
 as the oracle), the overrides build valid parameters, bad input is a typed error, and the unknown-yaw prior."""
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ def test_coupled_tilt_gain_is_the_kalman_bucy_gain(gyro, normal):
     the steady Riccati equation q - P^2 / r = 0 gives P = sqrt(q r) and the gain P / r, which the attitude filter
     realises as 2 k_R (its tilt error decays at 2 k_R)."""
     g = tuned_gains("coupled", **{**NOISE, "gyro_noise": gyro, "normal_noise": normal})
-    q, r = 2.0 * gyro ** 2, normal ** 2 / NOISE["vision_rate"]
+    q, r = 2.0 * gyro**2, normal**2 / NOISE["vision_rate"]
     K = 2.0 * g["k_R"]
     P = K * r
     assert abs(q - P * P / r) <= 1e-12 * q  # the Riccati residual
@@ -69,15 +69,25 @@ def test_cascade_output_follows_bias_estimation():
 
 def test_initial_yaw_unknown_sets_the_uniform_yaw_prior():
     g = tuned_gains("coupled", **NOISE, initial_yaw_unknown=True)
-    assert g["p0_theta"] == pytest.approx(math.pi ** 2 / 3) == P0_THETA  # variance of U(-pi, pi)
+    assert g["p0_theta"] == pytest.approx(math.pi**2 / 3) == P0_THETA  # variance of U(-pi, pi)
     assert ObserverParams.coupled_default(**g).P0[6, 6] == pytest.approx(P0_THETA)
     assert "p0_theta" not in tuned_gains("cascade", **NOISE, initial_yaw_unknown=True)  # no yaw state
 
 
-@pytest.mark.parametrize("bad", [
-    dict(observer="ekf"), dict(gyro_noise=0.0), dict(accel_noise=-1.0), dict(bearing_noise=float("nan")),
-    dict(normal_noise="0.01"), dict(vision_rate=float("inf")), dict(initial_yaw_unknown=1),
-    dict(kalman_attitude="yes"), dict(estimate_bias=1)])
+@pytest.mark.parametrize(
+    "bad",
+    [
+        dict(observer="ekf"),
+        dict(gyro_noise=0.0),
+        dict(accel_noise=-1.0),
+        dict(bearing_noise=float("nan")),
+        dict(normal_noise="0.01"),
+        dict(vision_rate=float("inf")),
+        dict(initial_yaw_unknown=1),
+        dict(kalman_attitude="yes"),
+        dict(estimate_bias=1),
+    ],
+)
 def test_bad_input_is_a_typed_error(bad):
     kw = {**NOISE, **bad}
     observer = kw.pop("observer", "coupled")
@@ -96,8 +106,7 @@ def test_yaw_noise_is_covariance_matching():
     assert core.yaw_noise(s, p) == pytest.approx(1.01e-4)
     for lp, want in ((2.0, 1e-6), (1.0, 1e-6), (4.0, 1e-6 + 0.5e-4), (20.0, 1e-6 + 0.9e-4)):
         assert core.yaw_noise(s.replace(nis_lp=np.float64(lp)), p) == pytest.approx(want)
-    pb = ObserverParams.coupled_default(s_theta=1e-6, s_theta_adapt=1e-4, estimate_bias=True,
-                                        yaw_rate_bias_state=False)
+    pb = ObserverParams.coupled_default(s_theta=1e-6, s_theta_adapt=1e-4, estimate_bias=True, yaw_rate_bias_state=False)
     assert core.yaw_noise(s.replace(nis_lp=np.float64(2.0)), pb) == pytest.approx(1.01e-4)
     # with the state the drift is modelled: the covariance-matching rule again
     pr = ObserverParams.coupled_default(s_theta=1e-6, s_theta_adapt=1e-4, estimate_bias=True)
@@ -112,18 +121,37 @@ def test_tuned_coupled_innovations_are_consistent(seed):
     random walk is the gyros' (accuracy benchmark: position NEES 2.60 in its band, 2.51 with the fixed floor)."""
     import dataclasses
 
-    from relnav.bench._common import ACCEL_DENSITY, GYRO_DENSITY, VISION_NOISE, realistic_sensors
+    from relnav.bench.common import ACCEL_DENSITY, GYRO_DENSITY, VISION_NOISE, realistic_sensors
     from relnav.observers import core
     from relnav.observers.offline import run_offline
     from relnav.sim import scenarios
 
     base = scenarios.get("paper-coupled")
     sc = dataclasses.replace(base, duration=20.0, sensors=realistic_sensors(base.sensors))
-    g = tuned_gains("coupled", gyro_noise=GYRO_DENSITY, accel_noise=ACCEL_DENSITY, bearing_noise=VISION_NOISE,
-                    normal_noise=VISION_NOISE, vision_rate=sc.sensors.vision_rate)
+    g = tuned_gains(
+        "coupled",
+        gyro_noise=GYRO_DENSITY,
+        accel_noise=ACCEL_DENSITY,
+        bearing_noise=VISION_NOISE,
+        normal_noise=VISION_NOISE,
+        vision_rate=sc.sensors.vision_rate,
+    )
     p = ObserverParams.coupled_default(p_BC=sc.sensors.p_BC, **g)
     d = sc.simulate(seed)
-    h = run_offline(p, d.t, d.omega_B, d.a_B, d.omega_T, d.a_T, d.t_vis, d.bearing, d.normal, R0=d.R[0],
-                    xi0=d.xi[0], v0=d.v[0], record_every=2000)
+    h = run_offline(
+        p,
+        d.t,
+        d.omega_B,
+        d.a_B,
+        d.omega_T,
+        d.a_T,
+        d.t_vis,
+        d.bearing,
+        d.normal,
+        R0=d.R[0],
+        xi0=d.xi[0],
+        v0=d.v[0],
+        record_every=2000,
+    )
     assert 1.0 < float(h.final.nis_lp) < 3.5
     assert float(core.yaw_noise(h.final, p)) < g["s_theta"] + 0.5 * g["s_theta_adapt"]

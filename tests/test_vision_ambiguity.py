@@ -1,5 +1,4 @@
-"""Planar two-fold ambiguity decided by the branch posterior: reprojection likelihood x prior density
-(issue 14 item 1)."""
+"""Planar two-fold ambiguity decided by the branch posterior: reprojection likelihood x prior density."""
 
 from __future__ import annotations
 
@@ -8,10 +7,10 @@ import pytest
 
 pytest.importorskip("cv2")
 
-import relnav.vision as V  # noqa: E402
-from relnav.vision._util import angle_between  # noqa: E402
+import relnav.vision as V
+from relnav.vision._util import angle_between
 
-from test_vision_roundtrip import pose, rot  # noqa: E402
+from helpers import pose, rot
 
 
 def perturb(n, rng, max_deg):
@@ -32,7 +31,7 @@ def noisy_measure(cam, pad, R, xi, rng, sigma, prior=None, config=None, **kw):
 
 
 def test_noise_free_far_grid_with_a_misleading_prior():
-    """The issue's case: noise-free 16 corners far away, the branches ~10 deg apart, a prior 7 deg off
+    """The case that motivated the posterior: noise-free 16 corners far away, the branches ~10 deg apart, a prior 7 deg off
     the truth and nearer the wrong branch. The threshold test said "ambiguous" and the prior then
     picked the wrong branch; the posterior combines both and keeps the true one."""
     cam = V.Camera.default()

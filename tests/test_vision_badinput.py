@@ -1,4 +1,4 @@
-"""Bad data give a clear result (reason in quality); bad arguments raise InputError (issue 7)."""
+"""Bad data give a clear result (reason in quality); bad arguments raise InputError."""
 
 from __future__ import annotations
 
@@ -7,9 +7,9 @@ import pytest
 
 pytest.importorskip("cv2")
 
-import relnav.vision as V  # noqa: E402
-from relnav.errors import InputError  # noqa: E402
-from relnav.vision._util import angle_between  # noqa: E402
+import relnav.vision as V
+from relnav.errors import InputError
+from relnav.vision._util import angle_between
 
 CAM = V.Camera.default()
 PAD = V.Pad.aruco_grid(2, 2, 0.25, 0.05)
@@ -94,8 +94,7 @@ def test_mismatched_ids():
     mirrored = ids.reshape(4, 4)[:, [1, 0, 3, 2]].ravel()
     m = V.measure(CAM, PAD, uv, mirrored)
     assert m.normal is None and m.bearing is not None
-    assert m.quality.normal_dropped in ("no_branch_with_pad_in_front_and_facing_camera",
-                                        "large_reprojection_error")
+    assert m.quality.normal_dropped in ("no_branch_with_pad_in_front_and_facing_camera", "large_reprojection_error")
 
 
 def test_gross_outlier_drops_normal():
@@ -111,7 +110,8 @@ def test_gross_outlier_drops_normal():
 
 @pytest.mark.parametrize("pixel_far", [1e12, 1e300, -5e4])
 def test_pixels_far_outside_the_image_are_bad_input(pixel_far):
-    """Issue 12 item 11: a pixel at 1e300 gave a zero bearing, at 1e12 one 90 deg off, unflagged."""
+    """A finite pixel far outside the image is an InputError, not data: unchecked, a pixel at 1e300 gave a zero
+    bearing and one at 1e12 a bearing 90 deg off, both unflagged."""
     uv, ids = view()
     uv[3, 0] = pixel_far
     with pytest.raises(InputError, match="row 3.*far outside"):

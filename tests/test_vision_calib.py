@@ -1,4 +1,4 @@
-"""Calibration files -> Camera (issue 14 item 4): ROS camera_info, OpenCV FileStorage, Kalibr camchain;
+"""Calibration files -> Camera: ROS camera_info, OpenCV FileStorage, Kalibr camchain;
 pinhole-radtan and equidistant fisheye."""
 
 from __future__ import annotations
@@ -11,8 +11,8 @@ import pytest
 pytest.importorskip("cv2")
 pytest.importorskip("yaml")
 
-import relnav.vision as V  # noqa: E402
-from relnav.errors import ConfigError  # noqa: E402
+import relnav.vision as V
+from relnav.errors import ConfigError
 
 DATA = Path(__file__).parent / "data" / "calib"
 
@@ -35,16 +35,22 @@ def test_opencv_filestorage(name):
     assert np.allclose(c.K, [[612.3, 0, 321.9], [0, 611.8, 238.4], [0, 0, 1]])
     assert np.allclose(c.distortion, [0.112, -0.251, 0.0011, -0.0007, 0.095])
     f = V.Camera.from_file(DATA / "opencv_fisheye.yaml")
-    assert f.model == "fisheye" and f.size == (1280, 800) and np.allclose(f.distortion, [0.021, -0.008, 0.0012, -0.0003])
+    assert (
+        f.model == "fisheye" and f.size == (1280, 800) and np.allclose(f.distortion, [0.021, -0.008, 0.0012, -0.0003])
+    )
 
 
 def test_kalibr_camchain_with_mounting():
     c0 = V.Camera.from_file(DATA / "kalibr_camchain.yaml")
     assert c0.model == "pinhole" and c0.size == (752, 480)
     assert np.allclose(c0.K, [[458.654, 0, 367.215], [0, 457.296, 248.375], [0, 0, 1]])
-    T = np.array([[0.0148655429818, -0.999880929698, 0.00414029679422, -0.0216401454975],
-                  [0.999557249008, 0.0149672133247, 0.025715529948, -0.064676986768],
-                  [-0.0257744366974, 0.00375618835797, 0.999660727178, 0.00981073058949]])
+    T = np.array(
+        [
+            [0.0148655429818, -0.999880929698, 0.00414029679422, -0.0216401454975],
+            [0.999557249008, 0.0149672133247, 0.025715529948, -0.064676986768],
+            [-0.0257744366974, 0.00375618835797, 0.999660727178, 0.00981073058949],
+        ]
+    )
     # T_cam_imu maps IMU (body) points to the camera: p_C = R p_B + t, so the camera centre in B is -R^T t
     assert np.allclose(c0.R_BC, T[:, :3].T, atol=1e-8)
     assert np.allclose(c0.p_BC, -T[:, :3].T @ T[:, 3], atol=1e-8)
@@ -93,14 +99,20 @@ def test_bad_calibration_files(tmp_path):
         "list.yaml": "- 1\n- 2\n",
         "unknown.yaml": "foo: 1\n",
         "short_k.yaml": "image_width: 640\nimage_height: 480\ncamera_matrix: {rows: 3, cols: 3, data: [1, 2, 3]}\n",
-        "bad_model.yaml": ("image_width: 640\nimage_height: 480\ndistortion_model: weird\n"
-                           "camera_matrix: {data: [500, 0, 320, 0, 500, 240, 0, 0, 1]}\n"),
+        "bad_model.yaml": (
+            "image_width: 640\nimage_height: 480\ndistortion_model: weird\n"
+            "camera_matrix: {data: [500, 0, 320, 0, 500, 240, 0, 0, 1]}\n"
+        ),
         "omni.yaml": "cam0: {camera_model: omni, intrinsics: [1, 500, 500, 320, 240], resolution: [640, 480]}\n",
-        "bad_T.yaml": ("cam0: {camera_model: pinhole, intrinsics: [500, 500, 320, 240], resolution: [640, 480],\n"
-                       "  distortion_model: radtan, distortion_coeffs: [0, 0, 0, 0],\n"
-                       "  T_cam_imu: [[2, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]}\n"),
-        "fish5.yaml": ("cam0: {camera_model: pinhole, intrinsics: [500, 500, 320, 240], resolution: [640, 480],\n"
-                       "  distortion_model: equidistant, distortion_coeffs: [0, 0, 0, 0, 0]}\n"),
+        "bad_T.yaml": (
+            "cam0: {camera_model: pinhole, intrinsics: [500, 500, 320, 240], resolution: [640, 480],\n"
+            "  distortion_model: radtan, distortion_coeffs: [0, 0, 0, 0],\n"
+            "  T_cam_imu: [[2, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]}\n"
+        ),
+        "fish5.yaml": (
+            "cam0: {camera_model: pinhole, intrinsics: [500, 500, 320, 240], resolution: [640, 480],\n"
+            "  distortion_model: equidistant, distortion_coeffs: [0, 0, 0, 0, 0]}\n"
+        ),
         "binary.yaml": b"\xff\xfe\x00bad",
     }
     for name, text in cases.items():
@@ -117,14 +129,24 @@ def test_bad_calibration_files(tmp_path):
         V.Camera.from_file(12)  # type: ignore[arg-type]
 
 
-@pytest.mark.parametrize("text, match", [
-    ('<?xml version="1.0"?>\n<opencv_storage>\n<camera_matrix type_id="opencv-matrix"><rows>3</rows><cols>3</cols>'
-     '<dt>d</dt><data>550 0 320 0 550 240 0 0</data></camera_matrix>\n', "malformed"),
-    ('<?xml version="1.0"?>\n<opencv_storage>\n<camera_matrix type_id="opencv-matrix"><rows>3</rows><cols>3</cols>'
-     '<dt>d</dt><data>550 0 320 0 550 240 0 0 1</data></camera_matrix><image_width>640</image_width>'
-     '<image_height>480</image_height><distortion_coefficients type_id="opencv-matrix"><rows>1</rows><cols>5</cols>'
-     '<dt>d</dt><data>0 0 0 0 nan</data></distortion_coefficients></opencv_storage>\n', "cannot read a value")],
-    ids=["truncated-matrix", "nan-in-matrix"])
+@pytest.mark.parametrize(
+    "text, match",
+    [
+        (
+            '<?xml version="1.0"?>\n<opencv_storage>\n<camera_matrix type_id="opencv-matrix"><rows>3</rows><cols>3</cols>'
+            "<dt>d</dt><data>550 0 320 0 550 240 0 0</data></camera_matrix>\n",
+            "malformed",
+        ),
+        (
+            '<?xml version="1.0"?>\n<opencv_storage>\n<camera_matrix type_id="opencv-matrix"><rows>3</rows><cols>3</cols>'
+            "<dt>d</dt><data>550 0 320 0 550 240 0 0 1</data></camera_matrix><image_width>640</image_width>"
+            '<image_height>480</image_height><distortion_coefficients type_id="opencv-matrix"><rows>1</rows><cols>5</cols>'
+            "<dt>d</dt><data>0 0 0 0 nan</data></distortion_coefficients></opencv_storage>\n",
+            "cannot read a value",
+        ),
+    ],
+    ids=["truncated-matrix", "nan-in-matrix"],
+)
 def test_malformed_opencv_xml_is_a_config_error(tmp_path, text, match):
     """OpenCV's reader raises cv2.error or a bare SystemError on these; both become one readable ConfigError."""
     p = tmp_path / "cam.xml"
@@ -135,9 +157,11 @@ def test_malformed_opencv_xml_is_a_config_error(tmp_path, text, match):
 
 def test_booleans_are_not_numbers_in_calibration_files(tmp_path):
     p = tmp_path / "cam.yaml"
-    p.write_text("image_width: true\nimage_height: 480\ncamera_name: cam\n"
-                 "camera_matrix: {rows: 3, cols: 3, data: [550, 0, 320, 0, 550, 240, 0, 0, 1]}\n"
-                 "distortion_model: plumb_bob\ndistortion_coefficients: {rows: 1, cols: 5, data: [0, 0, 0, 0, 0]}\n")
+    p.write_text(
+        "image_width: true\nimage_height: 480\ncamera_name: cam\n"
+        "camera_matrix: {rows: 3, cols: 3, data: [550, 0, 320, 0, 550, 240, 0, 0, 1]}\n"
+        "distortion_model: plumb_bob\ndistortion_coefficients: {rows: 1, cols: 5, data: [0, 0, 0, 0, 0]}\n"
+    )
     with pytest.raises(ConfigError, match="true/false"):
         V.Camera.from_file(p)
 
@@ -148,9 +172,13 @@ def test_vins_mono_camera_file_with_its_mounting():
     assert c.model == "pinhole" and c.size == (752, 480)
     assert np.allclose(c.K, [[461.6, 0, 363.0], [0, 460.3, 248.1], [0, 0, 1]])
     assert np.allclose(c.distortion, [-2.917e-01, 8.228e-02, 5.333e-05, -1.578e-04])
-    R_ic = np.array([[0.0148655429818, -0.999880929698, 0.00414029679422],
-                     [0.999557249008, 0.0149672133247, 0.025715529948],
-                     [-0.0257744366974, 0.00375618835797, 0.999660727178]])
+    R_ic = np.array(
+        [
+            [0.0148655429818, -0.999880929698, 0.00414029679422],
+            [0.999557249008, 0.0149672133247, 0.025715529948],
+            [-0.0257744366974, 0.00375618835797, 0.999660727178],
+        ]
+    )
     assert np.allclose(c.R_BC, R_ic, atol=1e-8)  # "rotation from camera frame to imu frame": v_B = R v_C
     assert np.allclose(c.p_BC, [-0.0216401454975, -0.064676986768, 0.00981073058949])
 
@@ -183,30 +211,43 @@ def test_vins_fusion_config_follows_its_camera_file():
 def test_opencv_interactive_calibration_and_undistorted_models(tmp_path):
     """OpenCV's interactive-calibration output (cameraMatrix, dist_coeffs, cameraResolution); Kalibr's 'none'."""
     p = tmp_path / "interactive.xml"
-    p.write_text('<?xml version="1.0"?>\n<opencv_storage>\n<cameraResolution>\n  800 600</cameraResolution>\n'
-                 '<cameraMatrix type_id="opencv-matrix"><rows>3</rows><cols>3</cols><dt>d</dt>'
-                 '<data>600. 0. 399.5 0. 601. 299.5 0. 0. 1.</data></cameraMatrix>\n'
-                 '<dist_coeffs type_id="opencv-matrix"><rows>1</rows><cols>5</cols><dt>d</dt>'
-                 '<data>-0.1 0.01 0. 0. 0.</data></dist_coeffs>\n</opencv_storage>\n')
+    p.write_text(
+        '<?xml version="1.0"?>\n<opencv_storage>\n<cameraResolution>\n  800 600</cameraResolution>\n'
+        '<cameraMatrix type_id="opencv-matrix"><rows>3</rows><cols>3</cols><dt>d</dt>'
+        "<data>600. 0. 399.5 0. 601. 299.5 0. 0. 1.</data></cameraMatrix>\n"
+        '<dist_coeffs type_id="opencv-matrix"><rows>1</rows><cols>5</cols><dt>d</dt>'
+        "<data>-0.1 0.01 0. 0. 0.</data></dist_coeffs>\n</opencv_storage>\n"
+    )
     c = V.Camera.from_file(p)
     assert c.size == (800, 600) and c.K[1, 1] == 601.0 and np.allclose(c.distortion, [-0.1, 0.01, 0, 0, 0])
     kal = tmp_path / "camchain.yaml"
-    kal.write_text("cam0: {camera_model: pinhole, intrinsics: [458.6, 457.3, 367.2, 248.4], resolution: [752, 480],\n"
-                   "  distortion_model: none, distortion_coeffs: []}\n")
+    kal.write_text(
+        "cam0: {camera_model: pinhole, intrinsics: [458.6, 457.3, 367.2, 248.4], resolution: [752, 480],\n"
+        "  distortion_model: none, distortion_coeffs: []}\n"
+    )
     k = V.Camera.from_file(kal)
     assert k.model == "pinhole" and k.distortion is None and k.size == (752, 480)
-    kal.write_text("cam0: {camera_model: pinhole, intrinsics: [458.6, 457.3, 367.2, 248.4], resolution: [752, 480],\n"
-                   "  distortion_model: none, distortion_coeffs: [0.1, 0, 0, 0]}\n")
+    kal.write_text(
+        "cam0: {camera_model: pinhole, intrinsics: [458.6, 457.3, 367.2, 248.4], resolution: [752, 480],\n"
+        "  distortion_model: none, distortion_coeffs: [0.1, 0, 0, 0]}\n"
+    )
     with pytest.raises(ConfigError, match="declares no distortion"):
         V.Camera.from_file(kal)
 
 
-@pytest.mark.parametrize("text, match", [
-    ("%YAML:1.0\nmodel_type: MEI\nimage_width: 640\nimage_height: 480\n", "model_type 'MEI' is not supported"),
-    ("%YAML:1.0\nmodel_type: PINHOLE\nimage_width: 640\nimage_height: 480\n"
-     "projection_parameters:\n   fx: 500\n   fy: 500\n   cx: 320\n", "projection_parameters.cy"),
-    ('%YAML:1.0\ncam0_calib: "missing.yaml"\n', "not a file next to it")],
-    ids=["mei", "missing-cy", "missing-camera-file"])
+@pytest.mark.parametrize(
+    "text, match",
+    [
+        ("%YAML:1.0\nmodel_type: MEI\nimage_width: 640\nimage_height: 480\n", "model_type 'MEI' is not supported"),
+        (
+            "%YAML:1.0\nmodel_type: PINHOLE\nimage_width: 640\nimage_height: 480\n"
+            "projection_parameters:\n   fx: 500\n   fy: 500\n   cx: 320\n",
+            "projection_parameters.cy",
+        ),
+        ('%YAML:1.0\ncam0_calib: "missing.yaml"\n', "not a file next to it"),
+    ],
+    ids=["mei", "missing-cy", "missing-camera-file"],
+)
 def test_bad_camodocal_files(tmp_path, text, match):
     p = tmp_path / "cam.yaml"
     p.write_text(text)
@@ -225,7 +266,7 @@ def test_vins_mounting_variants(tmp_path):
     c = V.Camera.from_file(p)
     assert np.allclose(c.R_BC.T @ c.R_BC, np.eye(3), atol=1e-12)
     assert np.allclose(c.R_BC, V.Camera.from_file(DATA / "vins_mono_pinhole.yaml").R_BC, atol=2e-4)
-    cut = base[:base.index("#Translation from camera frame")]
+    cut = base[: base.index("#Translation from camera frame")]
     p.write_text(cut)
     with pytest.raises(ConfigError, match="go together"):
         V.Camera.from_file(p)
@@ -264,10 +305,12 @@ def test_vins_plain_lists_camera_choice_and_declared_models(tmp_path):
         with pytest.raises(ConfigError, match="no cam"):
             V.Camera.from_file(cfg, camera=cam)
     ocv = tmp_path / "none.yaml"
-    ocv.write_text("%YAML:1.0\n---\nimage_width: 640\nimage_height: 480\ndistortion_model: none\n"
-                   "camera_matrix: !!opencv-matrix\n   rows: 3\n   cols: 3\n   dt: d\n"
-                   "   data: [500., 0., 320., 0., 500., 240., 0., 0., 1.]\n"
-                   "distortion_coefficients: !!opencv-matrix\n   rows: 1\n   cols: 5\n   dt: d\n"
-                   "   data: [0.1, 0., 0., 0., 0.]\n")
+    ocv.write_text(
+        "%YAML:1.0\n---\nimage_width: 640\nimage_height: 480\ndistortion_model: none\n"
+        "camera_matrix: !!opencv-matrix\n   rows: 3\n   cols: 3\n   dt: d\n"
+        "   data: [500., 0., 320., 0., 500., 240., 0., 0., 1.]\n"
+        "distortion_coefficients: !!opencv-matrix\n   rows: 1\n   cols: 5\n   dt: d\n"
+        "   data: [0.1, 0., 0., 0., 0.]\n"
+    )
     with pytest.raises(ConfigError, match="declares no distortion"):
         V.Camera.from_file(ocv)

@@ -1,4 +1,4 @@
-"""Per-frame covariances of the bearing and the normal (issue 14 item 2): rank 2 in the tangent plane,
+"""Per-frame covariances of the bearing and the normal: rank 2 in the tangent plane,
 scaled by the corner noise, and consistent with the true direction errors (Monte Carlo NEES)."""
 
 from __future__ import annotations
@@ -9,12 +9,13 @@ import pytest
 pytest.importorskip("cv2")
 scipy_stats = pytest.importorskip("scipy.stats")
 
-import relnav.vision as V  # noqa: E402
+import relnav.vision as V
 
-from test_vision_roundtrip import pose, rot  # noqa: E402
+from helpers import pose, rot
 
-CAM = V.Camera.default(R_BC=rot([1, 0, 0], 0.2), p_BC=np.array([0.1, 0, 0.05]),
-                       distortion=np.array([-0.2, 0.05, 0.001, -0.0005, 0.0]))
+CAM = V.Camera.default(
+    R_BC=rot([1, 0, 0], 0.2), p_BC=np.array([0.1, 0, 0.05]), distortion=np.array([-0.2, 0.05, 0.001, -0.0005, 0.0])
+)
 
 
 def tangent_error(est: np.ndarray, true: np.ndarray) -> np.ndarray:
@@ -65,8 +66,13 @@ def test_normal_covariance_grows_with_range():
     for r in (1.5, 3.0, 6.0):
         R, xi = pose(CAM, r, 20.0, np.random.default_rng(3))
         uv, vis = V.project(CAM, pad, R, xi)
-        m = V.measure(CAM, pad, uv[vis] + rng.normal(0, 0.3, size=(int(vis.sum()), 2)), pad.ids[vis],
-                      config=V.MeasureConfig(pixel_sigma_dof=np.inf))
+        m = V.measure(
+            CAM,
+            pad,
+            uv[vis] + rng.normal(0, 0.3, size=(int(vis.sum()), 2)),
+            pad.ids[vis],
+            config=V.MeasureConfig(pixel_sigma_dof=np.inf),
+        )
         tr.append(np.trace(m.normal_cov))
     assert tr[0] < tr[1] < tr[2]
 

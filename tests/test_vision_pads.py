@@ -1,5 +1,4 @@
-"""Pads of several markers and sizes, the built-in landing layout and the RANSAC across markers
-(issue 14 item 3)."""
+"""Pads of several markers and sizes, the built-in landing layout and the RANSAC across markers."""
 
 from __future__ import annotations
 
@@ -8,11 +7,11 @@ import pytest
 
 pytest.importorskip("cv2")
 
-import relnav.vision as V  # noqa: E402
-from relnav.errors import InputError  # noqa: E402
-from relnav.vision._util import angle_between  # noqa: E402
+import relnav.vision as V
+from relnav.errors import InputError
+from relnav.vision._util import angle_between
 
-from test_vision_roundtrip import pose  # noqa: E402
+from helpers import pose
 
 CAM = V.Camera.default()
 DOWN = np.eye(3)  # camera along the body z axis; R = I: looking straight at the pad
@@ -30,13 +29,20 @@ def test_from_markers_geometry_and_validation():
     assert uniform.marker_size == 0.2
     nested = V.Pad.from_markers([(0, 0.6, 0.0, 0.0), (1, 0.05, -0.15, -0.15)])  # in marker 0's white cell (1, 1)
     assert nested.marker_sizes == (0.6, 0.05)
-    for bad in ([(0, 0.4, 0, 0), (1, 0.2, 0.25, 0)],  # overlapping
-                [(0, 0.6, 0.0, 0.0), (1, 0.05, 0.0, -0.15)],  # on a black cell of marker 0
-                [(0, 0.6, 0.0, 0.0), (1, 0.09, -0.15, -0.15)],  # fills the white cell: no quiet zone
-                [(0, 0.2, 0, 0), (0, 0.2, 1, 0)],  # repeated id
-                [(60, 0.2, 0, 0)],  # not in DICT_4X4_50
-                [(0, -0.2, 0, 0)], [(0, 0.2, np.nan, 0)], [], [("a", 0.2, 0, 0)], [(0.5, 0.2, 0, 0)],
-                [(True, 0.2, 0, 0)], [(0, True, 0, 0)]):  # a boolean is not an id or a size
+    for bad in (
+        [(0, 0.4, 0, 0), (1, 0.2, 0.25, 0)],  # overlapping
+        [(0, 0.6, 0.0, 0.0), (1, 0.05, 0.0, -0.15)],  # on a black cell of marker 0
+        [(0, 0.6, 0.0, 0.0), (1, 0.09, -0.15, -0.15)],  # fills the white cell: no quiet zone
+        [(0, 0.2, 0, 0), (0, 0.2, 1, 0)],  # repeated id
+        [(60, 0.2, 0, 0)],  # not in DICT_4X4_50
+        [(0, -0.2, 0, 0)],
+        [(0, 0.2, np.nan, 0)],
+        [],
+        [("a", 0.2, 0, 0)],
+        [(0.5, 0.2, 0, 0)],
+        [(True, 0.2, 0, 0)],
+        [(0, True, 0, 0)],
+    ):  # a boolean is not an id or a size
         with pytest.raises(InputError):
             V.Pad.from_markers(bad)
     for size in (0.0, -1.0, np.inf, "1"):
@@ -55,8 +61,7 @@ def test_landing_layout():
     assert np.all(np.abs(pad.points_T[:, :2]) <= 1.0)
 
 
-@pytest.mark.parametrize("height, offset", [(20.0, 0.0), (3.0, 0.5), (1.5, 0.0), (0.6, 0.0), (0.6, 0.3),
-                                            (0.35, 0.0)])
+@pytest.mark.parametrize("height, offset", [(20.0, 0.0), (3.0, 0.5), (1.5, 0.0), (0.6, 0.0), (0.6, 0.3), (0.35, 0.0)])
 def test_landing_pad_rendered_detected_measured(height, offset):
     """Rendered landing pad from 20 m down to 0.6 m: markers of both sizes are detected as appropriate
     and the bearing is accurate; every corner of every marker enters one fit."""

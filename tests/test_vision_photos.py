@@ -3,7 +3,7 @@
 Reference: ``tests/data/apriltag-photos/*.txt``, AprilTag 3 output in AprilTag's pixel convention
 (centres at i + 0.5), converted here to OpenCV's (-0.5 px); tags matched by centre (the files' id
 column is always 0). Measured with this code (OpenCV 5.1, pupil-apriltags 1.0.4; OpenCV with
-8 px per cell and a 0.25 ignored margin when reading the bits, issue 14):
+8 px per cell and a 0.25 ignored margin when reading the bits):
 
 ===============================  =========  =============  ===========
 backend                          matched    median err px  p90 err px
@@ -31,7 +31,7 @@ import pytest
 
 cv2 = pytest.importorskip("cv2")
 
-import relnav.vision as V  # noqa: E402
+import relnav.vision as V
 
 DATA = Path(__file__).parent / "data" / "apriltag-photos"
 PHOTOS = sorted(DATA.glob("*.jpg"))

@@ -10,8 +10,8 @@ from scipy.spatial.transform import Rotation
 
 cv2 = pytest.importorskip("cv2")
 
-import relnav.vision as V  # noqa: E402
-from relnav.vision._pose_nb import _cost, _normal_equations, pixel_information, refine_pose  # noqa: E402
+import relnav.vision as V
+from relnav.vision._pose_nb import _cost, _normal_equations, pixel_information, refine_pose
 
 
 def _problem(rng: np.random.Generator, n: int, range_m: float, noise: float):
@@ -45,8 +45,10 @@ def test_normal_equations_match_central_differences(seed):
     assert np.allclose(g, J.T @ r, rtol=1e-7, atol=1e-7 * np.abs(g).max())
 
 
-@pytest.mark.parametrize("n, range_m, noise, well_posed", [(4, 2.0, 5e-4, True), (24, 5.0, 5e-4, True),
-                                                          (60, 1.5, 1e-3, True), (4, 15.0, 5e-4, False)])
+@pytest.mark.parametrize(
+    "n, range_m, noise, well_posed",
+    [(4, 2.0, 5e-4, True), (24, 5.0, 5e-4, True), (60, 1.5, 1e-3, True), (4, 15.0, 5e-4, False)],
+)
 def test_refinement_reaches_a_minimum_and_opencvs_where_it_is_unique(n, range_m, noise, well_posed):
     """From OpenCV's IPPE starts the cost descends to a stationary point (the gradient 1e-4 of the start's or less).
     Where the minimum near the start is well defined it is solvePnPRefineLM's (run to 50 iterations / 1e-14): cost
@@ -55,8 +57,9 @@ def test_refinement_reaches_a_minimum_and_opencvs_where_it_is_unique(n, range_m,
     rng = np.random.default_rng(11)
     for _ in range(20):
         X, xy, _, _ = _problem(rng, n, range_m, noise)
-        k, rvecs, tvecs, _ = cv2.solvePnPGeneric(X.reshape(-1, 1, 3), xy.reshape(-1, 1, 2), np.eye(3), np.zeros(5),
-                                                 flags=cv2.SOLVEPNP_IPPE)
+        k, rvecs, tvecs, _ = cv2.solvePnPGeneric(
+            X.reshape(-1, 1, 3), xy.reshape(-1, 1, 2), np.eye(3), np.zeros(5), flags=cv2.SOLVEPNP_IPPE
+        )
         for rv, tv in zip(rvecs[:k], tvecs[:k]):
             R0, t0 = cv2.Rodrigues(rv)[0], tv.ravel()
             R, t, it = refine_pose(X, xy, R0, t0, 50, 1e-12)
@@ -68,9 +71,15 @@ def test_refinement_reaches_a_minimum_and_opencvs_where_it_is_unique(n, range_m,
             _normal_equations(X, xy, R, t, A, g)
             assert np.linalg.norm(g) <= 1e-4 * np.linalg.norm(g0) + 1e-15
             if well_posed:
-                r_cv, t_cv = cv2.solvePnPRefineLM(X.reshape(-1, 1, 3), xy.reshape(-1, 1, 2), np.eye(3), np.zeros(5),
-                                                  rv.copy(), tv.copy(),
-                                                  criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-14))
+                r_cv, t_cv = cv2.solvePnPRefineLM(
+                    X.reshape(-1, 1, 3),
+                    xy.reshape(-1, 1, 2),
+                    np.eye(3),
+                    np.zeros(5),
+                    rv.copy(),
+                    tv.copy(),
+                    criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-14),
+                )
                 assert _cost(X, xy, R, t) <= _cost(X, xy, cv2.Rodrigues(r_cv)[0], t_cv.ravel()) * (1 + 1e-9)
 
 

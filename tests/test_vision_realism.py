@@ -1,4 +1,4 @@
-"""Renderer realism (issue 14 item 5): motion blur along the image motion, rolling shutter, shot noise,
+"""Renderer realism: motion blur along the image motion, rolling shutter, shot noise,
 lighting gradient and vignetting."""
 
 from __future__ import annotations
@@ -8,8 +8,8 @@ import pytest
 
 pytest.importorskip("cv2")
 
-import relnav.vision as V  # noqa: E402
-from relnav.errors import InputError  # noqa: E402
+import relnav.vision as V
+from relnav.errors import InputError
 
 CAM = V.Camera.default()
 PAD = V.Pad.aruco_grid(1, 1, 0.4, 0.0)
@@ -66,8 +66,9 @@ def test_lighting_and_shot_noise():
     rng = np.random.default_rng(0)
     base = V.render(CAM, V.Pad(np.zeros((1, 2)), plate=(-5, -5, 5, 5)), np.eye(3), XI)  # all white
     assert base.min() == 255
-    lit = V.render(CAM, V.Pad(np.zeros((1, 2)), plate=(-5, -5, 5, 5)), np.eye(3), XI, gradient=(-0.4, 0.0),
-                   vignetting=0.3)
+    lit = V.render(
+        CAM, V.Pad(np.zeros((1, 2)), plate=(-5, -5, 5, 5)), np.eye(3), XI, gradient=(-0.4, 0.0), vignetting=0.3
+    )
     assert lit[240, 10] > lit[240, 630]  # brighter on the left (gx < 0)
     assert lit[240, 320] > lit[5, 320]  # vignetting darkens the corners
     grey = V.render(CAM, PAD, np.eye(3), XI, background=100, shot_noise=4.0, rng=rng)
@@ -75,8 +76,14 @@ def test_lighting_and_shot_noise():
     assert patch.var() == pytest.approx(400.0, rel=0.2)
     with pytest.raises(InputError):
         V.render(CAM, PAD, np.eye(3), XI, shot_noise=1.0)  # needs rng
-    for kw in (dict(exposure=-1.0), dict(line_time=np.nan), dict(vignetting=1.0), dict(gradient=(1.0,)),
-               dict(v=[1.0, 2.0]), dict(max_subframes=0)):
+    for kw in (
+        dict(exposure=-1.0),
+        dict(line_time=np.nan),
+        dict(vignetting=1.0),
+        dict(gradient=(1.0,)),
+        dict(v=[1.0, 2.0]),
+        dict(max_subframes=0),
+    ):
         with pytest.raises(InputError):
             V.render(CAM, PAD, np.eye(3), XI, **kw)
 
@@ -85,7 +92,14 @@ def test_blur_degrades_but_does_not_bias_the_bearing():
     """Through detect -> measure: the bearing under moderate blur is still that of the mid-exposure pose."""
     pad = V.Pad.landing()
     xi = np.array([0.3, 0.1, -3.0])
-    m = V.vision_from_pose(CAM, pad, np.eye(3), xi, rng=np.random.default_rng(1), image=True,
-                           render_options=dict(v=np.array([1.5, 0.0, 0.0]), exposure=0.008))
+    m = V.vision_from_pose(
+        CAM,
+        pad,
+        np.eye(3),
+        xi,
+        rng=np.random.default_rng(1),
+        image=True,
+        render_options=dict(v=np.array([1.5, 0.0, 0.0]), exposure=0.008),
+    )
     b, _ = V.true_bearing_normal(CAM, np.eye(3), xi)
     assert m.bearing is not None and np.degrees(np.arccos(np.clip(m.bearing @ b, -1, 1))) < 0.3

@@ -1,4 +1,4 @@
-"""Images in the loop: render -> detect -> measure, detector backends, conventions (issue 7)."""
+"""Images in the loop: render -> detect -> measure, detector backends, conventions."""
 
 from __future__ import annotations
 
@@ -7,11 +7,11 @@ import pytest
 
 pytest.importorskip("cv2")
 
-import relnav.vision as V  # noqa: E402
-from relnav.errors import InputError  # noqa: E402
-from relnav.vision._util import angle_between  # noqa: E402
+import relnav.vision as V
+from relnav.errors import InputError
+from relnav.vision._util import angle_between
 
-from test_vision_roundtrip import DIST, pose, rot  # noqa: E402
+from helpers import DIST, pose, rot
 
 
 def corner_errors(cam, pad, R, xi, pts, ids):

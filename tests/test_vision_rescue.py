@@ -13,10 +13,10 @@ import pytest
 
 cv2 = pytest.importorskip("cv2")
 
-import relnav.vision as V  # noqa: E402
-from relnav.errors import InputError  # noqa: E402
+import relnav.vision as V
+from relnav.errors import InputError
 
-from test_vision_roundtrip import pose  # noqa: E402
+from helpers import pose
 
 rescue_mod = importlib.import_module("relnav.vision._rescue")
 CAM = V.Camera.default()

@@ -8,10 +8,10 @@ import pytest
 
 pytest.importorskip("cv2")
 
-import relnav.vision as V  # noqa: E402
-from relnav.errors import InputError  # noqa: E402
-from relnav.vision._util import angle_between  # noqa: E402
-from relnav.vision._util import relative_pose_at  # noqa: E402
+import relnav.vision as V
+from relnav.errors import InputError
+from relnav.vision._util import angle_between
+from relnav.vision._util import relative_pose_at
 
 
 def _rot(axis, angle):
@@ -107,8 +107,20 @@ def test_rendered_frames_normal_error_and_nees():
     for _ in range(12):
         R, xi = _pose(rng, 1.5)
         _, eta = V.true_bearing_normal(CAM, R, xi)
-        img = V.render(CAM, PAD, R, xi, blur_sigma=0.7, noise_std=2.0, rng=rng, v=v, omega_B=wB, exposure=0.004,
-                       line_time=LINE, max_subframes=16)
+        img = V.render(
+            CAM,
+            PAD,
+            R,
+            xi,
+            blur_sigma=0.7,
+            noise_std=2.0,
+            rng=rng,
+            v=v,
+            omega_B=wB,
+            exposure=0.004,
+            line_time=LINE,
+            max_subframes=16,
+        )
         pts, ids = V.detect(img, PAD)
         m0 = V.measure(CAM, PAD, pts, ids, eta)
         m1 = V.measure(CAM, PAD, pts, ids, eta, motion=motion)

@@ -1,4 +1,4 @@
-"""Round trip: project a known pad at known poses, recover bearing and normal (issue 7)."""
+"""Round trip: project a known pad at known poses, recover bearing and normal."""
 
 from __future__ import annotations
 
@@ -7,18 +7,13 @@ import pytest
 
 pytest.importorskip("cv2")
 
-import relnav.vision as V  # noqa: E402
-from relnav.vision._util import angle_between  # noqa: E402
+import relnav.vision as V
+from relnav.vision._util import angle_between
+
+from helpers import DIST, pose, rot
 
 EXACT = V.MeasureConfig(pixel_sigma_dof=0.0)  # noise-free data: sigma from the residuals, the reprojection decides
 EXACT_H = V.MeasureConfig(pixel_sigma_dof=0.0, bearing_from="homography")
-DIST = np.array([-0.28, 0.09, 0.0012, -0.0008, -0.012])  # strong barrel distortion
-
-
-def rot(axis, angle):
-    a = np.asarray(axis, float) / np.linalg.norm(axis)
-    K = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
-    return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * K @ K
 
 
 def make_camera(distorted: bool, offset: bool) -> V.Camera:
@@ -26,20 +21,6 @@ def make_camera(distorted: bool, offset: bool) -> V.Camera:
     if offset:
         kw = dict(R_BC=rot([0.2, -0.1, 1.0], np.deg2rad(95)), p_BC=np.array([0.12, -0.05, 0.08]))
     return V.Camera.default(distortion=DIST if distorted else None, **kw)
-
-
-def pose(cam: V.Camera, range_m: float, tilt_deg: float, rng: np.random.Generator, off_axis_deg: float = 12.0):
-    """(R, xi): pad centre at range_m within off_axis_deg of the optical axis, its normal tilt_deg from
-    the line of sight, random yaw; converted to the body-frame convention through the mounting."""
-    off, az = np.deg2rad(rng.uniform(0, off_axis_deg)), rng.uniform(0, 2 * np.pi)
-    d = np.array([np.sin(off) * np.cos(az), np.sin(off) * np.sin(az), np.cos(off)])
-    x = np.cross([0.0, 1.0, 0.0], d)
-    x /= np.linalg.norm(x)
-    R_face = np.column_stack([x, np.cross(d, x), d])  # pad +z along the line of sight
-    b = rng.uniform(0, 2 * np.pi)
-    R_CT = R_face @ rot([np.cos(b), np.sin(b), 0], np.deg2rad(tilt_deg)) @ rot([0, 0, 1], rng.uniform(0, 2 * np.pi))
-    t_C = range_m * d
-    return (cam.R_BC @ R_CT).T, -cam.R_BC @ t_C - cam.p_BC
 
 
 def test_conventions_camera_above_level_pad():
@@ -109,8 +90,9 @@ def test_bearing_with_centre_landmark_and_generic_pad():
         assert angle_between(m2.bearing, b) < 1e-9
 
 
-@pytest.mark.parametrize("n_pts, method, bound_factor", [(1, "single_landmark", 1.0), (2, "similarity", 1.0),
-                                                         (3, "affine3", 1.0)])
+@pytest.mark.parametrize(
+    "n_pts, method, bound_factor", [(1, "single_landmark", 1.0), (2, "similarity", 1.0), (3, "affine3", 1.0)]
+)
 def test_bearing_only_with_few_points(n_pts, method, bound_factor):
     """1-3 landmarks: bearing only, within the documented approximation errors."""
     cam = V.Camera.default()

@@ -1,5 +1,5 @@
-"""The coupled Riccati's relative yaw-rate bias state ``b_psi`` (``ObserverParams.yaw_rate_bias_state``, issue 11
-item 6: "no growth of what is observable"): without it the yaw state, a random walk, lags a yaw-rate bias the
+"""The coupled Riccati's relative yaw-rate bias state ``b_psi`` (``ObserverParams.yaw_rate_bias_state``: no
+growth of what is observable): without it the yaw state, a random walk, lags a yaw-rate bias the
 normal cannot see on a level platform by ``bias / gain``; with it the yaw is a double integrator and the lag goes.
 Checked: the lag is removed and the bias is learnt with an honest standard deviation where the platform's
 horizontal force reveals the yaw (paper-coupled); where nothing reveals it (level-static) the state is neither
@@ -29,14 +29,35 @@ AB, AT = (0.05, -0.05, 0.05), (-0.05, 0.05, 0.05)
 
 def _run(name: str, seed: int, state: bool, duration: float = 300.0):
     base = scenarios.get(name)
-    imu = lambda g, a: dataclasses.replace(preset("consumer", g, a), gyro_bias_rw=0.0, accel_bias_rw=0.0)  # noqa: E731
-    sens = dataclasses.replace(base.sensors, uav_imu=imu(GB, AB), target_imu=imu(GT, AT), bearing_noise=0.005,
-                               normal_noise=0.005, outlier_rate=0.0, flip_rate=0.0, dropouts=())
+    imu = lambda g, a: dataclasses.replace(preset("consumer", g, a), gyro_bias_rw=0.0, accel_bias_rw=0.0)
+    sens = dataclasses.replace(
+        base.sensors,
+        uav_imu=imu(GB, AB),
+        target_imu=imu(GT, AT),
+        bearing_noise=0.005,
+        normal_noise=0.005,
+        outlier_rate=0.0,
+        flip_rate=0.0,
+        dropouts=(),
+    )
     sc = dataclasses.replace(base, duration=duration, sensors=sens)
     d = sc.simulate(seed)
     p = ObserverParams.coupled_default(p_BC=sens.p_BC, estimate_bias=True, yaw_rate_bias_state=state)
-    h = run_offline(p, d.t, d.omega_B, d.a_B, d.omega_T, d.a_T, d.t_vis, d.bearing, d.normal, R0=d.R[0],
-                    xi0=d.xi[0] + np.array([1.0, -1.0, 0.5]), v0=d.v[0], record_every=20)
+    h = run_offline(
+        p,
+        d.t,
+        d.omega_B,
+        d.a_B,
+        d.omega_T,
+        d.a_T,
+        d.t_vis,
+        d.bearing,
+        d.normal,
+        R0=d.R[0],
+        xi0=d.xi[0] + np.array([1.0, -1.0, 0.5]),
+        v0=d.v[0],
+        record_every=20,
+    )
     R = d.R[::20][: len(h.t)]
     E = h.R @ np.swapaxes(R, -1, -2)
     yaw = np.arctan2(E[:, 1, 0] - E[:, 0, 1], E[:, 0, 0] + E[:, 1, 1])  # twist about e3 of the error
@@ -72,7 +93,7 @@ def test_unrevealed_state_is_neither_moved_nor_taught():
     _, _, yaw_off, _ = _run("level-static", 0, False, duration=120.0)
     bz = biases_from_state(h.final, p)
     assert abs(bz.b_psi) < 0.01 * DEG
-    assert bz.sd_psi ** 2 == pytest.approx(2.0 * p.p0_bg, rel=0.02)
+    assert bz.sd_psi**2 == pytest.approx(2.0 * p.p0_bg, rel=0.02)
     assert yaw_on == pytest.approx(yaw_off, rel=0.05, abs=0.05)
 
 
@@ -91,8 +112,12 @@ def test_read_out_folds_the_state_into_the_platform_bias():
     q = ObserverParams.coupled_default(estimate_bias=True, yaw_rate_bias_state=False)
     assert not q.has_yaw_rate_bias and q.n == 13
     assert not ObserverParams.cascade(estimate_bias=True).has_yaw_rate_bias
-    assert tuned_gains("coupled", gyro_noise=2e-4, accel_noise=2e-3, bearing_noise=0.005, normal_noise=0.005,
-                       vision_rate=30.0)["yaw_rate_bias_state"] is False
+    assert (
+        tuned_gains(
+            "coupled", gyro_noise=2e-4, accel_noise=2e-3, bearing_noise=0.005, normal_noise=0.005, vision_rate=30.0
+        )["yaw_rate_bias_state"]
+        is False
+    )
 
 
 def test_discretisation_matches_van_loan():
@@ -136,7 +161,7 @@ def test_gain_row_is_weighted_by_the_platform_force():
     rng = np.random.default_rng(3)
     for c_target in (0.0, 0.3, 1.0):
         p = ObserverParams.coupled_default(estimate_bias=True, bearing_noise=0.005)
-        n, j = p.n, p.n - 1
+        n = p.n
         A = rng.normal(size=(n, n))
         P = 1e-2 * (A @ A.T + 0.1 * np.eye(n))
         w_exc = np.zeros((3, 3))

@@ -19,16 +19,37 @@ __version__ = "0.2.0"
 
 #: public name -> module that defines it (imported on first access)
 _LAZY = {
-    "CascadeObserver": "observers.streaming", "CoupledObserver": "observers.streaming",
-    "Estimate": "observers.streaming", "FusionStatus": "observers.streaming", "Observability": "observers.streaming",
-    "ObserverStatus": "observers.streaming", "ObserverParams": "observers.params", "ObserverState": "observers.core",
-    "run_offline": "observers.offline", "History": "observers.offline",
-    "ExcitationMonitor": "excitation", "ExcitationThresholds": "excitation",
-    "estimate_log": "pipeline", "EstimateResult": "pipeline",
+    "CascadeObserver": "observers.streaming",
+    "CoupledObserver": "observers.streaming",
+    "Estimate": "observers.streaming",
+    "FusionStatus": "observers.streaming",
+    "Observability": "observers.streaming",
+    "ObserverStatus": "observers.streaming",
+    "ObserverParams": "observers.params",
+    "ObserverState": "observers.core",
+    "run_offline": "observers.offline",
+    "History": "observers.offline",
+    "ExcitationMonitor": "excitation",
+    "ExcitationThresholds": "excitation",
+    "estimate_log": "pipeline",
+    "EstimateResult": "pipeline",
     "tuned_gains": "tuning",
 }
-_SUBPACKAGES = ("vision", "baselines", "montecarlo", "sim", "excitation", "observers", "logs", "landing", "sweep",
-                "bench", "pipeline", "io", "lie")
+_SUBPACKAGES = (
+    "vision",
+    "baselines",
+    "montecarlo",
+    "sim",
+    "excitation",
+    "observers",
+    "logs",
+    "landing",
+    "sweep",
+    "bench",
+    "pipeline",
+    "io",
+    "lie",
+)
 
 
 def __getattr__(name: str) -> Any:
@@ -45,7 +66,24 @@ def __dir__() -> list[str]:
     return sorted(set(globals()) | set(_LAZY) | set(_SUBPACKAGES))
 
 
-__all__ = ["CascadeObserver", "ConfigError", "CoupledObserver", "Estimate", "EstimateResult", "ExcitationMonitor",
-           "ExcitationThresholds", "FusionStatus", "History", "InputError", "Observability", "ObserverParams",
-           "ObserverState", "ObserverStatus", "RelnavError", "estimate_log", "run_offline", "tuned_gains",
-           "__version__"]
+__all__ = [
+    "CascadeObserver",
+    "ConfigError",
+    "CoupledObserver",
+    "Estimate",
+    "EstimateResult",
+    "ExcitationMonitor",
+    "ExcitationThresholds",
+    "FusionStatus",
+    "History",
+    "InputError",
+    "Observability",
+    "ObserverParams",
+    "ObserverState",
+    "ObserverStatus",
+    "RelnavError",
+    "estimate_log",
+    "run_offline",
+    "tuned_gains",
+    "__version__",
+]

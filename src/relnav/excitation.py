@@ -62,18 +62,17 @@ _E3 = np.array([0.0, 0.0, 1.0])
 YAW_INFO_MIN = 0.05
 #: ``pe_pv_ab / pe_pv`` over ``RANGE_AB_WINDOW`` s below which the range and a constant UAV accelerometer bias count
 #: as one unobservable mode (``relnav estimate``'s warning with ``estimate_bias``).  A ratio, not a level: the
-#: level depends on how far the bearings turn.  Measured over 30 s: steady circles with the heading along the
-#: velocity <= 3e-12 (the exact mode); the same circles with the heading held 0.066; the BROAD pairs, whose bearings
-#: barely turn, 0.007-0.16 (from 30 s after both bodies move; medians 0.02 and 0.09)
+#: level depends on how far the bearings turn.  The exact mode (a steady circle, heading along the velocity) gives
+#: a ratio at rounding level, while real motion, even with bearings that barely turn, stays several times above the
+#: threshold (docs/excitation.md)
 RANGE_AB_RATIO_MIN = 1e-3
 #: the window [s] of the ``RANGE_AB_RATIO_MIN`` test: over a few seconds a constant bias is nearly a quadratic in
-#: time, which position and
-#: velocity absorb in any motion (a held-heading circle: 1.2e-5 over 5 s, 0.039 over 30 s)
+#: time, which position and velocity absorb in any motion, so a short window would flag every run
 RANGE_AB_WINDOW = 30.0
 #: ``pe_pv_v / pe_pv`` below which the bearings, although they turn (PE pv), do not fix the range: they are (nearly)
 #: those of a straight pass at constant velocity (``status.observable.range_scale``, ``relnav estimate``'s warning).
-#: Measured over 5 s windows: such a pass <= 1.1e-12 (0 to rounding); the built-in scenarios 0.024-0.31; the test
-#: scenarios' circles 0.014-0.055; the BROAD pairs 0.022-0.42 (5th-95th percentile)
+#: Such a pass gives 0 to rounding; the scenarios and real logs stay more than ten times above the threshold
+#: (docs/excitation.md)
 RANGE_V_RATIO_MIN = 1e-3
 _REORTHO_EVERY = 1000
 # |b|^2 below this (m^2/s^4, i.e. |b| < 1e-6 m/s^2) counts as b == 0: the normalised Assumption-1 margin is 0.
@@ -405,9 +404,7 @@ def _window_stats(
     ok_cov = coverage >= th.min_coverage - 1e-9
     out["pe_eta_ok"] = bool(ok_cov and out["pe_eta"] >= th.pe_eta)
     out["pe_pv_ok"] = bool(ok_cov and out["pe_pv"] >= th.pe_pv)
-    out["assumption1_ok"] = bool(
-        ok_cov and out["assumption1"] >= th.assumption1 and out["b0_norm"] >= th.b0_min
-    )
+    out["assumption1_ok"] = bool(ok_cov and out["assumption1"] >= th.assumption1 and out["b0_norm"] >= th.b0_min)
     return out
 
 
@@ -521,7 +518,7 @@ def margins(
     """Excitation margins (eqs. PE eta, PE pv, secondPEcondition) over a logged run.
 
     ``yaw_gramian=False`` skips the windowed Gramians (``yaw_info``, ``yaw_info_ab``, ``pe_pv_ab`` NaN; ``pe_pv_v``
-    from 3x3 moments); measured at 200 Hz, 5 s windows: 37-51 % of the full evaluation's cost.
+    from 3x3 moments), the larger part of an evaluation's cost.
 
     Args:
         t: (N,) strictly increasing sample times [s].
@@ -542,6 +539,37 @@ def margins(
         Cost: O(N) for the rotations plus O(samples per window) per evaluation.
     """
     th = thresholds if thresholds is not None else ExcitationThresholds()
+    t = _check_times(t, window, step)
+    sig = _anchored_signals(t, omega_B, omega_T, a_T, bearing, R)
+    idx, starts = _evaluation_windows(t, window, step)
+    tol = _tol(window)
+    rows = []
+    for j, i in zip(idx, starts):
+        sl = slice(i, j + 1)
+        coverage = min((t[j] - t[0]) / window, 1.0) if t[j] - t[0] < window - tol else 1.0
+        rows.append(
+            _window_stats(
+                t[sl],
+                sig.eta[sl],
+                None if sig.y_b is None else sig.y_b[sl],
+                None if sig.b is None else sig.b[sl],
+                None if sig.y_t is None else sig.y_t[sl],
+                sig.G_T[j],
+                sig.G_B[j],
+                coverage,
+                th,
+                yaw_gramian,
+                sig.G_T[sl],
+                sig.G_B[sl],
+            )
+        )
+    return ExcitationMargins(
+        t=t[idx], index=idx.astype(np.int64), window=float(window), thresholds=th, **_columns(rows)
+    )
+
+
+def _check_times(t: ArrayLike, window: float, step: float | None) -> Array:
+    """``t`` as a float array, with the window and step, checked (InputError)."""
     t = np.asarray(t, dtype=float)
     if t.ndim != 1 or t.shape[0] < 1:
         raise InputError("t must be a non-empty 1-D array", where="t")
@@ -551,6 +579,32 @@ def margins(
         raise InputError("window must be positive", where="window")
     if step is not None and not (np.isfinite(step) and step > 0.0):
         raise InputError("step must be positive", where="step")
+    return t
+
+
+@dataclass(frozen=True)
+class _Anchored:
+    """A log's signals in the frames anchored at its first sample (module docstring): the gyro-integrated
+    rotations ``G_T``, ``G_B`` (N,3,3), the normal ``eta = G_T e3``, the bearing ``y_b = G_B y`` and
+    ``y_t = G_T R y`` and ``b = G_T (a_T x e3)`` (None when their inputs are not given)."""
+
+    G_T: Array
+    G_B: Array
+    eta: Array
+    y_b: Array | None
+    y_t: Array | None
+    b: Array | None
+
+
+def _anchored_signals(
+    t: Array,
+    omega_B: ArrayLike,
+    omega_T: ArrayLike,
+    a_T: ArrayLike | None,
+    bearing: ArrayLike | None,
+    R: ArrayLike | None,
+) -> _Anchored:
+    """Check the per-sample inputs and express them in the anchored frames."""
     n = t.shape[0]
     wB = _as_array(omega_B, (3,), n, "omega_B")
     wT = _as_array(omega_T, (3,), n, "omega_T")
@@ -574,7 +628,13 @@ def margins(
     if a_T is not None:
         aT = _as_array(a_T, (3,), n, "a_T")
         b = np.einsum("kij,kj->ki", G_T, np.cross(aT, _E3))
+    return _Anchored(G_T=G_T, G_B=G_B, eta=eta, y_b=y_b, y_t=y_t, b=b)
 
+
+def _evaluation_windows(t: Array, window: float, step: float | None) -> tuple[NDArray[np.intp], NDArray[np.intp]]:
+    """``(idx, starts)``: the sample index of each evaluation time (every sample, or the first sample at or after
+    each ``t[0] + k step``) and of its window's first sample."""
+    n = t.shape[0]
     tol = _tol(window)
     if step is None:
         idx = np.arange(n)
@@ -583,27 +643,11 @@ def margins(
         idx = np.unique(np.searchsorted(t, grid - tol, side="left"))
         idx = idx[idx < n]
     starts = np.searchsorted(t, t[idx] - window - tol, side="left")
+    return idx, starts
 
-    rows = []
-    for j, i in zip(idx, starts):
-        sl = slice(i, j + 1)
-        coverage = min((t[j] - t[0]) / window, 1.0) if t[j] - t[0] < window - tol else 1.0
-        rows.append(
-            _window_stats(
-                t[sl],
-                eta[sl],
-                None if y_b is None else y_b[sl],
-                None if b is None else b[sl],
-                None if y_t is None else y_t[sl],
-                G_T[j],
-                G_B[j],
-                coverage,
-                th,
-                yaw_gramian,
-                G_T[sl],
-                G_B[sl],
-            )
-        )
+
+def _columns(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """The per-window results as the columns of :class:`ExcitationMargins`."""
     cols: dict[str, Any] = {}
     for name in _SCALAR_FIELDS:
         cols[name] = np.array([r[name] for r in rows], dtype=float)
@@ -611,7 +655,7 @@ def margins(
         cols[name] = np.array([r[name] for r in rows], dtype=bool)
     for name in ("pe_eta_axis", "pe_pv_axis"):
         cols[name] = np.array([r[name] for r in rows], dtype=float).reshape(-1, 3)
-    return ExcitationMargins(t=t[idx], index=idx.astype(np.int64), window=float(window), thresholds=th, **cols)
+    return cols
 
 
 # ------------------------------------------------------------------------------------------------ online

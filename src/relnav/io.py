@@ -10,20 +10,30 @@ Input log columns (any order; other columns are ignored): ``t`` and the 12 IMU c
 ``a_B_x/_y/_z``, ``omega_T_x/_y/_z``, ``a_T_x/_y/_z``.  Optional: ``bearing_x/_y/_z``, ``normal_x/_y/_z``,
 ``t_arrival``; an empty or NaN cell means no measurement of that kind on that row.
 
-Every output is written atomically (:func:`atomic_output`): to a temporary file in the same folder, renamed over
+Result tables of ``relnav estimate`` go through :func:`write_result` (by extension: a table format, or ``.mcap``
+through relnav.logs.mcap_out, with the ``OUT.json`` sidecar).  Every output is written atomically
+(:func:`atomic_output`): to a temporary file in the same folder, renamed over
 the target only when complete, so a failed or interrupted run leaves a previous file intact.
+
+Reads are bounded (docs/io.md, "Limits"): only regular files are opened (a FIFO or a device could hang or never
+end); a CSV line may hold at most :data:`MAX_LINE_BYTES`; a compressed input (``.csv.gz``, an ``.npz`` member,
+Parquet pages) may expand to at most :func:`expansion_cap` bytes, checked as a gzip stream is decompressed and from
+the sizes a zip directory or a Parquet footer declares before anything is decompressed.  Parquet is written with
+page checksums and read with them verified (with pyarrow installed), so a damaged page is an error, not numbers.
 """
 
 from __future__ import annotations
 
 import csv
 import gzip
+import io
+import json
 import math
 import os
 import re
 import tempfile
 import zlib
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterable, Iterator, Mapping, Sequence
@@ -31,6 +41,7 @@ from typing import Any, Iterable, Iterator, Mapping, Sequence
 import numpy as np
 
 from .errors import InputError
+from .filecheck import require_regular_file
 
 Array = np.ndarray
 
@@ -53,6 +64,20 @@ _NUMBER = re.compile(r"[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?")
 _MISSING = re.compile(r"[+-]?nan", re.IGNORECASE)
 _INFINITE = re.compile(r"[+-]?inf(?:inity)?", re.IGNORECASE)
 _GROUPS = IMU_GROUPS + VISION_GROUPS
+#: longest CSV line read [bytes], the header included: a log row is ~300 bytes, an output row with every column
+#: a few KB; a longer line (e.g. a gzip bomb holding one endless line) is refused as it is read
+MAX_LINE_BYTES = 2**20
+#: a compressed input may expand to at most ``MAX_EXPANSION`` times its size on disk, or ``MIN_EXPANDED_BYTES``,
+#: whichever is more (gzip'ed logs expand 3-21x, the still level-static one most; a decompression bomb ~1000x)
+MAX_EXPANSION = 100
+MIN_EXPANDED_BYTES = 64 * 2**20
+#: outputs that are not tables (written by relnav.logs): extension -> what it is
+LOG_OUTPUTS = {".mcap": "MCAP (foxglove.PoseInFrame + health JSON)"}
+#: key of an output's description in Parquet key-value metadata and MCAP metadata (JSON)
+METADATA_KEY = "relnav"
+#: shortest time step between two samples of one stream [s]: anything shorter is not a sensor's sampling (and
+#: steps such as 5e-324 s overflow every rate computed from them)
+MIN_TIME_STEP = 1e-9
 
 
 @dataclass(frozen=True)
@@ -88,9 +113,11 @@ class Log:
 
     @property
     def synchronous(self) -> bool:
-        return (self.has_uav is None or bool(self.has_uav.all())) and \
-            (self.has_target is None or bool(self.has_target.all())) and \
-            (self.t_arrival is None or bool(np.isnan(self.t_arrival).all()))
+        return (
+            (self.has_uav is None or bool(self.has_uav.all()))
+            and (self.has_target is None or bool(self.has_target.all()))
+            and (self.t_arrival is None or bool(np.isnan(self.t_arrival).all()))
+        )
 
 
 # ------------------------------------------------------------------------------------------ formats, atomic output
@@ -106,8 +133,11 @@ def output_format(path: str | Path) -> str:
     """The format of an output name; an unknown extension is an :class:`InputError` (never a silent CSV)."""
     fmt = table_format(path)
     if fmt is None:
-        raise InputError(f"unknown output format {Path(path).name!r}: the name must end in "
-                         f"{', '.join(FORMATS)}", where=str(path))
+        raise InputError(
+            f"unknown output format {Path(path).name!r}: the name must end in {', '.join(FORMATS)}",
+            where=str(path),
+            reason="unknown_output_format",
+        )
     if Path(path).is_dir():
         raise InputError("is a directory, not a file name", where=str(path))
     return fmt
@@ -158,11 +188,38 @@ def _polars() -> Any:
     return pl
 
 
-def write_table(path: str | Path, columns: Mapping[str, Array]) -> None:
+def _pyarrow_parquet() -> Any:
+    """``pyarrow.parquet`` if installed (it writes and verifies Parquet page checksums; polars does neither)."""
+    try:
+        import pyarrow.parquet as pq
+    except ImportError:
+        return None
+    return pq
+
+
+def expansion_cap(path: str | Path) -> int:
+    """The most bytes a compressed file may expand to (:data:`MAX_EXPANSION`, :data:`MIN_EXPANDED_BYTES`)."""
+    return max(MIN_EXPANDED_BYTES, MAX_EXPANSION * os.stat(path).st_size)
+
+
+def _too_big(path: Path, what: str, size: int | None = None) -> InputError:
+    got = f"{size} bytes" if size is not None else "more"
+    return InputError(
+        f"{what} expands to {got}, over the cap of {expansion_cap(path)} bytes "
+        f"({MAX_EXPANSION}x its size; docs/io.md, Limits)",
+        where=str(path),
+    )
+
+
+def write_table(path: str | Path, columns: Mapping[str, Array], metadata: Mapping[str, str] | None = None) -> None:
     """Write named 1-D columns (floats, ints, bools or strings), atomically, in the format of the extension.
 
     CSV: shortest round-trip decimals, NaN as an empty cell, bools as 0/1; ``.csv.gz`` the same, gzip'ed.
-    Parquet: one column each (zstd).  ``.npz``: one array each (``np.savez``, no pickle)."""
+    Parquet: one column each (zstd, page checksums when pyarrow is installed), ``metadata`` as the schema's
+    key-value metadata.  ``.npz``: one array each (``np.savez``, no pickle).  ``metadata`` is kept by Parquet only.
+
+    Every write is one native call on a path (polars, pyarrow) or Python code: no native writer calls back into
+    Python, so a Ctrl-C during a write is a plain KeyboardInterrupt (and the previous file stays)."""
     fmt = output_format(path)
     cols = {k: np.asarray(v) for k, v in columns.items()}
     lengths = {len(v) for v in cols.values()}
@@ -189,11 +246,18 @@ def write_table(path: str | Path, columns: Mapping[str, Array]) -> None:
                 series.append(pl.Series(k, v))
         df = pl.DataFrame(series)
         try:
-            if fmt == ".parquet":
-                df.write_parquet(tmp)
+            pq = _pyarrow_parquet() if fmt == ".parquet" else None
+            if pq is not None:
+                table = df.to_arrow()
+                if metadata:
+                    table = table.replace_schema_metadata({**(table.schema.metadata or {}), **metadata})
+                pq.write_table(table, tmp, compression="zstd", write_page_checksum=True)
+            elif fmt == ".parquet":  # polars alone: no page checksums (docs/io.md)
+                df.write_parquet(tmp, metadata=dict(metadata) if metadata else None)
             elif fmt == ".csv.gz":
-                with gzip.open(tmp, "wb", compresslevel=6) as f:
-                    df.write_csv(f)
+                # polars' own gzip, on a path: polars writing into a Python gzip file calls back into Python
+                # from its writer threads, and a Ctrl-C then aborted the interpreter (SIGABRT)
+                df.write_csv(tmp, compression="gzip", compression_level=6, check_extension=False)
             else:
                 df.write_csv(tmp)
         except OSError as e:
@@ -204,9 +268,71 @@ def write_table(path: str | Path, columns: Mapping[str, Array]) -> None:
             raise OSError(f"cannot write {path}: {m.group(1) if m else msg[:120]}") from None
 
 
+def check_output(path: str | Path) -> str:
+    """The output format of ``path`` (a table format, or ``.mcap``); InputError for anything else."""
+    if str(path).lower().endswith(tuple(LOG_OUTPUTS)):
+        if Path(path).is_dir():
+            raise InputError("is a directory, not a file name", where=str(path))
+        return ".mcap"
+    try:
+        return output_format(path)
+    except InputError as e:
+        if e.reason == "unknown_output_format":  # name every output format, the non-table ones too
+            raise InputError(
+                f"unknown output format {Path(path).name!r}: the name must end in "
+                f"{', '.join(FORMATS + tuple(LOG_OUTPUTS))}",
+                where=str(path),
+                reason="unknown_output_format",
+            ) from None
+        raise
+
+
+def sidecar(path: str | Path) -> Path:
+    """``OUT.json``: the description of the output ``OUT`` (what relnav plot reads, e.g. ``P_is_covariance``)."""
+    p = Path(path)
+    return p.with_name(p.name + ".json")
+
+
+def write_result(path: str | Path, table: Mapping[str, Array], metadata: Mapping[str, Any] | None = None) -> None:
+    """Write a result table by extension, atomically; ``.mcap`` through ``relnav.logs.mcap_out.write_mcap``
+    (the pose ``R``, ``xi`` plus every other column as health JSON).
+
+    ``metadata`` (``relnav.pipeline.describe_output``) goes into the file where the format has a place for it
+    (Parquet key-value metadata, an MCAP metadata record, both under :data:`METADATA_KEY`) and, for every format,
+    into the sidecar ``OUT.json`` beside it.  The sidecar is written first and renamed into place right after the
+    table, so that a failed write (a full disk, an interrupt) leaves both previous files as they were."""
+    with ExitStack() as stack:
+        if metadata is not None:
+            side = stack.enter_context(atomic_output(sidecar(path)))
+            side.write_text(json.dumps(metadata, indent=1, allow_nan=False) + "\n", encoding="utf-8")
+        meta = None if metadata is None else {METADATA_KEY: json.dumps(metadata, allow_nan=False)}
+        if check_output(path) == ".mcap":
+            write_mcap_result(path, table, meta)
+        else:
+            write_table(path, table, metadata=meta)
+
+
+def write_mcap_result(path: str | Path, table: Mapping[str, Array], metadata: Mapping[str, str] | None) -> None:
+    """A result table as MCAP (atomically): the pose from ``t``, ``R_*``, ``xi_*``, every other numeric or text
+    column on the health channel (relnav.logs.mcap_out, which needs the ``[mcap]`` extra)."""
+    try:
+        from .logs.mcap_out import write_mcap
+    except ModuleNotFoundError as e:
+        raise InputError(f"MCAP output needs the log readers (relnav.logs): {e}", where=str(path)) from None
+    t = np.asarray(table["t"], float)
+    R = np.column_stack([table[c] for c in R_COLUMNS]).reshape(-1, 3, 3)
+    xi = np.column_stack([table[f"xi_{a}"] for a in AXES])
+    pose = {"t", *R_COLUMNS, *(f"xi_{a}" for a in AXES)}
+    health = {k: np.asarray(v) for k, v in table.items() if k not in pose and np.asarray(v).dtype.kind in "fiubU"}
+    with atomic_output(path) as tmp:
+        write_mcap(tmp, t, R, xi, health, metadata=metadata)
+
+
 def _vision_columns(log: Log) -> dict[str, Array]:
-    return {**{f"bearing_{a}": log.bearing[:, j] for j, a in enumerate(AXES)},
-            **{f"normal_{a}": log.normal[:, j] for j, a in enumerate(AXES)}}
+    return {
+        **{f"bearing_{a}": log.bearing[:, j] for j, a in enumerate(AXES)},
+        **{f"normal_{a}": log.normal[:, j] for j, a in enumerate(AXES)},
+    }
 
 
 def write_log(path: str | Path, log: Log) -> None:
@@ -222,8 +348,18 @@ def write_log(path: str | Path, log: Log) -> None:
     write_table(path, cols)
 
 
-def streams_log(t_uav: Array, omega_B: Array, a_B: Array, t_tgt: Array | None, omega_T: Array, a_T: Array,
-                t_vis: Array, bearing: Array, normal: Array, t_arrival: Array | None = None) -> Log:
+def streams_log(
+    t_uav: Array,
+    omega_B: Array,
+    a_B: Array,
+    t_tgt: Array | None,
+    omega_T: Array,
+    a_T: Array,
+    t_vis: Array,
+    bearing: Array,
+    normal: Array,
+    t_arrival: Array | None = None,
+) -> Log:
     """The row layout of a log from separate streams, each sample at its own time.
 
     With ``t_tgt`` None (or equal to ``t_uav``) the two IMUs share rows.  A vision sample whose time is an IMU
@@ -262,13 +398,33 @@ def streams_log(t_uav: Array, omega_B: Array, a_B: Array, t_tgt: Array | None, o
     imu_part, vis_part, t_all = imu_part[order], vis_part[order], t_all[order]
     has_u = ~np.isnan(imu_part[:, 0])
     has_t = ~np.isnan(imu_part[:, 6])
-    return Log(t=t_all, omega_B=imu_part[:, 0:3], a_B=imu_part[:, 3:6], omega_T=imu_part[:, 6:9],
-               a_T=imu_part[:, 9:12], bearing=vis_part[:, 0:3], normal=vis_part[:, 3:6], has_uav=has_u,
-               has_target=has_t, t_arrival=vis_part[:, 6] if t_arrival is not None else None)
+    return Log(
+        t=t_all,
+        omega_B=imu_part[:, 0:3],
+        a_B=imu_part[:, 3:6],
+        omega_T=imu_part[:, 6:9],
+        a_T=imu_part[:, 9:12],
+        bearing=vis_part[:, 0:3],
+        normal=vis_part[:, 3:6],
+        has_uav=has_u,
+        has_target=has_t,
+        t_arrival=vis_part[:, 6] if t_arrival is not None else None,
+    )
 
 
-def write_streams(path: str | Path, t_uav: Array, omega_B: Array, a_B: Array, t_tgt: Array, omega_T: Array,
-                  a_T: Array, t_vis: Array, bearing: Array, normal: Array, t_arrival: Array | None = None) -> None:
+def write_streams(
+    path: str | Path,
+    t_uav: Array,
+    omega_B: Array,
+    a_B: Array,
+    t_tgt: Array,
+    omega_T: Array,
+    a_T: Array,
+    t_vis: Array,
+    bearing: Array,
+    normal: Array,
+    t_arrival: Array | None = None,
+) -> None:
     """Write an asynchronous log (see :func:`streams_log`): one row per sample of each stream, in time order,
     other streams' cells empty; vision rows carry ``t_arrival`` when given."""
     write_log(path, streams_log(t_uav, omega_B, a_B, t_tgt, omega_T, a_T, t_vis, bearing, normal, t_arrival))
@@ -295,8 +451,15 @@ def estimate_columns(t: Array, R: Array, xi: Array, v: Array) -> dict[str, Array
     return cols
 
 
-def write_estimates(path: str | Path, t: Array, R: Array, xi: Array, v: Array, P_diag: Array | None = None,
-                    extra: dict[str, Array] | None = None) -> None:
+def write_estimates(
+    path: str | Path,
+    t: Array,
+    R: Array,
+    xi: Array,
+    v: Array,
+    P_diag: Array | None = None,
+    extra: dict[str, Array] | None = None,
+) -> None:
     """Output table: ``t, R_11..R_33``, ``xi_*``, ``v_*``, the Riccati diagonal ``P_xi_x .. P_v_z`` (``P_theta``
     for the coupled observer, ``P_baB_x .. P_baT_z`` with bias states) when ``P_diag`` is given, then ``extra``."""
     cols = estimate_columns(t, R, xi, v)
@@ -324,36 +487,102 @@ class RawTable:
     strings: dict[str, Array] | None = None
 
 
+_CR_ONLY = "the lines end in a lone CR (classic Mac OS line ends); save the file with LF or CRLF line ends"
+
+
+def _long_line(path: Path, lineno: int, start: bytes) -> InputError:
+    """A line over :data:`MAX_LINE_BYTES` (``start``: its first bytes): one endless line, or CR-only line ends."""
+    if b"\r" in start.rstrip(b"\r\n"):
+        return InputError(_CR_ONLY, where=str(path))
+    return InputError(
+        f"line {lineno} is longer than {MAX_LINE_BYTES} bytes (the cap; docs/io.md, Limits)", where=str(path)
+    )
+
+
+def _gzip_error(path: Path, e: Exception, rows: int) -> InputError:
+    what = "truncated gzip data" if isinstance(e, EOFError) else f"damaged gzip data ({e})"
+    return InputError(f"{what} after row {rows}", where=str(path), reason="damaged_file")
+
+
 def _open_text_lines(path: Path, gz: bool) -> Iterator[tuple[int, str]]:
     """(line number, decoded line) of a UTF-8 text file (BOM dropped), plain or gzip; non-UTF-8 bytes are kept
-    as lone surrogates (see :func:`_not_utf8`); a damaged gzip stream is an InputError naming the line."""
+    as lone surrogates (see :func:`_not_utf8`); a damaged gzip stream is an InputError naming the line.
+
+    Lines are read at most :data:`MAX_LINE_BYTES` at a time and a gzip stream at most :func:`expansion_cap` bytes
+    in all: a longer line or stream is an InputError as soon as it is seen, before it is held in memory."""
     lineno = 0
     try:
         f = gzip.open(path, "rb") if gz else path.open("rb")
+        cap = expansion_cap(path) if gz else None
     except OSError as e:
         raise InputError(f"cannot open: {e.strerror or e}", where=str(path)) from None
+    total = 0
     with f:
         try:
-            for lineno, raw in enumerate(f, start=1):
-                if lineno == 1 and raw.startswith(b"\xef\xbb\xbf"):
-                    raw = raw[3:]
+            while raw := f.readline(MAX_LINE_BYTES + 1):
+                lineno += 1
+                if len(raw) > MAX_LINE_BYTES:
+                    raise _long_line(path, lineno, raw)
+                total += len(raw)
+                if cap is not None and total > cap:
+                    raise _too_big(path, "the gzip stream")
+                if lineno == 1:
+                    if raw.startswith(b"\xef\xbb\xbf"):
+                        raw = raw[3:]
+                    if b"\r" in raw.rstrip(b"\r\n"):  # the csv module would call it a "new-line character"
+                        raise InputError(_CR_ONLY, where=str(path))
                 # undecodable bytes become lone surrogates: the cell holding one is reported with its column
                 yield lineno, raw.decode("utf-8", errors="surrogateescape")
         except (gzip.BadGzipFile, EOFError, zlib.error) as e:
-            what = "truncated gzip data" if isinstance(e, EOFError) else f"damaged gzip data ({e})"
-            raise InputError(f"{what} after row {lineno}", where=str(path)) from None
+            raise _gzip_error(path, e, lineno) from None
+
+
+def _gunzip(path: Path) -> io.BytesIO:
+    """The decompressed bytes of a ``.csv.gz``, streamed under the caps of :func:`_open_text_lines` (for polars,
+    which would otherwise decompress the whole stream into memory before looking at it)."""
+    cap = expansion_cap(path)
+    out = io.BytesIO()
+    last = b""
+    total = since_newline = rows = 0
+    try:
+        with gzip.open(path, "rb") as f:
+            while chunk := f.read(MAX_LINE_BYTES // 2):
+                first = chunk.find(b"\n")
+                if first < 0:
+                    since_newline += len(chunk)
+                else:  # lines inside one chunk are shorter than the chunk: only the one running into it counts
+                    since_newline += first + 1
+                    if since_newline > MAX_LINE_BYTES:
+                        raise _long_line(path, rows + 1, last + chunk[:first])
+                    since_newline = len(chunk) - 1 - chunk.rfind(b"\n")
+                    rows += chunk.count(b"\n")
+                if since_newline > MAX_LINE_BYTES:
+                    raise _long_line(path, rows + 1, chunk)
+                total += len(chunk)
+                if total > cap:
+                    raise _too_big(path, "the gzip stream")
+                out.write(chunk)
+                last = chunk
+    except (gzip.BadGzipFile, EOFError, zlib.error) as e:
+        raise _gzip_error(path, e, rows) from None
+    except OSError as e:
+        raise InputError(f"cannot open: {e.strerror or e}", where=str(path)) from None
+    out.seek(0)
+    return out
 
 
 def _not_utf8(cell: str) -> str | None:
     """The message for a cell holding bytes that are not UTF-8 (decoded with ``surrogateescape``), else None."""
     for ch in cell:
         if "\udc80" <= ch <= "\udcff":
-            return f"not UTF-8 text (byte 0x{ord(ch) - 0xdc00:02x})"
+            return f"not UTF-8 text (byte 0x{ord(ch) - 0xDC00:02x})"
     return None
 
 
 def _detect_delimiter(header_line: str) -> str:
     """``,``, ``;`` or tab: the one that splits the header line into the most fields."""
+    # a line is at most MAX_LINE_BYTES long: let the csv module take any field of one (its default is 131,072)
+    csv.field_size_limit(max(csv.field_size_limit(), MAX_LINE_BYTES + 1))
     counts = {d: len(next(csv.reader([header_line], delimiter=d))) for d in (",", ";", "\t")}
     return max(counts, key=lambda d: (counts[d], d == ","))
 
@@ -372,8 +601,23 @@ def _check_header(header: Sequence[str], path: Path, required: Sequence[str]) ->
     if missing:
         hint = ""
         if len(header) == 1 and any(d in header[0] for d in " |"):
-            hint = " (delimiters recognised: ',', ';', tab)"
-        raise InputError(f"missing column {missing[0]!r}{hint}", where=str(path))
+            hint = "; delimiters recognised: ',', ';', tab"
+        names = f"column {missing[0]!r}" if len(missing) == 1 else f"columns {_column_list(missing)} ({len(missing)})"
+        raise InputError(
+            f"missing {names}; docs/io.md lists the columns{hint}", where=str(path), reason="missing_columns"
+        )
+
+
+def _column_list(names: Sequence[str]) -> str:
+    """Column names with the axes of a vector grouped: ``t, omega_B_x/_y/_z, a_B_x/_z``."""
+    groups: dict[str, list[str] | None] = {}
+    for n in names:
+        stem, _, axis = n.rpartition("_")
+        if stem and axis in AXES and groups.get(stem, []) is not None:
+            groups.setdefault(stem, []).append(axis)  # type: ignore[union-attr]
+        else:
+            groups[n] = None
+    return ", ".join(n if ax is None else f"{n}_" + "/_".join(ax) for n, ax in groups.items())
 
 
 def _parse_cell(cell: str, row: int, col: str) -> float:
@@ -389,7 +633,7 @@ def _parse_cell(cell: str, row: int, col: str) -> float:
     if _NUMBER.fullmatch(s):
         return float(s)
     if _INFINITE.fullmatch(s):
-        raise InputError(f"non-finite value {_short(s)}", where=col, row=row)
+        raise InputError(f"non-finite value {_short(s)}", where=col, row=row, reason="non_finite")
     if "\n" in cell or "\r" in cell:
         raise InputError("unterminated quote (a cell runs over several lines)", where=col, row=row)
     raise InputError(f"not a number: {_short(s)}", where=col, row=row)
@@ -468,11 +712,20 @@ def _read_csv_fast(path: Path, wanted: Sequence[str], required: Sequence[str]) -
     _check_header(header, path, required)
     cols = [c for c in wanted if c in header]
     pl = _polars()
+    source = _gunzip(path) if table_format(path) == ".csv.gz" else path
     try:
-        df = pl.read_csv(path, separator=delim, columns=cols, schema_overrides={c: pl.Float64 for c in cols},
-                         infer_schema=False, null_values=[""], quote_char='"', raise_if_empty=False,
-                         encoding="utf8")
-    except Exception:  # any refusal (a bad cell, ragged rows, bad bytes): the checking reader explains it
+        df = pl.read_csv(
+            source,
+            separator=delim,
+            columns=cols,
+            schema_overrides={c: pl.Float64 for c in cols},
+            infer_schema=False,
+            null_values=[""],
+            quote_char='"',
+            raise_if_empty=False,
+            encoding="utf8",
+        )
+    except Exception:  # noqa: BLE001 - any refusal (a bad cell, ragged rows, bad bytes): the checking reader explains it
         return None
     if list(df.columns) != cols:
         return None
@@ -501,21 +754,72 @@ def _numeric(name: str, x: Any, path: Path, n: int | None) -> Array:
     return a
 
 
+def _first_line(e: BaseException) -> str:
+    lines = str(e).splitlines()
+    return lines[0][:60] if lines else type(e).__name__
+
+
+class _Parquet:
+    """A Parquet file opened for reading: its column names (from the footer) and :meth:`read`.
+
+    With pyarrow: the footer is parsed once, the declared uncompressed size of the columns read is checked
+    against :func:`expansion_cap` before any page is decompressed, and every page that carries a checksum is
+    verified (a file written without checksums cannot be checked).  Without pyarrow: polars, unchecked."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        with path.open("rb"):  # the operating system's own error (permissions) stays an OSError
+            pass
+        self.pq = _pyarrow_parquet()
+        try:
+            if self.pq is not None:
+                self.file = self.pq.ParquetFile(path, page_checksum_verification=True)
+                self.names = list(self.file.schema_arrow.names)
+            else:
+                self.names = list(_polars().read_parquet_schema(path))
+        except Exception as e:  # noqa: BLE001 - a truncated or foreign file: pyarrow/polars errors of any type
+            raise InputError(
+                f"not a readable Parquet file ({_first_line(e)})", where=str(path), reason="damaged_file"
+            ) from None
+
+    def read(self, columns: Sequence[str] | None) -> Any:
+        """A polars DataFrame of ``columns`` (None: all)."""
+        pl = _polars()
+        try:
+            if self.pq is None:
+                return pl.read_parquet(self.path, columns=None if columns is None else list(columns))
+            meta = self.file.metadata
+            want = set(self.names if columns is None else columns)
+            # the top-level column of each leaf: the same list for a flat table (names may hold dots)
+            top = (
+                self.names
+                if meta.num_columns == len(self.names)
+                else [meta.schema.column(j).path.split(".")[0] for j in range(meta.num_columns)]
+            )
+            size = sum(
+                rg.column(j).total_uncompressed_size
+                for rg in map(meta.row_group, range(meta.num_row_groups))
+                for j in range(meta.num_columns)
+                if top[j] in want
+            )
+            if size > expansion_cap(self.path):
+                raise _too_big(self.path, "the Parquet columns read", size)
+            return pl.from_arrow(self.file.read(columns=None if columns is None else list(columns)))
+        except InputError:
+            raise
+        except Exception as e:  # noqa: BLE001 - a damaged page; pyarrow reports a checksum mismatch as OSError
+            raise InputError(
+                f"damaged Parquet file ({_first_line(e)})", where=str(self.path), reason="damaged_file"
+            ) from None
+
+
 def _read_parquet(path: Path, wanted: Sequence[str], required: Sequence[str]) -> RawTable:
     pl = _polars()
-    try:
-        schema = pl.read_parquet_schema(path)
-    except FileNotFoundError:
-        raise InputError("cannot open: No such file or directory", where=str(path)) from None
-    except Exception as e:
-        raise InputError(f"not a readable Parquet file ({str(e).splitlines()[0][:80]})", where=str(path)) from None
-    header = list(schema)
+    pf = _Parquet(path)
+    header = pf.names
     _check_header(header, path, required)
     cols = [c for c in wanted if c in header]
-    try:
-        df = pl.read_parquet(path, columns=cols)
-    except Exception as e:
-        raise InputError(f"damaged Parquet file ({str(e).splitlines()[0][:80]})", where=str(path)) from None
+    df = pf.read(cols)
     data = {}
     for c in cols:
         s = df.get_column(c)
@@ -525,25 +829,55 @@ def _read_parquet(path: Path, wanted: Sequence[str], required: Sequence[str]) ->
     return RawTable(tuple(header), data, np.arange(1, df.height + 1, dtype=np.int64))
 
 
-def _read_npz(path: Path, wanted: Sequence[str], required: Sequence[str]) -> RawTable:
+def _open_npz(path: Path) -> Any:
     try:
-        z = np.load(path, allow_pickle=False)
+        return np.load(path, allow_pickle=False)
     except FileNotFoundError:
         raise InputError("cannot open: No such file or directory", where=str(path)) from None
-    except Exception as e:
-        raise InputError(f"not a readable .npz archive ({type(e).__name__})", where=str(path)) from None
-    with z:
+    except PermissionError:
+        raise
+    except Exception as e:  # noqa: BLE001 - not a zip archive, or a damaged directory
+        raise InputError(
+            f"not a readable .npz archive ({type(e).__name__})", where=str(path), reason="damaged_file"
+        ) from None
+
+
+def _npz_member(z: Any, name: str, path: Path) -> Array:
+    """Member ``name`` of an open ``.npz``, its sizes checked before it is read: the zip directory's
+    uncompressed size against :func:`expansion_cap`, the ``.npy`` header's shape against that size."""
+    from numpy.lib import format as npy
+
+    where = f"{name} of {path.name}"
+    try:
+        names = z.zip.namelist()
+        info = z.zip.getinfo(f"{name}.npy" if f"{name}.npy" in names else name)
+        if info.file_size > expansion_cap(path):
+            raise _too_big(path, f"member {name!r}", info.file_size)
+        with z.zip.open(info) as f:
+            version = npy.read_magic(f)
+            if version not in ((1, 0), (2, 0)):
+                raise InputError(f".npy format version {version} is not read (1.0 and 2.0 are)", where=where)
+            read_header = npy.read_array_header_1_0 if version == (1, 0) else npy.read_array_header_2_0
+            shape, _, dtype = read_header(f)
+            need, have = math.prod(shape) * dtype.itemsize, info.file_size - f.tell()
+            if need > have:
+                raise InputError(f"the header declares {need} bytes of data, the member holds {have}", where=where)
+        return z[name]
+    except InputError:
+        raise
+    except Exception as e:  # noqa: BLE001 - a damaged member: zipfile/zlib/numpy errors of any type
+        raise InputError(f"damaged .npz member ({type(e).__name__})", where=where, reason="damaged_file") from None
+
+
+def _read_npz(path: Path, wanted: Sequence[str], required: Sequence[str]) -> RawTable:
+    with _open_npz(path) as z:
         header = list(z.files)
         _check_header(header, path, required)
         cols = [c for c in wanted if c in header]
         data = {}
         n = None
         for c in cols:
-            try:
-                arr = z[c]
-            except Exception as e:
-                raise InputError(f"damaged .npz member ({type(e).__name__})", where=f"{c} of {path.name}") from None
-            data[c] = _numeric(c, arr, path, n)
+            data[c] = _numeric(c, _npz_member(z, c, path), path, n)
             n = len(data[c])
     n = 0 if n is None else n
     return RawTable(tuple(header), data, np.arange(1, n + 1, dtype=np.int64))
@@ -560,6 +894,7 @@ def read_raw(path: str | Path, wanted: Sequence[str], required: Sequence[str] = 
         raise InputError("cannot open: No such file or directory", where=str(path))
     if path.is_dir():
         raise InputError("cannot open: is a directory", where=str(path))
+    require_regular_file(path, "the table")  # a FIFO would hang the read (opened by two readers in turn)
     if fmt == ".parquet":
         return _read_parquet(path, wanted, required)
     if fmt == ".npz":
@@ -618,13 +953,16 @@ def _with_extras(log: Log, raw: RawTable) -> Log:
     for g, names in COV_COLUMNS.items():
         have = [c in raw.columns for c in names]
         if any(have) and not all(have):
-            raise InputError(f"column {names[have.index(False)]!r} missing while other {g} columns exist",
-                             where=g)
+            raise InputError(
+                f"column {names[have.index(False)]!r} missing while other {g} columns exist",
+                where=g,
+                reason="missing_columns",
+            )
         if all(have):
             C = np.column_stack([np.asarray(raw.columns[c], float) for c in names]).reshape(n, 3, 3)
             if np.isinf(C).any():
                 r = int(np.argmax(np.isinf(C).reshape(n, 9).any(axis=1)))
-                raise InputError("infinite value", where=g, row=int(raw.row[r]))
+                raise InputError("infinite value", where=g, row=int(raw.row[r]), reason="non_finite")
             out[g] = C
     for c in ("range", "range_sigma"):
         if c in raw.columns:
@@ -632,7 +970,9 @@ def _with_extras(log: Log, raw: RawTable) -> Log:
             bad = np.isinf(x) | (x <= 0)
             if bad.any():
                 r = int(np.argmax(bad))
-                raise InputError(f"must be a positive number of metres, got {float(x[r]):g}", where=c, row=int(raw.row[r]))
+                raise InputError(
+                    f"must be a positive number of metres, got {float(x[r]):g}", where=c, row=int(raw.row[r])
+                )
             out[c] = x
     return dataclasses.replace(log, extras=out) if out else log
 
@@ -647,20 +987,68 @@ def _first(mask: Array) -> int:
 
 
 def _validate_columns(raw: RawTable, path: Path, max_imu_gap: float | None, time_unit: str) -> Log:
-    """The checks of :func:`read_log` on whole columns (one (N, C) matrix; vectorised, each failure located)."""
-    header = raw.header
+    """The checks of :func:`read_log` on whole columns (one (N, C) matrix; vectorised, each failure located).
+
+    The steps run in this order, so that a file with several faults is reported by its first check: vision
+    header, cells (finite, groups whole, IMU bounds, IMU pairs), rows (a measurement each), time line, vision
+    lengths (and normalised), arrival times."""
+    _check_vision_header(raw.header, path)
+    rn = raw.row
+    if len(rn) == 0:
+        raise InputError("no data rows", where=str(path))
+    M, col = _column_matrix(raw, TIME_UNITS[time_unit])
+    _check_cells_finite(M, list(col), rn)
+    present = _groups_present(M, rn)
+    has_uav, has_tgt = present[:, 0], present[:, 2]
+    if not has_uav.any() or not has_tgt.any():
+        raise InputError("no IMU rows for " + ("the UAV" if not has_uav.any() else "the target"), where=str(path))
+    has_vis = present[:, 4] | present[:, 5]
+    empty = ~(has_uav | has_tgt | has_vis)
+    if empty.any():
+        raise InputError("row holds no measurement", where="t", row=int(rn[_first(empty)]))
+    t = M[:, 0]
+    _check_time_line(t, rn, has_uav, has_tgt, has_vis, max_imu_gap, time_unit)
+    vec: dict[str, Array] = {g: M[:, 1 + 3 * i : 4 + 3 * i] for i, g in enumerate(_GROUPS)}
+    for i, g in ((4, "bearing"), (5, "normal")):
+        if f"{g}_x" in raw.columns:
+            _normalise_unit_vectors(vec[g], present[:, i], g, rn)
+    t_arr = M[:, col["t_arrival"]] if "t_arrival" in col else None
+    if t_arr is not None:
+        early = t_arr < t  # NaN compares False
+        if early.any():
+            raise InputError("t_arrival before the capture time t", where="t_arrival", row=int(rn[_first(early)]))
+    return Log(
+        t=t,
+        omega_B=vec["omega_B"],
+        a_B=vec["a_B"],
+        omega_T=vec["omega_T"],
+        a_T=vec["a_T"],
+        bearing=vec["bearing"],
+        normal=vec["normal"],
+        has_uav=has_uav,
+        has_target=has_tgt,
+        t_arrival=t_arr,
+        row=rn,
+    )
+
+
+def _check_vision_header(header: Sequence[str], path: Path) -> None:
+    """A vision group is in the header whole (x, y, z) or not at all."""
     for g in VISION_GROUPS:
         names = [f"{g}_{a}" for a in AXES]
         present = [n in header for n in names]
         if any(present) and not all(present):
-            raise InputError(f"column {names[present.index(False)]!r} missing while other {g} columns exist",
-                             where=str(path))
-    rn = raw.row
-    n = len(rn)
-    if n == 0:
-        raise InputError("no data rows", where=str(path))
-    div = TIME_UNITS[time_unit]
-    has_vision = {g: f"{g}_x" in raw.columns for g in VISION_GROUPS}
+            raise InputError(
+                f"column {names[present.index(False)]!r} missing while other {g} columns exist",
+                where=str(path),
+                reason="missing_columns",
+            )
+
+
+def _column_matrix(raw: RawTable, div: float) -> tuple[Array, dict[str, int]]:
+    """The (N, C) matrix ``t``, the 12 IMU columns, the 6 vision columns (NaN for an absent group) and
+    ``t_arrival`` when given, times in seconds; and the column index of each name."""
+    n = len(raw.row)
     layout = ["t", *IMU_COLUMNS, *VISION_COLUMNS, "t_arrival"]
     names = [c for c in layout if c in raw.columns or c in VISION_COLUMNS]
     M = np.empty((n, len(names)), order="F")  # columns contiguous: each column written and checked in one pass
@@ -670,24 +1058,36 @@ def _validate_columns(raw: RawTable, path: Path, max_imu_gap: float | None, time
             M[:, j] = _to_seconds(x, div) if c in ("t", "t_arrival") else x
         else:
             M[:, j] = np.nan  # an absent vision group
-    col = {c: j for j, c in enumerate(names)}
+    return M, {c: j for j, c in enumerate(names)}
+
+
+def _check_cells_finite(M: Array, names: Sequence[str], rn: Array) -> None:
+    """No infinite cell anywhere, and a time on every row (NaN elsewhere means "no measurement")."""
     for j, c in enumerate(names):
         x = M[:, j]
         bad = np.isinf(x) | np.isnan(x) if j == 0 else np.isinf(x)
         if bad.any():
             r = _first(bad)
             what = "empty or NaN time" if np.isnan(x[r]) else f"non-finite value {float(x[r])!r}"
-            raise InputError(what, where=c, row=int(rn[r]))
-    t = M[:, 0]
+            raise InputError(what, where=c, row=int(rn[r]), reason="non_finite")
+
+
+def _groups_present(M: Array, rn: Array) -> Array:
+    """(N, 6) which groups (omega_B, a_B, omega_T, a_T, bearing, normal) each row holds, after checking that
+    each is given whole, the IMU values are plausible, and each IMU's rate and force come together."""
+    n = len(rn)
     nan = np.stack([np.isnan(M[:, j]) for j in range(1, 19)], axis=1).reshape(n, 6, 3)
-    cnt = nan.sum(axis=2, dtype=np.uint8)  # per row and group (omega_B, a_B, omega_T, a_T, bearing, normal)
+    cnt = nan.sum(axis=2, dtype=np.uint8)  # per row and group
     partly = (cnt > 0) & (cnt < 3)
     if partly.any():
         r = _first(partly.any(axis=1))
         k = int(np.argmax(partly[r]))
         g = _GROUPS[k]
-        raise InputError(f"{g} given partly (all three cells or none)", where=f"{g}_{AXES[int(np.argmax(nan[r, k]))]}",
-                         row=int(rn[r]))
+        raise InputError(
+            f"{g} given partly (all three cells or none)",
+            where=f"{g}_{AXES[int(np.argmax(nan[r, k]))]}",
+            row=int(rn[r]),
+        )
     present = cnt == 0
     for j, c in enumerate(IMU_COLUMNS):
         bound, unit = (MAX_RATE, "rad/s") if c.startswith("omega") else (MAX_SPECIFIC_FORCE, "m/s^2")
@@ -701,19 +1101,23 @@ def _validate_columns(raw: RawTable, path: Path, max_imu_gap: float | None, time
             r = _first(odd)
             g, other = (_GROUPS[k1], _GROUPS[k2]) if not present[r, k1] else (_GROUPS[k2], _GROUPS[k1])
             raise InputError(f"{g} missing on a row with {other}", where=f"{g}_x", row=int(rn[r]))
-    has_uav, has_tgt = present[:, 0], present[:, 2]
-    if not has_uav.any() or not has_tgt.any():
-        raise InputError("no IMU rows for " + ("the UAV" if not has_uav.any() else "the target"), where=str(path))
-    has_vis = present[:, 4] | present[:, 5]
-    empty = ~(has_uav | has_tgt | has_vis)
-    if empty.any():
-        raise InputError("row holds no measurement", where="t", row=int(rn[_first(empty)]))
+    return present
+
+
+def _check_time_line(
+    t: Array, rn: Array, has_uav: Array, has_tgt: Array, has_vis: Array, max_imu_gap: float | None, time_unit: str
+) -> None:
+    """Rows in time order (strictly when synchronous), and per stream: no repeated time, no step shorter than
+    :data:`MIN_TIME_STEP`, no IMU gap over ``max_imu_gap``."""
     sync = bool(has_uav.all() and has_tgt.all())
     dt = np.diff(t)
     bad_t = np.nonzero(dt <= 0 if sync else dt < 0)[0]
     if len(bad_t):
-        raise InputError(f"time {float(t[bad_t[0] + 1])!r} is not after the previous row's "
-                         f"{float(t[bad_t[0]])!r}", where="t", row=int(rn[bad_t[0] + 1]))
+        raise InputError(
+            f"time {float(t[bad_t[0] + 1])!r} is not after the previous row's {float(t[bad_t[0]])!r}",
+            where="t",
+            row=int(rn[bad_t[0] + 1]),
+        )
     hint = "" if time_unit != "s" else " (times not in seconds? see --time-unit)"
     streams = [(None if sync else has_uav, "UAV IMU"), (None if sync else has_tgt, "target IMU"), (has_vis, "vision")]
     for mask, label in streams:
@@ -724,33 +1128,37 @@ def _validate_columns(raw: RawTable, path: Path, max_imu_gap: float | None, time
         if label == "vision" or not sync:
             if np.any(d <= 0):
                 k = int(np.nonzero(d <= 0)[0][0]) + 1
-                raise InputError(f"{label} time {float(ts[k])!r} repeats the previous {label} sample", where="t",
-                                 row=int(rs[k]))
+                raise InputError(
+                    f"{label} time {float(ts[k])!r} repeats the previous {label} sample", where="t", row=int(rs[k])
+                )
+        if np.any(d < MIN_TIME_STEP):  # every d > 0 here
+            k = int(np.nonzero(d < MIN_TIME_STEP)[0][0]) + 1
+            raise InputError(
+                f"{label} time step {float(d[k - 1]):.3g} s is shorter than {MIN_TIME_STEP:g} s: not "
+                "a sensor's sampling",
+                where="t",
+                row=int(rs[k]),
+            )
         if label != "vision" and max_imu_gap is not None and np.any(d > max_imu_gap):
             k = int(np.nonzero(d > max_imu_gap)[0][0]) + 1
-            raise InputError(f"gap of {d[k - 1]:.3g} s between {label} samples exceeds {max_imu_gap:g} s" + hint,
-                             where="t", row=int(rs[k]))
-    vec: dict[str, Array] = {g: M[:, 1 + 3 * i:4 + 3 * i] for i, g in enumerate(_GROUPS)}
-    for i, g in ((4, "bearing"), (5, "normal")):
-        ok = present[:, i]
-        if not has_vision[g] or not ok.any():
-            continue
-        v = vec[g]
-        nrm = np.sqrt(np.einsum("ij,ij->i", v[ok], v[ok]))
-        badn = ~(np.abs(nrm - 1.0) <= 0.1)
-        if badn.any():
-            r = int(np.nonzero(ok)[0][_first(badn)])
-            raise InputError(f"{g} has length {nrm[_first(badn)]:.3g}, not within 10% of 1", where=f"{g}_x",
-                             row=int(rn[r]))
-        v[ok] /= nrm[:, None]
-    t_arr = M[:, col["t_arrival"]] if "t_arrival" in col else None
-    if t_arr is not None:
-        early = t_arr < t  # NaN compares False
-        if early.any():
-            raise InputError("t_arrival before the capture time t", where="t_arrival", row=int(rn[_first(early)]))
-    return Log(t=t, omega_B=vec["omega_B"], a_B=vec["a_B"], omega_T=vec["omega_T"], a_T=vec["a_T"],
-               bearing=vec["bearing"], normal=vec["normal"], has_uav=has_uav, has_target=has_tgt,
-               t_arrival=t_arr, row=rn)
+            raise InputError(
+                f"gap of {d[k - 1]:.3g} s between {label} samples exceeds {max_imu_gap:g} s" + hint,
+                where="t",
+                row=int(rs[k]),
+            )
+
+
+def _normalise_unit_vectors(v: Array, ok: Array, g: str, rn: Array) -> None:
+    """Scale the rows ``ok`` of ``v`` (a view into the log matrix) to length 1, after checking each is within
+    10% of it (a bearing or normal of another length is a unit or frame error, not noise)."""
+    if not ok.any():
+        return
+    nrm = np.sqrt(np.einsum("ij,ij->i", v[ok], v[ok]))
+    badn = ~(np.abs(nrm - 1.0) <= 0.1)
+    if badn.any():
+        r = int(np.nonzero(ok)[0][_first(badn)])
+        raise InputError(f"{g} has length {nrm[_first(badn)]:.3g}, not within 10% of 1", where=f"{g}_x", row=int(rn[r]))
+    v[ok] /= nrm[:, None]
 
 
 # ------------------------------------------------------------------------------------------ reading: result tables
@@ -763,22 +1171,29 @@ def read_columns(path: str | Path, columns: Iterable[str] | None = None) -> dict
     fmt = table_format(path)
     if fmt is None:
         raise InputError(f"unknown table format {path.name!r} (use {', '.join(FORMATS)})", where=str(path))
-    if not path.is_file():
+    if not path.exists():
         raise InputError("cannot open: No such file or directory", where=str(path))
+    require_regular_file(path, "the table")
     want = None if columns is None else list(columns)
     if fmt == ".npz":
-        with np.load(path, allow_pickle=False) as z:
+        with _open_npz(path) as z:
             names = z.files if want is None else [c for c in want if c in z.files]
-            return {c: (z[c] if z[c].dtype.kind in "US" else z[c].astype(np.float64)) for c in names}
+            arrays = {c: _npz_member(z, c, path) for c in names}
+        try:
+            return {c: (a if a.dtype.kind in "US" else a.astype(np.float64)) for c, a in arrays.items()}
+        except (TypeError, ValueError) as e:  # a complex or object member
+            raise InputError(f"cannot read the table ({type(e).__name__}: {e})", where=str(path)) from None
     pl = _polars()
-    try:
-        if fmt == ".parquet":
-            df = pl.read_parquet(path, columns=want)
-        else:
-            delim, header = _sniff(path)
-            df = pl.read_csv(path, separator=delim, infer_schema_length=None, null_values=[""], columns=want)
-    except Exception as e:
-        raise InputError(f"cannot read the table ({str(e).splitlines()[0][:100]})", where=str(path)) from None
+    if fmt == ".parquet":
+        pf = _Parquet(path)
+        df = pf.read(None if want is None else [c for c in want if c in pf.names])
+    else:
+        delim, header = _sniff(path)
+        source = _gunzip(path) if fmt == ".csv.gz" else path
+        try:
+            df = pl.read_csv(source, separator=delim, infer_schema_length=None, null_values=[""], columns=want)
+        except Exception as e:  # noqa: BLE001 - polars' own error types for a table it cannot parse
+            raise InputError(f"cannot read the table ({_first_line(e)})", where=str(path)) from None
     out: dict[str, Array] = {}
     for c in df.columns:
         s = df.get_column(c)

@@ -88,11 +88,13 @@ def _exp_one(w0: float, w1: float, w2: float) -> Array:
         a, b = 1.0 - t2 / 6.0, 0.5 - t2 / 24.0
     else:
         a, b = math.sin(theta) / theta, (1.0 - math.cos(theta)) / (theta * theta)
-    return np.array([
-        [1.0 + b * (-w2 * w2 - w1 * w1), a * -w2 + b * (w1 * w0), a * w1 + b * (w2 * w0)],
-        [a * w2 + b * (w0 * w1), 1.0 + b * (-w2 * w2 - w0 * w0), a * -w0 + b * (w2 * w1)],
-        [a * -w1 + b * (w0 * w2), a * w0 + b * (w1 * w2), 1.0 + b * (-w1 * w1 - w0 * w0)],
-    ])
+    return np.array(
+        [
+            [1.0 + b * (-w2 * w2 - w1 * w1), a * -w2 + b * (w1 * w0), a * w1 + b * (w2 * w0)],
+            [a * w2 + b * (w0 * w1), 1.0 + b * (-w2 * w2 - w0 * w0), a * -w0 + b * (w2 * w1)],
+            [a * -w1 + b * (w0 * w2), a * w0 + b * (w1 * w2), 1.0 + b * (-w1 * w1 - w0 * w0)],
+        ]
+    )
 
 
 def exp_so3(w: ArrayLike) -> Array:

@@ -26,17 +26,17 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from ._jit import ensure_compiled, stderr_note
 from .errors import InputError
 from .lie import angle
 from .observers.offline import run_offline
 from .sim.scenarios import InitialError, Scenario
-from .sim.sensors import (CleanStreams, SimData, clean_streams, corrupt, corrupt_vision, imu_is_random,
-                          vision_is_random)
+from .sim.sensors import CleanStreams, SimData, clean_streams, corrupt, corrupt_vision, imu_is_random, vision_is_random
 
 Array = np.ndarray
 
@@ -61,8 +61,9 @@ class InitialDraw:
 
     @staticmethod
     def concatenate(parts: Sequence["InitialDraw"]) -> "InitialDraw":
-        return InitialDraw(*(np.concatenate([getattr(p, f) for p in parts]) for f in
-                             ("R0", "xi0", "v0", "attitude_error_deg")))
+        return InitialDraw(
+            *(np.concatenate([getattr(p, f) for p in parts]) for f in ("R0", "xi0", "v0", "attitude_error_deg"))
+        )
 
 
 def _euler_zyx(e: Array) -> Array:
@@ -73,7 +74,7 @@ def _euler_zyx(e: Array) -> Array:
 def _angle_in_range(lo: float, hi: float, u: Array) -> Array:
     """Inverse CDF of the rotation angle of a rotation uniform on SO(3), ``F(t) = (t - sin t)/pi``, restricted to
     ``[lo, hi]`` [rad]: ``u`` in [0, 1) maps to the angle (bisection to round-off: F is increasing)."""
-    g = lambda t: t - np.sin(t)  # noqa: E731
+    g = lambda t: t - np.sin(t)
     target = g(lo) + u * (g(hi) - g(lo))
     a, b = np.full_like(u, lo), np.full_like(u, hi)
     for _ in range(64):
@@ -286,10 +287,17 @@ class MonteCarloResult:
         """Per-run time series as a compressed ``.npz`` (t, errors, initial estimates)."""
         path = Path(path)
         extra = {} if self.run_seeds is None else {"run_seeds": self.run_seeds}
-        np.savez_compressed(path, t=self.t, **{f"err_{k}": v for k, v in self.errors.items()}, **extra,
-                            R0=self.initial.R0, xi0=self.initial.xi0, v0=self.initial.v0,
-                            convergence_time=self.convergence_time,
-                            scenario=json.dumps(self.scenario.to_dict()))
+        np.savez_compressed(
+            path,
+            t=self.t,
+            **{f"err_{k}": v for k, v in self.errors.items()},
+            **extra,
+            R0=self.initial.R0,
+            xi0=self.initial.xi0,
+            v0=self.initial.v0,
+            convergence_time=self.convergence_time,
+            scenario=json.dumps(self.scenario.to_dict()),
+        )
         return path
 
     def plot(self, path: str | Path | None = None) -> Any:
@@ -345,12 +353,27 @@ def _estimator_fn(scenario: Scenario, estimator: str) -> Any:
     if estimator in ("ekf", "iekf"):
         from .baselines.ekf import EKFParams, run_ekf_offline
 
-        p = EKFParams.from_sensors(scenario.sensors, initial=scenario.initial,
-                                   iterations=3 if estimator == "iekf" else 1)
+        p = EKFParams.from_sensors(
+            scenario.sensors, initial=scenario.initial, iterations=3 if estimator == "iekf" else 1
+        )
 
         def ekf(d: Any, R0: Array, xi0: Array, v0: Array, every: int) -> tuple[Array, Array, Array]:
-            h = run_ekf_offline(p, d.t, d.omega_B, d.a_B, d.omega_T, d.a_T, d.t_vis, d.bearing, d.normal, R0=R0,
-                                xi0=xi0, v0=v0, batch_shape=(len(R0),), record_every=every)
+            h = run_ekf_offline(
+                p,
+                d.t,
+                d.omega_B,
+                d.a_B,
+                d.omega_T,
+                d.a_T,
+                d.t_vis,
+                d.bearing,
+                d.normal,
+                R0=R0,
+                xi0=xi0,
+                v0=v0,
+                batch_shape=(len(R0),),
+                record_every=every,
+            )
             return h.R, h.xi, h.v
 
         return ekf
@@ -361,8 +384,22 @@ def _estimator_fn(scenario: Scenario, estimator: str) -> Any:
     op = scenario.params()
 
     def obs(d: Any, R0: Array, xi0: Array, v0: Array, every: int) -> tuple[Array, Array, Array]:
-        h = run_offline(op, d.t, d.omega_B, d.a_B, d.omega_T, d.a_T, d.t_vis, d.bearing, d.normal, R0=R0, xi0=xi0,
-                        v0=v0, batch_shape=(len(R0),), record_every=every)
+        h = run_offline(
+            op,
+            d.t,
+            d.omega_B,
+            d.a_B,
+            d.omega_T,
+            d.a_T,
+            d.t_vis,
+            d.bearing,
+            d.normal,
+            R0=R0,
+            xi0=xi0,
+            v0=v0,
+            batch_shape=(len(R0),),
+            record_every=every,
+        )
         return h.R, h.xi, h.v
 
     return obs
@@ -372,8 +409,9 @@ def _stack(runs: Sequence[SimData], name: str) -> Array:
     return np.stack([getattr(r, name) for r in runs], axis=1)
 
 
-def run_batch(scenario: Scenario, seed: int, runs: Sequence[int], *, record_rate: float = 10.0,
-              estimator: str = "scenario") -> RunBatch:
+def run_batch(
+    scenario: Scenario, seed: int, runs: Sequence[int], *, record_rate: float = 10.0, estimator: str = "scenario"
+) -> RunBatch:
     """Runs ``runs`` (indices) of the Monte Carlo of ``scenario`` seeded ``seed`` (the module's seed rule), with
     ``estimator`` (:data:`ESTIMATORS`; default the scenario's observer).  Errors recorded at ``record_rate`` Hz.
 
@@ -403,24 +441,28 @@ def run_batch(scenario: Scenario, seed: int, runs: Sequence[int], *, record_rate
             shared = corrupt(clean, s, np.random.default_rng(0))  # draws nothing: the same for every seed
         elif s.dropout_rate == 0:  # per-member vision, rows missing in the same places for every run
             vis = [corrupt_vision(clean, s, np.random.default_rng(int(q)))[:2] for q in seeds]
-            shared = _replace(corrupt(clean, s, np.random.default_rng(int(seeds[0]))),
-                              bearing=np.stack([b for b, _ in vis], axis=1),
-                              normal=np.stack([n for _, n in vis], axis=1))
+            shared = _replace(
+                corrupt(clean, s, np.random.default_rng(int(seeds[0]))),
+                bearing=np.stack([b for b, _ in vis], axis=1),
+                normal=np.stack([n for _, n in vis], axis=1),
+            )
     if shared is None and datas is None:
         datas = [corrupt(clean, s, np.random.default_rng(int(q))) for q in seeds]
     if shared is None and ekf and s.dropout_rate == 0 and s.imu_jitter == 0:
         # the EKF driver takes per-member IMU streams: still one batch
-        shared = _replace(datas[0], **{k: _stack(datas, k) for k in ("omega_B", "a_B", "omega_T", "a_T", "bearing",
-                                                                     "normal")})
+        shared = _replace(
+            datas[0], **{k: _stack(datas, k) for k in ("omega_B", "a_B", "omega_T", "a_T", "bearing", "normal")}
+        )
     if shared is not None:
         R, xi, v = fn(shared, draw.R0, draw.xi0, draw.v0, every)
     else:
-        parts = [fn(d, draw.R0[i:i + 1], draw.xi0[i:i + 1], draw.v0[i:i + 1], every) for i, d in enumerate(datas)]
+        parts = [fn(d, draw.R0[i : i + 1], draw.xi0[i : i + 1], draw.v0[i : i + 1], every) for i, d in enumerate(datas)]
         R, xi, v = (np.concatenate([p[j] for p in parts], axis=1) for j in range(3))
     idx = np.arange(0, len(truth.t), every)
     err = error_series(R, xi, v, truth.R[idx], truth.xi[idx], truth.v[idx])
-    return RunBatch(t=truth.t[idx], errors=err, runs=runs, seeds=seeds, initial=draw,
-                    wall_time=time.perf_counter() - t_start)
+    return RunBatch(
+        t=truth.t[idx], errors=err, runs=runs, seeds=seeds, initial=draw, wall_time=time.perf_counter() - t_start
+    )
 
 
 def _replace(d: SimData, **kw: Array) -> SimData:
@@ -446,13 +488,22 @@ def _progress(total: int, desc: str, enabled: bool | None, unit: str = "run") ->
     return tqdm(total=total, desc=desc, unit=unit, leave=False)
 
 
-def run_montecarlo(scenario: Scenario, runs: int | None = None, seed: int | None = None, *,
-                   workers: int | None = None, record_rate: float = 10.0,
-                   progress: bool | None = None) -> MonteCarloResult:
+def run_montecarlo(
+    scenario: Scenario,
+    runs: int | None = None,
+    seed: int | None = None,
+    *,
+    workers: int | None = None,
+    record_rate: float = 10.0,
+    progress: bool | None = None,
+    report: Callable[[str], None] | None = stderr_note,
+) -> MonteCarloResult:
     """Run ``runs`` runs (default ``scenario.runs``) of ``scenario``, seeded by ``seed`` (default the scenario's).
 
     Each run draws its own sensors (noise, turn-on biases, outliers, dropouts) and initial estimate from its
-    :func:`run_seed`; errors are recorded at ``record_rate`` Hz.
+    :func:`run_seed`; errors are recorded at ``record_rate`` Hz.  The compiled kernel is compiled (or loaded)
+    here once, before any worker starts (:func:`relnav._jit.ensure_compiled`); ``report`` gets a line when that
+    compile is needed (default: stderr; None for silence).
     """
     runs = scenario.runs if runs is None else int(runs)
     if runs < 1:
@@ -460,6 +511,7 @@ def run_montecarlo(scenario: Scenario, runs: int | None = None, seed: int | None
     seed = scenario.seed if seed is None else int(seed)
     run_seed(seed, 0)  # validates the seed
     t_start = time.perf_counter()
+    ensure_compiled(report)  # once here, not in every worker at the same time (forked workers inherit it)
     chunks = [(scenario, seed, range(i, min(runs, i + CHUNK)), record_rate) for i in range(0, runs, CHUNK)]
     workers = min(len(chunks), workers or os.cpu_count() or 1)
     bar = _progress(runs, scenario.name, progress)
@@ -478,10 +530,15 @@ def run_montecarlo(scenario: Scenario, runs: int | None = None, seed: int | None
     if bar is not None:
         bar.close()
     errors = {k: np.concatenate([p.errors[k] for p in parts], axis=1) for k in parts[0].errors}
-    return MonteCarloResult(scenario=scenario, t=parts[0].t, errors=errors,
-                            initial=InitialDraw.concatenate([p.initial for p in parts]), seed=seed,
-                            wall_time=time.perf_counter() - t_start,
-                            run_seeds=np.concatenate([p.seeds for p in parts]))
+    return MonteCarloResult(
+        scenario=scenario,
+        t=parts[0].t,
+        errors=errors,
+        initial=InitialDraw.concatenate([p.initial for p in parts]),
+        seed=seed,
+        wall_time=time.perf_counter() - t_start,
+        run_seeds=np.concatenate([p.seeds for p in parts]),
+    )
 
 
 def format_summary(s: dict[str, Any]) -> str:
@@ -495,9 +552,11 @@ def format_summary(s: dict[str, Any]) -> str:
         ("velocity error [m/s]", f["velocity"]),
         ("convergence time [s]", ct),
     ]
-    out = [f"{s['scenario']} ({s['observer']} observer): {s['runs']} runs, seed {s['seed']}, "
-           f"{s['duration_s']:.0f} s simulated, wall {s['wall_time_s']:.1f} s",
-           f"  {'final value':<30}{'p5':>12}{'median':>12}{'p95':>12}"]
+    out = [
+        f"{s['scenario']} ({s['observer']} observer): {s['runs']} runs, seed {s['seed']}, "
+        f"{s['duration_s']:.0f} s simulated, wall {s['wall_time_s']:.1f} s",
+        f"  {'final value':<30}{'p5':>12}{'median':>12}{'p95':>12}",
+    ]
     for name, (a, b, c) in rows:
         out.append(f"  {name:<30}{_fmt(a):>12}{_fmt(b):>12}{_fmt(c):>12}")
     out.append(f"  converged ({s['convergence_criterion']}): {100 * s['fraction_converged']:.0f}% of runs")

@@ -1,4 +1,4 @@
-"""Noise-aware gains: ``relnav.tuned_gains`` (issue 11, docs/real-sensors.md).
+"""Noise-aware gains: ``relnav.tuned_gains`` (docs/real-sensors.md).
 
 The paper's gains (§5) are tuned for convergence speed on noise-free data.  With the sensors' noise known, the
 same observers can be tuned so that their Riccati matrix ``P`` is the covariance of the error (a Kalman-Bucy
@@ -21,10 +21,10 @@ reading of the Riccati observer) and the attitude gain is the steady-state Kalma
 * the cascade observer has no yaw state: its normal's gain comes from its attitude-error covariance
   (``kalman_attitude``: the tilt's Kalman fraction and, near convergence, the yaw row of the Kalman gain, which
   the platform's rotation makes non-zero); with bias estimation (or ``estimate_bias`` not said) its velocity
-  noise counts the yaw error as a share of the tilt variance (``CASCADE_YAW_FACTOR``, measured) and it keeps the
+  noise counts the yaw error as a share of the tilt variance (``CASCADE_YAW_FACTOR``) and it keeps the
   bias-compensated pseudo-linear bearing output with gain ``CASCADE_D`` (long runs, see there); without, its
   output is linearised near convergence and the attitude error enters the velocity noise through the platform's
-  specific force (``attitude_noise_tau = CASCADE_ATTITUDE_TAU``, measured).
+  specific force (``attitude_noise_tau = CASCADE_ATTITUDE_TAU``); the constants' figures are in docs/real-sensors.md.
 
 The gates and the tilt variance ``p_tilt`` get the same noise figures.
 """
@@ -43,54 +43,39 @@ G = 9.81
 #: density at convergence (``gamma = |a_T|^2 (1 - e3^T R_hat eta + floor) ~ g^2 floor`` there)
 GAMMA_FLOOR = 1e-2
 #: floor of the coupled observer's yaw random walk while the bearings disagree [rad^2/s]: with the gyro-noise value
-#: alone (2e-8 for 1e-4 rad/s/sqrt(Hz)) the yaw state locks before a large initial yaw error is removed (measured on
-#: paper-coupled with 40-100 deg initial errors: 1.6 m median final error, 11.9 m worst of 8, against 0.018 m with
-#: this floor; noise-free region of attraction 67 % instead of 100 %).  As a fixed floor it also made ``P``
-#: conservative at convergence (accuracy benchmark: position NEES 2.51, under its band 2.54-3.50, ratios
-#: 1.11 / 1.20 / 1.19); applied through the NIS (``s_theta_adapt``) it switches off there: NEES 2.60, ratios
-#: 1.06 / 1.13 / 1.14, region of attraction unchanged
+#: alone the yaw state locks before a large initial yaw error is removed; applied through the NIS
+#: (``s_theta_adapt``) it switches off at convergence, where a fixed floor would make ``P`` conservative
+#: (figures: docs/real-sensors.md, "Constants of tuned_gains")
 S_THETA_MIN = 1e-4
 #: the coupled observer's prior variance of the yaw state when the initial yaw is unknown (``initial_yaw_unknown``)
-#: [rad^2]: that of a yaw error uniform on the circle, pi^2 / 3.  With the paper's 0.1 rad^2 (18 deg) the Riccati is
-#: over-confident about a large initial yaw error and slow to remove it (noise-free region of attraction with these
-#: gains: one draw in 1200, 120 deg initial error, still 103 deg off at 60 s; all 1200 converge with this prior, and
-#: p0_theta = 1 still leaves that one).  Not the default: from a good initial attitude it is a wrong prior, and the
-#: first noisy bearings then knock the yaw off (10-minute runs with biases started at the true attitude,
-#: paper-coupled: last-minute yaw 15-25 deg instead of 3-13 deg)
-P0_THETA = math.pi ** 2 / 3.0
+#: [rad^2]: that of a yaw error uniform on the circle, pi^2 / 3 (the paper's 0.1 rad^2 is over-confident about a
+#: large initial yaw error and slow to remove it).  Not the default: from a good initial attitude it is a wrong
+#: prior, and the first noisy bearings then knock the yaw off
+P0_THETA = math.pi**2 / 3.0
 #: nominal range for the gyro-noise term of ``s_xi`` (``xi_dot = -omega_B x xi + v``) [m]
 NOMINAL_RANGE = 5.0
-#: the cascade observer learns the yaw only through the platform's rotation (eq. PE eta).  With the paper's fixed
-#: gain its best k_R is not the tilt's Kalman gain (paper-cascade, the accuracy benchmark's noise, Kalman k_R 3.9:
-#: attitude RMSE 0.89 deg at k_R 0.3, 0.59 at 1.0, 0.98 at 3.9; bound 0.43 deg, 0.47 from the normals alone): the
-#: cascade's ``k_R`` is the Kalman one clipped to this range, the fixed gain used without ``kalman_attitude`` (and
-#: for its floor).  With the gain from P_att (``kalman_attitude``, set here) the attitude is 0.46 deg, the
-#: normals-only bound
+#: the cascade observer learns the yaw only through the platform's rotation (eq. PE eta), so with the paper's fixed
+#: gain its best ``k_R`` is not the tilt's Kalman gain: the cascade's ``k_R`` is the Kalman one clipped to this
+#: range, the fixed gain used without ``kalman_attitude`` (and for its floor)
 CASCADE_K_R = (0.5, 1.0)
 #: with the paper's fixed gain (``tuned_gains(..., kalman_attitude=False)``) the cascade's attitude error in the
 #: velocity model, tilt *and* yaw (which it cannot estimate in the Riccati part), counts this many times the tilt
-#: variance in ``s_v`` (position NEES 2.7 in its band 2.0-4.2 on the quick accuracy benchmark; 3.9 with 1, 1.3
-#: with 5)
+#: variance in ``s_v``: the value that puts the position NEES in its band
 CASCADE_YAW_FACTOR_FIXED = 2.0
 #: with ``kalman_attitude`` and bias estimation (the compensated pseudo-linear output): that share is this many tilt
-#: variances (accuracy benchmark: position 2.15 x the bound, NEES 3.06 in its band 2.54-3.50; 4.44 with 1, 3.37
-#: with 5).  The geometric share below was measured here too, and kept out: 2.02 x with NEES 3.08 at 0.1 s on the
-#: accuracy runs, but on the 10-minute runs with biases (which P_att does not contain) the tuned cascade's
-#: last-minute position was 0.22-0.60 m instead of 0.13-0.41 m
+#: variances, chosen for the position NEES.  The geometric share below fits the short runs as well but not the
+#: 10-minute runs with biases, which ``P_att`` does not contain
 CASCADE_YAW_FACTOR = 7.0
 #: with ``kalman_attitude`` and no bias estimation (the output linearised near convergence) that share is
 #: ``attitude_noise_tau`` instead, from ``P_att`` and the platform's specific force (its geometry: a yaw error counts
-#: only while ``a_T`` has a component across the yaw axis): its correlation time [s], measured on the accuracy
-#: benchmark for the position NEES (band 2.54-3.50): 1.29 / 1.27 / 1.25 / 1.24 x the bound at 0.2 / 0.3 / 0.4 /
-#: 0.5 s, NEES 3.62 / 3.21 / 2.98 / 2.82 (a white noise for a coloured error: more of it helps the gain and
-#: inflates P); a constant share of 7 tilt variances gave 1.62 x with NEES 4.88
+#: only while ``a_T`` has a component across the yaw axis): its correlation time [s], chosen for the position NEES
+#: (a white noise for a coloured error: more of it helps the gain and inflates P)
 CASCADE_ATTITUDE_TAU = 0.4
 #: the cascade keeps the pseudo-linear bearing output everywhere (``linearize_deg = 0``) with the bias
 #: compensation, and this gain ``D``: on 10-minute runs with accelerometer-bias estimation the output linearised
 #: at the prediction lets the range drift outwards along the unobservable (range, radial accelerometer bias) mode
-#: of a steady circle (paper-cascade: 6.4 -> 11.6 m), the compensated pseudo-linear form holds it (0.2-0.4 m,
-#: docs/real-sensors.md); with a larger D the pseudo-linear bias outgrows its first-order compensation (measured
-#: on the same runs: 0.33 m at D = 100, 0.46 m at 200, 0.77 m at 400, collapse to the pad at 2000 and above)
+#: of a steady circle, which the compensated pseudo-linear form holds; with a larger D the pseudo-linear bias
+#: outgrows its first-order compensation (docs/real-sensors.md)
 CASCADE_D = 100.0
 
 
@@ -106,9 +91,18 @@ def _positive(x: Any, name: str) -> float:
     return v
 
 
-def tuned_gains(observer: str, *, gyro_noise: float, accel_noise: float, bearing_noise: float,
-                normal_noise: float, vision_rate: float, initial_yaw_unknown: bool = False,
-                kalman_attitude: bool | None = None, estimate_bias: bool | None = None) -> dict[str, Any]:
+def tuned_gains(
+    observer: str,
+    *,
+    gyro_noise: float,
+    accel_noise: float,
+    bearing_noise: float,
+    normal_noise: float,
+    vision_rate: float,
+    initial_yaw_unknown: bool = False,
+    kalman_attitude: bool | None = None,
+    estimate_bias: bool | None = None,
+) -> dict[str, Any]:
     """Constructor overrides (``ObserverParams`` field -> value) of ``"cascade"`` or ``"coupled"`` for sensors of
     the given noise: ``gyro_noise`` [rad/s/sqrt(Hz)] and ``accel_noise`` [m/s^2/sqrt(Hz)] are each IMU's own
     white-noise density (the two IMUs alike), ``bearing_noise``/``normal_noise`` the per-axis angular sigma of one
@@ -137,14 +131,15 @@ def tuned_gains(observer: str, *, gyro_noise: float, accel_noise: float, bearing
     if kalman_attitude is not None and not isinstance(kalman_attitude, bool):
         raise InputError("must be True, False or None", where="kalman_attitude")
     if observer == "coupled" and kalman_attitude:
-        raise InputError("the coupled observer's yaw is its Riccati's; kalman_attitude is for the cascade",
-                         where="kalman_attitude")
+        raise InputError(
+            "the coupled observer's yaw is its Riccati's; kalman_attitude is for the cascade", where="kalman_attitude"
+        )
     if estimate_bias is not None and not isinstance(estimate_bias, bool):
         raise InputError("must be True, False or None", where="estimate_bias")
     kalman = observer == "cascade" and kalman_attitude is not False
     linearised = observer == "cascade" and estimate_bias is False
-    q = 2.0 * g_d ** 2
-    r = s_n ** 2 / f
+    q = 2.0 * g_d**2
+    r = s_n**2 / f
     k_R = 0.5 * math.sqrt(q / r)
     yaw = 1.0
     if observer == "cascade":  # no yaw state in the Riccati part: count the yaw error in the velocity noise
@@ -154,21 +149,27 @@ def tuned_gains(observer: str, *, gyro_noise: float, accel_noise: float, bearing
             k_R = min(max(k_R, CASCADE_K_R[0]), CASCADE_K_R[1])
     K = 2.0 * k_R
     p_t = (q + K * K * r) / (2.0 * K)  # steady tilt variance of the fixed-gain loop (sqrt(q r) at the optimum)
-    s_v = 2.0 * a_d ** 2 + yaw * G ** 2 * p_t / k_R
+    s_v = 2.0 * a_d**2 + yaw * G**2 * p_t / k_R
     if kalman:  # k_R is then only the floor of the Kalman fraction: the fixed gain's best
         k_R = min(max(k_R, CASCADE_K_R[0]), CASCADE_K_R[1])
     out: dict[str, Any] = dict(
-        k_R=k_R, gamma_rule=True, gamma_floor=GAMMA_FLOOR, s_v=s_v / (G ** 2 * GAMMA_FLOOR),
-        s_xi=q * NOMINAL_RANGE ** 2,
-        bearing_noise=s_b, gate_bearing_noise=s_b, normal_noise=s_n, gyro_noise_density=math.sqrt(q))
+        k_R=k_R,
+        gamma_rule=True,
+        gamma_floor=GAMMA_FLOOR,
+        s_v=s_v / (G**2 * GAMMA_FLOOR),
+        s_xi=q * NOMINAL_RANGE**2,
+        bearing_noise=s_b,
+        gate_bearing_noise=s_b,
+        normal_noise=s_n,
+        gyro_noise_density=math.sqrt(q),
+    )
     if observer == "coupled":
         # the yaw random walk is the gyros' q; the floor only while the bearings disagree (s_theta_adapt)
         out["s_theta"] = q
         out["s_theta_adapt"] = max(S_THETA_MIN - q, 0.0)
-        # no relative yaw-rate bias state in the Riccati: measured, 10-minute runs with biases (benchmarks/long_runs.py,
-        # seeds 0-2), paper-coupled's last-minute position is 0.39-0.99 m with it against 0.09-0.42 m without (its yaw
-        # and the platform accelerometer's bias form one unobservable mode there); the ship deck's yaw is 0.29-0.62
-        # deg with it against 0.54-0.95 (docs/biases.md).  Harmless without estimate_bias
+        # no relative yaw-rate bias state in the Riccati: on 10-minute runs with biases it costs paper-coupled's
+        # position more than it gains the ship deck's yaw (its yaw and the platform accelerometer's bias form one
+        # unobservable mode there; figures in docs/biases.md).  Harmless without estimate_bias
         out["yaw_rate_bias_state"] = False
         if initial_yaw_unknown:
             out["p0_theta"] = P0_THETA

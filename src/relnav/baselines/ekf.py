@@ -43,7 +43,7 @@ ACCEL_FLOOR = 1e-3  # m/s^2/sqrt(Hz)
 VISION_FLOOR = 1e-3  # rad per tangent axis
 
 #: E[theta^2] / 3 per axis of the rotation vector of a rotation uniform on SO(3): (pi^2/3 + 2) / 3
-_UNIFORM_SO3_VAR = (math.pi ** 2 / 3.0 + 2.0) / 3.0
+_UNIFORM_SO3_VAR = (math.pi**2 / 3.0 + 2.0) / 3.0
 
 
 _mv, _T, _sym = mv, transpose, sym  # short local names for the many products below
@@ -81,7 +81,7 @@ class EKFParams:
     p_BC: tuple[float, float, float] = (0.0, 0.0, 0.0)
     #: trust region of the bearing update [rad]: a geodesic residual longer than this is shortened to it (0: off).
     #: The linear bearing model holds for small residuals; a far-off xi_hat(0) gives residuals up to pi, whose
-    #: full linear correction throws xi_hat (and, one sample later, v_hat) tens of metres away (issue 15)
+    #: full linear correction throws xi_hat (and, one sample later, v_hat) tens of metres away
     max_bearing_residual: float = 0.5
     #: the reset Jacobian is applied when the largest attitude std is at most this [rad] (0: never)
     reset_max_std: float = 0.2
@@ -105,25 +105,25 @@ class EKFParams:
 
     @property
     def P0(self) -> Array:
-        return np.diag([self.p0_att ** 2] * 3 + [self.p0_xi ** 2] * 3 + [self.p0_v ** 2] * 3)
+        return np.diag([self.p0_att**2] * 3 + [self.p0_xi**2] * 3 + [self.p0_v**2] * 3)
 
     @property
     def q_gyro(self) -> tuple[float, float]:
         """Gyro noise power spectral densities (B, T) [rad^2/s], floor included."""
-        return self.gyro_B ** 2 + GYRO_FLOOR ** 2, self.gyro_T ** 2 + GYRO_FLOOR ** 2
+        return self.gyro_B**2 + GYRO_FLOOR**2, self.gyro_T**2 + GYRO_FLOOR**2
 
     @property
     def q_accel(self) -> float:
         """Sum of both accelerometers' PSDs [m^2/s^3], floor included."""
-        return self.accel_B ** 2 + self.accel_T ** 2 + 2 * ACCEL_FLOOR ** 2
+        return self.accel_B**2 + self.accel_T**2 + 2 * ACCEL_FLOOR**2
 
     @property
     def r_bearing(self) -> float:
-        return self.bearing_std ** 2 + VISION_FLOOR ** 2
+        return self.bearing_std**2 + VISION_FLOOR**2
 
     @property
     def r_normal(self) -> float:
-        return self.normal_std ** 2 + VISION_FLOOR ** 2
+        return self.normal_std**2 + VISION_FLOOR**2
 
     @classmethod
     def from_sensors(cls, sensors: Any, initial: Any = None, **overrides: Any) -> "EKFParams":
@@ -137,8 +137,10 @@ class EKFParams:
         cannot know) -- or a tuple ``(att_std_rad, xi_std_m, v_std_mps)``; default: the class defaults.
         """
         kw: dict[str, Any] = dict(
-            gyro_B=sensors.uav_imu.gyro_density, gyro_T=sensors.target_imu.gyro_density,
-            accel_B=sensors.uav_imu.accel_density, accel_T=sensors.target_imu.accel_density,
+            gyro_B=sensors.uav_imu.gyro_density,
+            gyro_T=sensors.target_imu.gyro_density,
+            accel_B=sensors.uav_imu.accel_density,
+            accel_T=sensors.target_imu.accel_density,
             bearing_std=max(sensors.bearing_noise, 0.0) or VISION_FLOOR,
             normal_std=max(sensors.normal_noise, 0.0) or VISION_FLOOR,
             p_BC=tuple(sensors.p_BC),
@@ -148,12 +150,12 @@ class EKFParams:
                 a, x, v = (float(z) for z in initial)
             elif getattr(initial, "uniform_attitude", False):
                 a = math.sqrt(_UNIFORM_SO3_VAR)
-                x = math.sqrt(initial.xi_std ** 2 + float(np.mean(np.square(initial.xi_mean))))
-                v = math.sqrt(initial.v_std ** 2 + float(np.mean(np.square(initial.v_mean))))
+                x = math.sqrt(initial.xi_std**2 + float(np.mean(np.square(initial.xi_mean))))
+                v = math.sqrt(initial.v_std**2 + float(np.mean(np.square(initial.v_mean))))
             else:
                 a = math.radians(math.hypot(initial.attitude_mean_deg, initial.attitude_std_deg))
-                x = math.sqrt(initial.xi_std ** 2 + float(np.mean(np.square(initial.xi_mean))))
-                v = math.sqrt(initial.v_std ** 2 + float(np.mean(np.square(initial.v_mean))))
+                x = math.sqrt(initial.xi_std**2 + float(np.mean(np.square(initial.xi_mean))))
+                v = math.sqrt(initial.v_std**2 + float(np.mean(np.square(initial.v_mean))))
             kw.update(p0_att=a, p0_xi=x, p0_v=v)
         return cls.from_overrides(kw, overrides)
 
@@ -162,8 +164,7 @@ class EKFParams:
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(overrides) - names)
         if unknown:
-            raise InputError(f"unknown EKF option {unknown[0]!r}; known: {', '.join(sorted(names))}",
-                             where=unknown[0])
+            raise InputError(f"unknown EKF option {unknown[0]!r}; known: {', '.join(sorted(names))}", where=unknown[0])
         return cls(**{**base, **overrides})
 
     def to_dict(self) -> dict[str, Any]:
@@ -196,15 +197,21 @@ class EKFState:
         return dataclasses.replace(self, **kw)
 
 
-def initial_state(params: EKFParams, t0: float, R0: Array | None = None, xi0: Array | None = None,
-                  v0: Array | None = None, batch_shape: tuple[int, ...] = (), P0: Array | None = None) -> EKFState:
+def initial_state(
+    params: EKFParams,
+    t0: float,
+    R0: Array | None = None,
+    xi0: Array | None = None,
+    v0: Array | None = None,
+    batch_shape: tuple[int, ...] = (),
+    P0: Array | None = None,
+) -> EKFState:
     """State at the time origin; a missing ``R0``/``xi0`` is set from the first normal/bearing."""
     R = np.broadcast_to(np.eye(3) if R0 is None else np.asarray(R0, float), batch_shape + (3, 3)).copy()
     xi = np.broadcast_to(np.zeros(3) if xi0 is None else np.asarray(xi0, float), batch_shape + (3,)).copy()
     v = np.broadcast_to(np.zeros(3) if v0 is None else np.asarray(v0, float), batch_shape + (3,)).copy()
     P = np.broadcast_to(params.P0 if P0 is None else np.asarray(P0, float), batch_shape + (9, 9)).copy()
-    return EKFState(t=float(t0), R=R, xi=xi, v=v, P=P, t0=float(t0), R_init=R0 is not None,
-                    xi_init=xi0 is not None)
+    return EKFState(t=float(t0), R=R, xi=xi, v=v, P=P, t0=float(t0), R_init=R0 is not None, xi_init=xi0 is not None)
 
 
 # --------------------------------------------------------------------------------------- propagation
@@ -251,8 +258,14 @@ def discrete_noise(params: EKFParams, h: float, R: Array, xi: Array, v: Array, B
     AQA = right(AQ)
     A2QA = right(A2Q)
     A2QA2 = right2(A2Q)
-    Q = (h * Qc + (h ** 2 / 2) * (AQ + _T(AQ)) + (h ** 3 / 3) * AQA + (h ** 3 / 6) * (A2Q + _T(A2Q))
-         + (h ** 4 / 8) * (A2QA + _T(A2QA)) + (h ** 5 / 20) * A2QA2)
+    Q = (
+        h * Qc
+        + (h**2 / 2) * (AQ + _T(AQ))
+        + (h**3 / 3) * AQA
+        + (h**3 / 6) * (A2Q + _T(A2Q))
+        + (h**4 / 8) * (A2QA + _T(A2QA))
+        + (h**5 / 20) * A2QA2
+    )
     return _sym(Q)
 
 
@@ -285,8 +298,18 @@ def propagate(state: EKFState, params: EKFParams, t1: float, imu0: ImuSample, im
     MN = np.zeros_like(M)  # M N^T
     MN[..., :, 3:6] = M[..., :, 0:3] @ _T(Cx) + h * M[..., :, 6:9]
     MN[..., :, 6:9] = M[..., :, 0:3] @ _T(Cv)
-    Ps = M + MN + discrete_noise(params, h, np.broadcast_to(R, batch + (3, 3)), np.broadcast_to(xi, batch + (3,)),
-                                 np.broadcast_to(v, batch + (3,)), -Rt @ hat(dVT / h))
+    Ps = (
+        M
+        + MN
+        + discrete_noise(
+            params,
+            h,
+            np.broadcast_to(R, batch + (3, 3)),
+            np.broadcast_to(xi, batch + (3,)),
+            np.broadcast_to(v, batch + (3,)),
+            -Rt @ hat(dVT / h),
+        )
+    )
     Tm = np.zeros(batch + (9, 9))
     Tm[..., 0:3, 0:3] = GTt
     Tm[..., 3:6, 3:6] = GBt
@@ -347,8 +370,8 @@ def left_jacobian(phi: Array) -> Array:
     t = np.linalg.norm(phi, axis=-1)[..., None, None]
     small = t < 1e-4
     ts = np.where(small, 1.0, t)
-    a = np.where(small, 0.5 - t ** 2 / 24.0, (1.0 - np.cos(ts)) / ts ** 2)
-    b = np.where(small, 1.0 / 6.0 - t ** 2 / 120.0, (ts - np.sin(ts)) / ts ** 3)
+    a = np.where(small, 0.5 - t**2 / 24.0, (1.0 - np.cos(ts)) / ts**2)
+    b = np.where(small, 1.0 / 6.0 - t**2 / 120.0, (ts - np.sin(ts)) / ts**3)
     W = hat(phi)
     return np.eye(3) + a * W + b * (W @ W)
 
@@ -381,8 +404,9 @@ def _apply(state: EKFState, dx: Array, K: Array, H: Array, Rn: Array, reset_max_
     return state.replace(R=exp_so3(dth) @ state.R, xi=state.xi + dx[..., 3:6], v=state.v + dx[..., 6:9], P=P1)
 
 
-def fuse_vision(state: EKFState, params: EKFParams, bearing: Array | None = None,
-                normal: Array | None = None) -> EKFState:
+def fuse_vision(
+    state: EKFState, params: EKFParams, bearing: Array | None = None, normal: Array | None = None
+) -> EKFState:
     """Fuse a vision sample taken at ``state.t`` (propagate first); both parts in one joint 4-D update.
 
     Without ``R0``/``xi0`` the first normal sets ``R_hat`` to the smallest rotation taking ``eta`` onto ``e3``
@@ -427,8 +451,15 @@ def fuse_vision(state: EKFState, params: EKFParams, bearing: Array | None = None
     return _apply(s, d, K, H, Rn, params.reset_max_std)
 
 
-def step(state: EKFState, params: EKFParams, t1: float, imu0: ImuSample, imu1: ImuSample,
-         bearing: Array | None = None, normal: Array | None = None) -> EKFState:
+def step(
+    state: EKFState,
+    params: EKFParams,
+    t1: float,
+    imu0: ImuSample,
+    imu1: ImuSample,
+    bearing: Array | None = None,
+    normal: Array | None = None,
+) -> EKFState:
     """Propagate to ``t1``, then fuse the vision sample taken at ``t1`` (if any)."""
     s = propagate(state, params, t1, imu0, imu1)
     if bearing is not None or normal is not None:
@@ -463,10 +494,25 @@ def timeline(t_imu: Array, imu: Array, t_vis: Array | None) -> tuple[Array, Arra
     return tl.t, tl.imu, tl.vis, tl.is_imu
 
 
-def drive(init: Any, propagate_fn: Callable[..., Any], fuse_fn: Callable[..., Any], t_imu: Array, omega_B: Array,
-          a_B: Array, omega_T: Array, a_T: Array, t_vis: Array | None, bearing: Array | None,
-          normal: Array | None, *, n_cov: int, batch_shape: tuple[int, ...], record_every: int = 1,
-          record_cov: bool = False, callback: Callable[[int, Any], None] | None = None) -> EKFHistory:
+def drive(
+    init: Any,
+    propagate_fn: Callable[..., Any],
+    fuse_fn: Callable[..., Any],
+    t_imu: Array,
+    omega_B: Array,
+    a_B: Array,
+    omega_T: Array,
+    a_T: Array,
+    t_vis: Array | None,
+    bearing: Array | None,
+    normal: Array | None,
+    *,
+    n_cov: int,
+    batch_shape: tuple[int, ...],
+    record_every: int = 1,
+    record_cov: bool = False,
+    callback: Callable[[int, Any], None] | None = None,
+) -> EKFHistory:
     """Generic offline loop (same time line and ordering as :func:`relnav.observers.offline.run_offline`).
 
     ``init`` is the initial state; ``propagate_fn(state, t1, imu0, imu1)`` and ``fuse_fn(state, b, n)`` the
@@ -515,22 +561,50 @@ def drive(init: Any, propagate_fn: Callable[..., Any], fuse_fn: Callable[..., An
     return EKFHistory(t=t_all[rec_idx], R=out_R, xi=out_xi, v=out_v, P_diag=out_P, final=state, P=out_C)
 
 
-def run_ekf_offline(params: EKFParams, t_imu: Array, omega_B: Array, a_B: Array, omega_T: Array, a_T: Array,
-                    t_vis: Array | None = None, bearing: Array | None = None, normal: Array | None = None, *,
-                    R0: Array | None = None, xi0: Array | None = None, v0: Array | None = None,
-                    P0: Array | None = None, batch_shape: tuple[int, ...] = (), record_every: int = 1,
-                    record_cov: bool = False,
-                    callback: Callable[[int, EKFState], None] | None = None) -> EKFHistory:
+def run_ekf_offline(
+    params: EKFParams,
+    t_imu: Array,
+    omega_B: Array,
+    a_B: Array,
+    omega_T: Array,
+    a_T: Array,
+    t_vis: Array | None = None,
+    bearing: Array | None = None,
+    normal: Array | None = None,
+    *,
+    R0: Array | None = None,
+    xi0: Array | None = None,
+    v0: Array | None = None,
+    P0: Array | None = None,
+    batch_shape: tuple[int, ...] = (),
+    record_every: int = 1,
+    record_cov: bool = False,
+    callback: Callable[[int, EKFState], None] | None = None,
+) -> EKFHistory:
     """Run the EKF over whole streams (signature of :func:`relnav.observers.offline.run_offline`).
 
     Extras: ``P0`` (default ``params.P0``), ``record_cov`` (keep full covariances), and IMU arrays that may be
     per batch member (N, *batch_shape, 3) -- one noise realisation per run.
     """
     init = initial_state(params, float(np.asarray(t_imu, float)[0]), R0, xi0, v0, batch_shape, P0)
-    return drive(init, lambda s, t1, i0, i1: propagate(s, params, t1, i0, i1),
-                 lambda s, b, n: fuse_vision(s, params, b, n), t_imu, omega_B, a_B, omega_T, a_T, t_vis, bearing,
-                 normal, n_cov=9, batch_shape=batch_shape, record_every=record_every, record_cov=record_cov,
-                 callback=callback)
+    return drive(
+        init,
+        lambda s, t1, i0, i1: propagate(s, params, t1, i0, i1),
+        lambda s, b, n: fuse_vision(s, params, b, n),
+        t_imu,
+        omega_B,
+        a_B,
+        omega_T,
+        a_T,
+        t_vis,
+        bearing,
+        normal,
+        n_cov=9,
+        batch_shape=batch_shape,
+        record_every=record_every,
+        record_cov=record_cov,
+        callback=callback,
+    )
 
 
 # -------------------------------------------------------------------------------------------- streaming
@@ -565,8 +639,16 @@ class EKF:
     (no replay), a future one is queued until the IMU passes it.
     """
 
-    def __init__(self, R0: Any = None, xi0: Any = None, v0: Any = None, *, sensors: Any = None, initial: Any = None,
-                 **overrides: Any) -> None:
+    def __init__(
+        self,
+        R0: Any = None,
+        xi0: Any = None,
+        v0: Any = None,
+        *,
+        sensors: Any = None,
+        initial: Any = None,
+        **overrides: Any,
+    ) -> None:
         if sensors is not None:
             self.params = EKFParams.from_sensors(sensors, initial, **overrides)
         else:
@@ -574,7 +656,9 @@ class EKF:
             if initial is not None:
                 self.params = EKFParams.from_sensors(_NoSensors(self.params), initial, **overrides)
         self._R0 = None if R0 is None else np.asarray(R0, dtype=float)
-        if self._R0 is not None and (self._R0.shape != (3, 3) or np.abs(self._R0.T @ self._R0 - np.eye(3)).max() > 1e-6):
+        if self._R0 is not None and (
+            self._R0.shape != (3, 3) or np.abs(self._R0.T @ self._R0 - np.eye(3)).max() > 1e-6
+        ):
             raise InputError("R0 is not a rotation matrix", where="R0")
         self._xi0 = None if xi0 is None else _vec(xi0, "xi0")
         self._v0 = None if v0 is None else _vec(v0, "v0")
@@ -664,5 +748,19 @@ class _NoSensors:
         self.p_BC = p.p_BC
 
 
-__all__ = ["EKF", "EKFHistory", "EKFParams", "EKFState", "discrete_noise", "drive", "fuse_vision", "initial_state",
-           "kalman_update", "propagate", "run_ekf_offline", "step", "tangent_basis", "timeline"]
+__all__ = [
+    "EKF",
+    "EKFHistory",
+    "EKFParams",
+    "EKFState",
+    "discrete_noise",
+    "drive",
+    "fuse_vision",
+    "initial_state",
+    "kalman_update",
+    "propagate",
+    "run_ekf_offline",
+    "step",
+    "tangent_basis",
+    "timeline",
+]

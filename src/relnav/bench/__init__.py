@@ -1,4 +1,4 @@
-"""Benchmark suite (issue 6): region of attraction, accuracy vs the Cramér-Rao bound, compute, scaling.
+"""Benchmark suite: region of attraction, accuracy vs the Cramér-Rao bound, compute, scaling.
 
 Each module has ``run(quick: bool, out: pathlib.Path) -> dict`` that prints a table and writes
 ``out/<name>.json`` (and a PNG where useful).  ``relnav bench [--quick] [--out DIR]`` calls :func:`run_all`.
@@ -16,13 +16,14 @@ NAMES = ("roa", "accuracy", "compute", "scaling", "vision_loop", "soak")
 _ENTRIES: dict[str, tuple[str, str]] = {"soak": ("soak", "run")}
 
 
-def run_all(quick: bool, out: Path | str, only: Iterable[str] | None = None,
-            options: dict[str, dict[str, Any]] | None = None) -> dict[str, Any]:
+def run_all(
+    quick: bool, out: Path | str, only: Iterable[str] | None = None, options: dict[str, dict[str, Any]] | None = None
+) -> dict[str, Any]:
     """Run the benchmarks named in ``only`` (default: all, in :data:`NAMES` order); write ``out/bench.json``.
 
     Names in ``_ENTRIES`` are functions of another module and are run only when named.  ``options`` maps a
     benchmark name to keyword arguments of its ``run`` (e.g. ``{"roa": {"draws": 100000}}``)."""
-    from ._common import machine_info, write_json  # imported here: `relnav --help` lists NAMES cheaply
+    from .common import machine_info, write_json  # imported here: `relnav --help` lists NAMES cheaply
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

@@ -2,8 +2,9 @@
 600,000-row log, CSV and Parquet in/out: the whole command's wall time and the read / run / write split),
 Monte Carlo throughput.  ``run_estimate`` gives only the end-to-end figures.
 
-Goals of the issue: streaming step <= 10 us, offline >= 1e6 IMU samples/s.  The numpy reference is measured as
-it is; the 1-hour 1 kHz figure is extrapolated from a shorter log (cost is linear in the number of samples).
+Targets (bar / goal): streaming step 20 / 5 us, offline kernel 1e6 / 3e6 IMU samples/s, ``relnav estimate``
+in :data:`ESTIMATE_TARGETS`.  The numpy reference is measured as it is; the 1-hour 1 kHz figure is extrapolated
+from a shorter log (cost is linear in the number of samples).
 """
 
 from __future__ import annotations
@@ -21,31 +22,34 @@ from ..observers.offline import run_offline
 from ..observers.params import ObserverParams
 from ..observers.streaming import CascadeObserver, CoupledObserver
 from ..sim import scenarios
-from ._common import Timer, bench_log, machine_info, table, with_, write_json
+from .common import Timer, bench_log, machine_info, table, with_, write_json
 
-STREAMING_GOAL_US = 5.0  # issue 10: bar 20 us, goal 5 us
-OFFLINE_GOAL = 3e6  # issue 10: bar 1e6, goal 3e6 samples/s
-#: issue 10: relnav estimate end to end, rows/s of the whole command (bar, goal)
+STREAMING_GOAL_US = 5.0  # bar 20 us, goal 5 us
+OFFLINE_GOAL = 3e6  # bar 1e6, goal 3e6 samples/s
+#: relnav estimate end to end, rows/s of the whole command (bar, goal)
 ESTIMATE_TARGETS = {"csv": (2e5, 5e5), "parquet": (5e5, 1.5e6)}
 
 
 def _streaming(n_imu: int, repeats: int = 3) -> dict[str, Any]:
     """Per IMU sample: ``add_imu`` plus its share of 30 Hz ``add_vision`` (200 Hz IMU), median of ``repeats`` runs,
     samples given as Python floats (as a flight computer's driver hands them over; numpy rows cost ~1-2 us more
-    in validation).  The numpy reference (core.propagate + fuse_vision on one state, the pre-issue-10 streaming
-    maths without its bookkeeping) is timed on the same samples for the ratio."""
+    in validation).  The numpy reference (core.propagate + fuse_vision on one state, the streaming maths
+    without its bookkeeping or the compiled kernel) is timed on the same samples for the ratio."""
     import dataclasses
     import statistics
 
     from ..observers import core
 
     base = scenarios.get("paper-cascade")
-    sc = with_(base, duration=n_imu / 200.0 + 0.01, sensors=dataclasses.replace(base.sensors, imu_rate=200.0,
-                                                                                 vision_rate=30.0))
+    sc = with_(
+        base, duration=n_imu / 200.0 + 0.01, sensors=dataclasses.replace(base.sensors, imu_rate=200.0, vision_rate=30.0)
+    )
     d = sc.simulate(0)
     n = min(n_imu, len(d.t))
-    rows = [(float(d.t[k]), d.omega_B[k].tolist(), d.a_B[k].tolist(), d.omega_T[k].tolist(), d.a_T[k].tolist())
-            for k in range(n)]
+    rows = [
+        (float(d.t[k]), d.omega_B[k].tolist(), d.a_B[k].tolist(), d.omega_T[k].tolist(), d.a_T[k].tolist())
+        for k in range(n)
+    ]
     k_of = {float(t): j for j, t in enumerate(d.t_vis)}
     # 30 Hz frames between the 200 Hz samples: each given right after the first IMU sample past its time
     vis_after: dict[int, list[int]] = {}
@@ -54,8 +58,9 @@ def _streaming(n_imu: int, repeats: int = 3) -> dict[str, Any]:
         if k < n:
             vis_after.setdefault(k, []).append(j)
     del k_of
-    frames = {k: [(float(d.t_vis[j]), d.bearing[j].tolist(), d.normal[j].tolist()) for j in js]
-              for k, js in vis_after.items()}
+    frames = {
+        k: [(float(d.t_vis[j]), d.bearing[j].tolist(), d.normal[j].tolist()) for j in js] for k, js in vis_after.items()
+    }
     out: dict[str, Any] = {}
     makers = {
         "CascadeObserver": lambda: CascadeObserver(d.R[0], d.xi[0], d.v[0]),
@@ -74,9 +79,14 @@ def _streaming(n_imu: int, repeats: int = 3) -> dict[str, Any]:
                     f.add_vision(*fr)
             walls.append(pc() - a)
         per = statistics.median(walls) / n * 1e6
-        out[name] = {"imu_samples": n, "vision_samples": sum(len(v) for v in frames.values()),
-                     "per_imu_sample_us": per, "per_imu_sample_us_runs": [w / n * 1e6 for w in walls],
-                     "imu_rate_hz": 200.0, "vision_rate_hz": 30.0}
+        out[name] = {
+            "imu_samples": n,
+            "vision_samples": sum(len(v) for v in frames.values()),
+            "per_imu_sample_us": per,
+            "per_imu_sample_us_runs": [w / n * 1e6 for w in walls],
+            "imu_rate_hz": 200.0,
+            "vision_rate_hz": 30.0,
+        }
     for name, coupled in (("CascadeObserver", False), ("CoupledObserver", True)):  # the numpy reference
         prm = ObserverParams.coupled_default() if coupled else ObserverParams.cascade()
         m = min(n, 400)
@@ -105,12 +115,19 @@ def _offline(duration: float) -> dict[str, Any]:
     sc = with_(base, duration=duration, sensors=dataclasses.replace(base.sensors, imu_rate=1000.0, vision_rate=50.0))
     d = sc.simulate(0)
     n = len(d.t)
-    res: dict[str, Any] = {"log_duration_s": duration, "imu_rate_hz": 1000.0, "vision_rate_hz": 50.0,
-                           "imu_samples": n}
+    res: dict[str, Any] = {"log_duration_s": duration, "imu_rate_hz": 1000.0, "vision_rate_hz": 50.0, "imu_samples": n}
     args = (d.t, d.omega_B, d.a_B, d.omega_T, d.a_T, d.t_vis, d.bearing, d.normal)
     # warm-up: load (or compile) the numba kernels outside the timed runs; the one-off cost is reported apart
-    short = (d.t[:101], d.omega_B[:101], d.a_B[:101], d.omega_T[:101], d.a_T[:101], d.t_vis[:2], d.bearing[:2],
-             d.normal[:2])
+    short = (
+        d.t[:101],
+        d.omega_B[:101],
+        d.a_B[:101],
+        d.omega_T[:101],
+        d.a_T[:101],
+        d.t_vis[:2],
+        d.bearing[:2],
+        d.normal[:2],
+    )
     with Timer() as tw:
         run_offline(sc.params(), *short, R0=d.R[0], xi0=d.xi[0])
         run_offline(ObserverParams_coupled(), *short, R0=d.R[0], xi0=d.xi[0])
@@ -140,23 +157,44 @@ def _estimate_end_to_end(duration: float) -> dict[str, Any]:
     with Timer() as tl:
         log = bench_log(duration)
     n = len(log.t)
-    res: dict[str, Any] = {"log_duration_s": duration, "rows": n, "imu_rate_hz": 1000.0, "vision_rate_hz": 50.0,
-                           "make_log_s": tl.dt, "targets_rows_per_s": ESTIMATE_TARGETS, "formats": {}}
+    res: dict[str, Any] = {
+        "log_duration_s": duration,
+        "rows": n,
+        "imu_rate_hz": 1000.0,
+        "vision_rate_hz": 50.0,
+        "make_log_s": tl.dt,
+        "targets_rows_per_s": ESTIMATE_TARGETS,
+        "formats": {},
+    }
     with tempfile.TemporaryDirectory() as tmp:
         tmpd = Path(tmp)
         # warm-up: a short log through the same command, so that the numba cache exists (compile time apart)
         write_log(tmpd / "warm.csv", bench_log(1.0))
         with Timer() as tw:
-            subprocess.run([sys.executable, "-m", "relnav.cli", "estimate", str(tmpd / "warm.csv"), "-o",
-                            str(tmpd / "warm_out.csv")], check=True, capture_output=True)
+            subprocess.run(
+                [
+                    sys.executable,
+                    "-m",
+                    "relnav.cli",
+                    "estimate",
+                    str(tmpd / "warm.csv"),
+                    "-o",
+                    str(tmpd / "warm_out.csv"),
+                ],
+                check=True,
+                capture_output=True,
+            )
         res["warm_up_command_s"] = tw.dt
         for fmt, ext in (("csv", ".csv"), ("parquet", ".parquet")):
             src, dst = tmpd / f"log{ext}", tmpd / f"est{ext}"
             with Timer() as tin:
                 write_log(src, log)
             with Timer() as tcmd:
-                p = subprocess.run([sys.executable, "-m", "relnav.cli", "estimate", str(src), "-o", str(dst)],
-                                   capture_output=True, text=True)
+                p = subprocess.run(
+                    [sys.executable, "-m", "relnav.cli", "estimate", str(src), "-o", str(dst)],
+                    capture_output=True,
+                    text=True,
+                )
             if p.returncode != 0:
                 raise RuntimeError(f"relnav estimate failed: {p.stderr.strip()}")
             cpu0 = time.process_time()
@@ -164,12 +202,24 @@ def _estimate_end_to_end(duration: float) -> dict[str, Any]:
             cpu = time.process_time() - cpu0  # all threads of this process (polars reads/writes in parallel)
             tm = r.timings
             res["formats"][fmt] = {
-                "command_wall_s": tcmd.dt, "command_rows_per_s": n / tcmd.dt, "command_output": p.stdout.strip(),
-                "in_process": {"read_s": tm.read, "run_s": tm.run, "write_s": tm.write, "total_s": tm.total,
-                               "rows_per_s": n / tm.total, "run_samples_per_s": n / tm.run, "process_cpu_s": cpu,
-                               "load_average": list(os.getloadavg())},
-                "input_bytes": src.stat().st_size, "output_bytes": dst.stat().st_size, "write_input_s": tin.dt,
-                "output_columns": r.names}
+                "command_wall_s": tcmd.dt,
+                "command_rows_per_s": n / tcmd.dt,
+                "command_output": p.stdout.strip(),
+                "in_process": {
+                    "read_s": tm.read,
+                    "run_s": tm.run,
+                    "write_s": tm.write,
+                    "total_s": tm.total,
+                    "rows_per_s": n / tm.total,
+                    "run_samples_per_s": n / tm.run,
+                    "process_cpu_s": cpu,
+                    "load_average": list(os.getloadavg()),
+                },
+                "input_bytes": src.stat().st_size,
+                "output_bytes": dst.stat().st_size,
+                "write_input_s": tin.dt,
+                "output_columns": r.names,
+            }
     res["command"] = "python -m relnav.cli estimate LOG -o OUT   (LOG, OUT: .csv or .parquet)"
     return res
 
@@ -179,12 +229,33 @@ def _estimate_table(e: dict[str, Any]) -> str:
     for fmt, f in e["formats"].items():
         ip = f["in_process"]
         bar, goal = e["targets_rows_per_s"][fmt]
-        rows.append((f"{fmt} in/out", f["command_wall_s"], f["command_rows_per_s"], ip["read_s"], ip["run_s"],
-                     ip["write_s"], ip["rows_per_s"], f"{bar:.0e} / {goal:.0e}"))
-    return table(["relnav estimate", "command wall [s]", "rows/s", "read [s]", "run [s]", "write [s]",
-                  "in-process rows/s", "bar / goal"], rows,
-                 title=f"relnav estimate end to end, {e['rows']} rows ({e['log_duration_s']:.0f} s at 1 kHz, "
-                       f"vision 50 Hz), default columns; command = new process, split = estimate_log in process")
+        rows.append(
+            (
+                f"{fmt} in/out",
+                f["command_wall_s"],
+                f["command_rows_per_s"],
+                ip["read_s"],
+                ip["run_s"],
+                ip["write_s"],
+                ip["rows_per_s"],
+                f"{bar:.0e} / {goal:.0e}",
+            )
+        )
+    return table(
+        [
+            "relnav estimate",
+            "command wall [s]",
+            "rows/s",
+            "read [s]",
+            "run [s]",
+            "write [s]",
+            "in-process rows/s",
+            "bar / goal",
+        ],
+        rows,
+        title=f"relnav estimate end to end, {e['rows']} rows ({e['log_duration_s']:.0f} s at 1 kHz, "
+        f"vision 50 Hz), default columns; command = new process, split = estimate_log in process",
+    )
 
 
 def run_estimate(quick: bool, out: Path, *, duration: float | None = None) -> dict[str, Any]:
@@ -198,7 +269,7 @@ def run_estimate(quick: bool, out: Path, *, duration: float | None = None) -> di
     return res
 
 
-def ObserverParams_coupled() -> Any:  # noqa: N802 - small helper
+def ObserverParams_coupled() -> Any:  # small helper
     from ..observers.params import ObserverParams
 
     return ObserverParams.coupled_default()
@@ -209,57 +280,112 @@ def _montecarlo(runs: int, duration: float) -> dict[str, Any]:
 
     sc = with_(scenarios.get("paper-cascade"), duration=duration)
     r = run_montecarlo(sc, runs=runs, seed=0, progress=False)
-    out = {"runs": runs, "duration_s": duration, "observer_wall_s": r.wall_time,
-           "observer_run_s_per_wall_s": runs * duration / r.wall_time, "workers": "all cores (run_montecarlo default)"}
+    out = {
+        "runs": runs,
+        "duration_s": duration,
+        "observer_wall_s": r.wall_time,
+        "observer_run_s_per_wall_s": runs * duration / r.wall_time,
+        "workers": "all cores (run_montecarlo default)",
+    }
     d = sc.simulate(0)
     draw = draw_initial(sc.initial, d.R[0], runs, np.random.default_rng([0, 1]))
     p = EKFParams.from_sensors(sc.sensors, initial=sc.initial)
     with Timer() as te:
         for i in range(0, runs, 100):
             sl = slice(i, min(runs, i + 100))
-            run_ekf_offline(p, d.t, d.omega_B, d.a_B, d.omega_T, d.a_T, d.t_vis, d.bearing, d.normal,
-                            R0=draw.R0[sl], xi0=draw.xi0[sl], v0=draw.v0[sl], batch_shape=(sl.stop - sl.start,),
-                            record_every=20)
+            run_ekf_offline(
+                p,
+                d.t,
+                d.omega_B,
+                d.a_B,
+                d.omega_T,
+                d.a_T,
+                d.t_vis,
+                d.bearing,
+                d.normal,
+                R0=draw.R0[sl],
+                xi0=draw.xi0[sl],
+                v0=draw.v0[sl],
+                batch_shape=(sl.stop - sl.start,),
+                record_every=20,
+            )
     out["ekf_wall_s"] = te.dt
     out["ekf_run_s_per_wall_s"] = runs * duration / te.dt
     out["ekf_workers"] = "1 process, batches of 100"
     return out
 
 
-def run(quick: bool, out: Path, *, n_stream: int | None = None, offline_s: float | None = None,
-        mc_runs: int | None = None, mc_duration: float | None = None,
-        estimate_s: float | None = None) -> dict[str, Any]:
-    res: dict[str, Any] = {"benchmark": "compute", "machine": machine_info(),
-                           "goals": {"streaming_us": STREAMING_GOAL_US, "offline_samples_per_s": OFFLINE_GOAL}}
+def run(
+    quick: bool,
+    out: Path,
+    *,
+    n_stream: int | None = None,
+    offline_s: float | None = None,
+    mc_runs: int | None = None,
+    mc_duration: float | None = None,
+    estimate_s: float | None = None,
+) -> dict[str, Any]:
+    res: dict[str, Any] = {
+        "benchmark": "compute",
+        "machine": machine_info(),
+        "goals": {"streaming_us": STREAMING_GOAL_US, "offline_samples_per_s": OFFLINE_GOAL},
+    }
     res["streaming"] = _streaming(n_stream or (400 if quick else 2000))
     res["offline"] = _offline(offline_s or (10.0 if quick else 60.0))
     # the end-to-end log: 600 s (60 s quick), or as short as the offline log when only that is given (smoke tests)
-    res["estimate"] = _estimate_end_to_end(estimate_s or (offline_s if offline_s is not None and offline_s < 10
-                                                          else (60.0 if quick else 600.0)))
+    res["estimate"] = _estimate_end_to_end(
+        estimate_s or (offline_s if offline_s is not None and offline_s < 10 else (60.0 if quick else 600.0))
+    )
     csv_cmd = res["estimate"]["formats"]["csv"]
     res["offline"]["cli_estimate_wall_s"] = csv_cmd["command_wall_s"]  # the CSV in/out command, as before
     res["offline"]["cli_estimate_samples_per_s"] = csv_cmd["command_rows_per_s"]
     res["montecarlo"] = _montecarlo(mc_runs or (50 if quick else 200), mc_duration or (5.0 if quick else 10.0))
     m = res["machine"]
-    rows = [(k, v["per_imu_sample_us"], v.get("numpy_reference_us", float("nan")),
-             v.get("speedup_vs_numpy", float("nan")), STREAMING_GOAL_US) for k, v in res["streaming"].items()]
-    txt = [f"Machine: {m['cpu']}, {m['cores']} cores ({m['cores_available']} available), {m['platform']}, "
-           f"numpy {m['numpy']}, load {m['load_average']}",
-           table(["streaming", "per IMU sample [us] (median)", "numpy reference [us]", "ratio", "goal [us]"], rows,
-                 title="Streaming (200 Hz IMU, 30 Hz vision between the IMU samples; per IMU sample = add_imu + "
-                       "its share of add_vision)")]
+    rows = [
+        (
+            k,
+            v["per_imu_sample_us"],
+            v.get("numpy_reference_us", float("nan")),
+            v.get("speedup_vs_numpy", float("nan")),
+            STREAMING_GOAL_US,
+        )
+        for k, v in res["streaming"].items()
+    ]
+    txt = [
+        f"Machine: {m['cpu']}, {m['cores']} cores ({m['cores_available']} available), {m['platform']}, "
+        f"numpy {m['numpy']}, load {m['load_average']}",
+        table(
+            ["streaming", "per IMU sample [us] (median)", "numpy reference [us]", "ratio", "goal [us]"],
+            rows,
+            title="Streaming (200 Hz IMU, 30 Hz vision between the IMU samples; per IMU sample = add_imu + "
+            "its share of add_vision)",
+        ),
+    ]
     o = res["offline"]
     txt.append(_estimate_table(res["estimate"]))
-    rows = [(f"run_offline {k}" if k != "ekf" else "run_ekf_offline", v, o["extrapolated_1h_1kHz_s"][k])
-             for k, v in o["run_offline_samples_per_s"].items()]
-    txt.append(table(["offline", "samples/s", "1 h @ 1 kHz [s] (extrapolated)"], rows,
-                     title=f"Offline on a {o['log_duration_s']:.0f} s, 1 kHz log ({o['imu_samples']} samples; goal "
-                           f"{OFFLINE_GOAL:.0e} samples/s)"))
+    rows = [
+        (f"run_offline {k}" if k != "ekf" else "run_ekf_offline", v, o["extrapolated_1h_1kHz_s"][k])
+        for k, v in o["run_offline_samples_per_s"].items()
+    ]
+    txt.append(
+        table(
+            ["offline", "samples/s", "1 h @ 1 kHz [s] (extrapolated)"],
+            rows,
+            title=f"Offline on a {o['log_duration_s']:.0f} s, 1 kHz log ({o['imu_samples']} samples; goal "
+            f"{OFFLINE_GOAL:.0e} samples/s)",
+        )
+    )
     mc = res["montecarlo"]
-    txt.append(table(["Monte Carlo", "wall [s]", "run-s per wall-s"],
-                     [("cascade (run_montecarlo)", mc["observer_wall_s"], mc["observer_run_s_per_wall_s"]),
-                      ("EKF (batched, 1 process)", mc["ekf_wall_s"], mc["ekf_run_s_per_wall_s"])],
-                     title=f"Monte Carlo throughput: {mc['runs']} runs x {mc['duration_s']:.0f} s, paper-cascade"))
+    txt.append(
+        table(
+            ["Monte Carlo", "wall [s]", "run-s per wall-s"],
+            [
+                ("cascade (run_montecarlo)", mc["observer_wall_s"], mc["observer_run_s_per_wall_s"]),
+                ("EKF (batched, 1 process)", mc["ekf_wall_s"], mc["ekf_run_s_per_wall_s"]),
+            ],
+            title=f"Monte Carlo throughput: {mc['runs']} runs x {mc['duration_s']:.0f} s, paper-cascade",
+        )
+    )
     txt_s = "\n\n".join(txt)
     print(txt_s)
     res["table"] = txt_s

@@ -1,4 +1,4 @@
-"""Soak benchmark (issue 12): long runs under realistic faults, reporting what must not degrade.
+"""Soak benchmark: long runs under realistic faults, reporting what must not degrade.
 
 * offline: 1 h at 1 kHz (``--quick``: 5 min) of the paper-cascade motion with consumer IMU noise and biases,
   noisy vision with outliers, flips and dropouts, through ``run_offline`` (the compiled kernel), coupled observer
@@ -24,15 +24,23 @@ import numpy as np
 from ..lie import angle
 from ..sim import scenarios
 from ..sim.noise import preset
-from ._common import machine_info, table, write_json
+from .common import machine_info, table, write_json
 
 
 def _scenario(duration: float, imu_rate: float, vision_rate: float) -> Any:
     base = scenarios.get("paper-coupled")
-    sens = dataclasses.replace(base.sensors, imu_rate=imu_rate, vision_rate=vision_rate, bearing_noise=0.003,
-                               normal_noise=0.005, outlier_rate=0.03, flip_rate=0.02,
-                               dropouts=tuple((a, a + 5.0) for a in np.arange(100.0, duration, 300.0)),
-                               uav_imu=preset("consumer"), target_imu=preset("consumer"))
+    sens = dataclasses.replace(
+        base.sensors,
+        imu_rate=imu_rate,
+        vision_rate=vision_rate,
+        bearing_noise=0.003,
+        normal_noise=0.005,
+        outlier_rate=0.03,
+        flip_rate=0.02,
+        dropouts=tuple((a, a + 5.0) for a in np.arange(100.0, duration, 300.0)),
+        uav_imu=preset("consumer"),
+        target_imu=preset("consumer"),
+    )
     return dataclasses.replace(base, duration=duration, sensors=sens)
 
 
@@ -60,12 +68,22 @@ def _offline(duration: float) -> dict[str, Any]:
     att, pos = _errors(h.t, h.R, h.xi, d)
     orth = float(np.abs(np.swapaxes(h.R, -1, -2) @ h.R - np.eye(3)).max())
     last = h.t > h.t[-1] - 60.0
-    return {"duration_s": duration, "samples": len(d.t), "wall_s": wall, "samples_per_s": len(d.t) / wall,
-            "peak_rss_MB": peak / 2**20, "orthonormality": orth,
-            "min_eig_P_final": float(np.linalg.eigvalsh(h.final.P).min()),
-            "min_P_diag": float(h.P_diag.min()), "final_att_deg": float(att[-1]), "final_pos_m": float(pos[-1]),
-            "last_min_att_deg": float(att[last].mean()), "last_min_pos_m": float(pos[last].mean()),
-            "gate": h.final.gate[:3].tolist(), "finite": bool(np.isfinite(h.xi).all())}
+    return {
+        "duration_s": duration,
+        "samples": len(d.t),
+        "wall_s": wall,
+        "samples_per_s": len(d.t) / wall,
+        "peak_rss_MB": peak / 2**20,
+        "orthonormality": orth,
+        "min_eig_P_final": float(np.linalg.eigvalsh(h.final.P).min()),
+        "min_P_diag": float(h.P_diag.min()),
+        "final_att_deg": float(att[-1]),
+        "final_pos_m": float(pos[-1]),
+        "last_min_att_deg": float(att[last].mean()),
+        "last_min_pos_m": float(pos[last].mean()),
+        "gate": h.final.gate[:3].tolist(),
+        "finite": bool(np.isfinite(h.xi).all()),
+    }
 
 
 def _streaming(duration: float) -> dict[str, Any]:
@@ -105,24 +123,46 @@ def _streaming(duration: float) -> dict[str, Any]:
     att, pos = _errors(tt, np.array([r[1] for r in recs]), np.array([r[2] for r in recs]), d)
     st = o.status
     last = tt > tt[-1] - 60.0
-    return {"duration_s": duration, "samples": len(d.t), "wall_s": wall, "us_per_sample": wall / len(d.t) * 1e6,
-            "peak_rss_MB": peak / 2**20, "orthonormality": worst_orth, "min_eig_P": min_eig,
-            "final_att_deg": float(att[-1]), "final_pos_m": float(pos[-1]),
-            "last_min_att_deg": float(att[last].mean()), "last_min_pos_m": float(pos[last].mean()),
-            "recoveries": st.recoveries, "rejected": dict(st.rejected), "buffer_snapshots": st.buffer_snapshots,
-            "buffer_imu_target": st.buffer_imu_target, "valid_at_end": st.valid}
+    return {
+        "duration_s": duration,
+        "samples": len(d.t),
+        "wall_s": wall,
+        "us_per_sample": wall / len(d.t) * 1e6,
+        "peak_rss_MB": peak / 2**20,
+        "orthonormality": worst_orth,
+        "min_eig_P": min_eig,
+        "final_att_deg": float(att[-1]),
+        "final_pos_m": float(pos[-1]),
+        "last_min_att_deg": float(att[last].mean()),
+        "last_min_pos_m": float(pos[last].mean()),
+        "recoveries": st.recoveries,
+        "rejected": dict(st.rejected),
+        "buffer_snapshots": st.buffer_snapshots,
+        "buffer_imu_target": st.buffer_imu_target,
+        "valid_at_end": st.valid,
+    }
 
 
 def run(quick: bool, out: Path) -> dict[str, Any]:
-    res = {"machine": machine_info(), "offline": _offline(300.0 if quick else 3600.0),
-           "streaming": _streaming(60.0 if quick else 600.0)}
+    res = {
+        "machine": machine_info(),
+        "offline": _offline(300.0 if quick else 3600.0),
+        "streaming": _streaming(60.0 if quick else 600.0),
+    }
     rows = []
     for name in ("offline", "streaming"):
         r = res[name]
-        rows.append([name, f"{r['duration_s']:.0f} s", f"{r['wall_s']:.1f} s", f"{r['peak_rss_MB']:.0f} MB",
-                     f"{r['orthonormality']:.1e}", f"{r.get('min_eig_P_final', r.get('min_eig_P')):.2e}",
-                     f"{r['last_min_att_deg']:.3f} deg / {r['last_min_pos_m']:.3f} m"])
-    print(table(["run", "data", "wall", "peak mem", "|R^T R - I|", "min eig P", "last minute att / pos"], rows,
-                "soak"))
+        rows.append(
+            [
+                name,
+                f"{r['duration_s']:.0f} s",
+                f"{r['wall_s']:.1f} s",
+                f"{r['peak_rss_MB']:.0f} MB",
+                f"{r['orthonormality']:.1e}",
+                f"{r.get('min_eig_P_final', r.get('min_eig_P')):.2e}",
+                f"{r['last_min_att_deg']:.3f} deg / {r['last_min_pos_m']:.3f} m",
+            ]
+        )
+    print(table(["run", "data", "wall", "peak mem", "|R^T R - I|", "min eig P", "last minute att / pos"], rows, "soak"))
     write_json(out, "soak", res)
     return res

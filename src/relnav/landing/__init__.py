@@ -1,4 +1,4 @@
-"""Closed-loop approach and landing on a moving deck with a relative-state estimator in the loop (issue 16).
+"""Closed-loop approach and landing on a moving deck with a relative-state estimator in the loop.
 
 Layers: :mod:`.vehicle` (multirotor rigid body with an autopilot's inner loops), :mod:`.attitude` (the onboard
 attitude filter on the UAV's own IMU), :mod:`.deck` (deck motion and the platform IMU), :mod:`.scenarios`
@@ -16,13 +16,21 @@ import importlib
 from typing import Any
 
 _EXPORTS = {
-    "VehicleParams": "vehicle", "VehicleState": "vehicle",
-    "AttitudeFilter": "attitude", "AttitudeFilterParams": "attitude",
-    "DeckMotion": "deck", "DeckTrajectory": "deck",
-    "LandingScenario": "scenarios", "get_scenario": "scenarios", "BUILTIN": "scenarios",
-    "GuidanceParams": "guidance", "Controller": "guidance",
-    "run_landing": "loop", "LandingResult": "loop",
-    "run_campaign": "montecarlo", "CampaignResult": "montecarlo",
+    "VehicleParams": "vehicle",
+    "VehicleState": "vehicle",
+    "AttitudeFilter": "attitude",
+    "AttitudeFilterParams": "attitude",
+    "DeckMotion": "deck",
+    "DeckTrajectory": "deck",
+    "LandingScenario": "scenarios",
+    "get_scenario": "scenarios",
+    "BUILTIN": "scenarios",
+    "GuidanceParams": "guidance",
+    "Controller": "guidance",
+    "run_landing": "loop",
+    "LandingResult": "loop",
+    "run_campaign": "montecarlo",
+    "CampaignResult": "montecarlo",
 }
 
 

@@ -40,8 +40,9 @@ class AttitudeFilterParams:
 class AttitudeFilter:
     """Streaming explicit complementary filter.  ``update(dt, omega_B, a_B)`` integrates one IMU interval."""
 
-    def __init__(self, Q0: Array, params: AttitudeFilterParams = AttitudeFilterParams(),
-                 bias0: Array | None = None) -> None:
+    def __init__(
+        self, Q0: Array, params: AttitudeFilterParams = AttitudeFilterParams(), bias0: Array | None = None
+    ) -> None:
         self.params = params
         self.Q = np.array(Q0, dtype=float)
         self.bias = np.zeros(3) if bias0 is None else np.array(bias0, dtype=float)
@@ -54,8 +55,14 @@ class AttitudeFilter:
         # Q^T e3 = u: the inertial z axis expressed in body coordinates is u, so Q's third row is u
         roll = math.atan2(u[1], u[2])
         pitch = -math.asin(max(-1.0, min(1.0, u[0])))
-        cr, sr, cp, sp, cy, sy = math.cos(roll), math.sin(roll), math.cos(pitch), math.sin(pitch), \
-            math.cos(yaw), math.sin(yaw)
+        cr, sr, cp, sp, cy, sy = (
+            math.cos(roll),
+            math.sin(roll),
+            math.cos(pitch),
+            math.sin(pitch),
+            math.cos(yaw),
+            math.sin(yaw),
+        )
         Rz = np.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]])
         Ry = np.array([[cp, 0.0, sp], [0.0, 1.0, 0.0], [-sp, 0.0, cp]])
         Rx = np.array([[1.0, 0.0, 0.0], [0.0, cr, -sr], [0.0, sr, cr]])

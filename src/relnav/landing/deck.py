@@ -89,6 +89,7 @@ class DeckMotion:
 
     def realise(self, rng: np.random.Generator) -> "DeckMotion":
         """This motion with random phases (``random_phase``) and one vibration realisation folded in."""
+
         def ph(s: Signal) -> Signal:
             if not s.amp or not self.random_phase:
                 return s
@@ -99,9 +100,17 @@ class DeckMotion:
         def add(a: Signal, b: Signal) -> Signal:
             return replace(a, amp=a.amp + b.amp, freq=a.freq + b.freq, phase=a.phase + b.phase)
 
-        return replace(self, heading=ph(self.heading), roll=add(ph(self.roll), vr), pitch=add(ph(self.pitch), vp),
-                       heave=add(ph(self.heave), vh), surge=ph(self.surge), sway=ph(self.sway),
-                       vibration=Vibration(), random_phase=False)
+        return replace(
+            self,
+            heading=ph(self.heading),
+            roll=add(ph(self.roll), vr),
+            pitch=add(ph(self.pitch), vp),
+            heave=add(ph(self.heave), vh),
+            surge=ph(self.surge),
+            sway=ph(self.sway),
+            vibration=Vibration(),
+            random_phase=False,
+        )
 
     def sample(self, t: Array) -> "DeckTrajectory":
         """Truth on the (uniform) time grid ``t``."""
@@ -117,10 +126,22 @@ class DeckMotion:
         vx = self.speed * c + c * dsu - s * dsw - dpsi * (s * su + c * sw)
         vy = self.speed * s + s * dsu + c * dsw + dpsi * (c * su - s * sw)
         # derivatives of the above
-        ax = (-self.speed * s * dpsi + c * ddsu - s * ddsw - 2 * dpsi * (s * dsu + c * dsw)
-              - ddpsi * (s * su + c * sw) - dpsi ** 2 * (c * su - s * sw))
-        ay = (self.speed * c * dpsi + s * ddsu + c * ddsw + 2 * dpsi * (c * dsu - s * dsw)
-              + ddpsi * (c * su - s * sw) - dpsi ** 2 * (s * su + c * sw))
+        ax = (
+            -self.speed * s * dpsi
+            + c * ddsu
+            - s * ddsw
+            - 2 * dpsi * (s * dsu + c * dsw)
+            - ddpsi * (s * su + c * sw)
+            - dpsi**2 * (c * su - s * sw)
+        )
+        ay = (
+            self.speed * c * dpsi
+            + s * ddsu
+            + c * ddsw
+            + 2 * dpsi * (c * dsu - s * dsw)
+            + ddpsi * (c * su - s * sw)
+            - dpsi**2 * (s * su + c * sw)
+        )
         v = np.stack([vx, vy, dhv], -1)
         acc = np.stack([ax, ay, ddhv], -1)
         p = np.zeros_like(v)
@@ -135,13 +156,17 @@ class DeckMotion:
         cphi, sphi, cth, sth = np.cos(phi), np.sin(phi), np.cos(th), np.sin(th)
         omega = np.stack([dphi - dpsi * sth, dth * cphi + dpsi * sphi * cth, -dth * sphi + dpsi * cphi * cth], -1)
         # exact derivative of the Euler-rate map
-        domega = np.stack([
-            ddphi - ddpsi * sth - dpsi * cth * dth,
-            ddth * cphi - dth * sphi * dphi + ddpsi * sphi * cth + dpsi * (cphi * dphi * cth - sphi * sth * dth),
-            -ddth * sphi - dth * cphi * dphi + ddpsi * cphi * cth - dpsi * (sphi * dphi * cth + cphi * sth * dth),
-        ], -1)
-        return DeckTrajectory(t=t, Q=Q, omega=omega, domega=domega, p=p, v=v, acc=acc,
-                              imu_position=np.asarray(self.imu_position))
+        domega = np.stack(
+            [
+                ddphi - ddpsi * sth - dpsi * cth * dth,
+                ddth * cphi - dth * sphi * dphi + ddpsi * sphi * cth + dpsi * (cphi * dphi * cth - sphi * sth * dth),
+                -ddth * sphi - dth * cphi * dphi + ddpsi * cphi * cth - dpsi * (sphi * dphi * cth + cphi * sth * dth),
+            ],
+            -1,
+        )
+        return DeckTrajectory(
+            t=t, Q=Q, omega=omega, domega=domega, p=p, v=v, acc=acc, imu_position=np.asarray(self.imu_position)
+        )
 
 
 @dataclass(frozen=True)
@@ -190,7 +215,6 @@ def transfer_to_pad(omega_meas: Array, a_meas: Array, r: Array, rate: float, cut
     dw = np.zeros_like(w_f)
     dw[1:] = np.diff(w_f, axis=0) * rate
     return a_meas - np.cross(dw, r) - np.cross(w_f, np.cross(w_f, r))
-
 
 
 __all__ = ["DeckMotion", "DeckTrajectory", "Vibration", "transfer_to_pad"]

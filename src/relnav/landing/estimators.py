@@ -28,9 +28,16 @@ class Estimator:
 
     def add_target(self, t: float, omega: Array, acc: Array) -> None: ...
 
-    def add_vision(self, t: float, bearing: Array | None, normal: Array | None, range_m: float | None = None,
-                   range_sigma: float | None = None, bearing_cov: Array | None = None,
-                   normal_cov: Array | None = None) -> None: ...
+    def add_vision(
+        self,
+        t: float,
+        bearing: Array | None,
+        normal: Array | None,
+        range_m: float | None = None,
+        range_sigma: float | None = None,
+        bearing_cov: Array | None = None,
+        normal_cov: Array | None = None,
+    ) -> None: ...
 
     def estimate(self, t: float) -> tuple[Array, Array, Array, bool] | None:  # pragma: no cover
         raise NotImplementedError
@@ -39,8 +46,9 @@ class Estimator:
 class StreamingEstimator(Estimator):
     """A :class:`relnav.CascadeObserver` or :class:`relnav.CoupledObserver`."""
 
-    def __init__(self, which: str, gains: dict[str, Any], R0: Array, xi0: Array, v0: Array,
-                 options: dict[str, Any] | None = None) -> None:
+    def __init__(
+        self, which: str, gains: dict[str, Any], R0: Array, xi0: Array, v0: Array, options: dict[str, Any] | None = None
+    ) -> None:
         from .. import CascadeObserver, CoupledObserver
 
         cls = CoupledObserver if which == "coupled" else CascadeObserver
@@ -54,12 +62,25 @@ class StreamingEstimator(Estimator):
     def add_target(self, t: float, omega: Array, acc: Array) -> None:
         self.obs.add_imu_target(t, omega, acc)
 
-    def add_vision(self, t: float, bearing: Array | None, normal: Array | None, range_m: float | None = None,
-                   range_sigma: float | None = None, bearing_cov: Array | None = None,
-                   normal_cov: Array | None = None) -> None:
-        self.obs.add_vision(t, bearing, normal, range=range_m, range_sigma=range_sigma,
-                            bearing_cov=None if bearing is None else bearing_cov,
-                            normal_cov=None if normal is None else normal_cov)
+    def add_vision(
+        self,
+        t: float,
+        bearing: Array | None,
+        normal: Array | None,
+        range_m: float | None = None,
+        range_sigma: float | None = None,
+        bearing_cov: Array | None = None,
+        normal_cov: Array | None = None,
+    ) -> None:
+        self.obs.add_vision(
+            t,
+            bearing,
+            normal,
+            range=range_m,
+            range_sigma=range_sigma,
+            bearing_cov=None if bearing is None else bearing_cov,
+            normal_cov=None if normal is None else normal_cov,
+        )
 
     def estimate(self, t: float) -> tuple[Array, Array, Array, bool] | None:
         st = self.obs.status
@@ -74,8 +95,16 @@ class EKFEstimator(Estimator):
 
     name = "ekf"
 
-    def __init__(self, sensors: Any, R0: Array, xi0: Array, v0: Array, initial_std: tuple[float, float, float],
-                 valid_timeout: float = 2.0, **overrides: Any) -> None:
+    def __init__(
+        self,
+        sensors: Any,
+        R0: Array,
+        xi0: Array,
+        v0: Array,
+        initial_std: tuple[float, float, float],
+        valid_timeout: float = 2.0,
+        **overrides: Any,
+    ) -> None:
         from ..baselines import EKF
 
         self.ekf = EKF(R0=R0, xi0=xi0, v0=v0, sensors=sensors, initial=initial_std, **overrides)
@@ -101,9 +130,16 @@ class EKFEstimator(Estimator):
                     self.add_uav(*s)
             self._pending.clear()
 
-    def add_vision(self, t: float, bearing: Array | None, normal: Array | None, range_m: float | None = None,
-                   range_sigma: float | None = None, bearing_cov: Array | None = None,
-                   normal_cov: Array | None = None) -> None:
+    def add_vision(
+        self,
+        t: float,
+        bearing: Array | None,
+        normal: Array | None,
+        range_m: float | None = None,
+        range_sigma: float | None = None,
+        bearing_cov: Array | None = None,
+        normal_cov: Array | None = None,
+    ) -> None:
         # the baseline EKF has no range measurement model and fixed vision noise: a range and the frame's
         # covariances are ignored (bearing and normal only)
         if self._tgt is None or t > self._t_uav:
@@ -132,11 +168,13 @@ class TruthEstimator(Estimator):
         return R, xi, v, True
 
 
-def ekf_sensors(uav_noise: Any, target_noise: Any, bearing_noise: float, normal_noise: float,
-                p_BC: tuple[float, float, float]) -> Any:
+def ekf_sensors(
+    uav_noise: Any, target_noise: Any, bearing_noise: float, normal_noise: float, p_BC: tuple[float, float, float]
+) -> Any:
     """The noise figures the EKF's tuning rule reads (``EKFParams.from_sensors``)."""
-    return SimpleNamespace(uav_imu=uav_noise, target_imu=target_noise, bearing_noise=bearing_noise,
-                           normal_noise=normal_noise, p_BC=p_BC)
+    return SimpleNamespace(
+        uav_imu=uav_noise, target_imu=target_noise, bearing_noise=bearing_noise, normal_noise=normal_noise, p_BC=p_BC
+    )
 
 
 __all__ = ["ESTIMATORS", "EKFEstimator", "Estimator", "StreamingEstimator", "TruthEstimator", "ekf_sensors"]

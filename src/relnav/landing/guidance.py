@@ -91,8 +91,21 @@ class GuidanceParams:
     target_accel_cutoff: float = 2.0
 
     def __post_init__(self) -> None:
-        for name in ("hover_height", "approach_speed", "descent_rate", "final_rate", "hover_tolerance",
-                     "search_height", "climb_rate", "lost_timeout", "omega_n", "zeta", "max_accel", "k_att", "target_accel_cutoff"):
+        for name in (
+            "hover_height",
+            "approach_speed",
+            "descent_rate",
+            "final_rate",
+            "hover_tolerance",
+            "search_height",
+            "climb_rate",
+            "lost_timeout",
+            "omega_n",
+            "zeta",
+            "max_accel",
+            "k_att",
+            "target_accel_cutoff",
+        ):
             if not getattr(self, name) > 0:
                 raise ValueError(f"guidance.{name} must be > 0")
         if not 0 < self.align_height < self.hover_height:
@@ -156,7 +169,6 @@ class Controller:
     # ----------------------------------------------------------------------------- outer loop
     def update(self, fb: Feedback | None, Q_hat: Array) -> None:
         """Guidance and position control at a control instant; ``fb`` is None before the first estimate."""
-        p = self.p
         if fb is None or self.a_T_f is None:
             self.f_L = np.array([0.0, 0.0, -GRAVITY])
             return
@@ -166,85 +178,111 @@ class Controller:
         self.height = -pos[2]
         Q_T = Q_hat @ fb.R.T  # deck attitude in L
         self.yaw_des = _yaw(Q_T)
+        self._guide(fb, pos, t)
+        self.f_L = self._specific_force(fb, pos, vel, Q_T, t)
+
+    def _guide(self, fb: Feedback, pos: Array, t: float) -> None:
+        """One step of the phase machine: the phase and the reference ``ref``, ``ref_v`` (L) at ``t``."""
+        p = self.p
         hover = np.array([0.0, 0.0, -p.hover_height])
         if self.phase == "wait":
             self.ref, self.ref_v = pos.copy(), np.zeros(3)
             self._set("approach", t)
         lost = not fb.valid or fb.time_since_bearing > p.lost_timeout
-        searching = self.phase in ("approach", "hover") and fb.time_since_bearing > p.lost_timeout
-        if searching:
-            # pad out of view: a dead-reckoned estimate is no basis for flying on (measured on ship-ss4: flying on
-            # lost the pad in 9 of 100 runs, the estimate then drifting tens of metres).  Hold the horizontal
-            # reference (the PID brakes there) and climb towards search_height, where the camera's footprint is
-            # larger, until the pad is seen again
-            z = max(self.ref[2] - p.climb_rate * self.dt, -p.search_height)
-            self.ref_v = np.array([0.0, 0.0, (z - self.ref[2]) / self.dt])
-            self.ref = np.array([self.ref[0], self.ref[1], z])
-            self.in_tol_since = None
+        if self.phase in ("approach", "hover") and fb.time_since_bearing > p.lost_timeout:
+            self._search()
         elif self.phase == "approach":
-            d = hover - self.ref
-            step = min(np.linalg.norm(d), p.approach_speed * self.dt)
-            self.ref_v = d / max(np.linalg.norm(d), 1e-9) * (step / self.dt)
-            self.ref = self.ref + self.ref_v * self.dt
-            if np.linalg.norm(hover - self.ref) < 1e-6:
-                self.ref_v = np.zeros(3)
-                self._set("hover", t)
+            self._to_hover(hover, p.approach_speed, t)
         elif self.phase == "hover" and not np.allclose(self.ref, hover):  # back from a search: return to hover
-            d = hover - self.ref
-            step = min(np.linalg.norm(d), p.climb_rate * self.dt)
-            self.ref_v = d / max(np.linalg.norm(d), 1e-9) * (step / self.dt)
-            self.ref = self.ref + self.ref_v * self.dt
+            self._move_ref(hover, p.climb_rate)
         elif self.phase == "hover":
-            self.ref, self.ref_v = hover, np.zeros(3)
-            ok = fb.valid and fb.time_since_bearing < p.lost_timeout \
-                and np.linalg.norm(pos - self._with_spiral(t, hover)[0]) < p.hover_tolerance
-            if ok:
-                self.in_tol_since = t if self.in_tol_since is None else self.in_tol_since
-                if t - self.in_tol_since >= p.hover_hold:
-                    self._set("descend", t)
-            else:
-                self.in_tol_since = None
+            self._hover(fb, pos, hover, t)
         elif self.phase in ("descend", "align"):
-            if self.phase == "descend":
-                z = min(self.ref[2] + p.descent_rate * self.dt, -p.align_height)
-                self.ref_v = np.array([0.0, 0.0, p.descent_rate if z < -p.align_height else 0.0])
-                self.ref = np.array([0.0, 0.0, z])
-                if z >= -p.align_height:
-                    self._set("align" if p.align else "final", t)
-            else:
-                self.ref, self.ref_v = np.array([0.0, 0.0, -p.align_height]), np.zeros(3)
-            sp = self._with_spiral(t, self.ref)[0]
-            lateral = float(np.hypot(pos[0] - sp[0], pos[1] - sp[1]))
-            abort = lost or lateral > p.lateral_gate + p.lateral_gate_slope * self.height
-            if self.phase == "align":
-                if lateral < p.align_tolerance and not lost:
-                    self.in_tol_since = t if self.in_tol_since is None else self.in_tol_since
-                    if t - self.in_tol_since >= p.align_hold:
-                        self._set("final", t)
-                else:
-                    self.in_tol_since = None
-                abort = abort or t - self.t_phase > p.align_timeout
-            if abort and self.phase != "final":
-                self.wave_offs += 1
-                self._set("waveoff", t)
-                self.ref = pos.copy()
-                self.ref[:2] = 0.0
+            self._descend(pos, lost, t)
         elif self.phase == "final":
             self.ref = np.array([0.0, 0.0, min(self.ref[2] + p.final_rate * self.dt, 0.5)])
             self.ref_v = np.array([0.0, 0.0, p.final_rate])
         if self.phase == "waveoff":
-            d = hover - self.ref
-            step = min(np.linalg.norm(d), p.climb_rate * self.dt)
-            self.ref_v = d / max(np.linalg.norm(d), 1e-9) * (step / self.dt)
-            self.ref = self.ref + self.ref_v * self.dt
-            if np.linalg.norm(hover - self.ref) < 1e-6:
-                self.ref_v = np.zeros(3)
-                self._set("hover", t)
-        # PID on the relative position (L), about the reference plus the excitation circle
+            self._to_hover(hover, p.climb_rate, t)
+
+    def _search(self) -> None:
+        """Pad out of view while approaching or hovering: hold the horizontal reference and climb towards
+        ``search_height``, where the camera's footprint is larger, until the pad is seen again.  A dead-reckoned
+        estimate drifts by metres within seconds, so flying on towards it loses the pad for good."""
+        p = self.p
+        z = max(self.ref[2] - p.climb_rate * self.dt, -p.search_height)
+        self.ref_v = np.array([0.0, 0.0, (z - self.ref[2]) / self.dt])
+        self.ref = np.array([self.ref[0], self.ref[1], z])
+        self.in_tol_since = None
+
+    def _move_ref(self, target: Array, speed: float) -> None:
+        """Move the reference towards ``target`` by at most ``speed`` for one control step."""
+        d = target - self.ref
+        step = min(np.linalg.norm(d), speed * self.dt)
+        self.ref_v = d / max(np.linalg.norm(d), 1e-9) * (step / self.dt)
+        self.ref = self.ref + self.ref_v * self.dt
+
+    def _to_hover(self, hover: Array, speed: float, t: float) -> None:
+        """Fly the reference to the hover point at ``speed`` (approach, wave-off); there, hover."""
+        self._move_ref(hover, speed)
+        if np.linalg.norm(hover - self.ref) < 1e-6:
+            self.ref_v = np.zeros(3)
+            self._set("hover", t)
+
+    def _hold_in_tolerance(self, ok: bool, t: float, hold: float) -> bool:
+        """Whether the condition ``ok`` has held for ``hold`` s (the timer restarts whenever it fails)."""
+        if not ok:
+            self.in_tol_since = None
+            return False
+        self.in_tol_since = t if self.in_tol_since is None else self.in_tol_since
+        return t - self.in_tol_since >= hold
+
+    def _hover(self, fb: Feedback, pos: Array, hover: Array, t: float) -> None:
+        """Hover on the excitation circle; descend once valid, seeing the pad and within ``hover_tolerance`` for
+        ``hover_hold`` s."""
+        p = self.p
+        self.ref, self.ref_v = hover, np.zeros(3)
+        ok = (
+            fb.valid
+            and fb.time_since_bearing < p.lost_timeout
+            and np.linalg.norm(pos - self._with_spiral(t, hover)[0]) < p.hover_tolerance
+        )
+        if self._hold_in_tolerance(bool(ok), t, p.hover_hold):
+            self._set("descend", t)
+
+    def _descend(self, pos: Array, lost: bool, t: float) -> None:
+        """Descend at ``descent_rate`` to ``align_height`` (then ``align`` or ``final``), or hold there while
+        aligning; wave off when lost, off the lateral gate or (aligning) past ``align_timeout``."""
+        p = self.p
+        if self.phase == "descend":
+            z = min(self.ref[2] + p.descent_rate * self.dt, -p.align_height)
+            self.ref_v = np.array([0.0, 0.0, p.descent_rate if z < -p.align_height else 0.0])
+            self.ref = np.array([0.0, 0.0, z])
+            if z >= -p.align_height:
+                self._set("align" if p.align else "final", t)
+        else:
+            self.ref, self.ref_v = np.array([0.0, 0.0, -p.align_height]), np.zeros(3)
+        sp = self._with_spiral(t, self.ref)[0]
+        lateral = float(np.hypot(pos[0] - sp[0], pos[1] - sp[1]))
+        abort = lost or lateral > p.lateral_gate + p.lateral_gate_slope * self.height
+        if self.phase == "align":
+            if self._hold_in_tolerance(lateral < p.align_tolerance and not lost, t, p.align_hold):
+                self._set("final", t)
+            abort = abort or t - self.t_phase > p.align_timeout
+        if abort and self.phase != "final":
+            self.wave_offs += 1
+            self._set("waveoff", t)
+            self.ref = pos.copy()
+            self.ref[:2] = 0.0
+
+    def _specific_force(self, fb: Feedback, pos: Array, vel: Array, Q_T: Array, t: float) -> Array:
+        """The desired specific force in L: a PID on the relative position about the reference plus the
+        excitation circle, the feed-forward of the platform's specific force, and the tilt limit."""
+        p = self.p
         ref, ref_v, ref_a = self.ref, self.ref_v, np.zeros(3)
         if self.phase in ("hover", "descend", "align", "final"):
             ref, ref_v, ref_a = self._with_spiral(t, self.ref, self.ref_v)
-        kp, kd = p.omega_n ** 2, 2.0 * p.zeta * p.omega_n
+        kp, kd = p.omega_n**2, 2.0 * p.zeta * p.omega_n
         e, ev = pos - ref, vel - ref_v
         if self.phase != "wait":
             lim = p.max_integral / max(p.k_i, 1e-9)
@@ -265,7 +303,7 @@ class Controller:
         if h > hmax:
             f_L[:2] *= hmax / h
         f_L[2] = fz
-        self.f_L = f_L
+        return f_L
 
     def _with_spiral(self, t: float, ref: Array, ref_v: Array | None = None) -> tuple[Array, Array, Array]:
         """Reference plus the excitation circle: position, velocity, acceleration (L)."""

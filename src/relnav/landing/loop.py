@@ -32,7 +32,7 @@ Array = np.ndarray
 E3 = np.array([0.0, 0.0, 1.0])
 #: recorded time series are decimated to this rate [Hz]
 RECORD_RATE = 10.0
-#: success criteria (issue 16)
+#: success criteria of a touchdown: within this radius of the pad centre [m], vertical speed [m/s], tilt [deg]
 SUCCESS_RADIUS = 0.5
 SUCCESS_VZ = 1.0
 SUCCESS_TILT_DEG = 10.0
@@ -64,13 +64,27 @@ class LandingResult:
     series: dict[str, Array] = field(default_factory=dict, repr=False)
 
     def metrics(self) -> dict[str, Any]:
-        return {k: getattr(self, k) for k in ("run", "touched_down", "success", "reason", "time_to_land_s",
-                                              "position_error_m", "vertical_speed_mps", "horizontal_speed_mps",
-                                              "attitude_mismatch_deg", "touchdown_xy", "wave_offs")}
+        return {
+            k: getattr(self, k)
+            for k in (
+                "run",
+                "touched_down",
+                "success",
+                "reason",
+                "time_to_land_s",
+                "position_error_m",
+                "vertical_speed_mps",
+                "horizontal_speed_mps",
+                "attitude_mismatch_deg",
+                "touchdown_xy",
+                "wave_offs",
+            )
+        }
 
 
-def _imu_noise(n: int, rate: float, noise: Any, bias_g: Array, bias_a: Array,
-               rng: np.random.Generator) -> tuple[Array, Array]:
+def _imu_noise(
+    n: int, rate: float, noise: Any, bias_g: Array, bias_a: Array, rng: np.random.Generator
+) -> tuple[Array, Array]:
     """Additive gyro and accelerometer errors (N,3): turn-on bias + random walk + white noise."""
     sq = math.sqrt(rate)
     rw_g = np.cumsum(rng.normal(scale=noise.gyro_bias_rw / sq, size=(n, 3)), axis=0)
@@ -103,9 +117,19 @@ def _image_camera(sn: Any) -> tuple[Any, Any]:
 IMAGE_EXPOSURE, IMAGE_LINE_TIME = 0.005, 30e-6
 
 
-def _image_capture(cam: Any, pad: Any, R: Array, xi: Array, v: Array, omega_B: Array, omega_T: Array,
-                   prior: Array | None, rng: np.random.Generator, range_noise: float,
-                   onboard: tuple[Array, Array, Array] | None = None) -> tuple[Any, ...] | None:
+def _image_capture(
+    cam: Any,
+    pad: Any,
+    R: Array,
+    xi: Array,
+    v: Array,
+    omega_B: Array,
+    omega_T: Array,
+    prior: Array | None,
+    rng: np.random.Generator,
+    range_noise: float,
+    onboard: tuple[Array, Array, Array] | None = None,
+) -> tuple[Any, ...] | None:
     """One rendered capture through detect + measure: ``(bearing, normal, range, range_sigma, bearing_cov,
     normal_cov)`` or None when the pad is not found; ``prior`` is the estimate's normal (B), weighed at 5 deg;
     5 ms exposure, rolling shutter, rendered with the true motion ``(v, omega_B, omega_T)``.  ``onboard``: the
@@ -114,26 +138,579 @@ def _image_capture(cam: Any, pad: Any, R: Array, xi: Array, v: Array, omega_B: A
     Riccati update, the normal's gain), so an uncertain frame neither trips the gate nor the ``valid`` status."""
     from ..vision import CameraMotion, vision_from_pose
 
-    motion = None if onboard is None else CameraMotion(v=onboard[0], omega_B=onboard[1], omega_T=onboard[2],
-                                                      line_time=IMAGE_LINE_TIME)
-    m = vision_from_pose(cam, pad, R, xi, rng=rng, image=True, normal_prior=prior,
-                         normal_prior_sigma=math.radians(5.0) if prior is not None else None,
-                         render_options=dict(v=v, omega_B=omega_B, omega_T=omega_T, exposure=IMAGE_EXPOSURE,
-                                             line_time=IMAGE_LINE_TIME, max_subframes=4), motion=motion)
+    motion = (
+        None
+        if onboard is None
+        else CameraMotion(v=onboard[0], omega_B=onboard[1], omega_T=onboard[2], line_time=IMAGE_LINE_TIME)
+    )
+    m = vision_from_pose(
+        cam,
+        pad,
+        R,
+        xi,
+        rng=rng,
+        image=True,
+        normal_prior=prior,
+        normal_prior_sigma=math.radians(5.0) if prior is not None else None,
+        render_options=dict(
+            v=v, omega_B=omega_B, omega_T=omega_T, exposure=IMAGE_EXPOSURE, line_time=IMAGE_LINE_TIME, max_subframes=4
+        ),
+        motion=motion,
+    )
     if m.bearing is None:
         return None
     r_meas = r_sig = None
     if m.normal is not None and m.range is not None and range_noise > 0:  # the pad pose's range
-        # the pose's first-order sigma, doubled: measured on these renders (Pad.landing(1.5), f = 201 px) its
-        # NEES is 1.1 at 2 m but 3.1-4.4 at 5-11 m (blur and rolling shutter are not in the corner-noise
-        # model); at least the scenario's relative figure
+        # the pose's first-order sigma, doubled: blur and rolling shutter are not in the corner-noise model, so
+        # beyond a few metres the first-order sigma is too small (docs/vision.md); at least the scenario's
+        # relative figure
         r_meas = m.range
         r_sig = max(range_noise * r_meas, 2.0 * (m.range_sigma or 0.0))
     return m.bearing, m.normal, r_meas, r_sig, m.bearing_cov, m.normal_cov
 
 
-def run_landing(scenario: LandingScenario, estimator: str = "relnav", seed: Any = 0, run: int = 0,
-                record: bool = True, truth_feedback: bool = False, images: bool = False) -> LandingResult:
+@dataclass(frozen=True)
+class _PlatformImu:
+    """The platform IMU as the relative estimator receives it: block means of the samples (moved to the pad
+    centre by the platform when ``lever_arm_compensation``), each arriving ``target_link_delay`` after its
+    block ends."""
+
+    noise: Any  #: the IMU's noise preset (the EKF's sensor model)
+    omega: Array  #: (n, 3) gyro samples in T (the rendered images' rolling-shutter correction)
+    t_block: Array  #: (nb,) block mid-times
+    omega_block: Array  #: (nb, 3) block means of the gyro
+    accel_block: Array  #: (nb, 3) block means of the specific force
+    arrival: Array  #: (nb,) arrival times on board
+
+
+def _platform_imu(sc: LandingScenario, deck: Any, t_grid: Array, dec: int, rng: np.random.Generator) -> _PlatformImu:
+    """The platform IMU's samples (truth + turn-on bias + random walk + white noise) and their blocks of ``dec``
+    samples: measured at the IMU's own position, moved to the pad centre on board, late by the link delay."""
+    from ..sim.noise import preset
+
+    sn = sc.sensors
+    n = len(t_grid)
+    nz_t = preset(sn.target_imu)
+    bg_t = rng.normal(scale=sn.gyro_bias_std, size=3)
+    ba_t = rng.normal(scale=sn.accel_bias_std, size=3)
+    eg_t, ea_t = _imu_noise(n, sn.imu_rate, nz_t, bg_t, ba_t, rng)
+    wT_meas = deck.omega + eg_t
+    aT_meas = deck.specific_force() + ea_t
+    if sc.deck.lever_arm_compensation:
+        from .deck import transfer_to_pad
+
+        aT_meas = transfer_to_pad(wT_meas, aT_meas, deck.imu_position, sn.imu_rate, sc.deck.derivative_cutoff)
+    nb = n // dec
+    return _PlatformImu(
+        noise=nz_t,
+        omega=wT_meas,
+        t_block=t_grid[: nb * dec].reshape(nb, dec).mean(axis=1),
+        omega_block=wT_meas[: nb * dec].reshape(nb, dec, 3).mean(axis=1),
+        accel_block=aT_meas[: nb * dec].reshape(nb, dec, 3).mean(axis=1),
+        arrival=t_grid[dec - 1 : nb * dec : dec] + sn.target_link_delay,
+    )
+
+
+@dataclass(frozen=True)
+class _UavImuErrors:
+    """The UAV IMU's additive errors at every tick (turn-on bias + random walk + white noise)."""
+
+    noise: Any  #: the IMU's noise preset (the EKF's sensor model)
+    gyro: Array  #: (n, 3)
+    accel: Array  #: (n, 3)
+
+
+def _uav_imu_errors(sn: Any, n: int, rng: np.random.Generator) -> _UavImuErrors:
+    """Draw the UAV IMU's errors for ``n`` ticks from its own stream."""
+    from ..sim.noise import preset
+
+    nz_b = preset(sn.uav_imu)
+    bg_b = rng.normal(scale=sn.gyro_bias_std, size=3)
+    ba_b = rng.normal(scale=sn.accel_bias_std, size=3)
+    eg_b, ea_b = _imu_noise(n, sn.imu_rate, nz_b, bg_b, ba_b, rng)
+    return _UavImuErrors(noise=nz_b, gyro=eg_b, accel=ea_b)
+
+
+@dataclass(frozen=True)
+class _CaptureSchedule:
+    """The camera's captures, drawn up front so that every estimator sees the same frames: the tick of each
+    capture, whether it is lost, its latency, and the stream of the frames' own noise."""
+
+    ticks: Array  #: (m,) tick indices, increasing
+    lost: Array  #: (m,) bool
+    latency: Array  #: (m,) s
+    rng: np.random.Generator  #: per-frame noise (directions, range, rendered pixels), drawn as frames are taken
+
+
+def _capture_schedule(sc: LandingScenario, n: int, rng: np.random.Generator) -> _CaptureSchedule:
+    """Captures at ``vision_rate`` (rounded to IMU ticks) with their dropouts and latencies."""
+    sn = sc.sensors
+    n_cap = int(math.floor(sc.time_limit * sn.vision_rate)) + 1
+    cap_k = np.unique(np.rint(np.arange(n_cap) / sn.vision_rate * sn.imu_rate).astype(int))
+    cap_k = cap_k[cap_k < n]
+    cap_lost = rng.random(len(cap_k)) < sn.dropout_rate
+    lo, hi = sn.vision_latency
+    cap_lat = rng.uniform(lo, hi, size=len(cap_k)) if hi > lo else np.full(len(cap_k), lo)
+    return _CaptureSchedule(ticks=cap_k, lost=cap_lost, latency=cap_lat, rng=np.random.default_rng(rng.integers(2**63)))
+
+
+def _rel_truth(deck: Any, k: int, st: VehicleState) -> tuple[Array, Array, Array]:
+    """The true relative state ``(R, xi, v)`` at tick ``k`` for the vehicle state ``st``."""
+    QT = deck.Q[k]
+    return QT.T @ st.Q, st.Q.T @ (st.p - deck.p[k]), st.Q.T @ (st.v - deck.v[k])
+
+
+@dataclass(frozen=True)
+class _Start:
+    """The first tick: the vehicle in trimmed flight along with the deck, the estimators' initial estimate and
+    the onboard attitude filter's initial attitude (true heading, tilted by the filter's initial error)."""
+
+    state: VehicleState
+    R_hat: Array
+    xi_hat: Array
+    v_hat: Array
+    filter_Q: Array
+
+
+def _start(sc: LandingScenario, deck: Any, wind0: Array, rng: np.random.Generator) -> _Start:
+    """Draw the initial condition and the initial errors from the run's initial-condition stream."""
+    ic = sc.initial
+    psi0 = math.atan2(deck.Q[0, 1, 0], deck.Q[0, 0, 0])
+    rel0 = np.asarray(ic.position) + rng.normal(size=3) * np.asarray(ic.position_std)
+    p_B = deck.p[0] + rot_z(psi0) @ rel0
+    v_B = deck.v[0] + rng.normal(scale=ic.velocity_std, size=3)
+    Q_B, thrust = trim(sc.vehicle, v_B, wind0, yaw=psi0)
+    s = VehicleState(t=0.0, p=p_B, v=v_B, Q=Q_B, omega=np.zeros(3), thrust=thrust)
+    R0, xi_0, v_0 = _rel_truth(deck, 0, s)
+    dth = rng.normal(scale=math.radians(ic.attitude_std_deg), size=3)
+    R0_hat = exp_so3(dth) @ R0
+    xi0_hat = xi_0 + rng.normal(scale=ic.xi_std, size=3)
+    v0_hat = v_0 + rng.normal(scale=ic.v_std, size=3)
+    tilt_err = rng.normal(scale=math.radians(ic.filter_tilt_std_deg), size=3)
+    tilt_err[2] = 0.0
+    return _Start(state=s, R_hat=R0_hat, xi_hat=xi0_hat, v_hat=v0_hat, filter_Q=Q_B @ exp_so3(tilt_err))
+
+
+def _estimators(
+    estimator: str,
+    sc: LandingScenario,
+    start: _Start,
+    uav_noise: Any,
+    platform_noise: Any,
+    truth_feedback: bool,
+    truth: Any,
+) -> tuple[Any, Any]:
+    """``(flown, recorded)``: the estimator the controller flies on and the one whose estimate is recorded --
+    the same object, except with ``truth_feedback`` (the truth is flown, ``estimator`` runs alongside)."""
+    from .estimators import EKFEstimator, StreamingEstimator, TruthEstimator, ekf_sensors
+
+    sn, ic = sc.sensors, sc.initial
+    which = sc.observer if estimator == "relnav" else estimator
+    if which in ("cascade", "coupled"):
+        sc.observer_params(which)  # validates the gains
+        est: Any = StreamingEstimator(
+            which, {"p_BC": sn.p_BC, **sc.gains}, start.R_hat, start.xi_hat, start.v_hat, sc.observer_options
+        )
+    elif which == "ekf":
+        sens = ekf_sensors(uav_noise, platform_noise, sn.bearing_noise, sn.normal_noise, sn.p_BC)
+        est = EKFEstimator(
+            sens,
+            start.R_hat,
+            start.xi_hat,
+            start.v_hat,
+            (math.radians(ic.attitude_std_deg), ic.xi_std, ic.v_std),
+            **sc.ekf,
+        )
+    else:
+        est = TruthEstimator(truth)
+    if truth_feedback:
+        return TruthEstimator(truth), est
+    return est, est
+
+
+@dataclass(frozen=True)
+class _SyntheticView:
+    """The synthetic vision model: a cone of half-angle ``fov_half_deg`` about the camera axis (the body z axis
+    tilted forward by ``camera_tilt_deg``) at ``p_BC``; ``corner_sets``: the corners (in T) of the pad and of
+    its inner marker -- the normal needs every corner of one of them in view."""
+
+    p_BC: Array
+    axis: Array
+    cos_fov: float
+    corner_sets: list[list[Array]]
+
+    @classmethod
+    def of(cls, sn: Any) -> _SyntheticView:
+        tilt = math.radians(sn.camera_tilt_deg)
+        half = 0.5 * sn.pad_size
+        return cls(
+            p_BC=np.asarray(sn.p_BC),
+            axis=np.array([math.sin(tilt), 0.0, math.cos(tilt)]),
+            cos_fov=math.cos(math.radians(sn.fov_half_deg)),
+            corner_sets=[
+                [np.array([x, y, 0.0]) for x in (-a, a) for y in (-a, a)]
+                for a in (half, 0.5 * sn.inner_marker)
+                if a > 0
+            ],
+        )
+
+
+def _synthetic_capture(
+    view: _SyntheticView, sn: Any, deck: Any, k: int, s: VehicleState, R: Array, xi: Array, rng: np.random.Generator
+) -> tuple[Any, ...] | None:
+    """One capture of the synthetic model: ``(bearing, normal, range, range_sigma, None, None)`` or None when the
+    pad centre is out of range or out of view.  The bearing and normal are the truth perturbed by the scenario's
+    noise; the normal and the range (``range_noise`` relative) only when the whole pad or its inner marker is
+    in view within ``normal_max_range``."""
+    cam = xi + view.p_BC  # pad centre -> camera, B
+    rng_c = math.sqrt(float(cam @ cam))
+    if not (sn.min_range <= rng_c <= sn.max_range and _in_view(-cam, view.axis, view.cos_fov)):
+        return None
+    y = perturb_direction((cam / rng_c)[None], sn.bearing_noise, rng)[0]
+    eta = None
+    if rng_c <= sn.normal_max_range:
+        QT = deck.Q[k]
+        ok = any(
+            all(_in_view(s.Q.T @ (deck.p[k] + QT @ c - s.p) - view.p_BC, view.axis, view.cos_fov) for c in corners)
+            for corners in view.corner_sets
+        )
+        if ok:
+            eta = perturb_direction(R.T[:, 2][None], sn.normal_noise, rng)[0]
+    r_meas = r_sig = None
+    if eta is not None and sn.range_noise > 0:  # a pad pose also measures the range
+        r_sig = sn.range_noise * rng_c
+        r_meas = max(rng_c + r_sig * float(rng.standard_normal()), 1e-3)
+    return y, eta, r_meas, r_sig, None, None
+
+
+def _feedback(t: float, e: tuple[Any, ...] | None, t_last_bearing: float) -> Feedback | None:
+    """The controller's view of an estimate ``(R, xi, v, valid)`` (None before the first one)."""
+    return (
+        None
+        if e is None
+        else Feedback(t=t, R=e[0], xi=e[1], v=e[2], valid=bool(e[3]), time_since_bearing=t - t_last_bearing)
+    )
+
+
+@dataclass(frozen=True)
+class _Touchdown:
+    """The touchdown quantities of :class:`LandingResult` (deck frame)."""
+
+    t: float
+    pos: float
+    vz: float
+    vh: float
+    tilt: float
+    xy: tuple[float, float]
+
+
+class _Recorder:
+    """The time series of :class:`LandingResult` ``series``, one row per recorded tick."""
+
+    KEYS = (
+        "t",
+        "p_rel",
+        "p_rel_hat",
+        "pos_err",
+        "vel_err",
+        "att_err",
+        "phase",
+        "deck_roll",
+        "deck_pitch",
+        "bearing_seen",
+        "normal_seen",
+        "deck_heave",
+    )
+
+    def __init__(self) -> None:
+        self.rec: dict[str, list[Any]] = {k: [] for k in self.KEYS}
+
+    def add(
+        self,
+        t: float,
+        deck: Any,
+        k: int,
+        s: VehicleState,
+        R: Array,
+        xi: Array,
+        v: Array,
+        fb: Feedback | None,
+        phase: str,
+        seen: tuple[bool, bool],
+    ) -> None:
+        """Append tick ``k``: truth and estimate in the deck's level heading frame, their errors, the phase, the
+        deck's attitude and heave, and what the camera saw."""
+        rec = self.rec
+        psi = math.atan2(deck.Q[k, 1, 0], deck.Q[k, 0, 0])
+        Rz = rot_z(psi)
+        rec["t"].append(t)
+        rec["p_rel"].append(Rz.T @ (s.p - deck.p[k]))
+        if fb is not None:
+            rec["p_rel_hat"].append(Rz.T @ (s.Q @ fb.xi))
+            rec["pos_err"].append(float(np.linalg.norm(fb.xi - xi)))
+            rec["vel_err"].append(float(np.linalg.norm(fb.v - v)))
+            dR = fb.R @ R.T
+            rec["att_err"].append(math.degrees(math.acos(min(1.0, max(-1.0, (np.trace(dR) - 1) / 2)))))
+        else:
+            rec["p_rel_hat"].append(np.full(3, np.nan))
+            rec["pos_err"].append(math.nan)
+            rec["vel_err"].append(math.nan)
+            rec["att_err"].append(math.nan)
+        rec["phase"].append(PHASES.index(phase))
+        QT = deck.Q[k]
+        rec["deck_roll"].append(math.degrees(math.atan2(QT[2, 1], QT[2, 2])))
+        rec["deck_pitch"].append(math.degrees(-math.asin(max(-1.0, min(1.0, QT[2, 0])))))
+        rec["deck_heave"].append(float(deck.p[k, 2]))
+        rec["bearing_seen"].append(seen[0])
+        rec["normal_seen"].append(seen[1])
+
+    def series(self) -> dict[str, Array]:
+        return {k: np.asarray(v) for k, v in self.rec.items()}
+
+
+@dataclass(frozen=True)
+class _World:
+    """What the run's random draws fix before the first tick: the time grid (step ``h``, ``n`` ticks), the deck
+    motion, the wind, both IMUs' errors and the camera's captures; ``dec`` IMU samples make an estimator block."""
+
+    h: float
+    n: int
+    deck: Any
+    wind: Array
+    dec: int
+    platform: _PlatformImu
+    uav: _UavImuErrors
+    captures: _CaptureSchedule
+
+
+def _world(sc: LandingScenario, ss: np.random.SeedSequence) -> tuple[_World, np.random.Generator]:
+    """The world of one run from its seed sequence (independent child streams for the deck phase, the initial
+    condition, both IMUs, vision and wind); also returns the initial-condition stream."""
+    sn = sc.sensors
+    r_deck, r_init, r_imu_b, r_imu_t, r_vis, r_wind = (np.random.default_rng(s) for s in ss.spawn(6))
+    h = 1.0 / sn.imu_rate
+    n = int(math.ceil(sc.time_limit * sn.imu_rate)) + 1
+    t_grid = np.arange(n) * h
+    deck = sc.deck.realise(r_deck).sample(t_grid)
+    wind = sc.wind.sample(n, h, r_wind)
+    dec = int(round(sn.imu_rate / sn.estimator_rate))
+    platform = _platform_imu(sc, deck, t_grid, dec, r_imu_t)
+    uav = _uav_imu_errors(sn, n, r_imu_b)
+    captures = _capture_schedule(sc, n, r_vis)
+    return _World(h=h, n=n, deck=deck, wind=wind, dec=dec, platform=platform, uav=uav, captures=captures), r_init
+
+
+class _Flight:
+    """One landing tick by tick: the vehicle, the onboard filter, the sensors' queues, the estimators and the
+    controller.  :meth:`fly` runs the ticks; each step of a tick is a method."""
+
+    def __init__(
+        self,
+        sc: LandingScenario,
+        world: _World,
+        start: _Start,
+        estimator: str,
+        record: bool,
+        truth_feedback: bool,
+        images: bool,
+    ) -> None:
+        sn = sc.sensors
+        self.sc, self.sn, self.veh, self.w = sc, sn, sc.vehicle, world
+        self.k, self.s = 0, start.state
+        self.att = AttitudeFilter(start.filter_Q)
+        self.est, self.shadow = _estimators(
+            estimator, sc, start, world.uav.noise, world.platform.noise, truth_feedback, self.truth
+        )
+        self.ctrl = Controller(sc.guidance, self.veh.mass, self.veh.max_tilt_deg, 1.0 / sn.control_rate)
+        self.ctrl_dec = int(round(sn.imu_rate / sn.control_rate))
+        self.view = _SyntheticView.of(sn)
+        self.image_models = _image_camera(sn) if images else None
+        self.gear = [np.asarray(g) for g in self.veh.gear]
+        self.half_len, self.half_wid = 0.5 * sc.deck.deck_size[0], 0.5 * sc.deck.deck_size[1]
+        self.vis_queue: list[tuple[Any, ...]] = []  # frames in flight: (arrival, capture time, payload...)
+        self.t_last_bearing = -math.inf  # capture time of the last pad detection that reached the computer
+        self.i_target = 0  # next platform IMU block to arrive
+        self.cap_next = 0  # next capture of the schedule
+        self.acc_w, self.acc_a = np.zeros(3), np.zeros(3)
+        self.rec_every = max(1, int(round(sn.imu_rate / RECORD_RATE)))
+        self.recorder = _Recorder() if record else None
+        self.last_fb: Feedback | None = None
+        self.shadow_fb: Feedback | None = None
+        self.touchdown: _Touchdown | None = None
+
+    def truth(self) -> tuple[Array, Array, Array]:
+        """The true relative state now (the truth estimator's oracle)."""
+        return _rel_truth(self.w.deck, self.k, self.s)
+
+    def fly(self) -> str:
+        """Tick until touchdown, a miss, a fly-away or the time limit; the reason."""
+        w = self.w
+        for k in range(w.n):
+            t = k * w.h
+            self.k = k
+            R, xi, v = self.truth()
+            end = self._end(t, R, xi, v)
+            if end is not None:
+                return end
+            w_m = self._uav_imu(k, t)
+            self._platform_arrivals(t)
+            seen = self._capture(k, t, R, xi, v, w_m)
+            self._vision_arrivals(t)
+            if k % self.ctrl_dec == 0:
+                self._outer_loop(t)
+            thrust_cmd, rate_cmd = self.ctrl.command(self.att.Q)
+            if self.recorder is not None and k % self.rec_every == 0:
+                fb = self.last_fb if self.shadow is self.est else self.shadow_fb
+                self.recorder.add(t, w.deck, k, self.s, R, xi, v, fb, self.ctrl.phase, seen)
+            if k == w.n - 1:
+                break
+            self.s = step(self.veh, self.s, w.h, thrust_cmd, rate_cmd, w.wind[k])
+        return "time limit"
+
+    def _end(self, t: float, R: Array, xi: Array, v: Array) -> str | None:
+        """Why the flight ends at this tick, or None: a landing-gear point reaches the deck plane (on the deck: a
+        touchdown, recorded in ``touchdown``; beyond its edges: a miss), or the vehicle flew away."""
+        p_T = R @ xi  # UAV centre in T
+        below = max(float(R[2] @ g) for g in self.gear) + p_T[2] >= 0.0
+        if below and (abs(p_T[0]) > self.half_len or abs(p_T[1]) > self.half_wid):
+            return "missed the deck"
+        if below:
+            v_T = R @ v
+            self.touchdown = _Touchdown(
+                t=t,
+                pos=float(math.hypot(p_T[0], p_T[1])),
+                vz=float(v_T[2]),
+                vh=float(math.hypot(v_T[0], v_T[1])),
+                tilt=float(math.degrees(math.acos(min(1.0, max(-1.0, R[2, 2]))))),
+                xy=(p_T[0], p_T[1]),
+            )
+            return "touchdown"
+        if p_T[2] < -60.0 or abs(p_T[0]) > 200.0 or abs(p_T[1]) > 200.0 or not np.all(np.isfinite(self.s.p)):
+            return "flew away"
+        return None
+
+    def _uav_imu(self, k: int, t: float) -> Array:
+        """Sample the UAV IMU, update the onboard filter, and hand a finished block mean to the recorded
+        estimator; returns the gyro sample."""
+        w, h, dec = self.w, self.w.h, self.w.dec
+        f_B = specific_force(self.veh, self.s, w.wind[k])
+        w_m = self.s.omega + w.uav.gyro[k]
+        a_m = f_B + w.uav.accel[k]
+        if k > 0:
+            self.att.update(h, w_m, a_m)
+        self.acc_w += w_m
+        self.acc_a += a_m
+        if k % dec == dec - 1:
+            self.shadow.add_uav(float(t - 0.5 * (dec - 1) * h), self.acc_w / dec, self.acc_a / dec)
+            self.acc_w, self.acc_a = np.zeros(3), np.zeros(3)
+        return w_m
+
+    def _platform_arrivals(self, t: float) -> None:
+        """Hand the platform IMU blocks that have arrived by ``t`` to the estimator and the controller."""
+        pf = self.w.platform
+        nb = len(pf.arrival)
+        while self.i_target < nb and pf.arrival[self.i_target] <= t + 1e-12:
+            i = self.i_target
+            self.shadow.add_target(float(pf.t_block[i]), pf.omega_block[i], pf.accel_block[i])
+            self.ctrl.target_imu(1.0 / self.sn.estimator_rate, pf.accel_block[i])
+            self.i_target += 1
+
+    def _capture(self, k: int, t: float, R: Array, xi: Array, v: Array, w_m: Array) -> tuple[bool, bool]:
+        """Take the camera frame scheduled at this tick, if any and not lost, and queue it for its arrival;
+        ``(bearing seen, normal seen)``."""
+        cs = self.w.captures
+        if not (self.cap_next < len(cs.ticks) and cs.ticks[self.cap_next] == k):
+            return False, False
+        j = self.cap_next
+        self.cap_next += 1
+        if cs.lost[j]:
+            return False, False
+        if self.image_models is not None:
+            fb = self.shadow_fb if self.shadow is not self.est else self.last_fb
+            payload = _image_capture(
+                *self.image_models,
+                R,
+                xi,
+                v,
+                self.s.omega,
+                self.w.deck.omega[k],
+                None if fb is None else fb.R.T[:, 2],
+                cs.rng,
+                self.sn.range_noise,
+                None if fb is None or not fb.valid else (fb.v, w_m, self.w.platform.omega[k]),
+            )
+        else:
+            payload = _synthetic_capture(self.view, self.sn, self.w.deck, k, self.s, R, xi, cs.rng)
+        if payload is None:
+            return False, False
+        self.vis_queue.append((t + float(cs.latency[j]), t) + payload)
+        return True, payload[1] is not None
+
+    def _vision_arrivals(self, t: float) -> None:
+        """Hand the frames that have arrived by ``t`` to the recorded estimator, in arrival order."""
+        q = self.vis_queue
+        if q:
+            q.sort(key=lambda e: e[0])
+            while q and q[0][0] <= t + 1e-12:
+                _, tc, y, eta, r_meas, r_sig, bcov, ncov = q.pop(0)
+                self.shadow.add_vision(tc, y, eta, r_meas, r_sig, bcov, ncov)
+                self.t_last_bearing = max(self.t_last_bearing, tc)
+
+    def _outer_loop(self, t: float) -> None:
+        """A control instant: read the estimates and run the guidance."""
+        e = self.est.estimate(t)
+        if self.shadow is not self.est:
+            self.shadow_fb = _feedback(t, self.shadow.estimate(t), self.t_last_bearing)
+        self.last_fb = _feedback(t, e, self.t_last_bearing)
+        self.ctrl.update(self.last_fb, self.att.Q)
+
+
+def _result(run: int, reason: str, td: _Touchdown | None, wave_offs: int, series: dict[str, Array]) -> LandingResult:
+    """The :class:`LandingResult` of a flight that ended for ``reason`` (touchdown quantities ``td``)."""
+    if td is not None:
+        ok = td.pos <= SUCCESS_RADIUS and td.vz <= SUCCESS_VZ and td.tilt <= SUCCESS_TILT_DEG
+        if not ok:
+            reason = "hard or off-pad touchdown"
+        return LandingResult(
+            run=run,
+            touched_down=True,
+            success=bool(ok),
+            reason=reason,
+            time_to_land_s=td.t,
+            position_error_m=td.pos,
+            vertical_speed_mps=td.vz,
+            horizontal_speed_mps=td.vh,
+            attitude_mismatch_deg=td.tilt,
+            touchdown_xy=(float(td.xy[0]), float(td.xy[1])),
+            wave_offs=wave_offs,
+            series=series,
+        )
+    nan = math.nan
+    return LandingResult(
+        run=run,
+        touched_down=False,
+        success=False,
+        reason=reason,
+        time_to_land_s=nan,
+        position_error_m=nan,
+        vertical_speed_mps=nan,
+        horizontal_speed_mps=nan,
+        attitude_mismatch_deg=nan,
+        touchdown_xy=(nan, nan),
+        wave_offs=wave_offs,
+        series=series,
+    )
+
+
+def run_landing(
+    scenario: LandingScenario,
+    estimator: str = "relnav",
+    seed: Any = 0,
+    run: int = 0,
+    record: bool = True,
+    truth_feedback: bool = False,
+    images: bool = False,
+) -> LandingResult:
     """Fly one landing.  ``seed``: an int or a :class:`numpy.random.SeedSequence` (the run's own).
 
     ``truth_feedback``: fly on the truth while ``estimator`` runs alongside and is recorded (open-loop
@@ -142,252 +719,17 @@ def run_landing(scenario: LandingScenario, estimator: str = "relnav", seed: Any 
     :func:`relnav.vision.detect` and :func:`relnav.vision.measure` (normal prior: the estimate's normal, 5 deg;
     the range from the pad pose with ``range_noise``) instead of the synthetic field-of-view model (needs the
     ``vision`` extra)."""
-    from ..sim.noise import preset
-    from .estimators import ESTIMATORS, EKFEstimator, StreamingEstimator, TruthEstimator, ekf_sensors
+    from .estimators import ESTIMATORS
 
     if estimator not in ESTIMATORS:
         raise ValueError(f"unknown estimator {estimator!r}; known: {', '.join(ESTIMATORS)}")
-    sc, sn, veh, gp = scenario, scenario.sensors, scenario.vehicle, scenario.guidance
     ss = seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(int(seed))
-    r_deck, r_init, r_imu_b, r_imu_t, r_vis, r_wind = (np.random.default_rng(s) for s in ss.spawn(6))
-
-    h = 1.0 / sn.imu_rate
-    n = int(math.ceil(sc.time_limit * sn.imu_rate)) + 1
-    t_grid = np.arange(n) * h
-    deck = sc.deck.realise(r_deck).sample(t_grid)
-    wind = sc.wind.sample(n, h, r_wind)
-
-    # ---- platform IMU: measured at its own position, moved to the pad centre on board, block means, late
-    nz_t = preset(sn.target_imu)
-    bg_t = r_imu_t.normal(scale=sn.gyro_bias_std, size=3)
-    ba_t = r_imu_t.normal(scale=sn.accel_bias_std, size=3)
-    eg_t, ea_t = _imu_noise(n, sn.imu_rate, nz_t, bg_t, ba_t, r_imu_t)
-    wT_meas = deck.omega + eg_t
-    aT_meas = deck.specific_force() + ea_t
-    if sc.deck.lever_arm_compensation:
-        from .deck import transfer_to_pad
-
-        aT_meas = transfer_to_pad(wT_meas, aT_meas, deck.imu_position, sn.imu_rate, sc.deck.derivative_cutoff)
-    dec = int(round(sn.imu_rate / sn.estimator_rate))
-    nb = n // dec
-    tT = t_grid[: nb * dec].reshape(nb, dec).mean(axis=1)
-    wT_b = wT_meas[: nb * dec].reshape(nb, dec, 3).mean(axis=1)
-    aT_b = aT_meas[: nb * dec].reshape(nb, dec, 3).mean(axis=1)
-    tT_arrival = t_grid[dec - 1: nb * dec: dec] + sn.target_link_delay
-
-    # ---- UAV IMU errors
-    nz_b = preset(sn.uav_imu)
-    bg_b = r_imu_b.normal(scale=sn.gyro_bias_std, size=3)
-    ba_b = r_imu_b.normal(scale=sn.accel_bias_std, size=3)
-    eg_b, ea_b = _imu_noise(n, sn.imu_rate, nz_b, bg_b, ba_b, r_imu_b)
-
-    # ---- vision draws (per capture: noise rotations, dropout, latency)
-    n_cap = int(math.floor(sc.time_limit * sn.vision_rate)) + 1
-    cap_k = np.unique(np.rint(np.arange(n_cap) / sn.vision_rate * sn.imu_rate).astype(int))
-    cap_k = cap_k[cap_k < n]
-    cap_lost = r_vis.random(len(cap_k)) < sn.dropout_rate
-    lo, hi = sn.vision_latency
-    cap_lat = r_vis.uniform(lo, hi, size=len(cap_k)) if hi > lo else np.full(len(cap_k), lo)
-    cap_rng = np.random.default_rng(r_vis.integers(2 ** 63))
-    cap_next = 0
-
-    # ---- initial condition: trimmed flight along with the deck
-    ic = sc.initial
-    psi0 = math.atan2(deck.Q[0, 1, 0], deck.Q[0, 0, 0])
-    rel0 = np.asarray(ic.position) + r_init.normal(size=3) * np.asarray(ic.position_std)
-    p_B = deck.p[0] + rot_z(psi0) @ rel0
-    v_B = deck.v[0] + r_init.normal(scale=ic.velocity_std, size=3)
-    Q_B, thrust = trim(veh, v_B, wind[0], yaw=psi0)
-    s = VehicleState(t=0.0, p=p_B, v=v_B, Q=Q_B, omega=np.zeros(3), thrust=thrust)
-
-    def rel_truth(k: int, st: VehicleState) -> tuple[Array, Array, Array]:
-        QT = deck.Q[k]
-        return QT.T @ st.Q, st.Q.T @ (st.p - deck.p[k]), st.Q.T @ (st.v - deck.v[k])
-
-    R0, xi_0, v_0 = rel_truth(0, s)
-    dth = r_init.normal(scale=math.radians(ic.attitude_std_deg), size=3)
-    R0_hat = exp_so3(dth) @ R0
-    xi0_hat = xi_0 + r_init.normal(scale=ic.xi_std, size=3)
-    v0_hat = v_0 + r_init.normal(scale=ic.v_std, size=3)
-    tilt_err = r_init.normal(scale=math.radians(ic.filter_tilt_std_deg), size=3)
-    tilt_err[2] = 0.0
-    att = AttitudeFilter(Q_B @ exp_so3(tilt_err))
-
-    current: dict[str, Any] = {"k": 0, "s": s}
-    which = sc.observer if estimator == "relnav" else estimator
-    if which in ("cascade", "coupled"):
-        sc.observer_params(which)  # validates the gains
-        est: Any = StreamingEstimator(which, {"p_BC": sn.p_BC, **sc.gains}, R0_hat, xi0_hat, v0_hat,
-                                      sc.observer_options)
-    elif which == "ekf":
-        sens = ekf_sensors(nz_b, nz_t, sn.bearing_noise, sn.normal_noise, sn.p_BC)
-        est = EKFEstimator(sens, R0_hat, xi0_hat, v0_hat,
-                           (math.radians(ic.attitude_std_deg), ic.xi_std, ic.v_std), **sc.ekf)
-    else:
-        est = TruthEstimator(lambda: rel_truth(current["k"], current["s"]))
-
-    shadow = est
-    if truth_feedback:
-        est = TruthEstimator(lambda: rel_truth(current["k"], current["s"]))
-    ctrl = Controller(gp, veh.mass, veh.max_tilt_deg, 1.0 / sn.control_rate)
-    ctrl_dec = int(round(sn.imu_rate / sn.control_rate))
-    p_BC = np.asarray(sn.p_BC)
-    tilt = math.radians(sn.camera_tilt_deg)
-    cam_axis = np.array([math.sin(tilt), 0.0, math.cos(tilt)])
-    cos_fov = math.cos(math.radians(sn.fov_half_deg))
-    half = 0.5 * sn.pad_size
-    corner_sets = [[np.array([x, y, 0.0]) for x in (-a, a) for y in (-a, a)]
-                   for a in (half, 0.5 * sn.inner_marker) if a > 0]
-    if images:
-        cam_model, pad_model = _image_camera(sn)
-    gear = [np.asarray(g) for g in veh.gear]
-    half_len, half_wid = 0.5 * sc.deck.deck_size[0], 0.5 * sc.deck.deck_size[1]
-
-    # queues of samples in flight: (arrival, kind, payload)
-    vis_queue: list[tuple[Any, ...]] = []
-    t_last_bearing = -math.inf  # capture time of the last pad detection that reached the computer
-    iT = 0
-    acc_w, acc_a = np.zeros(3), np.zeros(3)
-    rec_every = max(1, int(round(sn.imu_rate / RECORD_RATE)))
-    rec: dict[str, list[Any]] = {k: [] for k in ("t", "p_rel", "p_rel_hat", "pos_err", "vel_err", "att_err", "phase",
-                                                 "deck_roll", "deck_pitch", "bearing_seen", "normal_seen",
-                                                 "deck_heave")}
-    last_fb: Feedback | None = None
-    shadow_fb: Feedback | None = None
-    reason = "time limit"
-    touched = False
-    td: dict[str, Any] = {}
-
-    for k in range(n):
-        t = k * h
-        current["k"], current["s"] = k, s
-        # --- touchdown?
-        R, xi, v = rel_truth(k, s)
-        p_T = R @ xi  # UAV centre in T
-        below = max(float(R[2] @ g) for g in gear) + p_T[2] >= 0.0
-        if below and (abs(p_T[0]) > half_len or abs(p_T[1]) > half_wid):
-            reason = "missed the deck"
-            break
-        if below:
-            touched = True
-            v_T = R @ v
-            td = dict(t=t, pos=float(math.hypot(p_T[0], p_T[1])), vz=float(v_T[2]),
-                      vh=float(math.hypot(v_T[0], v_T[1])),
-                      tilt=float(math.degrees(math.acos(min(1.0, max(-1.0, R[2, 2]))))), xy=(p_T[0], p_T[1]))
-            reason = "touchdown"
-            break
-        if p_T[2] < -60.0 or abs(p_T[0]) > 200.0 or abs(p_T[1]) > 200.0 or not np.all(np.isfinite(s.p)):
-            reason = "flew away"
-            break
-        # --- UAV IMU sample, onboard filter, estimator blocks
-        f_B = specific_force(veh, s, wind[k])
-        w_m = s.omega + eg_b[k]
-        a_m = f_B + ea_b[k]
-        if k > 0:
-            att.update(h, w_m, a_m)
-        acc_w += w_m
-        acc_a += a_m
-        if k % dec == dec - 1:
-            shadow.add_uav(float(t - 0.5 * (dec - 1) * h), acc_w / dec, acc_a / dec)
-            acc_w, acc_a = np.zeros(3), np.zeros(3)
-        # --- platform IMU arrivals
-        while iT < nb and tT_arrival[iT] <= t + 1e-12:
-            shadow.add_target(float(tT[iT]), wT_b[iT], aT_b[iT])
-            ctrl.target_imu(1.0 / sn.estimator_rate, aT_b[iT])
-            iT += 1
-        # --- camera capture
-        bseen = nseen = False
-        if cap_next < len(cap_k) and cap_k[cap_next] == k:
-            j = cap_next
-            cap_next += 1
-            cam = xi + p_BC  # pad centre -> camera, B
-            rng_c = math.sqrt(float(cam @ cam))
-            if images:
-                fb_now = shadow_fb if shadow is not est else last_fb
-                got = None if cap_lost[j] else _image_capture(
-                    cam_model, pad_model, R, xi, v, s.omega, deck.omega[k],
-                    None if fb_now is None else fb_now.R.T[:, 2], cap_rng, sn.range_noise,
-                    None if fb_now is None or not fb_now.valid else (fb_now.v, w_m, wT_meas[k]))
-                if got is not None:
-                    bseen, nseen = True, got[1] is not None
-                    vis_queue.append((t + float(cap_lat[j]), t) + got)
-            elif not cap_lost[j] and sn.min_range <= rng_c <= sn.max_range and _in_view(-cam, cam_axis, cos_fov):
-                y = perturb_direction((cam / rng_c)[None], sn.bearing_noise, cap_rng)[0]
-                eta = None
-                if rng_c <= sn.normal_max_range:
-                    QT = deck.Q[k]
-                    ok = any(all(_in_view(s.Q.T @ (deck.p[k] + QT @ c - s.p) - p_BC, cam_axis, cos_fov)
-                                 for c in corners) for corners in corner_sets)
-                    if ok:
-                        eta = perturb_direction(R.T[:, 2][None], sn.normal_noise, cap_rng)[0]
-                        nseen = True
-                r_meas = r_sig = None
-                if eta is not None and sn.range_noise > 0:  # a pad pose also measures the range
-                    r_sig = sn.range_noise * rng_c
-                    r_meas = max(rng_c + r_sig * float(cap_rng.standard_normal()), 1e-3)
-                bseen = True
-                vis_queue.append((t + float(cap_lat[j]), t, y, eta, r_meas, r_sig, None, None))
-        # --- vision arrivals (in arrival order)
-        if vis_queue:
-            vis_queue.sort(key=lambda e: e[0])
-            while vis_queue and vis_queue[0][0] <= t + 1e-12:
-                _, tc, y, eta, r_meas, r_sig, bcov, ncov = vis_queue.pop(0)
-                shadow.add_vision(tc, y, eta, r_meas, r_sig, bcov, ncov)
-                t_last_bearing = max(t_last_bearing, tc)
-        # --- outer loop
-        if k % ctrl_dec == 0:
-            e = est.estimate(t)
-            if shadow is not est:
-                e2 = shadow.estimate(t)
-                shadow_fb = None if e2 is None else Feedback(t=t, R=e2[0], xi=e2[1], v=e2[2], valid=bool(e2[3]),
-                                                             time_since_bearing=t - t_last_bearing)
-            last_fb = None if e is None else Feedback(t=t, R=e[0], xi=e[1], v=e[2], valid=bool(e[3]),
-                                                      time_since_bearing=t - t_last_bearing)
-            ctrl.update(last_fb, att.Q)
-        thrust_cmd, rate_cmd = ctrl.command(att.Q)
-        if record and k % rec_every == 0:
-            psi = math.atan2(deck.Q[k, 1, 0], deck.Q[k, 0, 0])
-            Rz = rot_z(psi)
-            rec["t"].append(t)
-            rec["p_rel"].append(Rz.T @ (s.p - deck.p[k]))
-            fb = last_fb if shadow is est else shadow_fb
-            if fb is not None:
-                rec["p_rel_hat"].append(Rz.T @ (s.Q @ fb.xi))
-                rec["pos_err"].append(float(np.linalg.norm(fb.xi - xi)))
-                rec["vel_err"].append(float(np.linalg.norm(fb.v - v)))
-                dR = fb.R @ R.T
-                rec["att_err"].append(math.degrees(math.acos(min(1.0, max(-1.0, (np.trace(dR) - 1) / 2)))))
-            else:
-                rec["p_rel_hat"].append(np.full(3, np.nan))
-                rec["pos_err"].append(math.nan)
-                rec["vel_err"].append(math.nan)
-                rec["att_err"].append(math.nan)
-            rec["phase"].append(PHASES.index(ctrl.phase))
-            QT = deck.Q[k]
-            rec["deck_roll"].append(math.degrees(math.atan2(QT[2, 1], QT[2, 2])))
-            rec["deck_pitch"].append(math.degrees(-math.asin(max(-1.0, min(1.0, QT[2, 0])))))
-            rec["deck_heave"].append(float(deck.p[k, 2]))
-            rec["bearing_seen"].append(bseen)
-            rec["normal_seen"].append(nseen)
-        if k == n - 1:
-            break
-        s = step(veh, s, h, thrust_cmd, rate_cmd, wind[k])
-
-    series = {k2: np.asarray(v2) for k2, v2 in rec.items()} if record else {}
-    if touched:
-        ok = td["pos"] <= SUCCESS_RADIUS and td["vz"] <= SUCCESS_VZ and td["tilt"] <= SUCCESS_TILT_DEG
-        if not ok:
-            reason = "hard or off-pad touchdown"
-        return LandingResult(run=run, touched_down=True, success=bool(ok), reason=reason, time_to_land_s=td["t"],
-                             position_error_m=td["pos"], vertical_speed_mps=td["vz"],
-                             horizontal_speed_mps=td["vh"], attitude_mismatch_deg=td["tilt"],
-                             touchdown_xy=(float(td["xy"][0]), float(td["xy"][1])), wave_offs=ctrl.wave_offs,
-                             series=series)
-    nan = math.nan
-    return LandingResult(run=run, touched_down=False, success=False, reason=reason, time_to_land_s=nan,
-                         position_error_m=nan, vertical_speed_mps=nan, horizontal_speed_mps=nan,
-                         attitude_mismatch_deg=nan, touchdown_xy=(nan, nan), wave_offs=ctrl.wave_offs,
-                         series=series)
+    world, r_init = _world(scenario, ss)
+    start = _start(scenario, world.deck, world.wind[0], r_init)
+    flight = _Flight(scenario, world, start, estimator, record, truth_feedback, images)
+    reason = flight.fly()
+    series = flight.recorder.series() if flight.recorder is not None else {}
+    return _result(run, reason, flight.touchdown, flight.ctrl.wave_offs, series)
 
 
 __all__ = ["LandingResult", "run_landing", "SUCCESS_RADIUS", "SUCCESS_TILT_DEG", "SUCCESS_VZ"]

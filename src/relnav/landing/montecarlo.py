@@ -14,6 +14,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from .._jit import ensure_compiled, stderr_note
 from .loop import SUCCESS_RADIUS, SUCCESS_TILT_DEG, SUCCESS_VZ, LandingResult, run_landing
 from .scenarios import LandingScenario
 
@@ -40,7 +41,7 @@ class CampaignResult:
     extra: dict[str, Any] = field(default_factory=dict)
 
     def summary(self) -> dict[str, Any]:
-        """The ``summary.json`` content (issue 16): success rate, touchdown percentiles ``[p5, p50, p95]`` over
+        """The ``summary.json`` content: success rate, touchdown percentiles ``[p5, p50, p95]`` over
         the runs that touched down, time to land, mean wave-offs per run, plus counts and the scenario."""
         rs = self.results
         td = [r for r in rs if r.touched_down]
@@ -61,8 +62,12 @@ class CampaignResult:
             "time_to_land_s": _pct([r.time_to_land_s for r in td]),
             "wave_offs": float(np.mean([r.wave_offs for r in rs])),
             "outcomes": reasons,
-            "success_criteria": {"position_error_m": SUCCESS_RADIUS, "vertical_speed_mps": SUCCESS_VZ,
-                                 "attitude_mismatch_deg": SUCCESS_TILT_DEG, "time_limit_s": self.scenario.time_limit},
+            "success_criteria": {
+                "position_error_m": SUCCESS_RADIUS,
+                "vertical_speed_mps": SUCCESS_VZ,
+                "attitude_mismatch_deg": SUCCESS_TILT_DEG,
+                "time_limit_s": self.scenario.time_limit,
+            },
             "wall_time_s": self.wall_time_s,
             "workers": self.workers,
             "per_run": [_jsonable(r.metrics()) for r in rs],
@@ -89,16 +94,28 @@ def _one(args: tuple[LandingScenario, str, np.random.SeedSequence, int, bool, bo
     return run_landing(sc, est, ss, run=i, record=record, images=images)
 
 
-def run_campaign(scenario: LandingScenario, estimator: str = "relnav", runs: int | None = None,
-                 seed: int | None = None, workers: int = 1, record: bool = True,
-                 progress: Callable[[int, int], None] | bool | None = None, images: bool = False) -> CampaignResult:
+def run_campaign(
+    scenario: LandingScenario,
+    estimator: str = "relnav",
+    runs: int | None = None,
+    seed: int | None = None,
+    workers: int = 1,
+    record: bool = True,
+    progress: Callable[[int, int], None] | bool | None = None,
+    images: bool = False,
+    report: Callable[[str], None] | None = stderr_note,
+) -> CampaignResult:
     """Fly ``runs`` landings (default: the scenario's) in ``workers`` processes; ``progress``: True for a tqdm
     bar (if tqdm is installed), or a callback ``(done, total)``; ``images``: rendered images in the loop
-    (:func:`.loop.run_landing`)."""
+    (:func:`.loop.run_landing`).  The compiled code the runs need is compiled (or loaded) once here, before any
+    worker starts (:func:`relnav._jit.ensure_compiled`); ``report`` gets a line when that compile is needed
+    (default: stderr; None for silence)."""
     runs = scenario.runs if runs is None else int(runs)
     seed = scenario.seed if seed is None else int(seed)
     if runs < 1:
         raise ValueError("runs must be >= 1")
+    # before the workers: each would otherwise compile the same code at the same time (forked ones inherit it)
+    ensure_compiled(report, offline=False, streaming=estimator in ("relnav", "cascade", "coupled"), vision=images)
     children = np.random.SeedSequence(seed).spawn(runs)
     jobs = [(scenario, estimator, children[i], i, record, images) for i in range(runs)]
     bar = None
@@ -134,26 +151,36 @@ def run_campaign(scenario: LandingScenario, estimator: str = "relnav", runs: int
     finally:
         if bar is not None:
             bar.close()
-    return CampaignResult(scenario=scenario, estimator=estimator, seed=seed, results=tuple(results),
-                          wall_time_s=time.perf_counter() - t0, workers=workers, extra={"images": images})
+    return CampaignResult(
+        scenario=scenario,
+        estimator=estimator,
+        seed=seed,
+        results=tuple(results),
+        wall_time_s=time.perf_counter() - t0,
+        workers=workers,
+        extra={"images": images},
+    )
 
 
 def format_summary(s: dict[str, Any]) -> str:
     """A few readable lines of a summary."""
+
     def f(p: list[float] | None, unit: str, fmt: str = ".3f") -> str:
         return "n/a" if p is None else " / ".join(format(x, fmt) for x in p) + f" {unit}"
 
     td = s["touchdown"]
-    return "\n".join([
-        f"{s['scenario']} / {s['estimator']} ({s['observer']}): {s['runs']} runs, seed {s['seed']}, "
-        f"{s['wall_time_s']:.1f} s wall",
-        f"  success {100 * s['success_rate']:.1f} %  (touched down {100 * s['touchdown_rate']:.1f} %), "
-        f"wave-offs {s['wave_offs']:.2f} per run, outcomes {s['outcomes']}",
-        f"  touchdown p5/p50/p95: position {f(td['position_error_m'], 'm')}, vertical speed "
-        f"{f(td['vertical_speed_mps'], 'm/s', '.2f')}, horizontal speed {f(td['horizontal_speed_mps'], 'm/s', '.2f')}, "
-        f"tilt mismatch {f(td['attitude_mismatch_deg'], 'deg', '.1f')}",
-        f"  time to land p5/p50/p95: {f(s['time_to_land_s'], 's', '.1f')}",
-    ])
+    return "\n".join(
+        [
+            f"{s['scenario']} / {s['estimator']} ({s['observer']}): {s['runs']} runs, seed {s['seed']}, "
+            f"{s['wall_time_s']:.1f} s wall",
+            f"  success {100 * s['success_rate']:.1f} %  (touched down {100 * s['touchdown_rate']:.1f} %), "
+            f"wave-offs {s['wave_offs']:.2f} per run, outcomes {s['outcomes']}",
+            f"  touchdown p5/p50/p95: position {f(td['position_error_m'], 'm')}, vertical speed "
+            f"{f(td['vertical_speed_mps'], 'm/s', '.2f')}, horizontal speed {f(td['horizontal_speed_mps'], 'm/s', '.2f')}, "
+            f"tilt mismatch {f(td['attitude_mismatch_deg'], 'deg', '.1f')}",
+            f"  time to land p5/p50/p95: {f(s['time_to_land_s'], 's', '.1f')}",
+        ]
+    )
 
 
 __all__ = ["CampaignResult", "TOUCHDOWN_KEYS", "format_summary", "run_campaign"]

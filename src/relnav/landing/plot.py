@@ -21,16 +21,23 @@ def _plt() -> Any:
     return plt
 
 
-def touchdown_scatter(results: Sequence[LandingResult], path: str | Path, pad_size: float = 1.5,
-                      title: str = "") -> Path:
+def touchdown_scatter(
+    results: Sequence[LandingResult], path: str | Path, pad_size: float = 1.5, title: str = ""
+) -> Path:
     """Touchdown points in the deck frame on the pad outline and the success circle."""
     plt = _plt()
     fig, ax = plt.subplots(figsize=(4.2, 4.2))
     h = pad_size / 2
     ax.add_patch(plt.Rectangle((-h, -h), pad_size, pad_size, fill=False, color="0.3", lw=1.5, label="pad"))
     th = np.linspace(0, 2 * np.pi, 200)
-    ax.plot(SUCCESS_RADIUS * np.cos(th), SUCCESS_RADIUS * np.sin(th), "--", color="tab:green", lw=1,
-            label=f"{SUCCESS_RADIUS} m")
+    ax.plot(
+        SUCCESS_RADIUS * np.cos(th),
+        SUCCESS_RADIUS * np.sin(th),
+        "--",
+        color="tab:green",
+        lw=1,
+        label=f"{SUCCESS_RADIUS} m",
+    )
     ok = [r for r in results if r.touched_down and r.success]
     bad = [r for r in results if r.touched_down and not r.success]
     if ok:
@@ -41,8 +48,14 @@ def touchdown_scatter(results: Sequence[LandingResult], path: str | Path, pad_si
         xy = np.clip(xy, -1.5 * pad_size, 1.5 * pad_size)
         ax.plot(xy[:, 0], xy[:, 1], "x", ms=5, color="tab:red", label=f"failed ({len(bad)}, clipped)")
     lim = 1.0 * pad_size
-    ax.set(xlim=(-lim, lim), ylim=(-lim, lim), xlabel="x_T [m] (deck forward)", ylabel="y_T [m]", aspect="equal",
-           title=title or "touchdown points")
+    ax.set(
+        xlim=(-lim, lim),
+        ylim=(-lim, lim),
+        xlabel="x_T [m] (deck forward)",
+        ylabel="y_T [m]",
+        aspect="equal",
+        title=title or "touchdown points",
+    )
     ax.legend(fontsize=7, loc="upper right")
     fig.tight_layout()
     p = Path(path)
@@ -83,8 +96,9 @@ def estimate_errors(results: Sequence[LandingResult], path: str | Path, title: s
     n = max(len(r.series["t"]) for r in runs)
     t = None
     fig, axes = plt.subplots(1, 3, figsize=(11, 3.3))
-    for ax, key, lab in zip(axes, ("pos_err", "vel_err", "att_err"),
-                            ("|xi - xi_hat| [m]", "|v - v_hat| [m/s]", "angle(R_hat R^T) [deg]")):
+    for ax, key, lab in zip(
+        axes, ("pos_err", "vel_err", "att_err"), ("|xi - xi_hat| [m]", "|v - v_hat| [m/s]", "angle(R_hat R^T) [deg]")
+    ):
         M = np.full((len(runs), n), np.nan)
         for i, r in enumerate(runs):
             x = r.series[key]
@@ -109,8 +123,15 @@ def estimate_errors(results: Sequence[LandingResult], path: str | Path, title: s
     return pth
 
 
-def animate(result: LandingResult, path: str | Path, pad_size: float = 1.5, fov_half_deg: float = 50.0,
-            camera_tilt_deg: float = 10.0, fps: int = 10, max_frames: int = 300) -> Path:
+def animate(
+    result: LandingResult,
+    path: str | Path,
+    pad_size: float = 1.5,
+    fov_half_deg: float = 50.0,
+    camera_tilt_deg: float = 10.0,
+    fps: int = 10,
+    max_frames: int = 300,
+) -> Path:
     """GIF of one run in the deck's level heading frame (side and top views): deck (rolling/pitching/heaving
     pad), UAV, camera field of view, the estimated pad position (from the UAV's estimate) versus the true one."""
     plt = _plt()
@@ -126,25 +147,25 @@ def animate(result: LandingResult, path: str | Path, pad_size: float = 1.5, fov_
     p = s["p_rel"]
     xmin, xmax = min(-3.0, float(np.nanmin(p[:, 0])) - 1), max(3.0, float(np.nanmax(p[:, 0])) + 1)
     zmax = max(2.0, float(np.nanmax(-p[:, 2])) + 1)
-    a1.set(xlim=(xmin, xmax), ylim=(-1.5, zmax), xlabel="x [m] (deck heading)", ylabel="height [m]",
-           aspect="equal")
+    a1.set(xlim=(xmin, xmax), ylim=(-1.5, zmax), xlabel="x [m] (deck heading)", ylabel="height [m]", aspect="equal")
     ymax = max(3.0, float(np.nanmax(np.abs(p[:, 1]))) + 1)
     a2.set(xlim=(xmin, xmax), ylim=(-ymax, ymax), xlabel="x [m]", ylabel="y [m]", aspect="equal")
-    deck_line, = a1.plot([], [], color="0.2", lw=3)
-    pad_line, = a1.plot([], [], color="tab:orange", lw=5)
-    uav1, = a1.plot([], [], "s", color="tab:blue", ms=7)
-    fov1, = a1.plot([], [], color="tab:blue", lw=0.6, alpha=0.6)
-    est1, = a1.plot([], [], "x", color="tab:red", ms=8, label="estimated pad")
-    trail1, = a1.plot([], [], color="tab:blue", lw=0.5, alpha=0.5)
+    (deck_line,) = a1.plot([], [], color="0.2", lw=3)
+    (pad_line,) = a1.plot([], [], color="tab:orange", lw=5)
+    (uav1,) = a1.plot([], [], "s", color="tab:blue", ms=7)
+    (fov1,) = a1.plot([], [], color="tab:blue", lw=0.6, alpha=0.6)
+    (est1,) = a1.plot([], [], "x", color="tab:red", ms=8, label="estimated pad")
+    (trail1,) = a1.plot([], [], color="tab:blue", lw=0.5, alpha=0.5)
     pad2 = plt.Rectangle((-h, -h), pad_size, pad_size, fill=False, color="tab:orange", lw=2)
     a2.add_patch(pad2)
-    uav2, = a2.plot([], [], "s", color="tab:blue", ms=7, label="UAV")
-    est2, = a2.plot([], [], "x", color="tab:red", ms=8, label="estimated pad")
-    trail2, = a2.plot([], [], color="tab:blue", lw=0.5, alpha=0.5)
-    fov2, = a2.plot([], [], color="tab:blue", lw=0.6, alpha=0.6)
+    (uav2,) = a2.plot([], [], "s", color="tab:blue", ms=7, label="UAV")
+    (est2,) = a2.plot([], [], "x", color="tab:red", ms=8, label="estimated pad")
+    (trail2,) = a2.plot([], [], color="tab:blue", lw=0.5, alpha=0.5)
+    (fov2,) = a2.plot([], [], color="tab:blue", lw=0.6, alpha=0.6)
     txt = a1.text(0.02, 0.97, "", transform=a1.transAxes, va="top", fontsize=8)
     a2.legend(fontsize=7, loc="upper right")
     from .guidance import PHASES as phases
+
     tilt = math.radians(camera_tilt_deg)
     fov = math.radians(fov_half_deg)
 
@@ -174,8 +195,10 @@ def animate(result: LandingResult, path: str | Path, pad_size: float = 1.5, fov_
         th = np.linspace(0, 2 * np.pi, 40)
         fov2.set_data(cx + r * np.cos(th), y + r * np.sin(th))
         seen = "pad in view" if s["bearing_seen"][i] else ""
-        txt.set_text(f"t = {s['t'][i]:.1f} s  {phases[int(s['phase'][i])]}  {seen}\n"
-                     f"deck roll {math.degrees(roll):+.1f} deg pitch {math.degrees(pitch):+.1f} deg")
+        txt.set_text(
+            f"t = {s['t'][i]:.1f} s  {phases[int(s['phase'][i])]}  {seen}\n"
+            f"deck roll {math.degrees(roll):+.1f} deg pitch {math.degrees(pitch):+.1f} deg"
+        )
         return deck_line, pad_line, uav1, uav2, est1, est2, fov1, fov2, txt, trail1, trail2
 
     anim = FuncAnimation(fig, frame, frames=len(idx), blit=False)

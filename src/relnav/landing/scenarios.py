@@ -10,15 +10,15 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import tomllib
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from ..config import check_table, check_unknown_keys, unknown_keys
 from ..errors import ConfigError
+from ..filecheck import read_toml, require_shallow
 from ..sim.scenarios import build_from_table as _build
-from ..sim.scenarios import convert_value as _convert
 from ..sim.trajectory import Signal
 from .deck import DeckMotion, Vibration
 from .guidance import GuidanceParams
@@ -40,7 +40,8 @@ class LandingSensors:
     the relative yaw drifts with it, see the docs).  The camera sits at ``p_BC`` (B), its optical axis tilted forward by
     ``camera_tilt_deg`` from the body z axis, a cone of half-angle ``fov_half_deg``: the bearing to the pad centre
     is measured when the centre is in view and the range is within ``[min_range, max_range]``; the normal also
-    needs the whole pad (``pad_size`` across) or its centre marker (``inner_marker``) in view and a range below ``normal_max_range``.
+    needs the whole pad (``pad_size`` across) or its centre marker (``inner_marker``) in view and a range below
+    ``normal_max_range``.
     ``vision_latency`` (min, max) [s] of arrival after capture, ``dropout_rate`` of lost frames,
     ``target_link_delay`` [s] of the platform IMU's radio link.
     """
@@ -88,10 +89,15 @@ class LandingSensors:
             raise ValueError("sensors.vision_rate must not exceed imu_rate")
         for name in ("uav_imu", "target_imu"):
             if getattr(self, name) not in PRESETS:
-                raise ValueError(f"sensors.{name}: unknown IMU preset {getattr(self, name)!r} "
-                                 f"(known: {', '.join(PRESETS)})")
-        if len(self.p_BC) != 3 or len(self.vision_latency) != 2 or self.vision_latency[0] < 0 \
-                or self.vision_latency[1] < self.vision_latency[0]:
+                raise ValueError(
+                    f"sensors.{name}: unknown IMU preset {getattr(self, name)!r} (known: {', '.join(PRESETS)})"
+                )
+        if (
+            len(self.p_BC) != 3
+            or len(self.vision_latency) != 2
+            or self.vision_latency[0] < 0
+            or self.vision_latency[1] < self.vision_latency[0]
+        ):
             raise ValueError("sensors.p_BC needs 3 values, vision_latency (min, max) with 0 <= min <= max")
         if not 0 <= self.dropout_rate < 1 or self.target_link_delay < 0:
             raise ValueError("sensors.dropout_rate in [0, 1), target_link_delay >= 0")
@@ -126,8 +132,10 @@ class InitialCondition:
         object.__setattr__(self, "position_std", tuple(float(x) for x in self.position_std))
         if len(self.position) != 3 or len(self.position_std) != 3:
             raise ValueError("initial.position and position_std need 3 values")
-        if min(self.position_std) < 0 or min(self.velocity_std, self.attitude_std_deg, self.xi_std, self.v_std,
-                                             self.filter_tilt_std_deg) < 0:
+        if (
+            min(self.position_std) < 0
+            or min(self.velocity_std, self.attitude_std_deg, self.xi_std, self.v_std, self.filter_tilt_std_deg) < 0
+        ):
             raise ValueError("initial spreads must be >= 0")
 
 
@@ -220,9 +228,15 @@ def tuned_landing_gains(observer: str, sensors: "LandingSensors | None" = None) 
     # variance is smaller and the normal's consistency check in status.valid trips more often on the rolling deck
     # with unmodelled biases (ship-ss4, 100 runs, seed 0: 97 % success and 0.44 wave-offs per run, against 99 %
     # and 0.04)
-    out = tuned_gains(observer, gyro_noise=imu.gyro_density, accel_noise=imu.accel_density,
-                      bearing_noise=sn.bearing_noise, normal_noise=sn.normal_noise, vision_rate=sn.vision_rate,
-                      **({"kalman_attitude": False} if observer == "cascade" else {}))
+    out = tuned_gains(
+        observer,
+        gyro_noise=imu.gyro_density,
+        accel_noise=imu.accel_density,
+        bearing_noise=sn.bearing_noise,
+        normal_noise=sn.normal_noise,
+        vision_rate=sn.vision_rate,
+        **({"kalman_attitude": False} if observer == "cascade" else {}),
+    )
     # a landing measures the range (the pad pose), which observes the (range, accelerometer bias) mode that the
     # cascade's compensated pseudo-linear output guards on long runs; here the output linearised near convergence
     # is the more accurate (ship-ss4, 20 runs, seed 0: 100 % success, position p50 0.13 m; 85 % and 0.22 m with
@@ -231,18 +245,26 @@ def tuned_landing_gains(observer: str, sensors: "LandingSensors | None" = None) 
     out.pop("D", None)
     out.pop("kalman_attitude", None)
     return out
+
+
 #: EKF noise figures inflated (same rule for every scenario) to cover the unmodelled biases, lever-arm
 #: residuals and late vision; with the white-noise densities alone it diverges in the loop
-EKF_TUNING: dict[str, Any] = {"gyro_B": 0.005, "gyro_T": 0.005, "accel_B": 0.2, "accel_T": 0.2,
-                              "bearing_std": 0.01, "normal_std": 0.03}
+EKF_TUNING: dict[str, Any] = {
+    "gyro_B": 0.005,
+    "gyro_T": 0.005,
+    "accel_B": 0.2,
+    "accel_T": 0.2,
+    "bearing_std": 0.01,
+    "normal_std": 0.03,
+}
 
 BUILTIN: dict[str, LandingScenario] = {
     "ship-ss4": LandingScenario(
         name="ship-ss4",
         description="Ship in sea state 4 at 5 m/s with slow heading changes (+-5 deg, 90 s period); deck roll "
-                    "+-5 deg, pitch +-2 deg, heave +-0.8 m as sums of sinusoids in 0.05-0.2 Hz; the ship's IMU "
-                    "15 m forward of and 2 m above the pad (lever arm transferred on board); a 1.8 m/s wind with "
-                    "gusts; consumer IMUs; cascade observer.",
+        "+-5 deg, pitch +-2 deg, heave +-0.8 m as sums of sinusoids in 0.05-0.2 Hz; the ship's IMU "
+        "15 m forward of and 2 m above the pad (lever arm transferred on board); a 1.8 m/s wind with "
+        "gusts; consumer IMUs; cascade observer.",
         deck=DeckMotion(
             speed=5.0,
             heading=_sig([(5 * DEG, 1 / 90)]),
@@ -254,13 +276,15 @@ BUILTIN: dict[str, LandingScenario] = {
             deck_size=(20.0, 14.0),
         ),
         wind=Wind(mean=(1.0, 1.5, 0.0), gust_std=0.8, gust_tau=2.0),
-        observer="cascade", gains=tuned_landing_gains("cascade"), ekf=EKF_TUNING,
+        observer="cascade",
+        gains=tuned_landing_gains("cascade"),
+        ekf=EKF_TUNING,
     ),
     "truck": LandingScenario(
         name="truck",
         description="Truck driving straight at 10 m/s; road vibration (heave 2 mm RMS, roll/pitch 0.15 deg RMS "
-                    "in 3-12 Hz) plus body roll/pitch +-0.5 deg near 0.3-0.5 Hz; IMU under the pad; consumer "
-                    "IMUs; cascade observer.",
+        "in 3-12 Hz) plus body roll/pitch +-0.5 deg near 0.3-0.5 Hz; IMU under the pad; consumer "
+        "IMUs; cascade observer.",
         deck=DeckMotion(
             speed=10.0,
             roll=_sig([(0.5 * DEG, 0.3)]),
@@ -270,13 +294,15 @@ BUILTIN: dict[str, LandingScenario] = {
             imu_position=(0.0, 0.0, 0.3),
             deck_size=(8.0, 2.5),
         ),
-        observer="cascade", gains=tuned_landing_gains("cascade"), ekf=EKF_TUNING,
+        observer="cascade",
+        gains=tuned_landing_gains("cascade"),
+        ekf=EKF_TUNING,
     ),
     "rover-turning": LandingScenario(
         name="rover-turning",
         description="Ground rover at 3 m/s on a 15 m circle (yaw rate 0.2 rad/s, centripetal 0.6 m/s^2); "
-                    "terrain roll/pitch +-1 deg near 0.4-0.7 Hz, heave +-2 cm; consumer IMUs; coupled observer "
-                    "(recovers the yaw from the centripetal acceleration).",
+        "terrain roll/pitch +-1 deg near 0.4-0.7 Hz, heave +-2 cm; consumer IMUs; coupled observer "
+        "(recovers the yaw from the centripetal acceleration).",
         deck=DeckMotion(
             speed=3.0,
             heading=Signal(rate=0.2),
@@ -287,7 +313,9 @@ BUILTIN: dict[str, LandingScenario] = {
             deck_size=(2.5, 2.0),
         ),
         initial=InitialCondition(position=(-6.0, 0.0, -6.0)),
-        observer="coupled", gains=tuned_landing_gains("coupled"), ekf=EKF_TUNING,
+        observer="coupled",
+        gains=tuned_landing_gains("coupled"),
+        ekf=EKF_TUNING,
     ),
 }
 
@@ -299,8 +327,9 @@ def get_scenario(name_or_path: str) -> LandingScenario:
     p = Path(name_or_path)
     if p.suffix == ".toml" or p.exists():
         return load_toml(p)
-    raise ConfigError(f"unknown landing scenario {name_or_path!r}; built-in: {', '.join(BUILTIN)} (or a .toml file)",
-                      where="scenario")
+    raise ConfigError(
+        f"unknown landing scenario {name_or_path!r}; built-in: {', '.join(BUILTIN)} (or a .toml file)", where="scenario"
+    )
 
 
 # ---------------------------------------------------------------------------------------- TOML loader
@@ -311,16 +340,41 @@ def load_toml(path: str | Path) -> LandingScenario:
     ``[deck.roll]`` etc. as Signal tables: offset, rate, amp, freq [rad/s], phase; ``[deck.vibration]``),
     ``[vehicle]``, ``[wind]``, ``[sensors]``, ``[initial]``, ``[guidance]``, ``[gains]`` (ObserverParams
     fields).  Unknown keys and wrong types are :class:`ConfigError` naming the key."""
+    from ..baselines.ekf import EKFParams
+    from ..observers.params import ObserverParams
+
     p = Path(path)
+    raw = read_toml(p, "landing scenario")
+    require_shallow(raw, p, "landing scenario")
+    check_unknown_keys(
+        p,
+        unknown_keys(
+            LandingScenario,
+            {k: v for k, v in raw.items() if k != "base"},
+            tables={"gains": ObserverParams, "ekf": EKFParams, "observer_options": OBSERVER_OPTIONS},
+        ),
+    )
     try:
-        raw = tomllib.loads(p.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"no such file: {p}", where="scenario") from None
-    except IsADirectoryError:
-        raise ConfigError(f"{p} is a directory", where="scenario") from None
-    except tomllib.TOMLDecodeError as e:
-        raise ConfigError(f"{p}: not valid TOML: {e}", where="scenario") from None
-    return scenario_from_dict(raw, default_name=p.stem)
+        return scenario_from_dict(raw, default_name=p.stem)
+    except ConfigError as e:
+        raise ConfigError(str(e), where=str(p)) from None
+
+
+#: the keys of a landing scenario's ``[observer_options]``
+OBSERVER_OPTIONS = frozenset(
+    {
+        "valid_position_sigma",
+        "valid_tilt_sigma_deg",
+        "valid_timeout",
+        "max_delay",
+        "target_extrapolation",
+        "held_accel_density",
+        "held_rate_density",
+        "yaw_info_min",
+    }
+)
+#: their types (``target_extrapolation`` is checked by the observer: "hold" or "linear")
+_OPTION_TYPES = {k: Any if k == "target_extrapolation" else float for k in OBSERVER_OPTIONS}
 
 
 def scenario_from_dict(raw: dict[str, Any], default_name: str = "custom") -> LandingScenario:
@@ -333,46 +387,33 @@ def scenario_from_dict(raw: dict[str, Any], default_name: str = "custom") -> Lan
     else:
         merged = raw
     merged["name"] = raw.get("name", default_name)  # a file is its own scenario, also with a base
-    gains = merged.get("gains", {})
-    if not isinstance(gains, dict):
-        raise ConfigError("must be a table", where="gains")
+    from ..baselines.ekf import EKFParams
     from ..observers.params import ObserverParams
 
-    hints = typing.get_type_hints(ObserverParams)
-    for k, v in gains.items():
-        if k not in hints:
-            raise ConfigError(f"unknown key (known: {', '.join(sorted(hints))})", where=f"gains.{k}")
-    merged["gains"] = {k: _convert(hints[k], v, f"gains.{k}") for k, v in gains.items()}
-    ekf = merged.get("ekf", {})
-    if not isinstance(ekf, dict):
-        raise ConfigError("must be a table", where="ekf")
-    from ..baselines.ekf import EKFParams
-
-    ehints = typing.get_type_hints(EKFParams)
-    for k, v in ekf.items():
-        if k not in ehints:
-            raise ConfigError(f"unknown key (known: {', '.join(sorted(ehints))})", where=f"ekf.{k}")
-    merged["ekf"] = {k: _convert(ehints[k], v, f"ekf.{k}") for k, v in ekf.items()}
-    opts = merged.get("observer_options", {})
-    known = {"valid_position_sigma", "valid_tilt_sigma_deg", "valid_timeout", "max_delay", "target_extrapolation",
-             "held_accel_density", "held_rate_density", "yaw_info_min"}
-    if not isinstance(opts, dict):
-        raise ConfigError("must be a table", where="observer_options")
-    for k, v in opts.items():
-        if k not in known:
-            raise ConfigError(f"unknown key (known: {', '.join(sorted(known))})", where=f"observer_options.{k}")
-        if k != "target_extrapolation":
-            _convert(float, v, f"observer_options.{k}")
+    merged["gains"] = check_table(merged.get("gains", {}), typing.get_type_hints(ObserverParams), "gains")
+    merged["ekf"] = check_table(merged.get("ekf", {}), typing.get_type_hints(EKFParams), "ekf")
+    # checked, but kept as written (the streaming observer's own keyword checks follow)
+    check_table(merged.get("observer_options", {}), _OPTION_TYPES, "observer_options")
     return _build(LandingScenario, merged, "")
 
 
 def _merge(a: dict[str, Any], b: dict[str, Any]) -> dict[str, Any]:
     out = dict(a)
     for k, v in b.items():
-        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) \
-            and k not in ("gains", "ekf", "observer_options") else v
+        out[k] = (
+            _merge(out[k], v)
+            if isinstance(v, dict) and isinstance(out.get(k), dict) and k not in ("gains", "ekf", "observer_options")
+            else v
+        )
     return out
 
 
-__all__ = ["BUILTIN", "InitialCondition", "LandingScenario", "LandingSensors", "get_scenario", "load_toml",
-           "scenario_from_dict"]
+__all__ = [
+    "BUILTIN",
+    "InitialCondition",
+    "LandingScenario",
+    "LandingSensors",
+    "get_scenario",
+    "load_toml",
+    "scenario_from_dict",
+]

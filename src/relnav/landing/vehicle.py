@@ -45,8 +45,12 @@ class VehicleParams:
     max_torque: tuple[float, float, float] = (1.2, 1.2, 0.4)
     drag: float = 0.15
     max_tilt_deg: float = 35.0
-    gear: tuple[tuple[float, float, float], ...] = ((0.18, 0.18, 0.15), (0.18, -0.18, 0.15),
-                                                   (-0.18, 0.18, 0.15), (-0.18, -0.18, 0.15))
+    gear: tuple[tuple[float, float, float], ...] = (
+        (0.18, 0.18, 0.15),
+        (0.18, -0.18, 0.15),
+        (-0.18, 0.18, 0.15),
+        (-0.18, -0.18, 0.15),
+    )
 
     def __post_init__(self) -> None:
         for name in ("mass", "twr", "tau_thrust", "tau_rate", "max_rate", "max_tilt_deg"):
@@ -61,8 +65,7 @@ class VehicleParams:
         object.__setattr__(self, "inertia", tuple(float(x) for x in self.inertia))
         object.__setattr__(self, "max_torque", tuple(float(x) for x in self.max_torque))
         object.__setattr__(self, "gear", tuple(tuple(float(c) for c in g) for g in self.gear))
-        if len(self.inertia) != 3 or len(self.max_torque) != 3 or not self.gear \
-                or any(len(g) != 3 for g in self.gear):
+        if len(self.inertia) != 3 or len(self.max_torque) != 3 or not self.gear or any(len(g) != 3 for g in self.gear):
             raise ValueError("vehicle.inertia/max_torque need 3 values and gear points 3 coordinates")
 
     @property
@@ -122,8 +125,9 @@ def _accel(params: VehicleParams, Q: Array, v: Array, thrust: float, wind: Array
     return np.array([0.0, 0.0, GRAVITY]) - (thrust / params.mass) * Q[:, 2] - params.drag / params.mass * (v - wind)
 
 
-def step(params: VehicleParams, s: VehicleState, h: float, thrust_cmd: float, rate_cmd: Array,
-         wind: Array) -> VehicleState:
+def step(
+    params: VehicleParams, s: VehicleState, h: float, thrust_cmd: float, rate_cmd: Array, wind: Array
+) -> VehicleState:
     """Advance the vehicle by ``h`` seconds with the commands held (see the module docstring)."""
     Tc = min(max(float(thrust_cmd), params.min_thrust), params.max_thrust)
     wc = np.clip(np.asarray(rate_cmd, dtype=float), -params.max_rate, params.max_rate)

@@ -26,8 +26,9 @@ def require(module: str, what: str) -> Any:
         return importlib.import_module(module)
     except ImportError:
         extra = EXTRAS.get(module.split(".")[0], module)
-        raise InputError(f"reading {what} needs {module.split('.')[0]}: pip install 'relnav[{extra}]'",
-                         where=what) from None
+        raise InputError(
+            f"reading {what} needs {module.split('.')[0]}: pip install 'relnav[{extra}]'", where=what
+        ) from None
 
 
 def warn(notes: list[str], msg: str) -> None:
@@ -73,8 +74,9 @@ def check_imu(raw: ImuRaw, notes: list[str]) -> ImuRaw:
         t, w, a = t[order], w[order], a[order]
         keep = np.concatenate([[True], np.diff(t) > 0])
         n_dup, n_ooo = int((~keep).sum()), int(np.sum(np.diff(order) < 0))
-        what = ([f"{n_ooo} samples out of time order sorted"] if n_ooo else []) + \
-            ([f"{n_dup} samples repeating a time stamp dropped"] if n_dup else [])
+        what = ([f"{n_ooo} samples out of time order sorted"] if n_ooo else []) + (
+            [f"{n_dup} samples repeating a time stamp dropped"] if n_dup else []
+        )
         warn(notes, f"{raw.name}: {', '.join(what)}")
         t, w, a = t[keep], w[keep], a[keep]
     if len(t) == 0:

@@ -48,11 +48,15 @@ class ClockEstimate:
     def describe(self) -> str:
         """One line for the user."""
         if self.source == "map":
-            return f"clock of the target log fixed by the map: offset {self.offset:+.4f} s, drift " \
-                   f"{self.drift_ppm:+.1f} ppm"
-        return f"clock of the target log estimated from {self.source}: offset {self.offset:+.4f} " \
-               f"+- {self.offset_sigma:.4f} s, drift {self.drift_ppm:+.1f} +- {self.drift_sigma_ppm:.1f} ppm " \
-               f"(correlation {self.correlation:.2f})"
+            return (
+                f"clock of the target log fixed by the map: offset {self.offset:+.4f} s, drift "
+                f"{self.drift_ppm:+.1f} ppm"
+            )
+        return (
+            f"clock of the target log estimated from {self.source}: offset {self.offset:+.4f} "
+            f"+- {self.offset_sigma:.4f} s, drift {self.drift_ppm:+.1f} +- {self.drift_sigma_ppm:.1f} ppm "
+            f"(correlation {self.correlation:.2f})"
+        )
 
 
 def _savgol(x: Array, dt: float, window_s: float, deriv: int) -> Array:
@@ -68,8 +72,9 @@ def _grid(t0: float, t1: float, dt: float) -> Array:
     return t0 + dt * np.arange(int(np.floor((t1 - t0) / dt)) + 1)
 
 
-def tilt_rate_signals(t_vis: Array, normal: Array, t_uav: Array, omega_B: Array, t_tgt: Array,
-                      omega_T: Array, *, smooth: float = 0.3) -> tuple[Array, Array, Array, Array]:
+def tilt_rate_signals(
+    t_vis: Array, normal: Array, t_uav: Array, omega_B: Array, t_tgt: Array, omega_T: Array, *, smooth: float = 0.3
+) -> tuple[Array, Array, Array, Array]:
     """The pad's tilt rate ``|omega_T x e3|`` from both sides: ``(t_ref, s_ref, t_other, s_other)``.
 
     Main log: ``|eta_dot + omega_B x eta|`` with ``eta_dot`` from a Savitzky-Golay derivative of the measured
@@ -79,8 +84,11 @@ def tilt_rate_signals(t_vis: Array, normal: Array, t_uav: Array, omega_B: Array,
     ok = np.all(np.isfinite(normal), axis=1)
     tv, eta = np.asarray(t_vis, float)[ok], np.asarray(normal, float)[ok]
     if len(tv) < 10:
-        raise InputError("fewer than 10 normal measurements: cannot estimate the clock offset from vision; "
-                         "set target_imu.clock_offset in the map", where="clock")
+        raise InputError(
+            "fewer than 10 normal measurements: cannot estimate the clock offset from vision; "
+            "set target_imu.clock_offset in the map",
+            where="clock",
+        )
     dt = float(np.median(np.diff(tv)))
     g = _grid(tv[0], tv[-1], dt)
     e = np.stack([np.interp(g, tv, eta[:, j]) for j in range(3)], axis=1)
@@ -99,8 +107,9 @@ def tilt_rate_signals(t_vis: Array, normal: Array, t_uav: Array, omega_B: Array,
     return g, s_ref, go, _savgol(w, dt, smooth, 0)
 
 
-def gyro_norm_signals(t_uav: Array, omega_B: Array, t_tgt: Array, omega_T: Array, *,
-                      dt: float = 0.01) -> tuple[Array, Array, Array, Array]:
+def gyro_norm_signals(
+    t_uav: Array, omega_B: Array, t_tgt: Array, omega_T: Array, *, dt: float = 0.01
+) -> tuple[Array, Array, Array, Array]:
     """``|omega_B|`` and ``|omega_T|`` on uniform grids (the UAV sitting on the pad: the same rotation)."""
     gu = _grid(t_uav[0], t_uav[-1], dt)
     go = _grid(t_tgt[0], t_tgt[-1], dt)
@@ -109,9 +118,18 @@ def gyro_norm_signals(t_uav: Array, omega_B: Array, t_tgt: Array, omega_T: Array
     return gu, su, go, so
 
 
-def estimate_clock(t_ref: Array, s_ref: Array, t_other: Array, s_other: Array, *, max_offset: float = 1.0,
-                   estimate_drift: bool = True, source: str = "signals", s0: float | None = None,
-                   iterations: int = 20) -> ClockEstimate:
+def estimate_clock(
+    t_ref: Array,
+    s_ref: Array,
+    t_other: Array,
+    s_other: Array,
+    *,
+    max_offset: float = 1.0,
+    estimate_drift: bool = True,
+    source: str = "signals",
+    s0: float | None = None,
+    iterations: int = 20,
+) -> ClockEstimate:
     """Offset and drift mapping the second log's clock onto the main one (model in the module docstring).
 
     ``t_ref``/``t_other`` must be uniform grids of the same step (as made by :func:`tilt_rate_signals`);
@@ -139,8 +157,11 @@ def estimate_clock(t_ref: Array, s_ref: Array, t_other: Array, s_other: Array, *
         if c > best_c:
             best, best_c = tau, c
     if not np.isfinite(best_c):
-        raise InputError("the two logs do not overlap in time (within max_clock_offset) or their shared signal "
-                         "is constant: cannot estimate the clock; set target_imu.clock_offset", where="clock")
+        raise InputError(
+            "the two logs do not overlap in time (within max_clock_offset) or their shared signal "
+            "is constant: cannot estimate the clock; set target_imu.clock_offset",
+            where="clock",
+        )
     # fine: Gauss-Newton on (offset, drift, c0, c1)
     ds = np.gradient(s_other, dt)
 
@@ -157,16 +178,14 @@ def estimate_clock(t_ref: Array, s_ref: Array, t_other: Array, s_other: Array, *
             so = np.interp(s[m], t_other, s_other)
             dso = np.interp(s[m], t_other, ds)
             a0 = s_ref[m] - (x[2] + x[3] * so)
-            J = np.column_stack([-x[3] * dso / (1.0 + dr), x[3] * dso * (s0 - s[m]) / (1.0 + dr),
-                                 np.ones(m.sum()), so])
+            J = np.column_stack([-x[3] * dso / (1.0 + dr), x[3] * dso * (s0 - s[m]) / (1.0 + dr), np.ones(m.sum()), so])
             if not estimate_drift:
                 J[:, 1] = 0.0
             JTJ = J.T @ J + np.diag([0.0, 0.0 if estimate_drift else 1.0, 0.0, 0.0])
             try:
                 step = np.linalg.solve(JTJ, J.T @ a0)
             except np.linalg.LinAlgError:
-                raise InputError("the shared signal carries no timing information (constant?)",
-                                 where="clock") from None
+                raise InputError("the shared signal carries no timing information (constant?)", where="clock") from None
             x = x + step
             if abs(step[0]) < 1e-9 and abs(step[1]) < 1e-12:
                 break
@@ -190,7 +209,12 @@ def estimate_clock(t_ref: Array, s_ref: Array, t_other: Array, s_other: Array, *
     var = (g - 1) / g * np.sum((reps_a - reps_a.mean(axis=0)) ** 2, axis=0) if g > 1 else np.full(2, np.nan)
     a = s_ref[m]
     corr = float(np.corrcoef(a, so)[0, 1]) if a.std() > 0 and so.std() > 0 else float("nan")
-    return ClockEstimate(offset=float(x[0]), drift_ppm=float(x[1] * 1e6) if estimate_drift else 0.0,
-                         offset_sigma=float(np.sqrt(var[0])),
-                         drift_sigma_ppm=float(np.sqrt(var[1]) * 1e6) if estimate_drift else 0.0,
-                         s0=s0, source=source, correlation=corr)
+    return ClockEstimate(
+        offset=float(x[0]),
+        drift_ppm=float(x[1] * 1e6) if estimate_drift else 0.0,
+        offset_sigma=float(np.sqrt(var[0])),
+        drift_sigma_ppm=float(np.sqrt(var[1]) * 1e6) if estimate_drift else 0.0,
+        s0=s0,
+        source=source,
+        correlation=corr,
+    )

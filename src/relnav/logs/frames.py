@@ -63,8 +63,9 @@ def specific_force_at(a_0: Array, omega: Array, omega_dot: Array, r: Array) -> A
     return np.asarray(a_0, float) + np.cross(omega_dot, r) + np.cross(w, np.cross(w, r))
 
 
-def target_in_pad_frame(t: Array, omega: Array, acc: Array, frame: str, R_TI: Array,
-                        p_TI: Array) -> tuple[Array, Array]:
+def target_in_pad_frame(
+    t: Array, omega: Array, acc: Array, frame: str, R_TI: Array, p_TI: Array
+) -> tuple[Array, Array]:
     """Target IMU samples (IMU axes, ``frame``) -> ``(omega_T, a_T)`` of the pad frame at the pad centre:
     ``omega_T = R_TI to_frd(omega)``, ``a_T`` = the transported ``R_TI to_frd(acc)``."""
     R = np.asarray(R_TI, dtype=float)

@@ -38,7 +38,6 @@ of a bag...).  Layout (see docs/logs.md)::
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -46,6 +45,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import ConfigError
+from ..filecheck import read_toml, require_shallow
 
 Array = np.ndarray
 
@@ -178,43 +178,75 @@ class LogMap:
     base: Path = field(default_factory=Path)
 
     def resolve(self, name: str) -> Path:
-        """A path from the map, relative to the map's directory."""
+        """A path the map names, relative to the map's folder.  Absolute paths and ``..`` are allowed: a map is
+        trusted input, like a command line, since it says which files relnav reads (docs/logs.md)."""
         p = Path(name)
         return p if p.is_absolute() else self.base / p
 
 
 _KEYS: dict[str, dict[str, Any]] = {
     "uav_imu": {"source": _str, "frame": lambda x, w: _str(x, w, FRAMES), "instance": _int},
-    "target_imu": {"source": _str, "frame": lambda x, w: _str(x, w, FRAMES), "instance": _int, "log": _str,
-                   "R_TI": _rotation, "p_TI": _vec3, "clock_offset": _num, "clock_drift_ppm": _num,
-                   "max_clock_offset": lambda x, w: _num(x, w, positive=True)},
-    "vision": {"source": _str, "kind": lambda x, w: _str(x, w, VISION_KINDS),
-               "time_unit": lambda x, w: _str(x, w, tuple(TIME_UNITS)), "log": _str,
-               "pad_frame_rotation": _rotation, "use_range": _bool,
-               "range_sigma": lambda x, w: _num(x, w, positive=True)},
+    "target_imu": {
+        "source": _str,
+        "frame": lambda x, w: _str(x, w, FRAMES),
+        "instance": _int,
+        "log": _str,
+        "R_TI": _rotation,
+        "p_TI": _vec3,
+        "clock_offset": _num,
+        "clock_drift_ppm": _num,
+        "max_clock_offset": lambda x, w: _num(x, w, positive=True),
+    },
+    "vision": {
+        "source": _str,
+        "kind": lambda x, w: _str(x, w, VISION_KINDS),
+        "time_unit": lambda x, w: _str(x, w, tuple(TIME_UNITS)),
+        "log": _str,
+        "pad_frame_rotation": _rotation,
+        "use_range": _bool,
+        "range_sigma": lambda x, w: _num(x, w, positive=True),
+    },
     "camera": {"R_BC": _rotation, "p_BC": _vec3, "file": _str},
     "pad": {"layout": _str},
 }
 _CLASSES = {"uav_imu": ImuMap, "target_imu": TargetImuMap, "vision": VisionMap, "camera": CameraMap, "pad": PadMap}
 
 
+def _unknown(name: str, known: list[str], where: str) -> str:
+    """``where`` (did you mean ...?) for an unknown key ``name`` among ``known``."""
+    import difflib
+
+    near = difflib.get_close_matches(name, known, n=1, cutoff=0.6)
+    return f"{where!r}" + (f" (did you mean {near[0]!r}?)" if near else "")
+
+
 def parse_map(doc: dict[str, Any], base: Path | str = ".") -> LogMap:
-    """A :class:`LogMap` from a parsed TOML document (strict: unknown keys are a ConfigError naming them)."""
+    """A :class:`LogMap` from a parsed TOML document (strict: unknown keys are a ConfigError naming every one)."""
     kw: dict[str, Any] = {"base": Path(base)}
+    top = ["time_unit", *_KEYS]
+    unknown: list[tuple[str, str]] = []  # (where, message part), all of them reported at once
+    for key, value in doc.items():
+        if key not in top:
+            unknown.append((key, "unknown table or key " + _unknown(key, top, key) + f"; known: {', '.join(top)}"))
+        elif key in _KEYS and isinstance(value, dict):
+            for k in value:
+                if k not in _KEYS[key]:
+                    unknown.append(
+                        (
+                            f"{key}.{k}",
+                            f"unknown key {_unknown(k, list(_KEYS[key]), k)} in [{key}]; "
+                            f"known: {', '.join(_KEYS[key])}",
+                        )
+                    )
+    if unknown:
+        raise ConfigError("; ".join(m for _, m in unknown), where=", ".join(w for w, _ in unknown))
     for key, value in doc.items():
         if key == "time_unit":
             kw["time_unit"] = _str(value, "time_unit", tuple(TIME_UNITS))
             continue
-        if key not in _KEYS:
-            raise ConfigError(f"unknown table or key {key!r}; known: time_unit, {', '.join(_KEYS)}", where=key)
         if not isinstance(value, dict):
             raise ConfigError("expected a table", where=key)
-        fields: dict[str, Any] = {}
-        for k, v in value.items():
-            conv = _KEYS[key].get(k)
-            if conv is None:
-                raise ConfigError(f"unknown key {k!r}; known: {', '.join(_KEYS[key])}", where=f"{key}.{k}")
-            fields[k] = conv(v, f"{key}.{k}")
+        fields = {k: _KEYS[key][k](v, f"{key}.{k}") for k, v in value.items()}
         kw[key] = _CLASSES[key](**fields)
     m = LogMap(**kw)
     t = m.target_imu
@@ -222,27 +254,30 @@ def parse_map(doc: dict[str, Any], base: Path | str = ".") -> LogMap:
         bad = "log" if t.log is not None else "frame"
         raise ConfigError(f"a synthetic target IMU ({t.source!r}) takes no {bad}", where=f"target_imu.{bad}")
     if (t.clock_offset is not None or t.clock_drift_ppm is not None) and t.log is None:
-        raise ConfigError("clock_offset / clock_drift_ppm apply to a target IMU in its own log (target_imu.log)",
-                          where="target_imu.clock_offset")
+        raise ConfigError(
+            "clock_offset / clock_drift_ppm apply to a target IMU in its own log (target_imu.log)",
+            where="target_imu.clock_offset",
+        )
     return m
 
 
 def load_map(path: str | Path) -> LogMap:
-    """Read a ``MAP.toml`` (strict, see :func:`parse_map`)."""
+    """Read a ``MAP.toml`` (strict, see :func:`parse_map`); every error names the file.
+
+    The file must be a regular file of at most :data:`relnav.filecheck.MAX_CONFIG_BYTES`, UTF-8 TOML.  The paths
+    it names are taken relative to its folder (:meth:`LogMap.resolve`)."""
     p = Path(path)
+    doc = read_toml(p, "log map")
+    require_shallow(doc, p, "log map")  # dotted keys nest tables without deep parsing; messages repr() values
     try:
-        text = p.read_text()
-    except OSError as e:
-        raise ConfigError(f"cannot read the log map: {e.strerror}", where=str(p)) from None
-    try:
-        doc = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as e:
-        raise ConfigError(f"not valid TOML: {e}", where=str(p)) from None
-    return parse_map(doc, p.parent)
+        return parse_map(doc, p.absolute().parent)
+    except ConfigError as e:  # name the file: "MAP.toml: vision.use_rnage: unknown key ..."
+        raise ConfigError(e.args[0], where=f"{p}: {e.where}" if e.where else str(p)) from None
 
 
-def with_defaults(m: LogMap, uav: ImuMap | None = None, target: TargetImuMap | None = None,
-                  vision: VisionMap | None = None) -> LogMap:
+def with_defaults(
+    m: LogMap, uav: ImuMap | None = None, target: TargetImuMap | None = None, vision: VisionMap | None = None
+) -> LogMap:
     """Fill the unset ``source``/``frame``/``kind`` fields of ``m`` from a format's defaults."""
 
     def fill(cur: Any, dft: Any, names: tuple[str, ...]) -> Any:
@@ -250,6 +285,9 @@ def with_defaults(m: LogMap, uav: ImuMap | None = None, target: TargetImuMap | N
             return cur
         return replace(cur, **{n: getattr(dft, n) for n in names if getattr(cur, n) is None})
 
-    return replace(m, uav_imu=fill(m.uav_imu, uav, ("source", "frame")),
-                   target_imu=fill(m.target_imu, target, ("source", "frame")),
-                   vision=fill(m.vision, vision, ("source", "kind")))
+    return replace(
+        m,
+        uav_imu=fill(m.uav_imu, uav, ("source", "frame")),
+        target_imu=fill(m.target_imu, target, ("source", "frame")),
+        vision=fill(m.vision, vision, ("source", "kind")),
+    )

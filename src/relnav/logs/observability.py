@@ -64,9 +64,12 @@ def _pe_pv_but_ratio_fails(columns: dict[str, Array], name: str, ratio: float) -
         return cov & ok & (x < ratio * pv)
 
 
-def unobservable(columns: dict[str, Array], observer: str = "cascade",
-                 min_duration: float = DEFAULT_MIN_DURATION,
-                 estimate_bias: bool = False) -> tuple[list[UnobservableSpan], dict[str, Array]]:
+def unobservable(
+    columns: dict[str, Array],
+    observer: str = "cascade",
+    min_duration: float = DEFAULT_MIN_DURATION,
+    estimate_bias: bool = False,
+) -> tuple[list[UnobservableSpan], dict[str, Array]]:
     """Spans and per-row flags (``unobservable_yaw``, ``unobservable_range``: 1 where unobservable, for the
     output) from excitation columns (``t`` or the output rows' times under ``t``, ``exc_*``).  ``estimate_bias``
     (coupled observer): the yaw needs ``exc_yaw_info_ab`` (when present) instead of Assumption 1."""
@@ -80,8 +83,10 @@ def unobservable(columns: dict[str, Array], observer: str = "cascade",
 
         a1 = np.nan_to_num(np.asarray(columns["exc_yaw_info_ab"], float)) >= YAW_INFO_MIN
     yaw_ok = pe_eta | (a1 if observer == "coupled" else False)
-    flags = {"unobservable_yaw": (cov & ~yaw_ok).astype(np.int64),
-             "unobservable_range": (cov & ~pe_pv).astype(np.int64)}
+    flags = {
+        "unobservable_yaw": (cov & ~yaw_ok).astype(np.int64),
+        "unobservable_range": (cov & ~pe_pv).astype(np.int64),
+    }
     if "exc_pe_pv_v" in columns:  # PE pv holds, but the bearings are those of a constant-velocity pass
         from ..excitation import RANGE_V_RATIO_MIN
 
@@ -90,13 +95,15 @@ def unobservable(columns: dict[str, Array], observer: str = "cascade",
     out = [UnobservableSpan("yaw", a, b) for a, b in spans(t, flags["unobservable_yaw"], min_duration)]
     out += [UnobservableSpan("range", a, b) for a, b in spans(t, flags["unobservable_range"], min_duration)]
     if "unobservable_range_scale" in flags:
-        out += [UnobservableSpan("range_scale", a, b)
-                for a, b in spans(t, flags["unobservable_range_scale"], min_duration)]
+        out += [
+            UnobservableSpan("range_scale", a, b) for a, b in spans(t, flags["unobservable_range_scale"], min_duration)
+        ]
     return out, flags
 
 
-def range_bias_mode(columns: dict[str, Array], min_duration: float = DEFAULT_MIN_DURATION
-                    ) -> tuple[list[UnobservableSpan], Array]:
+def range_bias_mode(
+    columns: dict[str, Array], min_duration: float = DEFAULT_MIN_DURATION
+) -> tuple[list[UnobservableSpan], Array]:
     """Spans (``what="range_bias"``) and the per-row flag where the range and a constant UAV accelerometer bias form
     one unobservable mode, for an observer that estimates the biases: PE pv holds but ``pe_pv_ab / pe_pv`` is below
     :data:`relnav.excitation.RANGE_AB_RATIO_MIN`, from margins over :data:`relnav.excitation.RANGE_AB_WINDOW` s
@@ -110,22 +117,24 @@ def range_bias_mode(columns: dict[str, Array], min_duration: float = DEFAULT_MIN
 def warning_lines(found: list[UnobservableSpan], bias_mimics_yaw: bool = False) -> list[str]:
     """One line per quantity, e.g. ``warning: yaw cannot be estimated over 2.0-60.0 s (58.0 s) ...``.
     ``bias_mimics_yaw``: the reason given for the yaw is that of :func:`unobservable` with ``estimate_bias``."""
-    why = {"yaw": "the pad's normal does not excite the rotation about the pad axis (PE eta fails"
-                  "; a level, non-rotating pad: use the coupled observer with an accelerating pad, or a pad pose)"
-           if not bias_mimics_yaw else
-           "the pad's normal does not excite the rotation about the pad axis (PE eta fails) and the platform's "
-           "specific force does not change in its own frame, so its accelerometer bias (estimate_bias) mimics "
-           "the yaw; a platform that changes its acceleration or turns its heading against it reveals it",
-           "range": "the bearings do not excite the range (PE pv fails: the UAV moves along the line of sight "
-                    "or hovers; opt in to use_range with a ranging source)",
-           "range_scale": "the bearings turn (PE pv holds) but as a straight pass at constant velocity would turn "
-                          "them (e.g. flying straight past the pad at constant speed), so an error along that pass "
-                          "gives the same bearings; accelerate across the line of sight (turn, weave), or opt in to "
-                          "use_range with a ranging source",
-           "range_bias": "the UAV's specific force does not change in its own frame (e.g. a steady circle with the "
-                         "heading along the velocity), so a constant UAV accelerometer bias (estimate_bias) trades "
-                         "against the range and the data do not hold it; change that force in the UAV frame (e.g. hold "
-                         "the heading while circling) or opt in to use_range with a ranging source"}
+    why = {
+        "yaw": "the pad's normal does not excite the rotation about the pad axis (PE eta fails"
+        "; a level, non-rotating pad: use the coupled observer with an accelerating pad, or a pad pose)"
+        if not bias_mimics_yaw
+        else "the pad's normal does not excite the rotation about the pad axis (PE eta fails) and the platform's "
+        "specific force does not change in its own frame, so its accelerometer bias (estimate_bias) mimics "
+        "the yaw; a platform that changes its acceleration or turns its heading against it reveals it",
+        "range": "the bearings do not excite the range (PE pv fails: the UAV moves along the line of sight "
+        "or hovers; opt in to use_range with a ranging source)",
+        "range_scale": "the bearings turn (PE pv holds) but as a straight pass at constant velocity would turn "
+        "them (e.g. flying straight past the pad at constant speed), so an error along that pass "
+        "gives the same bearings; accelerate across the line of sight (turn, weave), or opt in to "
+        "use_range with a ranging source",
+        "range_bias": "the UAV's specific force does not change in its own frame (e.g. a steady circle with the "
+        "heading along the velocity), so a constant UAV accelerometer bias (estimate_bias) trades "
+        "against the range and the data do not hold it; change that force in the UAV frame (e.g. hold "
+        "the heading while circling) or opt in to use_range with a ranging source",
+    }
     lines = []
     for what in ("yaw", "range", "range_scale", "range_bias"):
         sp = [s for s in found if s.what == what]
@@ -133,7 +142,8 @@ def warning_lines(found: list[UnobservableSpan], bias_mimics_yaw: bool = False) 
             continue
         total = sum(s.duration for s in sp)
         ranges = ", ".join(f"{s.t0:.1f}-{s.t1:.1f} s" for s in sp[:3]) + (", ..." if len(sp) > 3 else "")
-        subject = {"range_bias": "range (with the accelerometer biases estimated)",
-                   "range_scale": "range"}.get(what, what)
+        subject = {"range_bias": "range (with the accelerometer biases estimated)", "range_scale": "range"}.get(
+            what, what
+        )
         lines.append(f"warning: {subject} cannot be estimated over {ranges} ({total:.1f} s in all): {why[what]}")
     return lines

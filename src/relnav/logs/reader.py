@@ -16,13 +16,20 @@ from typing import Any
 import numpy as np
 
 from ..errors import InputError
+from ..filecheck import read_text, read_toml, require_regular_file, require_shallow
 from ..io import Log
 from ._raw import ImuRaw, LogWarning, Records, check_imu, warn
 from .clock import ClockEstimate, estimate_clock, gyro_norm_signals, tilt_rate_signals
 from .frames import synthetic_target, target_in_pad_frame, to_frd
 from .map import ImuMap, LogMap, TargetImuMap, VisionMap, load_map, with_defaults
-from .vision import (VisionSamples, from_bearing_normal, from_landing_target, from_measurements, from_pad_pose,
-                     with_range_from_xi)
+from .vision import (
+    VisionSamples,
+    from_bearing_normal,
+    from_landing_target,
+    from_measurements,
+    from_pad_pose,
+    with_range_from_xi,
+)
 
 Array = np.ndarray
 
@@ -39,7 +46,7 @@ class LogData:
     (``xi = -R_BC p_CT - p_BC``).  ``use_range`` is the map's opt-in.  ``R_BC``/``p_BC`` are the camera
     mounting: the observers must run with ``ObserverParams(p_BC=p_BC)`` (the bearings are the camera
     centre's).  ``clock`` is the second log's clock mapping (None with one log); ``target`` is ``"imu"``,
-    ``"static"`` or ``"level"``; ``notes`` the one-line warnings issued while reading; ``streams`` names the
+    ``"static"`` or ``"level"``; ``notes`` the one-line warnings given while reading; ``streams`` names the
     stream read for each map key; ``format`` the input format.
     """
 
@@ -63,14 +70,19 @@ class LogData:
 
 
 def detect_format(path: Path) -> str:
-    """``ros``, ``ulog``, ``dataflash``, ``tlog`` or ``table`` from the file name (or a bag directory)."""
+    """``ros``, ``ulog``, ``dataflash``, ``tlog`` or ``table`` from the file name (or a bag directory).
+
+    A FIFO, a device or a socket (or a symlink to one) is refused here, before any reader opens it."""
     name = path.name.lower()
     if path.is_dir():
         if (path / "metadata.yaml").exists():
+            for f in [path / "metadata.yaml", *path.glob("*.mcap"), *path.glob("*.db3")]:  # what rosbags opens
+                require_regular_file(f, "ROS 2 bag file")
             return "ros"
         raise InputError("a directory that is not a ROS 2 bag (no metadata.yaml)", where=str(path))
     if not path.exists():
         raise InputError("no such file", where=str(path))
+    require_regular_file(path, "log")
     if name.endswith((".bag", ".mcap", ".db3")):
         return "ros"
     if name.endswith(".ulg"):
@@ -81,8 +93,11 @@ def detect_format(path: Path) -> str:
         return "tlog"
     if name.endswith(TABLE_SUFFIXES):
         return "table"
-    raise InputError(f"unknown log type {path.suffix!r}: expected a ROS bag (.bag, .mcap, .db3 or a bag directory), "
-                     f".ulg, .bin/.log (DataFlash), .tlog, .csv, .parquet or .npz", where=str(path))
+    raise InputError(
+        f"unknown log type {path.suffix!r}: expected a ROS bag (.bag, .mcap, .db3 or a bag directory), "
+        f".ulg, .bin/.log (DataFlash), .tlog, .csv, .parquet or .npz",
+        where=str(path),
+    )
 
 
 # ------------------------------------------------------------------------------------------ defaults
@@ -113,8 +128,11 @@ def _defaults(fmt: str, path: Path, m: LogMap, notes: list[str]) -> LogMap:
             if len(imus) == 1:
                 uav = ImuMap(imus[0], "flu")
             elif len(imus) > 1 and m.target_imu.source is None:
-                raise InputError(f"the bag has {len(imus)} IMU topics ({', '.join(imus)}): say which is which in a "
-                                 f"log map ([uav_imu] source, [target_imu] source)", where="uav_imu.source")
+                raise InputError(
+                    f"the bag has {len(imus)} IMU topics ({', '.join(imus)}): say which is which in a "
+                    f"log map ([uav_imu] source, [target_imu] source)",
+                    where="uav_imu.source",
+                )
         uav = uav or ImuMap(None, "flu")
         if m.target_imu.source is None:
             others = [t for t in imus if t != (m.uav_imu.source or uav.source)]
@@ -129,8 +147,11 @@ def _defaults(fmt: str, path: Path, m: LogMap, notes: list[str]) -> LogMap:
             vis = VisionMap(source=poses[0], kind="pad_pose")
     out = with_defaults(m, uav, tgt, vis)
     if out.target_imu.source in ("static", "level") and m.target_imu.source is None:
-        warn(notes, f"no target IMU in the log: assuming a {out.target_imu.source} pad (omega_T = 0, a_T = -g e3); "
-                    f"set [target_imu] source in a log map otherwise")
+        warn(
+            notes,
+            f"no target IMU in the log: assuming a {out.target_imu.source} pad (omega_T = 0, a_T = -g e3); "
+            f"set [target_imu] source in a log map otherwise",
+        )
     if out.uav_imu.source is None:
         raise InputError("no UAV IMU stream found: set [uav_imu] source in a log map", where="uav_imu.source")
     if out.uav_imu.frame is None:
@@ -150,8 +171,9 @@ def _existing(m: LogMap, name: str, key: str) -> Path:
     return p
 
 
-def _read_imu(path: Path, fmt: str, imu: ImuMap, key: str, unit: str, notes: list[str],
-              bag: dict[str, Any] | None = None) -> ImuRaw:
+def _read_imu(
+    path: Path, fmt: str, imu: ImuMap, key: str, unit: str, notes: list[str], bag: dict[str, Any] | None = None
+) -> ImuRaw:
     if fmt == "ros":
         assert bag is not None
         return bag[imu.source]
@@ -182,8 +204,11 @@ def _bag_requests(m: LogMap, log: str | None) -> dict[str, tuple[str, str]]:
     if v.source and v.kind and v.log == log:
         kind = {"pad_pose": "pose", "image": "image"}.get(v.kind)
         if kind is None:
-            raise InputError(f"vision kind {v.kind!r} cannot come from a ROS bag (pad_pose or image); give it in a "
-                             f"CSV with vision.log", where="vision.kind")
+            raise InputError(
+                f"vision kind {v.kind!r} cannot come from a ROS bag (pad_pose or image); give it in a "
+                f"CSV with vision.log",
+                where="vision.kind",
+            )
         req[v.source] = (kind, "vision.source")
     return req
 
@@ -200,27 +225,49 @@ def _camera_and_pad(m: LogMap) -> tuple[Any, Any]:
     return cam, _pad_layout(m, Pad)
 
 
+def _numbers(x: Any, most: int) -> list[float]:
+    """``x`` if it is a flat list of at most ``most`` numbers, else TypeError (a YAML alias tree is not expanded)."""
+    if (
+        not isinstance(x, list)
+        or len(x) > most
+        or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in x)
+    ):
+        raise TypeError(f"expected a list of at most {most} numbers")
+    return x
+
+
 def _camera_file(path: Path) -> tuple[Array, Array | None, tuple[int, int]]:
     """ROS ``camera_info`` YAML (``camera_matrix``, ``distortion_coefficients``, ``image_width/height``) or a TOML
     file with ``K``, ``distortion``, ``size``."""
-    try:
-        text = path.read_text()
-    except OSError as e:
-        raise InputError(f"cannot read the camera file: {e.strerror}", where="camera.file") from None
     if path.suffix == ".toml":
-        import tomllib
-
-        d = tomllib.loads(text)
-        return np.array(d["K"], float), d.get("distortion"), tuple(d.get("size", (640, 480)))
+        d = read_toml(path, "camera file ([camera] file)", error=InputError)
+        require_shallow(d, path, "camera file ([camera] file)", error=InputError)
+        try:
+            dist = d.get("distortion")
+            return (
+                np.array(_numbers(d["K"], 9), float).reshape(3, 3),
+                None if dist is None else _numbers(dist, 16),
+                tuple(d.get("size", (640, 480))),
+            )
+        except (KeyError, TypeError, ValueError) as e:
+            raise InputError(
+                f"not a camera TOML file with K = 3x3 numbers (bad or missing {e})", where=f"{path}: camera.file"
+            ) from None
     import yaml
 
-    d = yaml.safe_load(text)
+    text = read_text(path, "camera file ([camera] file)", error=InputError)
     try:
-        K = np.array(d["camera_matrix"]["data"], float).reshape(3, 3)
+        d = yaml.safe_load(text)
+    except (yaml.YAMLError, RecursionError) as e:
+        reason = " ".join(str(e).split()) if isinstance(e, yaml.YAMLError) else "nested too deeply"
+        raise InputError(f"not valid YAML ({reason[:200]})", where=f"{path}: camera.file") from None
+    try:
+        K = np.array(_numbers(d["camera_matrix"]["data"], 9), float).reshape(3, 3)
         dist = d.get("distortion_coefficients", {}).get("data")
+        dist = None if dist is None else _numbers(dist, 16)
         size = (int(d.get("image_width", 640)), int(d.get("image_height", 480)))
-    except (KeyError, TypeError, ValueError) as e:
-        raise InputError(f"not a camera_info file (missing {e})", where="camera.file") from None
+    except (KeyError, TypeError, ValueError, AttributeError) as e:
+        raise InputError(f"not a camera_info file (bad or missing {e})", where=f"{path}: camera.file") from None
     return K, (np.array(dist, float) if dist else None), size
 
 
@@ -231,28 +278,47 @@ def _pad_layout(m: LogMap, Pad: Any) -> Any:
     p = m.resolve(name)
     if p.suffix != ".toml":
         raise InputError(f"unknown pad layout {name!r}: 'aruco_grid' or a TOML file", where="pad.layout")
-    import tomllib
-
+    d = read_toml(p, "pad layout ([pad] layout)", error=InputError)
+    require_shallow(d, p, "pad layout ([pad] layout)", error=InputError)
     try:
-        d = tomllib.loads(p.read_text())
-    except (OSError, tomllib.TOMLDecodeError) as e:
-        raise InputError(f"cannot read the pad layout ({e})", where="pad.layout") from None
-    if "aruco_grid" in d:
-        g = d["aruco_grid"]
-        return Pad.aruco_grid(int(g["rows"]), int(g["cols"]), float(g["marker_size"]), float(g["gap"]),
-                              g.get("dictionary", "DICT_4X4_50"), first_id=int(g.get("first_id", 0)))
-    return Pad(points_T=np.array(d["points_T"], float), ids=np.array(d["ids"]) if "ids" in d else None)
+        if "aruco_grid" in d:
+            g = d["aruco_grid"]
+            return Pad.aruco_grid(
+                int(g["rows"]),
+                int(g["cols"]),
+                float(g["marker_size"]),
+                float(g["gap"]),
+                g.get("dictionary", "DICT_4X4_50"),
+                first_id=int(g.get("first_id", 0)),
+            )
+        return Pad(points_T=np.array(d["points_T"], float), ids=np.array(d["ids"]) if "ids" in d else None)
+    except (KeyError, TypeError, ValueError) as e:  # a key missing or a value of the wrong type
+        raise InputError(
+            f"not a pad layout ([aruco_grid] rows, cols, marker_size, gap; or points_T): bad or missing {e}",
+            where=f"{p}: pad.layout",
+        ) from None
 
 
 def _vision(rec: Records, m: LogMap, kind: str) -> VisionSamples:
     R_BC, p_BC = m.camera.R_BC, m.camera.p_BC
     f = rec.fields
     if kind == "pad_pose":
-        return from_pad_pose(rec.t, f["p"], f["q"], R_BC, p_BC, m.vision.pad_frame_rotation, rec.t_arrival,
-                             f.get("cov"))
+        return from_pad_pose(
+            rec.t, f["p"], f["q"], R_BC, p_BC, m.vision.pad_frame_rotation, rec.t_arrival, f.get("cov")
+        )
     if kind == "landing_target":
-        return from_landing_target(rec.t, f["angle_x"], f["angle_y"], f["distance"], R_BC, p_BC, f.get("q"),
-                                   f.get("position_valid"), m.vision.pad_frame_rotation, rec.t_arrival)
+        return from_landing_target(
+            rec.t,
+            f["angle_x"],
+            f["angle_y"],
+            f["distance"],
+            R_BC,
+            p_BC,
+            f.get("q"),
+            f.get("position_valid"),
+            m.vision.pad_frame_rotation,
+            rec.t_arrival,
+        )
     if kind == "bearing_normal":
         return from_bearing_normal(rec.t, f["bearing"], f["normal"], rec.t_arrival)
     from ..vision import measure
@@ -314,15 +380,18 @@ def _read_vision(path: Path, fmt: str, m: LogMap, notes: list[str], bag: dict[st
         from .table import table as Table
 
         unit = v.time_unit if v.log is not None else m.time_unit
-        rec = Table(path if v.log is not None or v.source in (None, str(path)) else m.resolve(v.source),
-                    unit).records(v.kind, "vision.source")
+        rec = Table(path if v.log is not None or v.source in (None, str(path)) else m.resolve(v.source), unit).records(
+            v.kind, "vision.source"
+        )
     elif fmt in ("tlog", "dataflash") and v.kind == "landing_target":
         from .dataflash import read_landing_target
 
         rec = read_landing_target(path, "vision.source", notes)
     else:
-        raise InputError(f"vision kind {v.kind!r} cannot come from a {fmt} log; give it in a CSV with vision.log",
-                         where="vision.kind")
+        raise InputError(
+            f"vision kind {v.kind!r} cannot come from a {fmt} log; give it in a CSV with vision.log",
+            where="vision.kind",
+        )
     if len(rec.t) == 0:
         raise InputError("no vision samples", where="vision.source")
     return _vision(rec, m, v.kind)
@@ -331,8 +400,15 @@ def _read_vision(path: Path, fmt: str, m: LogMap, notes: list[str], bag: dict[st
 # ------------------------------------------------------------------------------------------ assembly
 
 
-def _target(path: Path, fmt: str, m: LogMap, uav: ImuRaw, vis: VisionSamples | None, notes: list[str],
-            bag: dict[str, Any] | None) -> tuple[Array, Array, Array, ClockEstimate | None]:
+def _target(
+    path: Path,
+    fmt: str,
+    m: LogMap,
+    uav: ImuRaw,
+    vis: VisionSamples | None,
+    notes: list[str],
+    bag: dict[str, Any] | None,
+) -> tuple[Array, Array, Array, ClockEstimate | None]:
     t = m.target_imu
     if t.synthetic:
         w, a = synthetic_target(len(uav.t))
@@ -358,22 +434,34 @@ def _target(path: Path, fmt: str, m: LogMap, uav: ImuRaw, vis: VisionSamples | N
             wB = to_frd(uav.omega, m.uav_imu.frame or "frd")
             if vis is not None and np.sum(np.all(np.isfinite(vis.normal), axis=1)) >= 10:
                 sig = tilt_rate_signals(vis.t, vis.normal, uav.t, wB, ts, wT)
-                clock = estimate_clock(*sig, max_offset=t.max_clock_offset, source="the pad's tilt rate "
-                                       "(normal + UAV gyro vs target gyro)", s0=float(ts[0]))
+                clock = estimate_clock(
+                    *sig,
+                    max_offset=t.max_clock_offset,
+                    source="the pad's tilt rate (normal + UAV gyro vs target gyro)",
+                    s0=float(ts[0]),
+                )
             else:
                 sig = gyro_norm_signals(uav.t, wB, ts, wT)
-                clock = estimate_clock(*sig, max_offset=t.max_clock_offset, source="the gyro norms (assumes the "
-                                       "UAV sits on the pad for part of the log)", s0=float(ts[0]))
+                clock = estimate_clock(
+                    *sig,
+                    max_offset=t.max_clock_offset,
+                    source="the gyro norms (assumes the UAV sits on the pad for part of the log)",
+                    s0=float(ts[0]),
+                )
             if not clock.correlation > 0.5:
-                warn(notes, f"clock estimate doubtful (correlation {clock.correlation:.2f}): consider fixing "
-                            f"target_imu.clock_offset in the map")
+                warn(
+                    notes,
+                    f"clock estimate doubtful (correlation {clock.correlation:.2f}): consider fixing "
+                    f"target_imu.clock_offset in the map",
+                )
         ts = clock.to_main(ts)
         warn(notes, clock.describe())  # reported with its uncertainty (also when only read() is called)
     return ts, wT, aT, clock
 
 
-def _assemble(uav_t: Array, wB: Array, aB: Array, tgt_t: Array, wT: Array, aT: Array, vis: VisionSamples | None,
-              notes: list[str]) -> tuple[Log, Array, Array, Array]:
+def _assemble(
+    uav_t: Array, wB: Array, aB: Array, tgt_t: Array, wT: Array, aT: Array, vis: VisionSamples | None, notes: list[str]
+) -> tuple[Log, Array, Array, Array]:
     """Rows on the union of all sample times; a row carries every stream sampled at exactly its time."""
     if vis is not None and len(vis):
         keep = np.all(np.isfinite(vis.bearing), axis=1) | np.all(np.isfinite(vis.normal), axis=1)
@@ -391,8 +479,11 @@ def _assemble(uav_t: Array, wB: Array, aB: Array, tgt_t: Array, wT: Array, aT: A
         vis = vis.select(uniq & inside)
         early = np.isfinite(vis.t_arrival) & (vis.t_arrival < vis.t)
         if early.any():
-            warn(notes, f"vision: {int(early.sum())} arrival times before their header stamps (clocks of two "
-                        f"machines?) ignored")
+            warn(
+                notes,
+                f"vision: {int(early.sum())} arrival times before their header stamps (clocks of two "
+                f"machines?) ignored",
+            )
             vis = dataclasses.replace(vis, t_arrival=np.where(early, np.nan, vis.t_arrival))
         if len(vis) == 0:
             warn(notes, "vision: no usable sample left; IMU-only run")
@@ -419,8 +510,18 @@ def _assemble(uav_t: Array, wB: Array, aB: Array, tgt_t: Array, wT: Array, aT: A
         t_arr, rng, sig = None, np.full(n, np.nan), np.full(n, np.nan)
     if t_arr is not None and np.isnan(t_arr).all():
         t_arr = None
-    log = Log(t=t, omega_B=put(uav_t, wB), a_B=put(uav_t, aB), omega_T=put(tgt_t, wT), a_T=put(tgt_t, aT),
-              bearing=bearing, normal=normal, has_uav=has_uav, has_target=has_tgt, t_arrival=t_arr)
+    log = Log(
+        t=t,
+        omega_B=put(uav_t, wB),
+        a_B=put(uav_t, aB),
+        omega_T=put(tgt_t, wT),
+        a_T=put(tgt_t, aT),
+        bearing=bearing,
+        normal=normal,
+        has_uav=has_uav,
+        has_target=has_tgt,
+        t_arrival=t_arr,
+    )
     return log, rng, xi, sig
 
 
@@ -442,8 +543,9 @@ def read_full(path: str | Path, log_map: LogMap | str | Path | None = None) -> L
     notes: list[str] = []
     fmt = detect_format(path)
     if fmt == "tlog":
-        raise InputError("a .tlog holds no IMU stream relnav can use; give it as vision.log next to the flight log",
-                         where=str(path))
+        raise InputError(
+            "a .tlog holds no IMU stream relnav can use; give it as vision.log next to the flight log", where=str(path)
+        )
     m = _defaults(fmt, path, m, notes)
     bag = None
     if fmt == "ros":
@@ -454,32 +556,56 @@ def read_full(path: str | Path, log_map: LogMap | str | Path | None = None) -> L
     wB, aB = to_frd(uav.omega, m.uav_imu.frame), to_frd(uav.acc, m.uav_imu.frame)
     has_src = bool(m.vision.source or m.vision.log)
     if has_src and not m.vision.kind:
-        raise InputError("set vision.kind (pad_pose, landing_target, corners, image, bearing_normal)",
-                         where="vision.kind")
+        raise InputError(
+            "set vision.kind (pad_pose, landing_target, corners, image, bearing_normal)", where="vision.kind"
+        )
     if m.vision.kind and not has_src:
-        raise InputError(f"vision.kind {m.vision.kind!r} given without vision.source or vision.log",
-                         where="vision.source")
+        raise InputError(
+            f"vision.kind {m.vision.kind!r} given without vision.source or vision.log", where="vision.source"
+        )
     vis = _read_vision(path, fmt, m, notes, bag) if has_src else None
-    if vis is not None and m.vision.kind != "bearing_normal" and np.array_equal(m.camera.R_BC, np.eye(3)) \
-            and not np.any(m.camera.p_BC):
-        warn(notes, "vision: camera mounting not given, using R_BC = I (optical axis along body z, image x along "
-                    "body x), p_BC = 0; set [camera] R_BC, p_BC in a log map")
+    if (
+        vis is not None
+        and m.vision.kind != "bearing_normal"
+        and np.array_equal(m.camera.R_BC, np.eye(3))
+        and not np.any(m.camera.p_BC)
+    ):
+        warn(
+            notes,
+            "vision: camera mounting not given, using R_BC = I (optical axis along body z, image x along "
+            "body x), p_BC = 0; set [camera] R_BC, p_BC in a log map",
+        )
     tgt_t, wT, aT, clock = _target(path, fmt, m, uav, vis, notes, bag)
     log, rng, xi, src_sigma = _assemble(uav.t, wB, aB, tgt_t, wT, aT, vis, notes)
     # range 1-sigma: the map's value, else the source's (a pose covariance), else 2 % of the range
-    sigma = np.where(np.isfinite(src_sigma), src_sigma, 0.02 * rng) if m.vision.range_sigma is None \
+    sigma = (
+        np.where(np.isfinite(src_sigma), src_sigma, 0.02 * rng)
+        if m.vision.range_sigma is None
         else np.full(len(rng), m.vision.range_sigma)
+    )
     sigma = np.where(np.isfinite(rng), sigma, np.nan)
-    streams = {"uav_imu": f"{m.uav_imu.source} ({m.uav_imu.frame})",
-               "target_imu": m.target_imu.source if m.target_imu.synthetic else
-               f"{m.target_imu.source} ({m.target_imu.frame})"
-               + (f" in {m.target_imu.log}" if m.target_imu.log else "")}
+    streams = {
+        "uav_imu": f"{m.uav_imu.source} ({m.uav_imu.frame})",
+        "target_imu": m.target_imu.source
+        if m.target_imu.synthetic
+        else f"{m.target_imu.source} ({m.target_imu.frame})" + (f" in {m.target_imu.log}" if m.target_imu.log else ""),
+    }
     if vis is not None:
         streams["vision"] = f"{m.vision.source or m.vision.log} ({m.vision.kind})"
-    return LogData(log=log, range=rng, range_sigma=sigma, xi_meas=xi, use_range=m.vision.use_range,
-                   R_BC=m.camera.R_BC, p_BC=m.camera.p_BC, clock=clock,
-                   target=m.target_imu.source if m.target_imu.synthetic else "imu", notes=tuple(notes),
-                   streams=streams, format=fmt)
+    return LogData(
+        log=log,
+        range=rng,
+        range_sigma=sigma,
+        xi_meas=xi,
+        use_range=m.vision.use_range,
+        R_BC=m.camera.R_BC,
+        p_BC=m.camera.p_BC,
+        clock=clock,
+        target=m.target_imu.source if m.target_imu.synthetic else "imu",
+        notes=tuple(notes),
+        streams=streams,
+        format=fmt,
+    )
 
 
 def read(path: str | Path, log_map: LogMap | str | Path | None = None) -> Log:

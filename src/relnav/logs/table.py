@@ -11,37 +11,76 @@ The delimiter (``,`` ``;`` tab, space) is detected from the header line.
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import gzip
+import io
 from functools import lru_cache
 from pathlib import Path
+from typing import Any, Iterator
 
 import numpy as np
 
 from ..errors import InputError
+from ..filecheck import reader_errors, require_regular_file
+from ..io import expansion_cap
 from ._raw import ImuRaw, Records
 from .map import TIME_UNITS
 
 Array = np.ndarray
 
 TIME_NAMES = ("t", "timestamp", "time")
+MAX_HEADER = 2**20  # characters of a header line: relnav's widest layout has about 60 columns
 
 
 def detect_delimiter(path: Path) -> str:
     """The delimiter of a text table, from its first line (``,`` when undecidable)."""
-    import gzip
-
     opener = gzip.open if path.suffix == ".gz" else open
     try:
-        with opener(path, "rt", newline="") as f:
-            head = f.readline()
+        require_regular_file(path, "table")
+        with reader_errors(path, "CSV"), opener(path, "rt", newline="") as f:
+            head = f.readline(MAX_HEADER + 1)  # a file of one endless line is not read whole
     except OSError as e:
         raise InputError(f"cannot open: {e.strerror or e}", where=str(path)) from None
+    if len(head) > MAX_HEADER:
+        raise InputError(f"the header line is over {MAX_HEADER} characters (not a table?)", where=str(path))
     if not head.strip():
         raise InputError("empty file (no header)", where=str(path))
     try:
         return csv.Sniffer().sniff(head, delimiters=",;\t ").delimiter
     except csv.Error:
         return ","
+
+
+class _Capped(io.RawIOBase):
+    """A decompressing stream that stops with an InputError past ``cap`` bytes: a gzip bomb is refused as it is
+    read, before pandas holds it (the same cap as relnav.io's tables)."""
+
+    def __init__(self, f: Any, cap: int, path: Path) -> None:
+        self._f, self._cap, self._path, self._total = f, cap, path, 0
+
+    def readable(self) -> bool:
+        return True
+
+    def readinto(self, b: Any) -> int:
+        n = self._f.readinto(b)
+        self._total += n
+        if self._total > self._cap:
+            raise InputError(
+                f"the gzip stream expands to more than {self._cap} bytes, the cap (docs/io.md, Limits)",
+                where=str(self._path),
+            )
+        return n
+
+
+@contextlib.contextmanager
+def _capped_gzip(path: Path) -> Iterator[Any]:
+    """What pandas reads: the path of a plain text table, a capped stream of a ``.gz`` one."""
+    if path.suffix.lower() != ".gz":
+        yield path
+        return
+    with gzip.open(path, "rb") as f, io.BufferedReader(_Capped(f, expansion_cap(path), path)) as capped:
+        yield capped
 
 
 def table(path: Path, time_unit: str = "s") -> "Table":
@@ -64,22 +103,35 @@ class Table:
         self.path = path
         name = path.name.lower()
         try:
+            require_regular_file(path, "table")
             if name.endswith(".parquet"):
-                df = pd.read_parquet(path)
+                with reader_errors(path, "Parquet (pandas)"):
+                    df = pd.read_parquet(path)
             elif name.endswith(".npz"):
-                with np.load(path) as z:
+                with reader_errors(path, "npz (numpy)"), np.load(path, allow_pickle=False) as z:
+                    cap = expansion_cap(path)
+                    big = next((i for i in z.zip.infolist() if i.file_size > cap), None)
+                    if big is not None:  # checked in the zip directory, before the member is read
+                        raise InputError(
+                            f"member {big.filename!r} expands to {big.file_size} bytes, over the cap "
+                            f"of {cap} bytes (docs/io.md, Limits)",
+                            where=str(path),
+                        )
                     df = pd.DataFrame({k: z[k] for k in z.files})
             else:
                 sep = detect_delimiter(path)
-                df = pd.read_csv(path, sep=sep, skipinitialspace=True)
-        except (OSError, ValueError, ImportError) as e:
+                with reader_errors(path, "CSV (pandas)"), _capped_gzip(path) as src:
+                    df = pd.read_csv(src, sep=sep, skipinitialspace=True)
+        except (OSError, ImportError) as e:
             raise InputError(f"cannot read the table ({' '.join(str(e).split())})", where=str(path)) from None
         df.columns = [str(c).strip() for c in df.columns]
         self.cols = {c: df[c] for c in df.columns}
         tname = next((n for n in TIME_NAMES if n in self.cols), None)
         if tname is None:
-            raise InputError(f"missing time column (one of {', '.join(TIME_NAMES)}); columns: "
-                             f"{', '.join(list(self.cols)[:10])}", where=str(path))
+            raise InputError(
+                f"missing time column (one of {', '.join(TIME_NAMES)}); columns: {', '.join(list(self.cols)[:10])}",
+                where=str(path),
+            )
         scale = TIME_UNITS[time_unit]
         self.t = self.num(tname) * scale
         if not np.all(np.isfinite(self.t)):
@@ -95,8 +147,9 @@ class Table:
         x = pd.to_numeric(self.cols[name], errors="coerce").to_numpy(dtype=float)
         bad = np.isnan(x) & self.cols[name].notna().to_numpy() & (self.cols[name].astype(str).str.strip() != "")
         if bad.any():
-            raise InputError(f"not a number: {self.cols[name].iloc[int(np.argmax(bad))]!r}", where=name,
-                             row=int(np.argmax(bad)) + 2)
+            raise InputError(
+                f"not a number: {self.cols[name].iloc[int(np.argmax(bad))]!r}", where=name, row=int(np.argmax(bad)) + 2
+            )
         return x
 
     def vec(self, names: list[str], key: str) -> Array:
@@ -138,12 +191,16 @@ class Table:
         if kind == "landing_target":
             ang = self.vec(["angle_x", "angle_y"], key)
             rows = np.all(np.isfinite(ang), axis=1)
-            f = {"angle_x": ang[rows, 0], "angle_y": ang[rows, 1],
-                 "distance": self.num("distance")[rows] if self.has("distance") else np.full(rows.sum(), np.nan)}
+            f = {
+                "angle_x": ang[rows, 0],
+                "angle_y": ang[rows, 1],
+                "distance": self.num("distance")[rows] if self.has("distance") else np.full(rows.sum(), np.nan),
+            }
             if self.has("q_w", "q_x", "q_y", "q_z"):
                 f["q"] = self.vec(["q_w", "q_x", "q_y", "q_z"], key)[rows]
-                f["position_valid"] = self.num("position_valid")[rows] if self.has("position_valid") \
-                    else np.ones(rows.sum())
+                f["position_valid"] = (
+                    self.num("position_valid")[rows] if self.has("position_valid") else np.ones(rows.sum())
+                )
             return Records(self.t[rows], self.arrival(rows), f, key)
         if kind == "corners":
             uv = self.vec(["u", "v"], key)

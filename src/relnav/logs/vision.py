@@ -51,9 +51,15 @@ class VisionSamples:
 
     def select(self, keep: Array) -> "VisionSamples":
         """The samples where ``keep`` (bool or index array)."""
-        return VisionSamples(self.t[keep], self.t_arrival[keep], self.bearing[keep], self.normal[keep],
-                             self.range[keep], self.xi[keep],
-                             None if self.range_sigma is None else self.range_sigma[keep])
+        return VisionSamples(
+            self.t[keep],
+            self.t_arrival[keep],
+            self.bearing[keep],
+            self.normal[keep],
+            self.range[keep],
+            self.xi[keep],
+            None if self.range_sigma is None else self.range_sigma[keep],
+        )
 
 
 def quat_to_matrix(q_xyzw: Array) -> Array:
@@ -77,9 +83,16 @@ def quat_to_matrix(q_xyzw: Array) -> Array:
     return R
 
 
-def from_pad_pose(t: Array, p_CT: Array, q_CD: Array, R_BC: Array, p_BC: Array,
-                  R_DT: Array | None = None, t_arrival: Array | None = None,
-                  cov_p: Array | None = None) -> VisionSamples:
+def from_pad_pose(
+    t: Array,
+    p_CT: Array,
+    q_CD: Array,
+    R_BC: Array,
+    p_BC: Array,
+    R_DT: Array | None = None,
+    t_arrival: Array | None = None,
+    cov_p: Array | None = None,
+) -> VisionSamples:
     """``pad_pose``: position ``p_CT`` (M, 3) of the pad centre and orientation ``q_CD`` (M, 4, x y z w) of the
     detector's tag frame D in the camera optical frame; ``R_DT`` maps T to D (default identity: D = T).
     ``cov_p`` (M, 3, 3), the position covariance in C (``PoseWithCovarianceStamped``), gives the range's
@@ -90,7 +103,7 @@ def from_pad_pose(t: Array, p_CT: Array, q_CD: Array, R_BC: Array, p_BC: Array,
     rng = np.linalg.norm(p, axis=1)
     with np.errstate(invalid="ignore", divide="ignore"):
         bearing = -(p @ R_BC.T) / rng[:, None]
-    normal = (R_BC @ R_CT @ E3)
+    normal = R_BC @ R_CT @ E3
     xi = -(p @ R_BC.T) - np.asarray(p_BC, float)
     bad = ~(rng > 0) | ~np.isfinite(rng)
     bearing[bad], xi[bad], rng = np.nan, np.nan, np.where(bad, np.nan, rng)
@@ -105,9 +118,18 @@ def from_pad_pose(t: Array, p_CT: Array, q_CD: Array, R_BC: Array, p_BC: Array,
     return VisionSamples(np.asarray(t, float), _arrival(t, t_arrival), bearing, normal, rng, xi, sig)
 
 
-def from_landing_target(t: Array, angle_x: Array, angle_y: Array, distance: Array, R_BC: Array, p_BC: Array,
-                        q: Array | None = None, position_valid: Array | None = None, R_DT: Array | None = None,
-                        t_arrival: Array | None = None) -> VisionSamples:
+def from_landing_target(
+    t: Array,
+    angle_x: Array,
+    angle_y: Array,
+    distance: Array,
+    R_BC: Array,
+    p_BC: Array,
+    q: Array | None = None,
+    position_valid: Array | None = None,
+    R_DT: Array | None = None,
+    t_arrival: Array | None = None,
+) -> VisionSamples:
     """``landing_target`` (MAVLink ``LANDING_TARGET`` from a camera-based sensor).
 
     The ray to the target in C is ``d = (tan angle_x, tan angle_y, 1)/|.|`` (angles in rad, positive x right

@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from .._jit import njit
 
 Array = np.ndarray
 
@@ -131,8 +131,22 @@ def magnus_exp(h: float, p: Array, q: Array, small: float, out: Array) -> None:
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def preintegrate(h: float, w0: Array, w1: Array, a0: Array, a1: Array, small: float, wm: Array, am: Array,
-                  tmp: Array, tmp2: Array, Gm: Array, G: Array, dV: Array, dX: Array) -> None:
+def preintegrate(
+    h: float,
+    w0: Array,
+    w1: Array,
+    a0: Array,
+    a1: Array,
+    small: float,
+    wm: Array,
+    am: Array,
+    tmp: Array,
+    tmp2: Array,
+    Gm: Array,
+    G: Array,
+    dV: Array,
+    dX: Array,
+) -> None:
     """core.preintegrate: ``G_mid, G, dV, dX`` (Simpson's rule)."""
     for i in range(3):
         wm[i] = 0.5 * (w0[i] + w1[i])
@@ -174,8 +188,14 @@ def phi_p_phit(Phi: Array, P: Array, n: int, T: Array, out: Array) -> None:
     fixed-length sums: twice as fast)."""
     for i in range(3):
         for j in range(n):
-            s = (Phi[i, 0] * P[0, j] + Phi[i, 1] * P[1, j] + Phi[i, 2] * P[2, j] + Phi[i, 3] * P[3, j]
-                 + Phi[i, 4] * P[4, j] + Phi[i, 5] * P[5, j])
+            s = (
+                Phi[i, 0] * P[0, j]
+                + Phi[i, 1] * P[1, j]
+                + Phi[i, 2] * P[2, j]
+                + Phi[i, 3] * P[3, j]
+                + Phi[i, 4] * P[4, j]
+                + Phi[i, 5] * P[5, j]
+            )
             for k in range(6, n):
                 s += Phi[i, k] * P[k, j]
             T[i, j] = s
@@ -196,8 +216,14 @@ def phi_p_phit(Phi: Array, P: Array, n: int, T: Array, out: Array) -> None:
             T[6, j] = s
     for i in range(n):
         for j in range(3):
-            s = (T[i, 0] * Phi[j, 0] + T[i, 1] * Phi[j, 1] + T[i, 2] * Phi[j, 2] + T[i, 3] * Phi[j, 3]
-                 + T[i, 4] * Phi[j, 4] + T[i, 5] * Phi[j, 5])
+            s = (
+                T[i, 0] * Phi[j, 0]
+                + T[i, 1] * Phi[j, 1]
+                + T[i, 2] * Phi[j, 2]
+                + T[i, 3] * Phi[j, 3]
+                + T[i, 4] * Phi[j, 4]
+                + T[i, 5] * Phi[j, 5]
+            )
             for k in range(6, n):
                 s += T[i, k] * Phi[j, k]
             out[i, j] = s

@@ -1,8 +1,11 @@
 """Pure step functions of the cascade (§4.1-4.3) and coupled (§4.4) observers.
 
 Everything here is a function of a frozen :class:`ObserverState` and returns a new one; arrays may carry a
-leading batch axis (Monte Carlo runs share one time line and one ``ObserverParams``).  The streaming classes
-in :mod:`relnav.observers.streaming` are thin layers over these functions.
+leading batch axis (Monte Carlo runs share one time line and one ``ObserverParams``).  This is the readable
+reference: ``run_offline(backend="numpy")`` loops over these functions, while the streaming classes, Monte Carlo
+and the default ``run_offline`` run their compiled twins in :mod:`relnav.observers.kernel`, which keep the same
+helpers under the same names (``tests/test_kernel*.py`` hold them equal to 1e-12).  The record slots both
+share (gate counters, thresholds) are declared in :mod:`relnav.observers.layout`.
 
 Discretisation (see docs/conventions.md and the design notes): between two IMU samples the rates and specific
 forces are a first-order hold of the samples; rotations are integrated with the exponential of the 4th-order
@@ -17,10 +20,22 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
 from ..lie import E3, cross, exp_so3, hat, mv, proj, rotation_between, sym, transpose
+from .layout import (
+    G_BEARING_OUTLIER,
+    G_BEARING_RUN,
+    G_NORMAL_FLIPPED,
+    G_NORMAL_OUTLIER,
+    G_NORMAL_RUN,
+    MIN_VISION_DT,
+    N_GATE,
+    NMAX,
+    TILT_VAR0,
+)
 from .params import ObserverParams
 
 Array = np.ndarray
@@ -47,15 +62,6 @@ class ImuSample:
         return ImuSample(*(a + u * (b - a) for a, b in zip(dataclasses.astuple(s0), dataclasses.astuple(s1))))
 
 
-#: a bearing standing for less time than this carries no information; it is skipped (its covariance 1/(D dt)
-#: would overflow).  The compiled twin uses the same literal (kernel.bearing_update).
-MIN_VISION_DT = 1e-9
-
-#: largest Riccati dimension: (xi, v, theta, b_aB, b_aT, b_psi); the compiled layout stores P in an NMAX x NMAX
-#: block
-NMAX = 14
-
-
 def _f(shape: tuple[int, ...], kind: str = "f8", **kw: object) -> object:
     """A state field with the per-member shape (and element type) of the compiled layout (observers.layout)."""
     return dataclasses.field(metadata={"shape": shape, "kind": kind}, **kw)  # type: ignore[call-overload]
@@ -76,12 +82,12 @@ class ObserverState:
     bias-corrected platform rate ``w_T``, relative rate ``R_hat w_B - w_T`` and platform specific force ``a_T``
     (all in T) that decide which gyro-bias combinations the motion excites (:func:`bias_excitation`).
     ``P_att`` (3x3) is the covariance of the attitude error ``eps`` (target frame) of the attitude filter (the
-    paper's fixed gain, or the Kalman one with ``kalman_attitude``): gyro noise, the platform's rotation (which turns a yaw error into a tilt error, eq. PE eta) and the
-    normal's correction of the tilt; for the coupled observer its yaw entry is the Riccati's ``P_theta theta``
-    after each bearing.  :attr:`p_tilt` (derived) is its tilt block's
-    variance per axis, used by the normal's gate and the gyro-bias adaptation; ``gate``
-    counts, per batch member, (bearing outliers, normal outliers, flipped normals, consecutive bearing rejections,
-    consecutive normal rejections).  ``nis_bearing``/``nis_normal`` are the
+    paper's fixed gain, or the Kalman one with ``kalman_attitude``): gyro noise, the platform's rotation (which
+    turns a yaw error into a tilt error, eq. PE eta) and the normal's correction of the tilt; for the coupled
+    observer its yaw entry is the Riccati's ``P_theta theta`` after each bearing.  :attr:`p_tilt` (derived) is its
+    tilt block's variance per axis, used by the normal's gate and the gyro-bias adaptation; ``gate`` counts, per
+    batch member, (bearing outliers, normal outliers, flipped normals, consecutive bearing rejections,
+    consecutive normal rejections), in the slots ``layout.G_*``.  ``nis_bearing``/``nis_normal`` are the
     normalised innovation squares (2 dof, against the sensor noise) of the last bearing/normal update (NaN before
     any), kept for inspection as filterpy keeps its innovations.
 
@@ -100,7 +106,7 @@ class ObserverState:
     b_aB: Array = _f((3,))
     b_aT: Array = _f((3,))
     P_att: Array = _f((3, 3))
-    gate: Array = _f((5,), "i8")
+    gate: Array = _f((N_GATE,), "i8")
     ups: Array = _f((3, 6))
     P_bg: Array = _f((6, 6))
     w_exc: Array = _f((3, 3))
@@ -130,8 +136,14 @@ class ObserverState:
         return dataclasses.replace(self, **kw)
 
 
-def initial_state(params: ObserverParams, t0: float, R0: Array | None = None, xi0: Array | None = None,
-                  v0: Array | None = None, batch_shape: tuple[int, ...] = ()) -> ObserverState:
+def initial_state(
+    params: ObserverParams,
+    t0: float,
+    R0: Array | None = None,
+    xi0: Array | None = None,
+    v0: Array | None = None,
+    batch_shape: tuple[int, ...] = (),
+) -> ObserverState:
     """State at the time origin; missing ``R0``/``xi0`` are set from the first normal/bearing (§ init)."""
     if R0 is None:
         R = np.broadcast_to(np.eye(3), batch_shape + (3, 3)).copy()
@@ -141,16 +153,31 @@ def initial_state(params: ObserverParams, t0: float, R0: Array | None = None, xi
     v = np.zeros(batch_shape + (3,)) if v0 is None else np.array(np.broadcast_to(v0, batch_shape + (3,)), float)
     P = np.broadcast_to(params.P0, batch_shape + (params.n, params.n)).copy()
     z3 = np.zeros(batch_shape + (3,))
-    return ObserverState(t=float(t0), R=R, xi=xi, v=v, P=P, normal_err=np.ones(batch_shape), t0=float(t0),
-                         b_gB=z3, b_gT=z3.copy(), b_aB=z3.copy(), b_aT=z3.copy(),
-                         P_att=np.broadcast_to(0.25 * np.eye(3), batch_shape + (3, 3)).copy(),
-                         gate=np.zeros(batch_shape + (5,), dtype=np.int64),
-                         ups=np.zeros(batch_shape + (3, 6)),
-                         P_bg=np.broadcast_to(params.p0_bg * np.eye(6), batch_shape + (6, 6)).copy(),
-                         w_exc=np.zeros(batch_shape + (3, 3)), b_psi=np.zeros(batch_shape),
-                         R_init=R0 is not None, xi_init=xi0 is not None,
-                         nis_bearing=np.full(batch_shape, np.nan), nis_normal=np.full(batch_shape, np.nan),
-                         nis_range=np.full(batch_shape, np.nan), nis_lp=np.full(batch_shape, np.inf))
+    return ObserverState(
+        t=float(t0),
+        R=R,
+        xi=xi,
+        v=v,
+        P=P,
+        normal_err=np.ones(batch_shape),
+        t0=float(t0),
+        b_gB=z3,
+        b_gT=z3.copy(),
+        b_aB=z3.copy(),
+        b_aT=z3.copy(),
+        P_att=np.broadcast_to(TILT_VAR0 * np.eye(3), batch_shape + (3, 3)).copy(),
+        gate=np.zeros(batch_shape + (N_GATE,), dtype=np.int64),
+        ups=np.zeros(batch_shape + (3, 6)),
+        P_bg=np.broadcast_to(params.p0_bg * np.eye(6), batch_shape + (6, 6)).copy(),
+        w_exc=np.zeros(batch_shape + (3, 3)),
+        b_psi=np.zeros(batch_shape),
+        R_init=R0 is not None,
+        xi_init=xi0 is not None,
+        nis_bearing=np.full(batch_shape, np.nan),
+        nis_normal=np.full(batch_shape, np.nan),
+        nis_range=np.full(batch_shape, np.nan),
+        nis_lp=np.full(batch_shape, np.inf),
+    )
 
 
 # ----------------------------------------------------------------------------------------- propagation
@@ -195,16 +222,23 @@ def yaw_noise(state: ObserverState, params: ObserverParams) -> Array:
     matching with the low-passed NIS, 2 dof; 1 before any bearing).  With ``estimate_bias`` but no yaw-rate bias
     state (``params.has_yaw_rate_bias``) the whole ``s_theta_adapt`` always: the yaw then also drifts at the error
     of the relative yaw-rate bias, which the normal does not see on a level pad and which the yaw state does not
-    model (measured, 10-minute runs on paper-coupled with the adaptive share: last-minute yaw 25-42 deg against
-    3-13 deg); with the state that drift is modelled and the rule above applies (docs/biases.md)."""
+    model, so the adaptive share alone would under-state the yaw's growth on long runs; with the state that drift is
+    modelled and the rule above applies (docs/biases.md)."""
     if params.estimate_bias and not params.has_yaw_rate_bias:
         return np.full(np.shape(state.nis_lp), params.s_theta + params.s_theta_adapt)
     lp = np.asarray(state.nis_lp, dtype=float)
     return params.s_theta + params.s_theta_adapt * np.maximum(0.0, 1.0 - 2.0 / np.maximum(lp, 1e-300))
 
 
-def process_noise(params: ObserverParams, h: float, s_v: Array, b: Array | None,
-                  s_theta: Array | None = None, s_att: Array | None = None, c_psi: Array | None = None) -> Array:
+def process_noise(
+    params: ObserverParams,
+    h: float,
+    s_v: Array,
+    b: Array | None,
+    s_theta: Array | None = None,
+    s_att: Array | None = None,
+    c_psi: Array | None = None,
+) -> Array:
     """``Q_d = int_0^h Phi(h, s) S Phi(h, s)^T ds`` for ``S = diag(s_xi I3, s_v I3[, s_theta])``.
 
     Exact for the 6-state block (the rotation in ``Phi`` cancels on isotropic blocks); for the coupled
@@ -245,7 +279,7 @@ def process_noise(params: ObserverParams, h: float, s_v: Array, b: Array | None,
         Q[..., 6, 6] = st * h
     if params.estimate_bias:
         i = params.i_bias
-        Q[..., i:i + 6, i:i + 6] = params.s_ba * h * np.eye(6)
+        Q[..., i : i + 6, i : i + 6] = params.s_ba * h * np.eye(6)
     if params.has_yaw_rate_bias:  # b_psi a random walk integrated by theta (exact; the v, xi terms, through the small
         # theta column b, are neglected: c s b h^3 / 6 and smaller)
         j, sb = n - 1, 2.0 * params.s_bg
@@ -266,14 +300,36 @@ def attitude_noise(state: ObserverState, params: ObserverParams, a_T: Array) -> 
     return 2.0 * params.attitude_noise_tau * (M @ state.P_att @ _T(M))
 
 
-def propagate(state: ObserverState, params: ObserverParams, t1: float, imu0: ImuSample,
-              imu1: ImuSample) -> ObserverState:
+class _Step(NamedTuple):
+    """What the named steps of :func:`propagate` share (the numpy twin of the kernel's scratch record): the step
+    length, the (bias-corrected) IMU samples at both ends, the preintegrated rotations of both IMUs
+    (:func:`preintegrate`), ``GBt = GB^T``, ``Rt = R_hat^T`` at the step start and ``R1 = R_hat`` at its end."""
+
+    h: float
+    imu0: ImuSample
+    imu1: ImuSample
+    GBm: Array
+    GB: Array
+    GTm: Array
+    GT: Array
+    GBt: Array
+    Rt: Array
+    R1: Array
+
+
+def propagate(
+    state: ObserverState, params: ObserverParams, t1: float, imu0: ImuSample, imu1: ImuSample
+) -> ObserverState:
     """Propagate from ``state.t`` to ``t1`` with the IMU samples at both ends (eqs. R_observer, pv_observer, cre
     without innovation; the innovations are applied by :func:`fuse_vision` at the measurement times).
 
     ``R_hat(t1) = Gamma_T^T R_hat Gamma_B`` (exact solution of ``R_dot = -w_T^x R + R w_B^x``), and in the body
     frame at the step start ``V = v + dV_B - R_hat^T dV_T``, ``X = xi + h v + dX_B - R_hat^T dX_T`` (the target's
     specific force enters through ``Gamma_B R_hat(s)^T = R_hat^T Gamma_T(s)``).  ``P <- Phi P Phi^T + Q_d``.
+
+    The named steps are those of the compiled twin :func:`.kernel.propagate`: :func:`correct_imu`,
+    :func:`_transition` (with :func:`_phi_target_columns`, :func:`_phi_bias_columns`), :func:`_propagate_riccati`,
+    :func:`_propagate_attitude_covariance`, :func:`_propagate_bias_sensitivity`, :func:`_low_pass_rates`.
     """
     h = float(t1) - state.t
     if h == 0.0:
@@ -288,40 +344,32 @@ def propagate(state: ObserverState, params: ObserverParams, t1: float, imu0: Imu
     X = xi + h * v + dXB - _mv(Rt, dXT)
     GBt = _T(GB)
     R1 = _T(GT) @ R @ GB
-    xi1 = _mv(GBt, X)
-    v1 = _mv(GBt, V)
+    st = _Step(h, imu0, imu1, GBm, GB, GTm, GT, GBt, Rt, R1)
+    Phi, b1, c_psi = _transition(state, params, st)
+    P1 = _propagate_riccati(state, params, st, Phi, b1, c_psi)
+    P_att = _propagate_attitude_covariance(state, params, st)
+    extra = {}
+    if params.estimate_bias:
+        extra.update(_propagate_bias_sensitivity(state, params, st))
+    if params.estimate_bias or (params.kalman_attitude and not params.coupled):
+        extra["w_exc"] = _low_pass_rates(state, params, st)
+    return state.replace(t=float(t1), R=R1, xi=_mv(GBt, X), v=_mv(GBt, V), P=P1, P_att=P_att, **extra)
 
-    n = params.n
+
+def _transition(state: ObserverState, params: ObserverParams, st: _Step) -> tuple[Array, Array | None, Array | None]:
+    """The Riccati transition matrix ``Phi`` over the step, ``b1 = R_hat(t1)^T a_T^x e3`` (coupled observer, for
+    :func:`process_noise`; else None) and the weight ``c_psi`` of the yaw-rate bias in the yaw model (None without
+    that state)."""
+    n, h, GBt = params.n, st.h, st.GBt
     Phi = np.zeros(state.batch_shape + (n, n))
     Phi[..., 0:3, 0:3] = GBt
     Phi[..., 0:3, 3:6] = h * GBt
     Phi[..., 3:6, 3:6] = GBt
     b1 = None
     if params.coupled:
-        # theta column: int Gamma_B R_hat^T (a_T x e3) = R_hat^T int Gamma_T (a_T x e3), by Simpson's rule.
-        c0 = cross(imu0.a_T, E3)
-        cm = cross(0.5 * (imu0.a_T + imu1.a_T), E3)
-        c1 = cross(imu1.a_T, E3)
-        Gcm = _mv(GTm, cm)
-        dB = (h / 6.0) * (c0 + 4.0 * Gcm + _mv(GT, c1))
-        dXb = (h * h / 6.0) * (c0 + 2.0 * Gcm)
-        Phi[..., 3:6, 6] = _mv(GBt, _mv(Rt, dB))
-        Phi[..., 0:3, 6] = _mv(GBt, _mv(Rt, dXb))
-        Phi[..., 6, 6] = 1.0
-        b1 = _mv(_T(R1), c1)  # A_theta[3:6, 6] = R_hat^T a_T^x e3 at the step end
+        b1 = _phi_target_columns(st, Phi)
     if params.estimate_bias:
-        # accelerometer-bias columns: v_tilde_dot = ... - b_aB_tilde + R_hat^T b_aT_tilde, i.e. in the frame
-        # frozen at the step start -int Gamma_B and +R_hat^T int Gamma_T (Simpson's rule, as for dV, dX)
-        i = params.i_bias
-        I3 = np.eye(3)
-        for G_m, G_e, sign, M, col in ((GBm, GB, -1.0, None, i), (GTm, GT, 1.0, Rt, i + 3)):
-            iG = (h / 6.0) * (I3 + 4.0 * G_m + G_e)
-            iiG = (h * h / 6.0) * (I3 + 2.0 * G_m)
-            if M is not None:
-                iG, iiG = M @ iG, M @ iiG
-            Phi[..., 3:6, col:col + 3] = sign * (GBt @ iG)
-            Phi[..., 0:3, col:col + 3] = sign * (GBt @ iiG)
-        Phi[..., i:i + 6, i:i + 6] = np.eye(6)
+        _phi_bias_columns(params, st, Phi)
     c_psi = None
     if params.has_yaw_rate_bias:
         # theta_dot = c b_psi: theta(s) = theta + c s b_psi, so b_psi's columns are theta's weighted by c s (to first
@@ -336,40 +384,93 @@ def propagate(state: ObserverState, params: ObserverParams, t1: float, imu0: Imu
         Phi[..., 3:6, j] = (0.5 * h) * c * Phi[..., 3:6, 6]
         Phi[..., 0:3, j] = (h / 3.0) * c * Phi[..., 0:3, 6]
         Phi[..., j, j] = 1.0
-    a_Tm = 0.5 * (imu0.a_T + imu1.a_T)
+    return Phi, b1, c_psi
+
+
+def _phi_target_columns(st: _Step, Phi: Array) -> Array:
+    """The coupled observer's theta column of ``Phi`` (in place) and ``b1 = R_hat(t1)^T a_T^x e3``.
+
+    ``int Gamma_B R_hat^T (a_T x e3) = R_hat^T int Gamma_T (a_T x e3)``, by Simpson's rule."""
+    h, a0, a1 = st.h, st.imu0.a_T, st.imu1.a_T
+    c0 = cross(a0, E3)
+    cm = cross(0.5 * (a0 + a1), E3)
+    c1 = cross(a1, E3)
+    Gcm = _mv(st.GTm, cm)
+    dB = (h / 6.0) * (c0 + 4.0 * Gcm + _mv(st.GT, c1))
+    dXb = (h * h / 6.0) * (c0 + 2.0 * Gcm)
+    Phi[..., 3:6, 6] = _mv(st.GBt, _mv(st.Rt, dB))
+    Phi[..., 0:3, 6] = _mv(st.GBt, _mv(st.Rt, dXb))
+    Phi[..., 6, 6] = 1.0
+    return _mv(_T(st.R1), c1)  # A_theta[3:6, 6] = R_hat^T a_T^x e3 at the step end
+
+
+def _phi_bias_columns(params: ObserverParams, st: _Step, Phi: Array) -> None:
+    """The accelerometer-bias columns of ``Phi`` (in place): ``v_tilde_dot = ... - b_aB_tilde + R_hat^T b_aT_tilde``,
+    i.e. in the frame frozen at the step start ``-int Gamma_B`` and ``+R_hat^T int Gamma_T`` (Simpson's rule, as
+    for ``dV``, ``dX``)."""
+    h, i = st.h, params.i_bias
+    I3 = np.eye(3)
+    for G_m, G_e, sign, M, col in ((st.GBm, st.GB, -1.0, None, i), (st.GTm, st.GT, 1.0, st.Rt, i + 3)):
+        iG = (h / 6.0) * (I3 + 4.0 * G_m + G_e)
+        iiG = (h * h / 6.0) * (I3 + 2.0 * G_m)
+        if M is not None:
+            iG, iiG = M @ iG, M @ iiG
+        Phi[..., 3:6, col : col + 3] = sign * (st.GBt @ iG)
+        Phi[..., 0:3, col : col + 3] = sign * (st.GBt @ iiG)
+    Phi[..., i : i + 6, i : i + 6] = np.eye(6)
+
+
+def _propagate_riccati(
+    state: ObserverState, params: ObserverParams, st: _Step, Phi: Array, b1: Array | None, c_psi: Array | None
+) -> Array:
+    """``P <- sym(Phi P Phi^T + Q_d)`` with the ``gamma`` rule on the mid-step ``a_T`` (:func:`process_noise`)."""
+    a_Tm = 0.5 * (st.imu0.a_T + st.imu1.a_T)
     s_v = params.s_v * _gamma(state, params, a_Tm)
-    st = yaw_noise(state, params) if params.coupled else None
-    P1 = _sym(Phi @ state.P @ _T(Phi) + process_noise(params, h, s_v, b1, st, attitude_noise(state, params, a_Tm),
-                                                                c_psi))
-    # attitude-error covariance: eps(t + h) = Gamma_T^T eps(t) + gyro noise (the transport that makes the yaw
-    # observable under PE eta also moves its variance into the tilt)
-    G_att = GT
+    s_theta = yaw_noise(state, params) if params.coupled else None
+    return _sym(
+        Phi @ state.P @ _T(Phi)
+        + process_noise(params, st.h, s_v, b1, s_theta, attitude_noise(state, params, a_Tm), c_psi)
+    )
+
+
+def _propagate_attitude_covariance(state: ObserverState, params: ObserverParams, st: _Step) -> Array:
+    """Attitude-error covariance: ``eps(t + h) = Gamma_T^T eps(t)`` + gyro noise (the transport that makes the yaw
+    observable under PE eta also moves its variance into the tilt)."""
+    h = st.h
+    G_att = st.GT
     if params.kalman_attitude and not params.coupled:
         # its yaw-tilt correlation sets the yaw row of the normal's gain: the tilt part of a measured rate is shrunk
         # where it is of the gyro noise's size (a level platform does not correlate them; with the noisy rate it
         # would, at random, and the yaw would wander: transport_rotation)
-        G_att = transport_rotation(h, imu0.omega_T, imu1.omega_T, params,
-                                   max(params.gyro_noise_density ** 2 / (2.0 * h), 1e-300))
-    P_att = _sym(_T(G_att) @ state.P_att @ G_att) + params.gyro_noise_density ** 2 * h * np.eye(3)
-    extra = {}
-    if params.estimate_bias:
-        # sensitivity of the attitude error eps (R_tilde ~ I + eps^x, target frame) to the gyro-bias errors:
-        # eps_dot = -w_T x eps + [R_hat, -I] (b_gB_tilde, b_gT_tilde) between normals
-        G = np.concatenate([R1, np.broadcast_to(-np.eye(3), R1.shape)], axis=-1)
-        G_ups = transport_rotation(h, imu0.omega_T, imu1.omega_T, params) if params.ups_transport_shrink else GT
-        ups = _T(G_ups) @ state.ups + h * G
-        ups[..., 2, :] *= np.exp(-params.ups_leak * h)  # bounded yaw row (docs/biases.md)
-        extra["ups"] = ups
-        extra.update(gyro_bias_model(state, params, h))
-    if params.estimate_bias or (params.kalman_attitude and not params.coupled):
-        # low-passed rates for the excitation weights (bias_excitation): white gyro noise averages out of them
-        wT = 0.5 * (imu0.omega_T + imu1.omega_T)
-        wr = _mv(state.R, 0.5 * (imu0.omega_B + imu1.omega_B)) - wT
-        a = -np.expm1(-h / params.bias_excitation_tau)
-        aT = 0.5 * (imu0.a_T + imu1.a_T)
-        wT, wr, aT = np.broadcast_arrays(wT, wr, aT)  # shared IMU rows, batched R
-        extra["w_exc"] = state.w_exc + a * (np.stack([wT, wr, aT], axis=-2) - state.w_exc)
-    return state.replace(t=float(t1), R=R1, xi=xi1, v=v1, P=P1, P_att=P_att, **extra)
+        G_att = transport_rotation(
+            h, st.imu0.omega_T, st.imu1.omega_T, params, max(params.gyro_noise_density**2 / (2.0 * h), 1e-300)
+        )
+    return _sym(_T(G_att) @ state.P_att @ G_att) + params.gyro_noise_density**2 * h * np.eye(3)
+
+
+def _propagate_bias_sensitivity(state: ObserverState, params: ObserverParams, st: _Step) -> dict[str, Array]:
+    """The sensitivity ``Upsilon`` of the attitude error ``eps`` (``R_tilde ~ I + eps^x``, target frame) to the
+    gyro-bias errors, ``eps_dot = -w_T x eps + [R_hat, -I] (b_gB_tilde, b_gT_tilde)`` between normals, with its
+    yaw row leaking (bounded, docs/biases.md); and the gyro biases' own model (:func:`gyro_bias_model`)."""
+    h, R1 = st.h, st.R1
+    G = np.concatenate([R1, np.broadcast_to(-np.eye(3), R1.shape)], axis=-1)
+    G_ups = transport_rotation(h, st.imu0.omega_T, st.imu1.omega_T, params) if params.ups_transport_shrink else st.GT
+    ups = _T(G_ups) @ state.ups + h * G
+    ups[..., 2, :] *= np.exp(-params.ups_leak * h)  # bounded yaw row (docs/biases.md)
+    return dict(ups=ups, **gyro_bias_model(state, params, h))
+
+
+def _low_pass_rates(state: ObserverState, params: ObserverParams, st: _Step) -> Array:
+    """``w_exc`` low-passed over ``bias_excitation_tau``: the platform rate, the relative rate and the platform's
+    specific force at the step middle, for the excitation weights (:func:`bias_excitation`); white gyro noise
+    averages out of them."""
+    imu0, imu1 = st.imu0, st.imu1
+    wT = 0.5 * (imu0.omega_T + imu1.omega_T)
+    wr = _mv(state.R, 0.5 * (imu0.omega_B + imu1.omega_B)) - wT
+    a = -np.expm1(-st.h / params.bias_excitation_tau)
+    aT = 0.5 * (imu0.a_T + imu1.a_T)
+    wT, wr, aT = np.broadcast_arrays(wT, wr, aT)  # shared IMU rows, batched R
+    return state.w_exc + a * (np.stack([wT, wr, aT], axis=-2) - state.w_exc)
 
 
 def tilt_variance(P_att: Array) -> Array:
@@ -377,8 +478,9 @@ def tilt_variance(P_att: Array) -> Array:
     return 0.5 * (P_att[..., 0, 0] + P_att[..., 1, 1])
 
 
-def transport_rotation(h: float, omega0: Array, omega1: Array, params: ObserverParams,
-                       var: float | None = None) -> Array:
+def transport_rotation(
+    h: float, omega0: Array, omega1: Array, params: ObserverParams, var: float | None = None
+) -> Array:
     """Rotation that transports the sensitivity ``Upsilon`` over ``h`` (``eps_dot = -w_T x eps``): the platform's
     mid-step rate (bias-corrected) with its tilt part shrunk by ``c = |w_xy|^2 / (|w_xy|^2 + p0_bg)``.
 
@@ -386,11 +488,10 @@ def transport_rotation(h: float, omega0: Array, omega1: Array, params: ObserverP
     pitches turns a yaw error into a tilt error, eq. PE eta).  The rate it uses is the *estimated* one, whose error
     is the target's gyro-bias error: its tilt part is not observable (only ``R b_gB - b_gT`` is), so it stays at
     the prior's size ``sqrt(p0_bg)``, persistently.  Transported with it, the yaw row of ``Upsilon`` leaks into
-    the tilt rows and the normal then "observes" a yaw-rate bias that a still platform does not reveal (measured
-    on level-static with tuned gains: the target yaw-rate bias learnt at -0.7 deg/s against +0.5, the yaw drifting
-    at up to 69 deg/min).  A rate well above the bias prior passes (``c -> 1``; a ship deck rolling at 3 deg/s:
-    0.90), one of the bias's size counts half, a still platform's residual (~0.3 deg/s) 0.08; the yaw part (about ``e3``, which only
-    rotates the tilt rows among themselves) is kept.  Shrinking the regressor is the Bayesian (Wiener) estimate of
+    the tilt rows and the normal then "observes" a yaw-rate bias that a still platform does not reveal (on a
+    level, still platform the learnt bias then takes the wrong sign and the yaw drifts).  A rate well above the bias prior passes (``c -> 1``; a ship deck rolling at 3 deg/s:
+    0.90), one of the bias's size counts half, a still platform's residual (~0.3 deg/s) 0.08; the yaw part (about
+    ``e3``, which only rotates the tilt rows among themselves) is kept.  Shrinking the regressor is the Bayesian (Wiener) estimate of
     the true rate's tilt part under a prior of that size: the adaptation then uses only excitation it can trust,
     which is the dead-zone idea of robust adaptive control in a smooth form (docs/biases.md).  ``var`` replaces
     ``p0_bg`` as the error variance of the tilt rate (``kalman_attitude``: the mid-step rate's white noise, for
@@ -410,8 +511,7 @@ def gyro_bias_model(state: ObserverState, params: ObserverParams, h: float) -> d
     can move some between correlated excited directions (docs/biases.md)."""
     f2 = np.exp(-h * params.s_bg / params.p0_bg)
     f = np.sqrt(f2)
-    return dict(P_bg=f2 * state.P_bg + (1.0 - f2) * params.p0_bg * np.eye(6), b_gB=f * state.b_gB,
-                b_gT=f * state.b_gT)
+    return dict(P_bg=f2 * state.P_bg + (1.0 - f2) * params.p0_bg * np.eye(6), b_gB=f * state.b_gB, b_gT=f * state.b_gT)
 
 
 def target_gyro_bias(b_gT: Array, b_psi: Array, P_bg: Array, P: Array, params: ObserverParams) -> tuple[Array, Array]:
@@ -475,11 +575,9 @@ def _where(mask: Array, a: Array, b: Array) -> Array:
     return np.where(m.reshape(m.shape + (1,) * (np.ndim(a) - m.ndim)), a, b)
 
 
-# gate counter slots in ObserverState.gate
-G_BEARING_OUTLIER, G_NORMAL_OUTLIER, G_NORMAL_FLIPPED, G_BEARING_RUN, G_NORMAL_RUN = range(5)
-
-
 def _count(gate: Array, rejected: Array, slot: int, run_slot: int, reason: Array | None = None) -> Array:
+    """``gate`` with the rejections counted in ``slot`` (``reason``: the share of them counted there) and the run
+    of consecutive rejections in ``run_slot`` advanced or reset (slots ``layout.G_*``)."""
     g = gate.copy()
     g[..., slot] += rejected if reason is None else reason
     g[..., run_slot] = np.where(rejected, g[..., run_slot] + 1, 0)
@@ -503,15 +601,16 @@ def frame_normal_var(normal_cov: Array | None, params: ObserverParams) -> tuple[
     any gain ``k >= k_min > 0`` keeps Lemma 1's ``tr(I - R_tilde)`` non-increasing, so almost-global convergence
     stands; the lower bound keeps its rate at least ``0.05 k_R``)."""
     if normal_cov is None:
-        return params.normal_noise ** 2, params.k_R
+        return params.normal_noise**2, params.k_R
     v = max(0.5 * float(np.trace(normal_cov)), 1e-18)
     lo, hi = NORMAL_GAIN_SCALE
-    scale = min(max(params.normal_noise ** 2 / v, lo), hi)
+    scale = min(max(params.normal_noise**2 / v, lo), hi)
     return v, params.k_R * scale
 
 
-def normal_update(state: ObserverState, params: ObserverParams, eta: Array, dt: float,
-                  normal_cov: Array | None = None) -> ObserverState:
+def normal_update(
+    state: ObserverState, params: ObserverParams, eta: Array, dt: float, normal_cov: Array | None = None
+) -> ObserverState:
     """Attitude correction by one normal sample (eqs. R_observer, sigma_R), with the optional gyro-bias integral
     terms and the optional gate.
 
@@ -550,9 +649,8 @@ def normal_update(state: ObserverState, params: ObserverParams, eta: Array, dt: 
         near = np.arccos(np.clip(r[..., 2], -1.0, 1.0)) <= math.radians(KALMAN_YAW_DEG)
         # weighted by the square of the yaw's excitation by the platform's tilt rotation (bias_excitation's c_yaw):
         # with noisy rates the transport also correlates them at random, and a yaw the motion does not reveal must
-        # not be corrected from that.  Measured on paper-coupled (a level, yawing platform; the fixed gain: 3.55 deg
-        # of attitude RMSE): 21 deg without the weight, 6.4 with it, 3.9 with its square; on paper-cascade 0.465
-        # deg either way
+        # not be corrected from that; the square weights it down further where the excitation is partial
+        # (docs/real-sensors.md has the attitude errors with and without it)
         c_rot = bias_excitation(state.w_exc, params)[..., 0] ** 2
         kz = np.where(near[..., None], c_rot[..., None] * kz, 0.0)
         K[..., 2, 0:2] = kz
@@ -584,17 +682,23 @@ def normal_update(state: ObserverState, params: ObserverParams, eta: Array, dt: 
         reset = P_att.copy()
         reset[..., 0:2, :] = 0.0
         reset[..., :, 0:2] = 0.0
-        reset[..., 0, 0] = reset[..., 1, 1] = 0.25
+        reset[..., 0, 0] = reset[..., 1, 1] = TILT_VAR0
         P_att = _where(force, reset, P_att)
-    out = dict(R=_where(accept, R1, R), normal_err=np.where(accept, nerr, state.normal_err),
-               P_att=_where(accept, P_att, state.P_att), gate=gate, nis_normal=nis_n)
+    out = dict(
+        R=_where(accept, R1, R),
+        normal_err=np.where(accept, nerr, state.normal_err),
+        P_att=_where(accept, P_att, state.P_att),
+        gate=gate,
+        nis_normal=nis_n,
+    )
     if params.estimate_bias:
         out.update(gyro_bias_update(state, params, s_inn, var, accept, out["R"], IKH))
     return state.replace(**out)
 
 
-def gyro_bias_update(state: ObserverState, params: ObserverParams, s_inn: Array, var: Array, accept: Array,
-                     R: Array, att_IKH: Array) -> dict[str, Array]:
+def gyro_bias_update(
+    state: ObserverState, params: ObserverParams, s_inn: Array, var: Array, accept: Array, R: Array, att_IKH: Array
+) -> dict[str, Array]:
     """Covariance-weighted gyro-bias adaptation by one normal sample (docs/biases.md).
 
     The innovation ``s = (R_hat eta) x e3 = -pi_e3 eps`` and ``eps = Upsilon b_tilde + e`` make a linear
@@ -603,7 +707,7 @@ def gyro_bias_update(state: ObserverState, params: ObserverParams, s_inn: Array,
     e3 row is zero, so ``S`` is invertible), ``K = P_bg H^T S^-1``, ``db = K s``, Joseph form for ``P_bg``; then
     ``R_hat <- exp(-(Upsilon db)^x) R_hat`` removes the error the old estimate caused.  An unobservable combination
     (``H`` blind to it) gets no gain, so it cannot random-walk; ``K`` is normalised by ``S``, so a large ``Upsilon``
-    cannot make the discrete update overshoot (the failure of the fixed-gain form, issue 11).
+    cannot make the discrete update overshoot (as a fixed adaptation gain does when ``Upsilon`` grows large).
     ``att_IKH`` (3x3) is what the attitude correction did to the error, ``eps <- att_IKH eps``
     (:func:`normal_update`): ``Upsilon <- att_IKH Upsilon``.
     """
@@ -619,8 +723,13 @@ def gyro_bias_update(state: ObserverState, params: ObserverParams, s_inn: Array,
     db = accept[..., None] * _mv(K, s_inn)
     IKH = np.eye(6) - K @ H
     P1 = _sym(IKH @ P @ _T(IKH) + vb * (K @ _T(K)))
-    return dict(b_gB=state.b_gB + db[..., 0:3], b_gT=state.b_gT + db[..., 3:6], R=exp_so3(-_mv(ups, db)) @ R,
-                ups=_where(accept, att_IKH @ ups, ups), P_bg=_where(accept, P1, P))
+    return dict(
+        b_gB=state.b_gB + db[..., 0:3],
+        b_gT=state.b_gT + db[..., 3:6],
+        R=exp_so3(-_mv(ups, db)) @ R,
+        ups=_where(accept, att_IKH @ ups, ups),
+        P_bg=_where(accept, P1, P),
+    )
 
 
 def bias_excitation(w_exc: Array, params: ObserverParams) -> Array:
@@ -681,8 +790,12 @@ def excitation_projector(w_exc: Array, R: Array, params: ObserverParams) -> Arra
     projecting the *gain* rather than ``H`` keeps an unexcited direction fixed whatever correlations ``P_bg`` has
     built up (projecting ``H`` does not: ``K`` also acts through ``P_bg``'s cross terms)."""
     c = bias_excitation(w_exc, params)
-    dirs = [(_null_pair(R, 2, -1.0), c[..., 0]), (_null_pair(R, 2), c[..., 1]), (_null_pair(R, 0), c[..., 2]),
-            (_null_pair(R, 1), c[..., 2])]
+    dirs = [
+        (_null_pair(R, 2, -1.0), c[..., 0]),
+        (_null_pair(R, 2), c[..., 1]),
+        (_null_pair(R, 0), c[..., 2]),
+        (_null_pair(R, 1), c[..., 2]),
+    ]
     return _deflated(6, 0, dirs, R.shape[:-2])
 
 
@@ -709,8 +822,9 @@ def accel_excitation_projector(w_exc: Array, R: Array, params: ObserverParams) -
 COMPENSATE_DEG = 10.0
 
 
-def bearing_update(state: ObserverState, params: ObserverParams, y: Array, dt: float,
-                   bearing_cov: Array | None = None) -> ObserverState:
+def bearing_update(
+    state: ObserverState, params: ObserverParams, y: Array, dt: float, bearing_cov: Array | None = None
+) -> ObserverState:
     """Riccati correction by the bearing (eqs. sigma_pv, pv output) in discrete Kalman form.
 
     Output ``pi_y xi_tilde = -pi_y (xi_hat + p_BC)`` with ``C = [pi_y, 0]``; the sample stands for ``dt``
@@ -721,8 +835,8 @@ def bearing_update(state: ObserverState, params: ObserverParams, y: Array, dt: f
     With ``bearing_noise > 0`` (a declared sensor noise) and the measured bearing within ``linearize_deg`` of
     the predicted one ``y_hat``, the output is linearised at the prediction instead: ``C = [pi_yhat, 0]``,
     innovation ``|xi_hat + p_BC| pi_yhat y``, covariance ``(|xi_hat + p_BC| bearing_noise)^2``; farther away the
-    paper's form and covariance ``(D dt)^-1`` are kept (the range-scaled covariance there lets the range estimate
-    collapse: measured 6.8 m final error on paper-cascade, issue 12 item 14).  With noisy
+    paper's form and covariance ``(D dt)^-1`` are kept (with the pseudo-linear output, a covariance scaled by the
+    range estimate shrinks with it and lets the range collapse towards the pad).  With noisy
     bearings the pseudo-linear form correlates ``C`` with the noise, and each update shortens the range estimate
     by ~``|xi| sigma^2 / 2`` (a known bias of pseudo-linear bearing estimators); the paper's form is kept away
     from convergence, where it is the globally convergent LTV observer.
@@ -737,11 +851,52 @@ def bearing_update(state: ObserverState, params: ObserverParams, y: Array, dt: f
     With a per-frame ``bearing_cov`` (3x3, rank 2, in the tangent plane of ``y``, rad^2) the measurement covariance
     is ``|xi_hat + p_BC|^2 (bearing_cov + tr(bearing_cov)/2 y y^T)`` in the Riccati update and in the gate (the
     ``y y^T`` term only makes it invertible: ``pi_y`` is blind along ``y``, so it does not change the update).
+
+    The named steps are those of the compiled twin :func:`.kernel.bearing_update`, in its order:
+    :func:`_bearing_output`, :func:`_bearing_covariances`, :func:`_bearing_nis`, :func:`_bearing_gate`,
+    :func:`_nis_low_pass`, :func:`_bias_trace` with :func:`_near_prediction`, :func:`_kalman_correct`.
     """
     if dt < MIN_VISION_DT:
         return state
-    n = params.n
-    P = state.P
+    Pi, z, y_plane, cam, rng2, r_d, pseudo_linear = _bearing_output(state, params, y, dt)
+    Rm, Rg = _bearing_covariances(params, y, rng2, r_d, bearing_cov)
+    nis = _bearing_nis(state.P, z, y_plane, Rg)
+    gate, accept, P = _bearing_gate(state, params, y, cam, nis)
+    if accept is not None and not np.any(accept):
+        return state.replace(gate=gate, nis_bearing=nis)
+    nis_lp = _nis_low_pass(state, params, nis, dt)
+    tr_noise = _bias_trace(params, bearing_cov)
+    compensate = pseudo_linear & _near_prediction(y, cam, rng2) if tr_noise > 0 else None
+    out = _kalman_correct(state, params, P, Pi, z, Rm, y, cam, tr_noise, compensate)
+    if params.coupled:  # the yaw variance is the Riccati's, and its correction is not correlated with the tilt's
+        Pa = state.P_att.copy()
+        Pa[..., 2, 0:2] = 0.0
+        Pa[..., 0:2, 2] = 0.0
+        Pa[..., 2, 2] = out["P"][..., 6, 6]
+        out["P_att"] = Pa
+    out["nis_lp"] = nis_lp
+    if accept is not None:
+        old = dict(
+            xi=state.xi,
+            v=state.v,
+            P=state.P,
+            R=state.R,
+            b_aB=state.b_aB,
+            b_aT=state.b_aT,
+            b_psi=state.b_psi,
+            P_att=state.P_att,
+            nis_lp=state.nis_lp,
+        )
+        out = {k: _where(accept, val, old[k]) for k, val in out.items()}
+    return state.replace(gate=gate, nis_bearing=nis, **out)
+
+
+def _bearing_output(
+    state: ObserverState, params: ObserverParams, y: Array, dt: float
+) -> tuple[Array, Array, Array, Array, Array, Array, Array]:
+    """Output matrix ``Pi``, innovation ``z``, the normal ``y_plane`` of the innovation's plane, the camera position
+    ``cam = xi_hat + p_BC`` and ``|cam|^2``, the covariance ``r_d`` and where the output is the paper's
+    pseudo-linear ``pi_y`` (not linearised at the prediction ``y_hat``)."""
     cam = state.xi + np.asarray(params.p_BC)
     rng2 = np.sum(cam * cam, axis=-1)
     Pi = proj(y)
@@ -752,8 +907,8 @@ def bearing_update(state: ObserverState, params: ObserverParams, y: Array, dt: f
         y_hat = cam / np.sqrt(np.maximum(rng2, 1e-300))[..., None]
         near = np.sum(y * y_hat, axis=-1) > np.cos(np.deg2rad(params.linearize_deg))
         # far from convergence the paper's (D dt)^-1: the range-scaled covariance with the pseudo-linear output
-        # shrinks with the range estimate and makes it collapse towards the pad (issue 12 item 14)
-        r_d = np.where(near, np.maximum(rng2, 1e-6) * params.bearing_noise ** 2, 1.0 / (params.D * dt))[..., None, None]
+        # shrinks with the range estimate and makes it collapse towards the pad
+        r_d = np.where(near, np.maximum(rng2, 1e-6) * params.bearing_noise**2, 1.0 / (params.D * dt))[..., None, None]
         if np.any(near):
             Pi_hat = proj(y_hat)
             z_hat = np.sqrt(rng2)[..., None] * _mv(Pi_hat, y)
@@ -763,37 +918,96 @@ def bearing_update(state: ObserverState, params: ObserverParams, y: Array, dt: f
             pseudo_linear = ~near
     else:
         r_d = 1.0 / (params.D * dt)
+    return Pi, z, y_plane, cam, rng2, r_d, pseudo_linear
+
+
+def _bearing_covariances(
+    params: ObserverParams, y: Array, rng2: Array, r_d: Array | float, bearing_cov: Array | None
+) -> tuple[Array, Array]:
+    """Measurement covariance ``Rm`` of the Riccati update and the gate's sensor noise ``Rg`` (both
+    position-equivalent, 3x3): from the frame's ``bearing_cov`` when given."""
     sigma = params.bearing_noise if params.bearing_noise > 0 else params.gate_bearing_noise
     Rm = r_d * np.eye(3)  # r_d is a scalar or (..., 1, 1)
-    Rg = (rng2 * sigma ** 2)[..., None, None] * np.eye(3)  # the gate's sensor noise (position-equivalent)
+    Rg = (rng2 * sigma**2)[..., None, None] * np.eye(3)  # the gate's sensor noise (position-equivalent)
     if bearing_cov is not None:
         C = np.asarray(bearing_cov, float)
         Cf = C + 0.5 * np.trace(C) * np.outer(y, y)
         Rm = np.maximum(rng2, 1e-6)[..., None, None] * Cf
         Rg = rng2[..., None, None] * Cf
-    gate = state.gate
-    accept = None
-    # NIS of the innovation (in the tangent plane) against the sensor's noise, not the gain D
+    return Rm, Rg
+
+
+def _bearing_nis(P: Array, z: Array, y_plane: Array, Rg: Array) -> Array:
+    """NIS (2 dof) of the innovation ``z`` in the tangent plane of ``y_plane`` against the sensor's noise ``Rg``
+    (not the gain ``D``)."""
     Bt = tangent_basis(y_plane)
     z2 = _mv(Bt, z)
     S2 = Bt @ (P[..., 0:3, 0:3] + Rg) @ _T(Bt)
-    nis = np.sum(z2 * np.linalg.solve(S2, z2[..., None])[..., 0], axis=-1)
-    if params.gating:
-        ok = (nis <= params.gate_chi2) & (np.sum(y * cam, axis=-1) > 0.0)
-        force = ~ok & (gate[..., G_BEARING_RUN] + 1 >= params.gate_reacquire)
-        accept = ok | force
-        gate = _count(gate, ~accept, G_BEARING_OUTLIER, G_BEARING_RUN)
-        if np.any(force):  # re-acquisition: re-open the gain so a drifted estimate can be pulled back
-            P = P + force[..., None, None] * params.P0
-        if not np.any(accept):
-            return state.replace(gate=gate, nis_bearing=nis)
+    return np.sum(z2 * np.linalg.solve(S2, z2[..., None])[..., 0], axis=-1)
+
+
+def _bearing_gate(
+    state: ObserverState, params: ObserverParams, y: Array, cam: Array, nis: Array
+) -> tuple[Array, Array | None, Array]:
+    """The chi-square gate (with ``gating``; else ``accept`` None): the counted ``gate``, the members accepted, and
+    ``P`` re-opened by ``P0`` where a run of rejections forces re-acquisition."""
+    gate, P = state.gate, state.P
+    if not params.gating:
+        return gate, None, P
+    ok = (nis <= params.gate_chi2) & (np.sum(y * cam, axis=-1) > 0.0)
+    force = ~ok & (gate[..., G_BEARING_RUN] + 1 >= params.gate_reacquire)
+    accept = ok | force
+    gate = _count(gate, ~accept, G_BEARING_OUTLIER, G_BEARING_RUN)
+    if np.any(force):  # re-acquisition: re-open the gain so a drifted estimate can be pulled back
+        P = P + force[..., None, None] * params.P0
+    return gate, accept, P
+
+
+def _nis_low_pass(state: ObserverState, params: ObserverParams, nis: Array, dt: float) -> Array:
+    """The bearing NIS low-passed over ``nis_tau`` (:func:`yaw_noise`); the first fused bearing starts it, and a
+    non-finite NIS leaves it as it is."""
+    lp = np.asarray(state.nis_lp, dtype=float)
+    a = -math.expm1(-dt / params.nis_tau)
+    ok = np.isfinite(nis)
+    nis_ok = np.where(ok, nis, 0.0)
+    start = np.where(np.isfinite(lp), lp, nis_ok)  # the first fused bearing starts the average
+    return np.where(ok, start + a * (nis_ok - start), lp)
+
+
+def _bias_trace(params: ObserverParams, bearing_cov: Array | None) -> float:
+    """``tr(Sigma_y)`` for the pseudo-linear bias compensation, 0 where it does not apply: compensation off or the
+    bearing noise not declared."""
+    if not params.bearing_bias_compensation:
+        return 0.0
+    return float(np.trace(bearing_cov)) if bearing_cov is not None else 2.0 * params.bearing_noise**2
+
+
+def _near_prediction(y: Array, cam: Array, rng2: Array) -> Array:
+    """Whether ``y`` is within :data:`COMPENSATE_DEG` of the predicted bearing ``cam / |cam|``."""
+    yc = np.sum(y * cam, axis=-1)
+    return yc > math.cos(math.radians(COMPENSATE_DEG)) * np.sqrt(np.maximum(rng2, 1e-300))
+
+
+def _kalman_correct(
+    state: ObserverState,
+    params: ObserverParams,
+    P: Array,
+    Pi: Array,
+    z: Array,
+    Rm: Array,
+    y: Array,
+    cam: Array,
+    tr_noise: float,
+    compensate: Array | None,
+) -> dict[str, Array]:
+    """Kalman gain, Joseph-form covariance ``P`` (measurement covariance ``Rm``) and the state correction
+    (:func:`_apply_correction`); ``tr_noise`` > 0: the trace of the bearing's noise covariance, whose
+    range-shortening bias is removed from the correction where ``compensate``."""
+    n = params.n
     PCt = P[..., :, 0:3] @ Pi  # P C^T, (n, 3)
     Sinn = Pi @ P[..., 0:3, 0:3] @ Pi + Rm
     K = _T(np.linalg.solve(Sinn, _T(PCt)))  # Sinn symmetric
     dx = _mv(K, z)
-    tr_noise = 0.0
-    if params.bearing_bias_compensation:
-        tr_noise = float(np.trace(bearing_cov)) if bearing_cov is not None else 2.0 * params.bearing_noise ** 2
     if tr_noise > 0:
         # bias-compensated pseudo-linear form: for y = (y_true + n)/|.| with tangent noise n ~ (0, Sigma_y),
         # E[pi_y] xi = tr(Sigma_y) (y y^T) xi to first order, so each update pulls the range in by
@@ -801,12 +1015,12 @@ def bearing_update(state: ObserverState, params: ObserverParams, y: Array, dt: f
         # back makes the correction unbiased to first order.  Along an unobservable mode (e.g. range against the
         # UAV's accelerometer bias on a steady circle) nothing else balances this pull (docs/biases.md).  Only
         # near convergence (COMPENSATE_DEG), where the first-order analysis holds and the bias matters; far away
-        # the paper's form is kept as it is (measured: 2 of 1200 tuned-gain ROA draws lost otherwise)
+        # the paper's form is kept as it is (the first-order correction would then be wrong, and can lose a run
+        # from a large initial error)
         ySy = np.einsum("...i,...ij,...j->...", y, Sinn, y)
         sbar = 2.0 / (np.trace(Sinn, axis1=-2, axis2=-1) - ySy)
         yc = np.sum(y * cam, axis=-1)
-        near = yc > math.cos(math.radians(COMPENSATE_DEG)) * np.sqrt(np.maximum(rng2, 1e-300))
-        c = np.where(pseudo_linear & near, sbar * tr_noise * yc, 0.0)
+        c = np.where(compensate, sbar * tr_noise * yc, 0.0)
         dx = dx + c[..., None] * _mv(P[..., :, 0:3], np.broadcast_to(y, cam.shape))
     if params.estimate_bias and params.bias_excitation_gate:  # the accelerometer biases' null space (docs/biases.md)
         M = accel_excitation_projector(state.w_exc, state.R, params)
@@ -815,27 +1029,68 @@ def bearing_update(state: ObserverState, params: ObserverParams, y: Array, dt: f
     KC = np.zeros(state.batch_shape + (n, n))
     KC[..., :, 0:3] = K @ Pi
     IKC = np.eye(n) - KC
-    P1 = _sym(IKC @ P @ _T(IKC) + K @ Rm @ _T(K))  # Joseph form
+    P1 = keep_pd(_sym(IKC @ P @ _T(IKC) + K @ Rm @ _T(K)))  # Joseph form
     out: dict[str, Array] = _apply_correction(state, params, dx)
     out["P"] = P1
-    if params.coupled:  # the yaw variance is the Riccati's, and its correction is not correlated with the tilt's
-        Pa = state.P_att.copy()
-        Pa[..., 2, 0:2] = 0.0
-        Pa[..., 0:2, 2] = 0.0
-        Pa[..., 2, 2] = P1[..., 6, 6]
-        out["P_att"] = Pa
-    # the low-passed NIS of the fused bearings (yaw_noise); the first one starts it
-    lp = np.asarray(state.nis_lp, dtype=float)
-    a = -math.expm1(-dt / params.nis_tau)
-    ok = np.isfinite(nis)
-    nis_ok = np.where(ok, nis, 0.0)
-    start = np.where(np.isfinite(lp), lp, nis_ok)  # the first fused bearing starts the average
-    out["nis_lp"] = np.where(ok, start + a * (nis_ok - start), lp)
-    if accept is not None:
-        old = dict(xi=state.xi, v=state.v, P=state.P, R=state.R, b_aB=state.b_aB, b_aT=state.b_aT, b_psi=state.b_psi,
-                   P_att=state.P_att, nis_lp=state.nis_lp)
-        out = {k: _where(accept, val, old[k]) for k, val in out.items()}
-    return state.replace(gate=gate, nis_bearing=nis, **out)
+    return out
+
+
+#: smallest eigenvalue kept in the correlation matrix ``D^-1/2 P D^-1/2`` (``D = diag P``) after a measurement
+#: update.  The Joseph form is positive semi-definite in exact arithmetic, but a measurement far more precise than
+#: the prior (a bearing covariance or range sigma many orders of magnitude below ``P``) leaves a direction whose
+#: variance is below the roundoff of the products, where an eigenvalue can come out slightly negative.  Scaled by
+#: the diagonal the test is unit free (metres, m/s, rad, biases).
+PD_FLOOR = 1e-12
+
+
+def pd_margin_ok(P: Array) -> Array:
+    """Whether each (batched) ``P`` is positive definite with the margin :data:`PD_FLOOR`: the Cholesky
+    factorisation of ``D^-1/2 P D^-1/2 - PD_FLOOR I`` succeeds (plain loops, in the order of the compiled twin
+    ``kernel._pd_margin_ok``, so both decide alike)."""
+    n = P.shape[-1]
+    d = np.sqrt(np.maximum(np.diagonal(P, axis1=-2, axis2=-1), 0.0))
+    ok = np.all(np.diagonal(P, axis1=-2, axis2=-1) > 0.0, axis=-1)
+    dd = np.where(ok[..., None], d, 1.0)
+    A = P / (dd[..., :, None] * dd[..., None, :])
+    L = np.zeros_like(A)
+    for j in range(n):
+        sj = A[..., j, j] - PD_FLOOR
+        for k in range(j):
+            sj = sj - L[..., j, k] * L[..., j, k]
+        ok = ok & (sj > 0.0)
+        L[..., j, j] = np.sqrt(np.where(ok, sj, 1.0))
+        for i in range(j + 1, n):
+            si = A[..., i, j]
+            for k in range(j):
+                si = si - L[..., i, k] * L[..., j, k]
+            L[..., i, j] = si / L[..., j, j]
+    return ok
+
+
+def keep_pd(P: Array) -> Array:
+    """``P`` unchanged when :func:`pd_margin_ok`, else its diagonal inflated by the relative factor
+    ``PD_FLOOR * 4^k`` (k = 0, 1, ...: the smallest that passes; a non-positive diagonal entry first set to
+    ``PD_FLOOR`` times the largest): a stated eigenvalue floor where roundoff would break positive definiteness.
+    Well-conditioned matrices (those of a normal run) pass unchanged, to the bit."""
+    ok = pd_margin_ok(P)
+    if np.all(ok):
+        return P
+    P = np.array(P, dtype=float, copy=True)
+    n = P.shape[-1]
+    idx = np.arange(n)
+    diag = P[..., idx, idx]
+    floor = PD_FLOOR * np.maximum(np.max(diag, axis=-1, keepdims=True), 1e-300)
+    fix = ~ok[..., None] & ~(diag > 0.0)
+    P[..., idx, idx] = np.where(fix, floor, diag)
+    c = PD_FLOOR
+    for _ in range(24):
+        ok = pd_margin_ok(P)
+        if np.all(ok):
+            break
+        diag = P[..., idx, idx]
+        P[..., idx, idx] = np.where(ok[..., None], diag, diag + c * diag)
+        c *= 4.0
+    return P
 
 
 def _apply_correction(state: ObserverState, params: ObserverParams, dx: Array) -> dict[str, Array]:
@@ -846,8 +1101,8 @@ def _apply_correction(state: ObserverState, params: ObserverParams, dx: Array) -
         out["R"] = exp_so3(-dx[..., 6, None] * E3) @ state.R
     if params.estimate_bias:
         i = params.i_bias
-        out["b_aB"] = state.b_aB + dx[..., i:i + 3]
-        out["b_aT"] = state.b_aT + dx[..., i + 3:i + 6]
+        out["b_aB"] = state.b_aB + dx[..., i : i + 3]
+        out["b_aT"] = state.b_aT + dx[..., i + 3 : i + 6]
     if params.has_yaw_rate_bias:
         out["b_psi"] = state.b_psi + dx[..., params.n - 1]
     return out
@@ -874,13 +1129,12 @@ def range_update(state: ObserverState, params: ObserverParams, r: float, sigma: 
     K = PH / S[..., None]
     dx = K * z[..., None]
     IKH = np.eye(n) - K[..., :, None] * H[..., None, :]
-    P1 = _sym(IKH @ P @ _T(IKH) + var * (K[..., :, None] * K[..., None, :]))
+    P1 = keep_pd(_sym(IKH @ P @ _T(IKH) + var * (K[..., :, None] * K[..., None, :])))
     out = _apply_correction(state, params, dx)
     out["P"] = P1
     if params.gating:
         accept = nis <= params.range_gate_chi2
-        old = dict(xi=state.xi, v=state.v, P=state.P, R=state.R, b_aB=state.b_aB, b_aT=state.b_aT,
-                   b_psi=state.b_psi)
+        old = dict(xi=state.xi, v=state.v, P=state.P, R=state.R, b_aB=state.b_aB, b_aT=state.b_aT, b_psi=state.b_psi)
         out = {k: _where(accept, val, old[k]) for k, val in out.items()}
     return state.replace(nis_range=nis, **out)
 
@@ -890,9 +1144,17 @@ def _dt_since(state: ObserverState, t_last: float, params: ObserverParams) -> fl
     return float(min(max(state.t - ref, 0.0), params.max_vision_dt))
 
 
-def fuse_vision(state: ObserverState, params: ObserverParams, bearing: Array | None = None,
-                normal: Array | None = None, *, bearing_cov: Array | None = None, normal_cov: Array | None = None,
-                range: float | None = None, range_sigma: float | None = None) -> ObserverState:
+def fuse_vision(
+    state: ObserverState,
+    params: ObserverParams,
+    bearing: Array | None = None,
+    normal: Array | None = None,
+    *,
+    bearing_cov: Array | None = None,
+    normal_cov: Array | None = None,
+    range: float | None = None,
+    range_sigma: float | None = None,
+) -> ObserverState:
     """Fuse a vision sample taken at ``state.t`` (propagate first).  Normal first, then bearing, then range.
 
     ``bearing_cov``/``normal_cov`` are the frame's covariances (3x3, rank 2, tangent plane, rad^2; see
@@ -921,8 +1183,15 @@ def fuse_vision(state: ObserverState, params: ObserverParams, bearing: Array | N
     return s
 
 
-def step(state: ObserverState, params: ObserverParams, t1: float, imu0: ImuSample, imu1: ImuSample,
-         bearing: Array | None = None, normal: Array | None = None) -> ObserverState:
+def step(
+    state: ObserverState,
+    params: ObserverParams,
+    t1: float,
+    imu0: ImuSample,
+    imu1: ImuSample,
+    bearing: Array | None = None,
+    normal: Array | None = None,
+) -> ObserverState:
     """One observer step: propagate to ``t1``, then fuse the vision sample taken at ``t1`` (if any)."""
     s = propagate(state, params, t1, imu0, imu1)
     if bearing is not None or normal is not None:
@@ -963,6 +1232,7 @@ class Biases:
 def biases_from_state(state: "ObserverState | np.void | Array", params: ObserverParams) -> Biases:
     """:class:`Biases` of one observer state: an :class:`ObserverState` (unbatched) or a record of the compiled
     layout (``observers.layout.STATE_DTYPE``, a 1-element record array or one record)."""
+
     def get(name: str) -> Array:
         if isinstance(state, ObserverState):
             return np.array(getattr(state, name), dtype=float)
@@ -980,9 +1250,25 @@ def biases_from_state(state: "ObserverState | np.void | Array", params: Observer
     b_gT, var_gT = target_gyro_bias(get("b_gT"), get("b_psi"), P_bg, P, params)
     sd_g = np.sqrt(np.maximum(np.concatenate([np.diagonal(P_bg)[0:3], var_gT]), 0.0))
     i = params.i_bias
-    sd_a = np.sqrt(np.maximum(np.diagonal(P)[i:i + 6], 0.0))
+    sd_a = np.sqrt(np.maximum(np.diagonal(P)[i : i + 6], 0.0))
     obs = sd_g < 0.5 * np.sqrt(params.p0_bg)
-    b_psi, sd_psi = (float(get("b_psi")), float(np.sqrt(max(P[params.n - 1, params.n - 1], 0.0)))) \
-        if params.has_yaw_rate_bias else (0.0, float("nan"))
-    return Biases(get("b_gB"), b_gT, get("b_aB"), get("b_aT"), sd_g[0:3], sd_g[3:6], sd_a[0:3], sd_a[3:6],
-                  obs[0:3], obs[3:6], bias_excitation(get("w_exc"), params), b_psi, sd_psi)
+    b_psi, sd_psi = (
+        (float(get("b_psi")), float(np.sqrt(max(P[params.n - 1, params.n - 1], 0.0))))
+        if params.has_yaw_rate_bias
+        else (0.0, float("nan"))
+    )
+    return Biases(
+        get("b_gB"),
+        b_gT,
+        get("b_aB"),
+        get("b_aT"),
+        sd_g[0:3],
+        sd_g[3:6],
+        sd_a[0:3],
+        sd_a[3:6],
+        obs[0:3],
+        obs[3:6],
+        bias_excitation(get("w_exc"), params),
+        b_psi,
+        sd_psi,
+    )

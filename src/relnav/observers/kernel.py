@@ -7,6 +7,12 @@ state record ``s`` (:data:`.layout.STATE_DTYPE`, generated from :class:`.core.Ob
 record ``p`` (:data:`.layout.PARAMS_DTYPE`, generated from :class:`.params.ObserverParams`) and a scratch record
 ``w`` (:data:`WORK_DTYPE`), so nothing is allocated per step.  ``tests/test_kernel.py`` checks every function
 against its numpy twin on random inputs to 1e-12, and that every ``ObserverParams`` field is honoured by both.
+The slots of the records both twins share (gate counters ``G_*``, health ``H_*``, bias record ``BIAS_*``, a frame's
+extras ``X_*``) and their thresholds are named in :mod:`.layout`; the long twins are split into the same named
+helpers (``propagate``: ``_transition``, ``_propagate_riccati``, ``_propagate_attitude_covariance``,
+``_propagate_bias_sensitivity``, ``_low_pass_rates``; ``bearing_update``: ``_bearing_output``,
+``_bearing_covariances``, ``_bearing_nis``, ``_bearing_gate``, ``_nis_low_pass``, ``_bias_trace``,
+``_near_prediction``, ``_kalman_correct``).
 
 =====================================  ==========================================
 compiled (this module)                 numpy reference (:mod:`.core`)
@@ -21,32 +27,119 @@ compiled (this module)                 numpy reference (:mod:`.core`)
 
 from __future__ import annotations
 
-import inspect
 import math
-import re
 
 import numpy as np
-from numba import njit
+from .._jit import njit
 
-from .algebra_nb import (abat, copy3x3, dt_since, exp_so3, mm3, mtm3, mtv3, mv3, phi_p_phit, preintegrate, solve,
-                         tilt_nis)
-from .core import COMPENSATE_DEG, KALMAN_YAW_DEG, NMAX, NORMAL_GAIN_SCALE
+from .algebra_nb import (
+    abat,
+    copy3x3,
+    dt_since,
+    exp_so3,
+    mm3,
+    mtm3,
+    mtv3,
+    mv3,
+    phi_p_phit,
+    preintegrate,
+    solve,
+    tilt_nis,
+)
+from .core import COMPENSATE_DEG, KALMAN_YAW_DEG, NORMAL_GAIN_SCALE, PD_FLOOR
+from .layout import (
+    BIAS_AB,
+    BIAS_AT,
+    BIAS_GB,
+    BIAS_GT,
+    BIAS_SD,
+    BIAS_W_EXC,
+    G_BEARING_OUTLIER,
+    G_BEARING_RUN,
+    G_NORMAL_FLIPPED,
+    G_NORMAL_OUTLIER,
+    G_NORMAL_RUN,
+    H_FLIP_N,
+    H_FUSED_B,
+    H_FUSED_N,
+    H_NIS_B,
+    H_NIS_N,
+    H_OUT_B,
+    H_OUT_N,
+    H_T_BEARING,
+    H_T_NORMAL,
+    MIN_VISION_DT,
+    N_EXT,
+    N_HEALTH,
+    NMAX,
+    TILT_VAR0,
+    X_BEARING_COV,
+    X_BEARING_COV_STOP,
+    X_NORMAL_VAR,
+    X_RANGE,
+    X_RANGE_SIGMA,
+)
 
 Array = np.ndarray
 
 #: scratch arrays of one kernel call (allocated once per run or per streaming observer)
-WORK_DTYPE = np.dtype([
-    ("u0", "f8", (4, 3)), ("u1", "f8", (4, 3)), ("wm", "f8", 3), ("am", "f8", 3), ("tv1", "f8", 3),
-    ("tv2", "f8", 3), ("tv3", "f8", 3), ("GBm", "f8", (3, 3)), ("GB", "f8", (3, 3)), ("GTm", "f8", (3, 3)),
-    ("GT", "f8", (3, 3)), ("dVB", "f8", 3), ("dXB", "f8", 3), ("dVT", "f8", 3), ("dXT", "f8", 3), ("V", "f8", 3),
-    ("X", "f8", 3), ("M1", "f8", (3, 3)), ("M2", "f8", (3, 3)), ("M3", "f8", (3, 3)), ("R1", "f8", (3, 3)),
-    ("Phi", "f8", (NMAX, NMAX)), ("Tn", "f8", (NMAX, NMAX)), ("Pn", "f8", (NMAX, NMAX)), ("Qm", "f8", (NMAX, NMAX)),
-    ("b1", "f8", 3), ("c0", "f8", 3), ("cm", "f8", 3), ("c1", "f8", 3), ("ups1", "f8", (3, 6)),
-    ("Pi", "f8", (3, 3)), ("cam", "f8", 3), ("z", "f8", 3), ("yp", "f8", 3), ("S2", "f8", (2, 2)),
-    ("z2", "f8", (2, 1)), ("Bt", "f8", (2, 3)), ("Sinn", "f8", (3, 3)), ("KT", "f8", (3, NMAX)), ("dx", "f8", NMAX),
-    ("IKC", "f8", (NMAX, NMAX)), ("Rm", "f8", (3, 3)), ("Rg", "f8", (3, 3)), ("db", "f8", 6), ("s_inn", "f8", 3), ("eta", "f8", 3), ("y", "f8", 3),
-    ("Hb", "f8", (3, 6)), ("KbT", "f8", (3, 6)), ("Sb", "f8", (3, 3)),
-], align=True)
+WORK_DTYPE = np.dtype(
+    [
+        ("u0", "f8", (4, 3)),
+        ("u1", "f8", (4, 3)),
+        ("wm", "f8", 3),
+        ("am", "f8", 3),
+        ("tv1", "f8", 3),
+        ("tv2", "f8", 3),
+        ("tv3", "f8", 3),
+        ("GBm", "f8", (3, 3)),
+        ("GB", "f8", (3, 3)),
+        ("GTm", "f8", (3, 3)),
+        ("GT", "f8", (3, 3)),
+        ("dVB", "f8", 3),
+        ("dXB", "f8", 3),
+        ("dVT", "f8", 3),
+        ("dXT", "f8", 3),
+        ("V", "f8", 3),
+        ("X", "f8", 3),
+        ("M1", "f8", (3, 3)),
+        ("M2", "f8", (3, 3)),
+        ("M3", "f8", (3, 3)),
+        ("R1", "f8", (3, 3)),
+        ("Phi", "f8", (NMAX, NMAX)),
+        ("Tn", "f8", (NMAX, NMAX)),
+        ("Pn", "f8", (NMAX, NMAX)),
+        ("Qm", "f8", (NMAX, NMAX)),
+        ("b1", "f8", 3),
+        ("c0", "f8", 3),
+        ("cm", "f8", 3),
+        ("c1", "f8", 3),
+        ("ups1", "f8", (3, 6)),
+        ("Pi", "f8", (3, 3)),
+        ("cam", "f8", 3),
+        ("z", "f8", 3),
+        ("yp", "f8", 3),
+        ("S2", "f8", (2, 2)),
+        ("z2", "f8", (2, 1)),
+        ("Bt", "f8", (2, 3)),
+        ("Sinn", "f8", (3, 3)),
+        ("KT", "f8", (3, NMAX)),
+        ("dx", "f8", NMAX),
+        ("IKC", "f8", (NMAX, NMAX)),
+        ("Rm", "f8", (3, 3)),
+        ("Rg", "f8", (3, 3)),
+        ("db", "f8", 6),
+        ("s_inn", "f8", 3),
+        ("eta", "f8", 3),
+        ("y", "f8", 3),
+        ("Hb", "f8", (3, 6)),
+        ("KbT", "f8", (3, 6)),
+        ("Sb", "f8", (3, 3)),
+        ("Lc", "f8", (NMAX, NMAX)),
+        ("dc", "f8", NMAX),
+    ],
+    align=True,
+)
 
 
 def new_work() -> Array:
@@ -58,8 +151,8 @@ def new_work() -> Array:
 
 
 @njit(cache=True, error_model="numpy")
-def _phi_target_columns(s, p, w, h):  # noqa: ANN001, ANN202
-    """The coupled observer's theta column of Phi and ``b1 = R_hat(t1)^T a_T^x e3`` (core.propagate)."""
+def _phi_target_columns(s, p, w, h):
+    """The coupled observer's theta column of Phi and ``b1 = R_hat(t1)^T a_T^x e3`` (core._phi_target_columns)."""
     R, GB, GT, GTm, R1 = s.R, w.GB, w.GT, w.GTm, w.R1
     aT0, aT1 = w.u0[3], w.u1[3]
     c0, cm, c1, tv1, tv2, tv3, wm = w.c0, w.cm, w.c1, w.tv1, w.tv2, w.tv3, w.wm
@@ -84,8 +177,8 @@ def _phi_target_columns(s, p, w, h):  # noqa: ANN001, ANN202
 
 
 @njit(cache=True, error_model="numpy")
-def _phi_bias_columns(s, p, w, h):  # noqa: ANN001, ANN202
-    """Accelerometer-bias columns of Phi: ``-int Gamma_B`` and ``+R_hat^T int Gamma_T`` (core.propagate)."""
+def _phi_bias_columns(s, p, w, h):
+    """Accelerometer-bias columns of Phi: ``-int Gamma_B`` and ``+R_hat^T int Gamma_T`` (core._phi_bias_columns)."""
     ib = p._i_bias
     M1, M2, M3, GB = w.M1, w.M2, w.M3, w.GB
     for side in range(2):
@@ -116,7 +209,7 @@ def _phi_bias_columns(s, p, w, h):  # noqa: ANN001, ANN202
 
 
 @njit(cache=True, error_model="numpy")
-def _process_noise(s, p, w, h, sv, c_psi):  # noqa: ANN001, ANN202
+def _process_noise(s, p, w, h, sv, c_psi):
     """``Q_d`` of core.process_noise into ``w.Qm`` (built in the same order as there); ``c_psi`` the weight of
     ``b_psi`` in the yaw model (used only with the yaw-rate bias state)."""
     n, Qm, b1 = p._n, w.Qm, w.b1
@@ -128,7 +221,7 @@ def _process_noise(s, p, w, h, sv, c_psi):  # noqa: ANN001, ANN202
     for i in range(n):
         for j in range(n):
             Qm[i, j] = 0.0
-    h2, h3 = h ** 2, h ** 3
+    h2, h3 = h**2, h**3
     q11, q12, q22 = p.s_xi * h + sv * h3 / 3.0, sv * h2 / 2.0, sv * h
     for i in range(3):
         Qm[i, i] = q11
@@ -136,7 +229,7 @@ def _process_noise(s, p, w, h, sv, c_psi):  # noqa: ANN001, ANN202
         Qm[3 + i, i] = q12
         Qm[3 + i, 3 + i] = q22
     if p.coupled:
-        f11, f12, f22 = st * h ** 5 / 20.0, st * h ** 4 / 8.0, st * h3 / 3.0
+        f11, f12, f22 = st * h**5 / 20.0, st * h**4 / 8.0, st * h3 / 3.0
         for i in range(3):
             for j in range(3):
                 bb = b1[i] * b1[j]
@@ -165,7 +258,9 @@ def _process_noise(s, p, w, h, sv, c_psi):  # noqa: ANN001, ANN202
         a1 = 0.5 * (w.u0[3, 1] + w.u1[3, 1])
         a2 = 0.5 * (w.u0[3, 2] + w.u1[3, 2])
         R, Pa, M, T = s.R, s.P_att, w.M1, w.M2
-        for i in range(3):  # M = R^T a^x: M[i, :] = R[:, i]^T a^x, with a^x = [[0, -a2, a1], [a2, 0, -a0], [-a1, a0, 0]]
+        for i in range(
+            3
+        ):  # M = R^T a^x: M[i, :] = R[:, i]^T a^x, with a^x = [[0, -a2, a1], [a2, 0, -a0], [-a1, a0, 0]]
             r0, r1, r2 = R[0, i], R[1, i], R[2, i]
             M[i, 0] = r1 * a2 - r2 * a1
             M[i, 1] = -r0 * a2 + r2 * a0
@@ -184,7 +279,7 @@ def _process_noise(s, p, w, h, sv, c_psi):  # noqa: ANN001, ANN202
 
 
 @njit(cache=True, error_model="numpy")
-def _shrunk_transport(h, u0, u1, var, small, out):  # noqa: ANN001, ANN202
+def _shrunk_transport(h, u0, u1, var, small, out):
     """``out <- exp(h (c w_x, c w_y, w_z)^x)`` for the platform's mid-step rate ``w`` (row 2 of the corrected
     samples) with ``c = |w_xy|^2 / (|w_xy|^2 + var)`` (core.transport_rotation)."""
     wx = 0.5 * (u0[2, 0] + u1[2, 0])
@@ -196,14 +291,14 @@ def _shrunk_transport(h, u0, u1, var, small, out):  # noqa: ANN001, ANN202
 
 
 @njit(cache=True, error_model="numpy")
-def _yaw_force_weight(s, p):  # noqa: ANN001, ANN202
+def _yaw_force_weight(s, p):
     """``|a_T,xy|^2 / (|a_T,xy|^2 + 2 p0_ba)`` of the low-passed platform force (:func:`.core.yaw_force_excitation`)."""
     qa = s.w_exc[2, 0] * s.w_exc[2, 0] + s.w_exc[2, 1] * s.w_exc[2, 1]
     return qa / (qa + 2.0 * p.p0_ba)
 
 
 @njit(cache=True, error_model="numpy")
-def _tilt_rotation_weight(s, p):  # noqa: ANN001, ANN202
+def _tilt_rotation_weight(s, p):
     """``|w_T,xy|^2 / (|w_T,xy|^2 + p0_bg)`` of the low-passed platform rate (core.bias_excitation's rotation
     part of ``c_yaw``)."""
     qT = s.w_exc[0, 0] * s.w_exc[0, 0] + s.w_exc[0, 1] * s.w_exc[0, 1]
@@ -211,7 +306,7 @@ def _tilt_rotation_weight(s, p):  # noqa: ANN001, ANN202
 
 
 @njit(cache=True, error_model="numpy")
-def _gyro_bias_model(s, p, h):  # noqa: ANN001, ANN202
+def _gyro_bias_model(s, p, h):
     """Gauss-Markov model of the gyro biases over ``h`` (:func:`.core.gyro_bias_model`)."""
     f2 = math.exp(-h * p.s_bg / p.p0_bg)
     f = math.sqrt(f2)
@@ -226,27 +321,16 @@ def _gyro_bias_model(s, p, h):  # noqa: ANN001, ANN202
 
 
 @njit(cache=True, error_model="numpy")
-def propagate(s, p, t1, imu0, imu1, w):  # noqa: ANN001, ANN201
+def propagate(s, p, t1, imu0, imu1, w):
     """Propagate the state record ``s`` from ``s.t`` to ``t1`` with the IMU samples ``imu0``, ``imu1`` (4, 3) at
-    both ends (:func:`.core.propagate`: eqs. R_observer, pv_observer, cre without innovation)."""
+    both ends (:func:`.core.propagate`: eqs. R_observer, pv_observer, cre without innovation; the same named steps
+    as there, in the same order)."""
     h = t1 - s.t
     if h == 0.0:
         return
-    n, small = p._n, p._small
+    small = p._small
     u0, u1 = w.u0, w.u1
-    if p.estimate_bias:  # bias-corrected samples (core.correct_imu)
-        for i in range(3):
-            u0[0, i], u1[0, i] = imu0[0, i] - s.b_gB[i], imu1[0, i] - s.b_gB[i]
-            u0[1, i], u1[1, i] = imu0[1, i] - s.b_aB[i], imu1[1, i] - s.b_aB[i]
-            u0[2, i], u1[2, i] = imu0[2, i] - s.b_gT[i], imu1[2, i] - s.b_gT[i]
-            u0[3, i], u1[3, i] = imu0[3, i] - s.b_aT[i], imu1[3, i] - s.b_aT[i]
-        if p.coupled and p.yaw_rate_bias_state:  # + b_psi e3 (core.correct_imu)
-            u0[2, 2] += s.b_psi
-            u1[2, 2] += s.b_psi
-    else:
-        for r in range(4):
-            for i in range(3):
-                u0[r, i], u1[r, i] = imu0[r, i], imu1[r, i]
+    _correct_imu(s, p, imu0, imu1, w)
     preintegrate(h, u0[0], u1[0], u0[1], u1[1], small, w.wm, w.am, w.tv1, w.tv2, w.GBm, w.GB, w.dVB, w.dXB)
     preintegrate(h, u0[2], u1[2], u0[3], u1[3], small, w.wm, w.am, w.tv1, w.tv2, w.GTm, w.GT, w.dVT, w.dXT)
     R, xi, v, GB = s.R, s.xi, s.v, w.GB
@@ -257,7 +341,44 @@ def propagate(s, p, t1, imu0, imu1, w):  # noqa: ANN001, ANN201
         w.X[i] = xi[i] + h * v[i] + w.dXB[i] - w.tv2[i]
     mtm3(w.GT, R, w.M1)
     mm3(w.M1, GB, w.R1)
-    Phi = w.Phi
+    c_psi = _transition(s, p, w, h)
+    _propagate_riccati(s, p, w, h, c_psi)
+    _propagate_attitude_covariance(s, p, w, h)
+    if p.estimate_bias:
+        _propagate_bias_sensitivity(s, p, w, h)
+    if p.estimate_bias or (p.kalman_attitude and not p.coupled):
+        _low_pass_rates(s, p, w, h)
+    mtv3(GB, w.X, xi)
+    mtv3(GB, w.V, v)
+    copy3x3(w.R1, R)
+    s.t = t1
+
+
+@njit(cache=True, error_model="numpy")
+def _correct_imu(s, p, imu0, imu1, w):
+    """The samples at both ends into ``w.u0``, ``w.u1`` (rows: w_B, a_B, w_T, a_T), minus the bias estimates with
+    ``estimate_bias`` (:func:`.core.correct_imu`)."""
+    u0, u1 = w.u0, w.u1
+    if p.estimate_bias:
+        for i in range(3):
+            u0[0, i], u1[0, i] = imu0[0, i] - s.b_gB[i], imu1[0, i] - s.b_gB[i]
+            u0[1, i], u1[1, i] = imu0[1, i] - s.b_aB[i], imu1[1, i] - s.b_aB[i]
+            u0[2, i], u1[2, i] = imu0[2, i] - s.b_gT[i], imu1[2, i] - s.b_gT[i]
+            u0[3, i], u1[3, i] = imu0[3, i] - s.b_aT[i], imu1[3, i] - s.b_aT[i]
+        if p.coupled and p.yaw_rate_bias_state:  # + b_psi e3
+            u0[2, 2] += s.b_psi
+            u1[2, 2] += s.b_psi
+    else:
+        for r in range(4):
+            for i in range(3):
+                u0[r, i], u1[r, i] = imu0[r, i], imu1[r, i]
+
+
+@njit(cache=True, error_model="numpy")
+def _transition(s, p, w, h):
+    """The Riccati transition matrix into ``w.Phi`` (and ``w.b1`` for the coupled observer); returns the weight
+    ``c_psi`` of the yaw-rate bias in the yaw model (1 without that state) (core._transition)."""
+    n, Phi, GB = p._n, w.Phi, w.GB
     for i in range(n):
         for j in range(n):
             Phi[i, j] = 0.0
@@ -272,21 +393,29 @@ def propagate(s, p, t1, imu0, imu1, w):  # noqa: ANN001, ANN201
     c_psi = 1.0
     if p.estimate_bias:
         _phi_bias_columns(s, p, w, h)
-        if p.coupled and p.yaw_rate_bias_state:  # theta_dot = c b_psi (core.propagate)
+        if p.coupled and p.yaw_rate_bias_state:  # theta_dot = c b_psi (core._transition)
             j, c_psi = n - 1, _yaw_force_weight(s, p)
             Phi[6, j] = h * c_psi
             for i in range(3):
                 Phi[3 + i, j] = 0.5 * h * c_psi * Phi[3 + i, 6]
                 Phi[i, j] = (h / 3.0) * c_psi * Phi[i, 6]
             Phi[j, j] = 1.0
+    return c_psi
+
+
+@njit(cache=True, error_model="numpy")
+def _propagate_riccati(s, p, w, h, c_psi):
+    """``P <- sym(Phi P Phi^T + Q_d)`` with the ``gamma`` rule on the mid-step (bias-corrected) ``a_T``
+    (core._propagate_riccati)."""
+    n, u0, u1 = p._n, w.u0, w.u1
     gam = 1.0
-    if p.gamma_rule:  # gamma rule with the (bias-corrected) a_T at the step middle
+    if p.gamma_rule:
         q0 = 0.5 * (u0[3, 0] + u1[3, 0])
         q1 = 0.5 * (u0[3, 1] + u1[3, 1])
         q2 = 0.5 * (u0[3, 2] + u1[3, 2])
         gam = (q0 * q0 + q1 * q1 + q2 * q2) * (s.normal_err + p.gamma_floor)
     P, Pn = s.P, w.Pn
-    phi_p_phit(Phi, P, n, w.Tn, Pn)
+    phi_p_phit(w.Phi, P, n, w.Tn, Pn)
     _process_noise(s, p, w, h, p.s_v * gam, c_psi)
     for i in range(n):
         for j in range(n):
@@ -294,60 +423,70 @@ def propagate(s, p, t1, imu0, imu1, w):  # noqa: ANN001, ANN201
     for i in range(n):
         for j in range(n):
             P[i, j] = 0.5 * (Pn[i, j] + Pn[j, i])
-    # attitude-error covariance (core.propagate): P_att <- Gamma_T^T P_att Gamma_T + q h I
+
+
+@njit(cache=True, error_model="numpy")
+def _propagate_attitude_covariance(s, p, w, h):
+    """``P_att <- Gamma_T^T P_att Gamma_T + q h I`` (core._propagate_attitude_covariance)."""
     Pa, M2 = s.P_att, w.M2
     GA = w.GT
     if p.kalman_attitude and not p.coupled:  # transported by the rate with its noise-level tilt part shrunk
-        _shrunk_transport(h, u0, u1, max(p.gyro_noise_density ** 2 / (2.0 * h), 1e-300), small, w.M3)
+        _shrunk_transport(h, w.u0, w.u1, max(p.gyro_noise_density**2 / (2.0 * h), 1e-300), p._small, w.M3)
         GA = w.M3
     mm3(Pa, GA, M2)
     mtm3(GA, M2, Pa)
-    qh = p.gyro_noise_density ** 2 * h
+    qh = p.gyro_noise_density**2 * h
     for i in range(3):
         for j in range(i + 1, 3):
             a = 0.5 * (Pa[i, j] + Pa[j, i])
             Pa[i, j] = a
             Pa[j, i] = a
         Pa[i, i] += qh
-    if p.estimate_bias:  # sensitivity of the attitude error to the gyro-bias errors
-        GT, ups, ups1 = w.GT, s.ups, w.ups1
-        if p.ups_transport_shrink:  # tilt part of the platform rate shrunk (core.transport_rotation)
-            _shrunk_transport(h, u0, u1, p.p0_bg, small, w.M1)
-            GT = w.M1
-        for i in range(3):
-            for j in range(6):
-                ups1[i, j] = GT[0, i] * ups[0, j] + GT[1, i] * ups[1, j] + GT[2, i] * ups[2, j]
-        for i in range(3):
-            for j in range(3):
-                ups[i, j] = ups1[i, j] + h * w.R1[i, j]
-                ups[i, 3 + j] = ups1[i, 3 + j] + h * (-1.0 if i == j else 0.0)
-        leak = math.exp(-p.ups_leak * h)  # bounded yaw row (core.propagate)
+
+
+@njit(cache=True, error_model="numpy")
+def _propagate_bias_sensitivity(s, p, w, h):
+    """The sensitivity ``Upsilon`` of the attitude error to the gyro-bias errors, with its leaking yaw row, and the
+    gyro biases' own model (core._propagate_bias_sensitivity)."""
+    GT, ups, ups1 = w.GT, s.ups, w.ups1
+    if p.ups_transport_shrink:  # tilt part of the platform rate shrunk (core.transport_rotation)
+        _shrunk_transport(h, w.u0, w.u1, p.p0_bg, p._small, w.M1)
+        GT = w.M1
+    for i in range(3):
         for j in range(6):
-            ups[2, j] *= leak
-        _gyro_bias_model(s, p, h)
-    if p.estimate_bias or (p.kalman_attitude and not p.coupled):
-        # low-passed platform and relative rates of the excitation weights (core.propagate, core.bias_excitation)
-        a = -math.expm1(-h / p.bias_excitation_tau)
-        we = s.w_exc
-        for i in range(3):
-            wTi = 0.5 * (u0[2, i] + u1[2, i])
-            wri = -wTi
-            for k in range(3):
-                wri += R[i, k] * 0.5 * (u0[0, k] + u1[0, k])
-            we[0, i] += a * (wTi - we[0, i])
-            we[1, i] += a * (wri - we[1, i])
-            we[2, i] += a * (0.5 * (u0[3, i] + u1[3, i]) - we[2, i])
-    mtv3(GB, w.X, xi)
-    mtv3(GB, w.V, v)
-    copy3x3(w.R1, R)
-    s.t = t1
+            ups1[i, j] = GT[0, i] * ups[0, j] + GT[1, i] * ups[1, j] + GT[2, i] * ups[2, j]
+    for i in range(3):
+        for j in range(3):
+            ups[i, j] = ups1[i, j] + h * w.R1[i, j]
+            ups[i, 3 + j] = ups1[i, 3 + j] + h * (-1.0 if i == j else 0.0)
+    leak = math.exp(-p.ups_leak * h)  # bounded yaw row
+    for j in range(6):
+        ups[2, j] *= leak
+    _gyro_bias_model(s, p, h)
+
+
+@njit(cache=True, error_model="numpy")
+def _low_pass_rates(s, p, w, h):
+    """The low-passed platform rate, relative rate and platform force of the excitation weights, with ``R_hat`` at
+    the step start (core._low_pass_rates)."""
+    u0, u1, R = w.u0, w.u1, s.R
+    a = -math.expm1(-h / p.bias_excitation_tau)
+    we = s.w_exc
+    for i in range(3):
+        wTi = 0.5 * (u0[2, i] + u1[2, i])
+        wri = -wTi
+        for k in range(3):
+            wri += R[i, k] * 0.5 * (u0[0, k] + u1[0, k])
+        we[0, i] += a * (wTi - we[0, i])
+        we[1, i] += a * (wri - we[1, i])
+        we[2, i] += a * (0.5 * (u0[3, i] + u1[3, i]) - we[2, i])
 
 
 # ------------------------------------------------------------------------------------------ innovation
 
 
 @njit(cache=True, error_model="numpy")
-def _init_attitude(s, p, eta):  # noqa: ANN001, ANN202
+def _init_attitude(s, p, eta):
     """``R_hat = rotation_between(eta, e3)`` (zero yaw), the antipodal case included (core.fuse_vision)."""
     cx0, cx1 = eta[1], -eta[0]
     sn = math.sqrt(cx0 * cx0 + cx1 * cx1)
@@ -367,7 +506,7 @@ def _init_attitude(s, p, eta):  # noqa: ANN001, ANN202
 
 
 @njit(cache=True, error_model="numpy")
-def _normal_gate(s, p, eta, var):  # noqa: ANN001, ANN202
+def _normal_gate(s, p, eta, var):
     """Chi-square gate of the normal (core.normal_update): returns (accept, force); counts the rejection."""
     R, xi, gate, chi2 = s.R, s.xi, s.gate, p.gate_chi2
     ok = tilt_nis(R, eta[0], eta[1], eta[2], var) <= chi2
@@ -377,20 +516,22 @@ def _normal_gate(s, p, eta, var):  # noqa: ANN001, ANN202
     ye = 2.0 * (y0 * eta[0] + y1 * eta[1] + y2 * eta[2])
     flipped = False
     if not ok:  # the mirror image about the line of sight, or the opposite, passes: a flipped normal
-        flipped = (tilt_nis(R, ye * y0 - eta[0], ye * y1 - eta[1], ye * y2 - eta[2], var) <= chi2
-                   or tilt_nis(R, -eta[0], -eta[1], -eta[2], var) <= chi2)
-    force = (not ok) and (gate[4] + 1 >= p.gate_reacquire)
+        flipped = (
+            tilt_nis(R, ye * y0 - eta[0], ye * y1 - eta[1], ye * y2 - eta[2], var) <= chi2
+            or tilt_nis(R, -eta[0], -eta[1], -eta[2], var) <= chi2
+        )
+    force = (not ok) and (gate[G_NORMAL_RUN] + 1 >= p.gate_reacquire)
     accept = ok or force
     if not accept:
-        gate[2 if flipped else 1] += 1
-        gate[4] += 1
+        gate[G_NORMAL_FLIPPED if flipped else G_NORMAL_OUTLIER] += 1
+        gate[G_NORMAL_RUN] += 1
     else:
-        gate[4] = 0
+        gate[G_NORMAL_RUN] = 0
     return accept, force
 
 
 @njit(cache=True, error_model="numpy")
-def _null_pair(R, k, sign, d):  # noqa: ANN001, ANN202
+def _null_pair(R, k, sign, d):
     """``d <- (R_hat^T e_k, sign e_k) / sqrt 2`` (core._null_pair)."""
     r = 1.0 / math.sqrt(2.0)
     for j in range(3):
@@ -399,7 +540,7 @@ def _null_pair(R, k, sign, d):  # noqa: ANN001, ANN202
 
 
 @njit(cache=True, error_model="numpy")
-def _deflate_rows(KT, off, d, g):  # noqa: ANN001, ANN202
+def _deflate_rows(KT, off, d, g):
     """``K <- (I - g d d^T) K`` on the 6 rows of ``K`` (columns of the 3-row ``KT``) from ``off`` (core._deflated)."""
     for a in range(3):
         acc = 0.0
@@ -410,7 +551,7 @@ def _deflate_rows(KT, off, d, g):  # noqa: ANN001, ANN202
 
 
 @njit(cache=True, error_model="numpy")
-def _excitation_project(s, p, KT, d):  # noqa: ANN001, ANN202
+def _excitation_project(s, p, KT, d):
     """``K <- M K`` (:func:`.core.excitation_projector`) over the four directions ``(R_hat^T e_j, +-e_j) / sqrt 2``
     with the weights of :func:`.core.bias_excitation`."""
     we, R = s.w_exc, s.R
@@ -431,7 +572,7 @@ def _excitation_project(s, p, KT, d):  # noqa: ANN001, ANN202
 
 
 @njit(cache=True, error_model="numpy")
-def _gyro_bias_adapt(s, p, w, dt, accept, kap, kz0, kz1, var):  # noqa: ANN001, ANN202
+def _gyro_bias_adapt(s, p, w, dt, accept, kap, kz0, kz1, var):
     """Covariance-weighted gyro-bias step of :func:`.core.gyro_bias_update`: ``H = -pi_e3 Ups``,
     ``K = P_bg H^T (H P_bg H^T + var I)^-1``, ``db = K s``, Joseph form, ``R <- exp(-(Ups db)^x) R``; then
     ``Ups <- (I + K_att pi_e3) Ups`` with the attitude gain's tilt fraction ``kap`` and yaw row ``(kz0, kz1)``."""
@@ -490,14 +631,14 @@ def _gyro_bias_adapt(s, p, w, dt, accept, kap, kz0, kz1, var):  # noqa: ANN001, 
 
 
 @njit(cache=True, error_model="numpy")
-def normal_update(s, p, eta, dt, w, nvar=math.nan):  # noqa: ANN001, ANN201
+def normal_update(s, p, eta, dt, w, nvar=math.nan):
     """Attitude correction by one normal sample (:func:`.core.normal_update`: eqs. R_observer, sigma_R, the exact
     flow over ``dt``), with the optional gyro-bias adaptation and gate.  ``nvar``: the frame's per-axis variance
     ``tr(normal_cov)/2`` (NaN: none; then ``normal_noise^2`` and ``k_R``, else :func:`.core.frame_normal_var`)."""
-    k_R, nn2 = p.k_R, p.normal_noise ** 2
-    if nvar == nvar:  # a frame covariance: its variance, and the gain scaled as core.NORMAL_GAIN_SCALE = (0.05, 1)
+    k_R, nn2 = p.k_R, p.normal_noise**2
+    if nvar == nvar:  # a frame covariance: its variance, and the gain scaled within core.NORMAL_GAIN_SCALE
         v = max(nvar, 1e-18)
-        k_R = p.k_R * min(max(nn2 / v, 0.05), 1.0)
+        k_R = p.k_R * min(max(nn2 / v, NORMAL_GAIN_SCALE[0]), NORMAL_GAIN_SCALE[1])
         nn2 = v
     R, R1, M1 = s.R, w.R1, w.M1
     Pa = s.P_att
@@ -544,23 +685,23 @@ def normal_update(s, p, eta, dt, w, nvar=math.nan):  # noqa: ANN001, ANN201
         p00, p01, p02, p11, p12, p22 = Pa[0, 0], Pa[0, 1], Pa[0, 2], Pa[1, 1], Pa[1, 2], Pa[2, 2]
         q02 = mk * (kz0 * p00 + kz1 * p01 + p02)
         q12 = mk * (kz0 * p01 + kz1 * p11 + p12)
-        q22 = (kz0 * kz0 * p00 + 2.0 * kz0 * kz1 * p01 + kz1 * kz1 * p11 + 2.0 * (kz0 * p02 + kz1 * p12) + p22)
+        q22 = kz0 * kz0 * p00 + 2.0 * kz0 * kz1 * p01 + kz1 * kz1 * p11 + 2.0 * (kz0 * p02 + kz1 * p12) + p22
         Pa[0, 0] = mk * mk * p00 + kap * kap * nn2
         Pa[1, 1] = mk * mk * p11 + kap * kap * nn2
         Pa[0, 1] = Pa[1, 0] = mk * mk * p01
         Pa[0, 2] = Pa[2, 0] = q02 - kap * kz0 * nn2
         Pa[1, 2] = Pa[2, 1] = q12 - kap * kz1 * nn2
         Pa[2, 2] = q22 + (kz0 * kz0 + kz1 * kz1) * nn2
-        if force:  # re-acquired: the tilt is uncertain again (tilt block 0.25, uncorrelated with the yaw)
+        if force:  # re-acquired: the tilt is uncertain again (tilt block TILT_VAR0, uncorrelated with the yaw)
             for i in range(3):
                 Pa[0, i] = Pa[i, 0] = Pa[1, i] = Pa[i, 1] = 0.0
-            Pa[0, 0] = Pa[1, 1] = 0.25
+            Pa[0, 0] = Pa[1, 1] = TILT_VAR0
     if p.estimate_bias:
         _gyro_bias_adapt(s, p, w, dt, accept, kap, kz0, kz1, var)
 
 
 @njit(cache=True, error_model="numpy")
-def _bearing_nis(s, p, w, rng2):  # noqa: ANN001, ANN202
+def _bearing_nis(s, p, w, rng2):
     """NIS (2 dof) of the innovation ``w.z`` in the tangent plane of ``w.yp`` against the sensor noise."""
     yp, Bt, z, z2, S2, P, M1 = w.yp, w.Bt, w.z, w.z2, w.S2, s.P, w.M1
     if abs(yp[0]) < 0.9:  # tangent_basis(yp): cross(yp, e1)
@@ -577,8 +718,9 @@ def _bearing_nis(s, p, w, rng2):  # noqa: ANN001, ANN202
     for i in range(2):
         z2[i, 0] = Bt[i, 0] * z[0] + Bt[i, 1] * z[1] + Bt[i, 2] * z[2]
         for j in range(3):
-            M1[i, j] = (Bt[i, 0] * (P[0, j] + Rg[0, j]) + Bt[i, 1] * (P[1, j] + Rg[1, j])
-                        + Bt[i, 2] * (P[2, j] + Rg[2, j]))
+            M1[i, j] = (
+                Bt[i, 0] * (P[0, j] + Rg[0, j]) + Bt[i, 1] * (P[1, j] + Rg[1, j]) + Bt[i, 2] * (P[2, j] + Rg[2, j])
+            )
     for i in range(2):
         for j in range(2):
             S2[i, j] = M1[i, 0] * Bt[j, 0] + M1[i, 1] * Bt[j, 1] + M1[i, 2] * Bt[j, 2]
@@ -588,7 +730,7 @@ def _bearing_nis(s, p, w, rng2):  # noqa: ANN001, ANN202
 
 
 @njit(cache=True, error_model="numpy")
-def _bearing_output(s, p, w, dt):  # noqa: ANN001, ANN202
+def _bearing_output(s, p, w, dt):
     """Output matrix ``w.Pi``, innovation ``w.z``, plane normal ``w.yp``; returns ``|cam|^2``, the covariance r_d
     and whether the output was linearised at the prediction (core.bearing_update)."""
     y, Pi, cam, z, yp = w.y, w.Pi, w.cam, w.z, w.yp
@@ -606,7 +748,7 @@ def _bearing_output(s, p, w, dt):  # noqa: ANN001, ANN202
         rr = math.sqrt(max(rng2, 1e-300))
         yh0, yh1, yh2 = cam[0] / rr, cam[1] / rr, cam[2] / rr
         if y[0] * yh0 + y[1] * yh1 + y[2] * yh2 > p._cos_lin:  # linearise at the prediction
-            r_d = max(rng2, 1e-6) * p.bearing_noise ** 2
+            r_d = max(rng2, 1e-6) * p.bearing_noise**2
             yp[0], yp[1], yp[2] = yh0, yh1, yh2
             for i in range(3):
                 for j in range(3):
@@ -620,7 +762,7 @@ def _bearing_output(s, p, w, dt):  # noqa: ANN001, ANN202
 
 
 @njit(cache=True, error_model="numpy")
-def _accel_excitation_project(s, p, KT, dx, d):  # noqa: ANN001, ANN202
+def _accel_excitation_project(s, p, KT, dx, d):
     """``K <- M K``, ``dx <- M dx`` on the accelerometer-bias rows (:func:`.core.accel_excitation_projector`):
     ``d_k = (R_hat^T e_k, e_k) / sqrt 2``, ``c_k = |w_r x e_k|^2 / (|w_r x e_k|^2 + 2 p0_bg)``."""
     ib, wr = p._i_bias, s.w_exc[1]
@@ -642,7 +784,7 @@ def _accel_excitation_project(s, p, KT, dx, d):  # noqa: ANN001, ANN202
 
 
 @njit(cache=True, error_model="numpy")
-def _kalman_correct(s, p, w, tr_noise):  # noqa: ANN001, ANN202
+def _kalman_correct(s, p, w, tr_noise):
     """Kalman gain, Joseph-form covariance (measurement covariance ``w.Rm``) and the state correction
     (core.bearing_update); ``tr_noise`` > 0: the trace of the bearing's noise covariance, whose range-shortening
     bias is removed from the correction (pseudo-linear form)."""
@@ -659,8 +801,12 @@ def _kalman_correct(s, p, w, tr_noise):  # noqa: ANN001, ANN202
         for i in range(3):
             for j in range(3):
                 ySy += y[i] * Sinn[i, j] * y[j]
-        comp = 2.0 / (Sinn[0, 0] + Sinn[1, 1] + Sinn[2, 2] - ySy) * tr_noise * (y[0] * cam[0] + y[1] * cam[1]
-                                                                              + y[2] * cam[2])
+        comp = (
+            2.0
+            / (Sinn[0, 0] + Sinn[1, 1] + Sinn[2, 2] - ySy)
+            * tr_noise
+            * (y[0] * cam[0] + y[1] * cam[1] + y[2] * cam[2])
+        )
     for i in range(3):  # K^T = Sinn^-1 Pi P[:3, :]
         for j in range(n):
             KT[i, j] = P[j, 0] * Pi[0, i] + P[j, 1] * Pi[1, i] + P[j, 2] * Pi[2, i]
@@ -688,11 +834,55 @@ def _kalman_correct(s, p, w, tr_noise):  # noqa: ANN001, ANN202
     for i in range(n):
         for j in range(n):
             P[i, j] = 0.5 * (Pn[i, j] + Pn[j, i])
+    _keep_pd(P, n, w)
     _apply_dx(s, p, w)
 
 
 @njit(cache=True, error_model="numpy")
-def _apply_dx(s, p, w):  # noqa: ANN001, ANN202
+def _pd_margin_ok(P, n, w):
+    """:func:`.core.pd_margin_ok`: the Cholesky factorisation of ``D^-1/2 P D^-1/2 - PD_FLOOR I`` succeeds."""
+    d, L = w.dc, w.Lc
+    for i in range(n):
+        if not P[i, i] > 0.0:
+            return False
+        d[i] = math.sqrt(P[i, i])
+    for j in range(n):
+        sj = P[j, j] / (d[j] * d[j]) - PD_FLOOR
+        for k in range(j):
+            sj = sj - L[j, k] * L[j, k]
+        if not sj > 0.0:
+            return False
+        L[j, j] = math.sqrt(sj)
+        for i in range(j + 1, n):
+            si = P[i, j] / (d[i] * d[j])
+            for k in range(j):
+                si = si - L[i, k] * L[j, k]
+            L[i, j] = si / L[j, j]
+    return True
+
+
+@njit(cache=True, error_model="numpy")
+def _keep_pd(P, n, w):
+    """:func:`.core.keep_pd` in place: the stated eigenvalue floor after a measurement update."""
+    if _pd_margin_ok(P, n, w):
+        return
+    big = 1e-300
+    for i in range(n):
+        big = max(big, P[i, i])
+    for i in range(n):
+        if not P[i, i] > 0.0:
+            P[i, i] = PD_FLOOR * big
+    c = PD_FLOOR
+    for _ in range(24):
+        if _pd_margin_ok(P, n, w):
+            return
+        for i in range(n):
+            P[i, i] = P[i, i] + c * P[i, i]
+        c *= 4.0
+
+
+@njit(cache=True, error_model="numpy")
+def _apply_dx(s, p, w):
     """The state correction ``w.dx`` of a Riccati update (core._apply_correction)."""
     dx = w.dx
     for i in range(3):
@@ -712,7 +902,7 @@ def _apply_dx(s, p, w):  # noqa: ANN001, ANN202
 
 
 @njit(cache=True, error_model="numpy")
-def _bearing_covariances(p, w, rng2, r_d, bc):  # noqa: ANN001, ANN202
+def _bearing_covariances(p, w, rng2, r_d, bc):
     """Measurement covariance ``w.Rm`` (Riccati update) and the gate's ``w.Rg`` (core.bearing_update); ``bc``
     (3, 3) is the frame's bearing covariance (NaN in ``bc[0, 0]``: none)."""
     Rm, Rg, y = w.Rm, w.Rg, w.y
@@ -729,7 +919,7 @@ def _bearing_covariances(p, w, rng2, r_d, bc):  # noqa: ANN001, ANN202
     for i in range(3):
         for j in range(3):
             Rm[i, j] = r_d if i == j else 0.0
-            Rg[i, j] = rng2 * sig ** 2 if i == j else 0.0
+            Rg[i, j] = rng2 * sig**2 if i == j else 0.0
 
 
 #: the pseudo-linear bias compensation applies within this angle of the predicted bearing (core.COMPENSATE_DEG)
@@ -737,11 +927,11 @@ COS_COMPENSATE = math.cos(math.radians(COMPENSATE_DEG))
 
 
 @njit(cache=True, error_model="numpy")
-def bearing_update(s, p, y, dt, w, bc):  # noqa: ANN001, ANN201
+def bearing_update(s, p, y, dt, w, bc):
     """Riccati correction by the bearing ``y`` standing for ``dt`` seconds (:func:`.core.bearing_update`: eqs.
     sigma_pv, pv output, Kalman form with covariance ``(D dt)^-1`` or the frame's ``bc``, Joseph form), with the
-    optional gate."""
-    if dt < 1e-9:  # core.MIN_VISION_DT: no information, and 1/(D dt) would overflow
+    optional gate; the same named steps as there, in the same order."""
+    if dt < MIN_VISION_DT:  # no information, and 1/(D dt) would overflow
         return
     for i in range(3):
         w.y[i] = y[i]
@@ -749,27 +939,11 @@ def bearing_update(s, p, y, dt, w, bc):  # noqa: ANN001, ANN201
     _bearing_covariances(p, w, rng2, r_d, bc)
     nis = _bearing_nis(s, p, w, rng2)
     s.nis_bearing = nis
-    if p.gating:
-        gate, cam = s.gate, w.cam
-        ok = nis <= p.gate_chi2 and y[0] * cam[0] + y[1] * cam[1] + y[2] * cam[2] > 0.0
-        force = (not ok) and (gate[3] + 1 >= p.gate_reacquire)
-        if not (ok or force):
-            gate[0] += 1
-            gate[3] += 1
-            return
-        gate[3] = 0
-        if force:  # re-acquisition: re-open the gain so a drifted estimate can be pulled back
-            for i in range(p._n):
-                s.P[i, i] = s.P[i, i] + p._P0[i]
-    # the low-passed NIS of the fused bearings (core.yaw_noise); the first one starts it
-    if math.isfinite(nis):  # a non-finite NIS (not expected: P + Rg > 0) must not reach the process noise
-        if math.isinf(s.nis_lp):
-            s.nis_lp = nis
-        else:
-            s.nis_lp += -math.expm1(-dt / p.nis_tau) * (nis - s.nis_lp)
+    if not _bearing_gate(s, p, y, w.cam, nis):
+        return
+    _nis_low_pass(s, p, nis, dt)
     tr_noise = 0.0 if linearised else _bias_trace(p, bc)
-    if tr_noise > 0 and not (y[0] * w.cam[0] + y[1] * w.cam[1] + y[2] * w.cam[2]
-                             > COS_COMPENSATE * math.sqrt(max(rng2, 1e-300))):
+    if tr_noise > 0 and not _near_prediction(y, w.cam, rng2):
         tr_noise = 0.0  # far from the prediction: the paper's form as it is
     _kalman_correct(s, p, w, tr_noise)
     if p.coupled:  # the yaw variance is the Riccati's (core.bearing_update)
@@ -779,8 +953,38 @@ def bearing_update(s, p, y, dt, w, bc):  # noqa: ANN001, ANN201
 
 
 @njit(cache=True, error_model="numpy")
-def _bias_trace(p, bc):  # noqa: ANN001, ANN202
-    """``tr(Sigma_y)`` for the pseudo-linear bias compensation, 0 where it does not apply (core.bearing_update):
+def _bearing_gate(s, p, y, cam, nis):
+    """The chi-square gate (with ``gating``; else True): counts a rejection and returns False, or accepts (a run of
+    rejections forces re-acquisition, re-opening ``P`` by ``P0``) and returns True (core._bearing_gate)."""
+    if not p.gating:
+        return True
+    gate = s.gate
+    ok = nis <= p.gate_chi2 and y[0] * cam[0] + y[1] * cam[1] + y[2] * cam[2] > 0.0
+    force = (not ok) and (gate[G_BEARING_RUN] + 1 >= p.gate_reacquire)
+    if not (ok or force):
+        gate[G_BEARING_OUTLIER] += 1
+        gate[G_BEARING_RUN] += 1
+        return False
+    gate[G_BEARING_RUN] = 0
+    if force:  # re-acquisition: re-open the gain so a drifted estimate can be pulled back
+        for i in range(p._n):
+            s.P[i, i] = s.P[i, i] + p._P0[i]
+    return True
+
+
+@njit(cache=True, error_model="numpy")
+def _nis_low_pass(s, p, nis, dt):
+    """The bearing NIS low-passed over ``nis_tau`` (core._nis_low_pass); the first one starts it."""
+    if math.isfinite(nis):  # a non-finite NIS (not expected: P + Rg > 0) must not reach the process noise
+        if math.isinf(s.nis_lp):
+            s.nis_lp = nis
+        else:
+            s.nis_lp += -math.expm1(-dt / p.nis_tau) * (nis - s.nis_lp)
+
+
+@njit(cache=True, error_model="numpy")
+def _bias_trace(p, bc):
+    """``tr(Sigma_y)`` for the pseudo-linear bias compensation, 0 where it does not apply (core._bias_trace):
     compensation off or the bearing noise not declared."""
     if not p.bearing_bias_compensation:
         return 0.0
@@ -790,7 +994,13 @@ def _bias_trace(p, bc):  # noqa: ANN001, ANN202
 
 
 @njit(cache=True, error_model="numpy")
-def range_update(s, p, r, sigma, w):  # noqa: ANN001, ANN201
+def _near_prediction(y, cam, rng2):
+    """Whether ``y`` is within core.COMPENSATE_DEG of the predicted bearing ``cam / |cam|`` (core._near_prediction)."""
+    return y[0] * cam[0] + y[1] * cam[1] + y[2] * cam[2] > COS_COMPENSATE * math.sqrt(max(rng2, 1e-300))
+
+
+@njit(cache=True, error_model="numpy")
+def range_update(s, p, r, sigma, w):
     """Extended-Kalman update by a measured range ``r = |xi + p_BC|`` with std ``sigma`` (core.range_update)."""
     n, P, dx, IKC, Pn, KT = p._n, s.P, w.dx, w.IKC, w.Pn, w.KT
     cam = w.cam
@@ -823,59 +1033,66 @@ def range_update(s, p, r, sigma, w):  # noqa: ANN001, ANN201
     for i in range(n):
         for j in range(n):
             P[i, j] = 0.5 * (Pn[i, j] + Pn[j, i])
+    _keep_pd(P, n, w)
     _apply_dx(s, p, w)
 
 
 @njit(cache=True, error_model="numpy")
-def fuse_vision(s, p, has_b, y, has_n, eta, w, ext):  # noqa: ANN001, ANN201
+def fuse_vision(s, p, has_b, y, has_n, eta, w, ext):
     """Fuse a vision sample taken at ``s.t`` (:func:`.core.fuse_vision`): the normal first, then the bearing, then
     a range; the first normal/bearing initialises ``R_hat`` (zero yaw) / ``xi_hat`` (``init_range`` along the
-    bearing) if unset.  ``ext`` (:data:`N_EXT`,) holds the frame's extras, NaN where absent: ``[range,
-    range_sigma, tr(normal_cov)/2, bearing_cov (9, row-major)]`` (:func:`pack_extras`)."""
+    bearing) if unset.  ``ext`` (``layout.N_EXT``,) holds the frame's extras in the slots ``layout.X_*``, NaN
+    where absent: range, range_sigma, ``tr(normal_cov)/2``, bearing_cov (9, row-major) (:func:`pack_extras`)."""
     if has_n:
         if not s.R_init:
             _init_attitude(s, p, eta)
-        normal_update(s, p, eta, dt_since(s.t, s.t_normal, s.t0, p.max_vision_dt), w, ext[2])
+        normal_update(s, p, eta, dt_since(s.t, s.t_normal, s.t0, p.max_vision_dt), w, ext[X_NORMAL_VAR])
         s.t_normal = s.t
     if has_b:
         if not s.xi_init:
             for i in range(3):
                 s.xi[i] = p.init_range * y[i] - p.p_BC[i]
             s.xi_init = True
-        bearing_update(s, p, y, dt_since(s.t, s.t_bearing, s.t0, p.max_vision_dt), w, ext[3:12].reshape(3, 3))
+        bearing_update(
+            s,
+            p,
+            y,
+            dt_since(s.t, s.t_bearing, s.t0, p.max_vision_dt),
+            w,
+            ext[X_BEARING_COV:X_BEARING_COV_STOP].reshape(3, 3),
+        )
         s.t_bearing = s.t
-    if ext[0] == ext[0] and s.xi_init:  # a measured range
-        range_update(s, p, ext[0], ext[1] if ext[1] == ext[1] else p.range_sigma, w)
+    rs = ext[X_RANGE_SIGMA]
+    if ext[X_RANGE] == ext[X_RANGE] and s.xi_init:  # a measured range
+        range_update(s, p, ext[X_RANGE], rs if rs == rs else p.range_sigma, w)
 
 
-#: length of a frame's extras vector (see :func:`fuse_vision`)
-N_EXT = 12
-
-
-def pack_extras(range_m: float | None = None, range_sigma: float | None = None, normal_cov: Array | None = None,
-                bearing_cov: Array | None = None) -> Array:
+def pack_extras(
+    range_m: float | None = None,
+    range_sigma: float | None = None,
+    normal_cov: Array | None = None,
+    bearing_cov: Array | None = None,
+) -> Array:
     """The extras vector of one frame for :func:`fuse_vision` (NaN where absent)."""
     e = np.full(N_EXT, np.nan)
     if range_m is not None:
-        e[0] = range_m
+        e[X_RANGE] = range_m
         if range_sigma is not None:
-            e[1] = range_sigma
+            e[X_RANGE_SIGMA] = range_sigma
     if normal_cov is not None:
-        e[2] = 0.5 * float(np.trace(normal_cov))
+        e[X_NORMAL_VAR] = 0.5 * float(np.trace(normal_cov))
     if bearing_cov is not None:
-        e[3:12] = np.asarray(bearing_cov, float).reshape(9)
+        e[X_BEARING_COV:X_BEARING_COV_STOP] = np.asarray(bearing_cov, float).reshape(9)
     return e
 
 
 # ------------------------------------------------------------------------------------------ whole runs
 
-#: columns of the per-row health record of :func:`run_timeline`
-H_T_BEARING, H_T_NORMAL, H_NIS_B, H_NIS_N, H_FUSED_B, H_FUSED_N, H_OUT_B, H_OUT_N, H_FLIP_N = range(9)
-N_HEALTH = 9
-
 
 @njit(cache=True, error_model="numpy")
-def _record(s, p, r, b, out_R, out_xi, out_v, out_P, out_bias):  # noqa: ANN001, ANN202
+def _record(s, p, r, b, out_R, out_xi, out_v, out_P, out_bias):
+    """Row ``r`` of member ``b``: the estimate, ``P``'s diagonal and (when recorded) the bias record, in the
+    columns ``layout.BIAS_*``."""
     for i in range(3):
         for j in range(3):
             out_R[r, b, i, j] = s.R[i, j]
@@ -886,25 +1103,28 @@ def _record(s, p, r, b, out_R, out_xi, out_v, out_P, out_bias):  # noqa: ANN001,
     if out_bias.shape[0] > r:  # the 12 bias estimates, their standard deviations (P_bg, P diagonals), w_exc
         ib = p._i_bias
         for i in range(3):
-            out_bias[r, b, i] = s.b_gB[i]
-            out_bias[r, b, 3 + i] = s.b_gT[i]
-            out_bias[r, b, 6 + i] = s.b_aB[i]
-            out_bias[r, b, 9 + i] = s.b_aT[i]
-        for i in range(6):
-            out_bias[r, b, 12 + i] = math.sqrt(max(s.P_bg[i, i], 0.0))
-            out_bias[r, b, 18 + i] = math.sqrt(max(s.P[ib + i, ib + i], 0.0))
-        if p.coupled and p.yaw_rate_bias_state:  # the platform bias as subtracted: b_gT - b_psi e3 (core.target_gyro_bias)
+            out_bias[r, b, BIAS_GB + i] = s.b_gB[i]
+            out_bias[r, b, BIAS_GT + i] = s.b_gT[i]
+            out_bias[r, b, BIAS_AB + i] = s.b_aB[i]
+            out_bias[r, b, BIAS_AT + i] = s.b_aT[i]
+        for i in range(6):  # the gyro biases' (P_bg) then the accelerometer biases' (P)
+            out_bias[r, b, BIAS_SD + BIAS_GB + i] = math.sqrt(max(s.P_bg[i, i], 0.0))
+            out_bias[r, b, BIAS_SD + BIAS_AB + i] = math.sqrt(max(s.P[ib + i, ib + i], 0.0))
+        if (
+            p.coupled and p.yaw_rate_bias_state
+        ):  # the platform bias as subtracted: b_gT - b_psi e3 (core.target_gyro_bias)
             j = p._n - 1
-            out_bias[r, b, 5] = s.b_gT[2] - s.b_psi
-            out_bias[r, b, 17] = math.sqrt(max(s.P_bg[5, 5] + s.P[j, j], 0.0))
-        for i in range(3):  # the low-passed rates of the excitation weights (offline.BIAS_RECORD)
+            out_bias[r, b, BIAS_GT + 2] = s.b_gT[2] - s.b_psi
+            out_bias[r, b, BIAS_SD + BIAS_GT + 2] = math.sqrt(max(s.P_bg[5, 5] + s.P[j, j], 0.0))
+        for i in range(3):  # the low-passed rates of the excitation weights
             for j in range(3):
-                out_bias[r, b, 24 + 3 * i + j] = s.w_exc[i, j]
+                out_bias[r, b, BIAS_W_EXC + 3 * i + j] = s.w_exc[i, j]
 
 
 @njit(cache=True, error_model="numpy")
-def _run_member(S, b, p, t, imu, vis, bear, has_b, nrm, has_n, ext, record, out_R, out_xi, out_v, out_P, out_h,
-                out_bias, w):  # noqa: ANN001, ANN202
+def _run_member(
+    S, b, p, t, imu, vis, bear, has_b, nrm, has_n, ext, record, out_R, out_xi, out_v, out_P, out_h, out_bias, w
+):
     s = S[b]
     jb = b if bear.shape[1] > 1 else 0
     jn = b if nrm.shape[1] > 1 else 0
@@ -917,20 +1137,20 @@ def _run_member(S, b, p, t, imu, vis, bear, has_b, nrm, has_n, ext, record, out_
             propagate(s, p, t[k], imu[k - 1, ji], imu[k, ji], w)
         jv = vis[k]
         je = jv if ext.shape[0] > 1 else 0
-        if jv >= 0 and (has_b[jv] or has_n[jv] or ext[je, 0] == ext[je, 0]):
-            g0, g1, g2 = s.gate[0], s.gate[1], s.gate[2]
+        if jv >= 0 and (has_b[jv] or has_n[jv] or ext[je, X_RANGE] == ext[je, X_RANGE]):
+            g0, g1, g2 = s.gate[G_BEARING_OUTLIER], s.gate[G_NORMAL_OUTLIER], s.gate[G_NORMAL_FLIPPED]
             for i in range(3):
                 w.eta[i] = nrm[jv, jn, i]
             fuse_vision(s, p, has_b[jv], bear[jv, jb], has_n[jv], w.eta, w, ext[je])
             if has_b[jv]:
                 nis_b = s.nis_bearing
-                ob += s.gate[0] - g0
-                fb += 1 - (s.gate[0] - g0)
+                ob += s.gate[G_BEARING_OUTLIER] - g0
+                fb += 1 - (s.gate[G_BEARING_OUTLIER] - g0)
             if has_n[jv]:
                 nis_n = s.nis_normal
-                on += s.gate[1] - g1
-                fl += s.gate[2] - g2
-                fn += 1 - (s.gate[1] - g1) - (s.gate[2] - g2)
+                on += s.gate[G_NORMAL_OUTLIER] - g1
+                fl += s.gate[G_NORMAL_FLIPPED] - g2
+                fn += 1 - (s.gate[G_NORMAL_OUTLIER] - g1) - (s.gate[G_NORMAL_FLIPPED] - g2)
         r = record[k]
         if r >= 0:
             _record(s, p, r, b, out_R, out_xi, out_v, out_P, out_bias)
@@ -949,23 +1169,25 @@ def _run_member(S, b, p, t, imu, vis, bear, has_b, nrm, has_n, ext, record, out_
 
 
 @njit(cache=True, error_model="numpy")
-def run_timeline(S, P, t, imu, vis, bear, has_b, nrm, has_n, ext, record, out_R, out_xi, out_v, out_P, out_h,
-                 out_bias, W):  # noqa: ANN001, ANN201
+def run_timeline(
+    S, P, t, imu, vis, bear, has_b, nrm, has_n, ext, record, out_R, out_xi, out_v, out_P, out_h, out_bias, W
+):
     """Run every member of the state records ``S`` (B,) with the parameter record ``P[0]`` over a merged time line
     (the loop of :func:`.offline.run_offline`); ``imu`` is (K, 1 or B, 4, 3), indexed like ``bear``; ``ext`` (M or
     1, N_EXT) the frames' extras (:func:`pack_extras`).  Propagate to each event, fuse the vision sample there,
     record at the rows ``record[k] >= 0``.  ``out_h``/``out_bias`` with a leading length 0 are not recorded."""
     p, w = P[0], W[0]
     for b in range(S.shape[0]):
-        _run_member(S, b, p, t, imu, vis, bear, has_b, nrm, has_n, ext, record, out_R, out_xi, out_v, out_P, out_h,
-                    out_bias, w)
+        _run_member(
+            S, b, p, t, imu, vis, bear, has_b, nrm, has_n, ext, record, out_R, out_xi, out_v, out_P, out_h, out_bias, w
+        )
 
 
 # ------------------------------------------------------------------------------------------ streaming entry points
 
 
 @njit(cache=True, error_model="numpy")
-def _finite(s, n):  # noqa: ANN001, ANN202
+def _finite(s, n):
     acc = 0.0
     for i in range(3):
         acc += s.xi[i] + s.v[i] + s.R[i, 0] + s.R[i, 1] + s.R[i, 2]
@@ -980,29 +1202,29 @@ def _finite(s, n):  # noqa: ANN001, ANN202
 
 
 @njit(cache=True, error_model="numpy")
-def stream_step(src, pre, post, P, t1, imu0, imu1, has_b, y, has_n, eta, ext, W):  # noqa: ANN001, ANN201
+def stream_step(src, pre, post, P, t1, imu0, imu1, has_b, y, has_n, eta, ext, W):
     """One streaming step: ``pre = propagate(src, t1)``, ``post = fuse_vision(pre)`` (1-element record arrays;
     ``src`` is not modified).  Returns False when the result is not finite (the caller then keeps its state)."""
     pre[0] = src[0]
     p, w = P[0], W[0]
     propagate(pre[0], p, t1, imu0, imu1, w)
     post[0] = pre[0]
-    if has_b or has_n or ext[0] == ext[0]:
+    if has_b or has_n or ext[X_RANGE] == ext[X_RANGE]:
         fuse_vision(post[0], p, has_b, y, has_n, eta, w, ext)
     return _finite(post[0], p._n)
 
 
 @njit(cache=True, error_model="numpy")
-def stream_fuse(pre, post, P, has_b, y, has_n, eta, ext, W):  # noqa: ANN001, ANN201
+def stream_fuse(pre, post, P, has_b, y, has_n, eta, ext, W):
     """``post = fuse_vision(pre)`` (re-fusing the vision at a snapshot's own time); False if not finite."""
     post[0] = pre[0]
-    if has_b or has_n or ext[0] == ext[0]:
+    if has_b or has_n or ext[X_RANGE] == ext[X_RANGE]:
         fuse_vision(post[0], P[0], has_b, y, has_n, eta, W[0], ext)
     return _finite(post[0], P[0]._n)
 
 
 @njit(cache=True, error_model="numpy")
-def predict(src, out, P, t, knots, imu_knots, imu0, W):  # noqa: ANN001, ANN201
+def predict(src, out, P, t, knots, imu_knots, imu0, W):
     """``out = src`` propagated through the IMU samples ``imu_knots`` (K, 4, 3) at ``knots`` (K,) (the last knot is
     the prediction time), starting from the sample ``imu0`` at ``src.t``; used by ``estimate_at``."""
     out[0] = src[0]
@@ -1015,19 +1237,53 @@ def predict(src, out, P, t, knots, imu_knots, imu0, W):  # noqa: ANN001, ANN201
 
 # ------------------------------------------------------------------------------------------ coverage
 
-def _params_read() -> frozenset[str]:
-    """The ObserverParams fields this module's compiled code reads (``p.<field>``), found in its source."""
-    import sys
-
-    src = inspect.getsource(sys.modules[__name__])
-    return frozenset(re.findall(r"\bp\.([A-Za-z]\w*)", src))
-
+#: the ObserverParams fields the compiled code above reads (``p.<field>``), declared: ``tests/test_kernel.py`` checks
+#: that this is exactly the set the source reads, so a field read but not declared (or declared but no longer read)
+#: fails there, and :func:`unsupported_fields` makes any other field an error rather than a silent no-op
+PARAMS_READ = frozenset(
+    {
+        "D",
+        "attitude_noise_tau",
+        "bearing_bias_compensation",
+        "bearing_noise",
+        "bias_excitation_gate",
+        "bias_excitation_tau",
+        "coupled",
+        "estimate_bias",
+        "gamma_floor",
+        "gamma_rule",
+        "gate_bearing_noise",
+        "gate_chi2",
+        "gate_reacquire",
+        "gating",
+        "gyro_noise_density",
+        "init_range",
+        "k_R",
+        "kalman_attitude",
+        "max_vision_dt",
+        "nis_tau",
+        "normal_noise",
+        "p0_ba",
+        "p0_bg",
+        "p_BC",
+        "range_gate_chi2",
+        "range_sigma",
+        "s_ba",
+        "s_bg",
+        "s_theta",
+        "s_theta_adapt",
+        "s_v",
+        "s_xi",
+        "ups_leak",
+        "ups_transport_shrink",
+        "yaw_rate_bias_state",
+    }
+)
 
 #: ObserverParams fields used outside the step maths: checked by the input validation of run_offline and of the
 #: streaming classes (the same code for both paths), or read through the derived constants of the parameter
 #: record (``_P0`` and the initial ``P`` from the ``p0_*``, ``_cos_lin`` from ``linearize_deg``)
 VALIDATION_FIELDS = frozenset({"max_imu_gap", "p0_xi", "p0_v", "p0_theta", "p0_ba", "linearize_deg"})
-PARAMS_READ = _params_read()
 
 
 def unsupported_fields(params_fields: frozenset[str] | set[str]) -> list[str]:
@@ -1035,5 +1291,19 @@ def unsupported_fields(params_fields: frozenset[str] | set[str]) -> list[str]:
     return sorted(set(params_fields) - PARAMS_READ - VALIDATION_FIELDS)
 
 
-__all__ = ["N_HEALTH", "PARAMS_READ", "WORK_DTYPE", "bearing_update", "fuse_vision", "new_work", "normal_update",
-           "predict", "propagate", "run_timeline", "stream_fuse", "stream_step", "unsupported_fields"]
+__all__ = [
+    "N_EXT",
+    "N_HEALTH",
+    "PARAMS_READ",
+    "WORK_DTYPE",
+    "bearing_update",
+    "fuse_vision",
+    "new_work",
+    "normal_update",
+    "predict",
+    "propagate",
+    "run_timeline",
+    "stream_fuse",
+    "stream_step",
+    "unsupported_fields",
+]

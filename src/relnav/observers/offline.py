@@ -13,10 +13,29 @@ from typing import Callable
 import numpy as np
 
 from ..errors import InputError
-from .core import (ImuSample, ObserverState, bias_excitation, fuse_vision, initial_state, propagate,
-                   target_gyro_bias)
+from .core import ImuSample, ObserverState, bias_excitation, fuse_vision, initial_state, propagate, target_gyro_bias
+from .layout import (
+    BIAS_RECORD,
+    BIAS_SD,
+    BIAS_W_EXC,
+    BIAS_W_EXC_STOP,
+    G_BEARING_OUTLIER,
+    G_NORMAL_FLIPPED,
+    G_NORMAL_OUTLIER,
+    H_FLIP_N,
+    H_FUSED_B,
+    H_FUSED_N,
+    H_NIS_B,
+    H_NIS_N,
+    H_OUT_B,
+    H_OUT_N,
+    H_T_BEARING,
+    H_T_NORMAL,
+    N_EXT,
+    N_HEALTH,
+)
 from .params import ObserverParams
-from .validation import MAX_RATE, MAX_SPECIFIC_FORCE, real_array, unit_rows
+from .validation import MAX_POSITION, MAX_RATE, MAX_SPECIFIC_FORCE, MAX_SPEED, real_array, unit_rows
 
 Array = np.ndarray
 
@@ -43,9 +62,15 @@ def _check_directions(x: Array | None, name: str, n: int) -> Array | None:
     return unit_rows(x, name)[0]
 
 
-def validate_streams(params: ObserverParams, t_imu: Array, imu: tuple[Array, ...], t_vis: Array | None,
-                     bearing: Array | None, normal: Array | None, batch_shape: tuple[int, ...] = ()
-                     ) -> tuple[Array, tuple[Array, ...], Array | None, Array | None, Array | None]:
+def validate_streams(
+    params: ObserverParams,
+    t_imu: Array,
+    imu: tuple[Array, ...],
+    t_vis: Array | None,
+    bearing: Array | None,
+    normal: Array | None,
+    batch_shape: tuple[int, ...] = (),
+) -> tuple[Array, tuple[Array, ...], Array | None, Array | None, Array | None]:
     """The checks of the streaming classes, on whole arrays: shapes, finite IMU values, strictly increasing
     times, IMU gaps at most ``max_imu_gap``, vision times inside the IMU span, directions near unit length.
     The IMU arrays are (N, 3) or, per batch member, (N, *batch_shape, 3)."""
@@ -72,8 +97,9 @@ def validate_streams(params: ObserverParams, t_imu: Array, imu: tuple[Array, ...
         bound = MAX_RATE if name.startswith("omega") else MAX_SPECIFIC_FORCE
         if np.abs(a).max() > bound:
             bad = np.abs(a).reshape(len(t), -1).max(axis=1) > bound
-            raise InputError(f"value beyond the plausible +-{bound:g} at sample {int(np.nonzero(bad)[0][0])}",
-                             where=name)
+            raise InputError(
+                f"value beyond the plausible +-{bound:g} at sample {int(np.nonzero(bad)[0][0])}", where=name
+            )
         out.append(a)
     if t_vis is not None and np.size(t_vis) == 0:  # an IMU-only log
         t_vis, bearing, normal = None, None, None
@@ -90,8 +116,9 @@ def validate_streams(params: ObserverParams, t_imu: Array, imu: tuple[Array, ...
     return t, tuple(out), t_vis, bearing, normal
 
 
-def merge_streams(t_uav: Array, omega_B: Array, a_B: Array, t_tgt: Array, omega_T: Array,
-                  a_T: Array) -> tuple[Array, Array, Array, Array, Array, Array]:
+def merge_streams(
+    t_uav: Array, omega_B: Array, a_B: Array, t_tgt: Array, omega_T: Array, a_T: Array
+) -> tuple[Array, Array, Array, Array, Array, Array]:
     """Two IMU streams on their own clocks -> one synchronous stream on the union of their times, each stream
     a first-order hold between its own samples (what the streaming observers do), over the span where both are
     known.  Returns ``(t, omega_B, a_B, omega_T, a_T, is_uav)``; ``is_uav`` marks the UAV's own sample times."""
@@ -103,8 +130,14 @@ def merge_streams(t_uav: Array, omega_B: Array, a_B: Array, t_tgt: Array, omega_
     t = t[(t >= lo) & (t <= hi)]
 
     is_uav = np.isin(t, t_uav)
-    return (t, first_order_hold(t_uav, omega_B, t), first_order_hold(t_uav, a_B, t),
-            first_order_hold(t_tgt, omega_T, t), first_order_hold(t_tgt, a_T, t), is_uav)
+    return (
+        t,
+        first_order_hold(t_uav, omega_B, t),
+        first_order_hold(t_uav, a_B, t),
+        first_order_hold(t_tgt, omega_T, t),
+        first_order_hold(t_tgt, a_T, t),
+        is_uav,
+    )
 
 
 def first_order_hold(ts: Array, x: Array, t: Array) -> Array:
@@ -130,8 +163,9 @@ def present_rows(x: Array | None) -> tuple[Array | None, Array | None]:
     return x, np.all(np.isfinite(x.reshape(len(x), -1)), axis=1)
 
 
-def build_timeline(t_imu: Array, omega_B: Array, a_B: Array, omega_T: Array, a_T: Array,
-                   t_vis: Array | None) -> Timeline:
+def build_timeline(
+    t_imu: Array, omega_B: Array, a_B: Array, omega_T: Array, a_T: Array, t_vis: Array | None
+) -> Timeline:
     """The merged time line; the IMU arrays are (N, 3) or (N, *batch, 3) (then broadcast against each other) and
     ``Timeline.imu`` is (K, 4, 3) or (K, 4, *batch, 3)."""
     t_imu = np.asarray(t_imu, dtype=float)
@@ -174,8 +208,6 @@ class History:
     rest: object | None = None  # the rest.RestStart used to initialise the biases (run_offline(rest_start=True))
 
 
-#: columns of the per-row bias record: the 12 estimates, their 12 standard deviations, ``w_exc`` (9, row-major)
-BIAS_RECORD = 33
 #: names of core.bias_excitation's weights in History.health (``b_excitation_<name>``)
 EXCITATION_NAMES = ("yaw", "tilt_null", "yaw_null")
 
@@ -188,19 +220,17 @@ def _imu_at(tl: Timeline, k: int) -> ImuSample:
     return ImuSample(x[0], x[1], x[2], x[3])
 
 
-def _check_initial(R0: Array | None, xi0: Array | None, v0: Array | None,
-                   batch_shape: tuple[int, ...]) -> tuple[Array | None, Array | None, Array | None]:
+def _check_initial(
+    R0: Array | None, xi0: Array | None, v0: Array | None, batch_shape: tuple[int, ...]
+) -> tuple[Array | None, Array | None, Array | None]:
     """Initial values: finite, broadcastable to the batch, ``R0`` orthonormal with det +1 (else InputError)."""
     out = []
     for name, x, tail in (("R0", R0, (3, 3)), ("xi0", xi0, (3,)), ("v0", v0, (3,))):
         if x is None:
             out.append(None)
             continue
-        try:
-            a = np.array(x, dtype=float)
-        except (TypeError, ValueError, OverflowError):
-            raise InputError(f"expected an array of numbers, got {x!r}", where=name) from None
-        if a.shape[-len(tail):] != tail:
+        a = real_array(x, name)  # complex, strings, masked values: InputError (never truncated with a warning)
+        if a.shape[-len(tail) :] != tail:
             raise InputError(f"expected shape (..., {', '.join(map(str, tail))}), got {a.shape}", where=name)
         try:
             a = np.broadcast_to(a, batch_shape + tail)
@@ -208,6 +238,9 @@ def _check_initial(R0: Array | None, xi0: Array | None, v0: Array | None,
             raise InputError(f"shape {a.shape} does not fit the batch shape {batch_shape}", where=name) from None
         if not np.all(np.isfinite(a)):
             raise InputError("non-finite value", where=name)
+        bound = {"xi0": MAX_POSITION, "v0": MAX_SPEED}.get(name)
+        if bound is not None and np.abs(a).max(initial=0.0) > bound:
+            raise InputError(f"must be within +-{bound:g} per axis (the step maths overflow far beyond)", where=name)
         if name == "R0":
             err = np.abs(np.swapaxes(a, -1, -2) @ a - np.eye(3)).max()
             if err > 1e-6 or np.any(np.linalg.det(a) <= 0):
@@ -216,14 +249,73 @@ def _check_initial(R0: Array | None, xi0: Array | None, v0: Array | None,
     return out[0], out[1], out[2]
 
 
-def run_offline(params: ObserverParams, t_imu: Array, omega_B: Array, a_B: Array, omega_T: Array, a_T: Array,
-                t_vis: Array | None = None, bearing: Array | None = None, normal: Array | None = None, *,
-                R0: Array | None = None, xi0: Array | None = None, v0: Array | None = None,
-                batch_shape: tuple[int, ...] = (), record_every: int = 1,
-                callback: Callable[[int, ObserverState], None] | None = None, backend: str = "auto",
-                record_health: bool = False, rest_start: bool = True, bearing_cov: Array | None = None,
-                normal_cov: Array | None = None, range: Array | None = None,
-                range_sigma: Array | None = None) -> History:
+#: largest number of batch members of one run_offline call (each holds ~5 kB of state and its own recorded rows):
+#: a Monte Carlo batch of 100,000 runs is far beyond what a sweep sends to one worker
+MAX_BATCH = 10**5
+#: largest size of the recorded output of one run_offline call [bytes] (checked before anything is allocated:
+#: ``record_every`` or smaller batches record less)
+MAX_OUTPUT_BYTES = 8 * 2**30
+
+
+def _check_batch_shape(batch_shape: object) -> tuple[int, ...]:
+    """A tuple of positive integers with at most :data:`MAX_BATCH` members in all (else InputError)."""
+    if not isinstance(batch_shape, (tuple, list)) or len(batch_shape) > 8:
+        raise InputError(
+            f"batch_shape must be a tuple of positive integers, got {batch_shape!r}"[:120], where="batch_shape"
+        )
+    out = []
+    for d in batch_shape:
+        if isinstance(d, (bool, np.bool_)) or not isinstance(d, (int, np.integer)) or d < 1:
+            raise InputError(
+                f"batch_shape must be a tuple of positive integers, got {batch_shape!r}"[:120], where="batch_shape"
+            )
+        out.append(int(d))
+    if int(np.prod(out, dtype=object)) > MAX_BATCH:
+        raise InputError(f"batch_shape {tuple(out)} has more than {MAX_BATCH:g} members", where="batch_shape")
+    return tuple(out)
+
+
+def _check_finite_output(t: Array, *outs: Array) -> None:
+    """InputError at the first recorded time where a run went non-finite (the gains and inputs were accepted,
+    so a step overflowed: e.g. extreme gains with extreme states), instead of returning NaN rows."""
+    bad = np.zeros(len(t), dtype=bool)
+    for a in outs:
+        if a.size:
+            bad |= ~np.all(np.isfinite(a.reshape(len(a), -1)), axis=1)
+    if np.any(bad):
+        k = int(np.argmax(bad))
+        raise InputError(
+            f"the estimate became non-finite at t={t[k]!r} (recorded row {k}); the gains or initial "
+            "values are too extreme for these data",
+            where="t",
+        )
+
+
+def run_offline(
+    params: ObserverParams,
+    t_imu: Array,
+    omega_B: Array,
+    a_B: Array,
+    omega_T: Array,
+    a_T: Array,
+    t_vis: Array | None = None,
+    bearing: Array | None = None,
+    normal: Array | None = None,
+    *,
+    R0: Array | None = None,
+    xi0: Array | None = None,
+    v0: Array | None = None,
+    batch_shape: tuple[int, ...] = (),
+    record_every: int = 1,
+    callback: Callable[[int, ObserverState], None] | None = None,
+    backend: str = "auto",
+    record_health: bool = False,
+    rest_start: bool = True,
+    bearing_cov: Array | None = None,
+    normal_cov: Array | None = None,
+    range: Array | None = None,
+    range_sigma: Array | None = None,
+) -> History:
     """Run the observer of ``params`` over the streams; record the estimate at every ``record_every``-th IMU time.
 
     Per vision row (M rows, NaN where absent): ``bearing_cov``/``normal_cov`` (M, 3, 3) the frames' covariances
@@ -246,6 +338,12 @@ def run_offline(params: ObserverParams, t_imu: Array, omega_B: Array, a_B: Array
     log without normals before its end also the tilt (:func:`.rest.apply_rest_start`).  The rest interval found
     is ``History.rest`` (None otherwise).
     """
+    if not isinstance(params, ObserverParams):
+        raise InputError(
+            f"params must be an ObserverParams (e.g. ObserverParams.cascade()), got {type(params).__name__}",
+            where="params",
+        )
+    batch_shape = _check_batch_shape(batch_shape)
     if backend not in ("auto", "numpy", "numba"):
         raise InputError(f"backend must be 'auto', 'numpy' or 'numba', got {backend!r}", where="backend")
     if callback is not None and backend == "numba":
@@ -253,12 +351,29 @@ def run_offline(params: ObserverParams, t_imu: Array, omega_B: Array, a_B: Array
     use_kernel = backend == "numba" or (backend == "auto" and callback is None)
     if use_kernel:
         check_compiled(params)
-    if not isinstance(record_every, (int, np.integer)) or record_every < 1:
+    if isinstance(record_every, bool) or not isinstance(record_every, (int, np.integer)) or record_every < 1:
         raise InputError(f"must be an integer >= 1, got {record_every!r}", where="record_every")
-    t_imu, imu, t_vis, bearing, normal = validate_streams(params, t_imu, (omega_B, a_B, omega_T, a_T), t_vis,
-                                                          bearing, normal, tuple(batch_shape))
+    t_imu, imu, t_vis, bearing, normal = validate_streams(
+        params, t_imu, (omega_B, a_B, omega_T, a_T), t_vis, bearing, normal, tuple(batch_shape)
+    )
     R0, xi0, v0 = _check_initial(R0, xi0, v0, batch_shape)
     tl = build_timeline(t_imu, *imu, t_vis)
+    rec_idx = np.nonzero(tl.is_imu)[0][::record_every]
+    members = int(np.prod(batch_shape)) if batch_shape else 1
+    row = 8 * (
+        9
+        + 3
+        + 3
+        + params.n
+        + (N_HEALTH if record_health else 0)
+        + (BIAS_RECORD if record_health and params.estimate_bias else 0)
+    )
+    if len(rec_idx) * members * row > MAX_OUTPUT_BYTES:  # before anything per member is allocated
+        raise InputError(
+            f"the recorded output would take {len(rec_idx) * members * row / 2**30:.3g} GiB (more "
+            f"than {MAX_OUTPUT_BYTES / 2**30:g}): raise record_every or run fewer members",
+            where="batch_shape",
+        )
     state = initial_state(params, tl.t[0], R0, xi0, v0, batch_shape)
     rest = None
     if rest_start and params.estimate_bias and all(np.ndim(x) == 2 for x in imu):
@@ -266,25 +381,39 @@ def run_offline(params: ObserverParams, t_imu: Array, omega_B: Array, a_B: Array
 
         rest = detect_rest(t_imu, *imu)
         if rest is not None:
-            no_normal = normal is None or t_vis is None or not np.any(
-                (t_vis <= rest.t_end) & np.all(np.isfinite(np.asarray(normal).reshape(len(t_vis), -1)), axis=1))
+            no_normal = (
+                normal is None
+                or t_vis is None
+                or not np.any(
+                    (t_vis <= rest.t_end) & np.all(np.isfinite(np.asarray(normal).reshape(len(t_vis), -1)), axis=1)
+                )
+            )
             state = apply_rest_start(state, params, rest, set_tilt=no_normal)
     extras = _check_extras(t_vis, bearing, normal, bearing_cov, normal_cov, range, range_sigma)
     bearing, ok_b = present_rows(bearing)
     normal, ok_n = present_rows(normal)
-    rec_idx = np.nonzero(tl.is_imu)[0][::record_every]
     record = np.zeros(len(tl.t), dtype=np.int64) - 1
     record[rec_idx] = np.arange(len(rec_idx))
     run = _run_kernel if use_kernel else _run_numpy
-    out_R, out_xi, out_v, out_P, out_h, out_bias, state = run(params, tl, state, bearing, ok_b, normal, ok_n, record,
-                                                              len(rec_idx), record_health, callback, extras)
+    out_R, out_xi, out_v, out_P, out_h, out_bias, state = run(
+        params, tl, state, bearing, ok_b, normal, ok_n, record, len(rec_idx), record_health, callback, extras
+    )
     t_rec = tl.t[rec_idx]
+    if not batch_shape:  # a batch member that diverges stays NaN (the Monte Carlo counts it as not converged)
+        _check_finite_output(t_rec, out_R, out_xi, out_v, out_P)
     health = _health(params, t_rec, out_h, out_bias, batch_shape) if record_health else None
     return History(t=t_rec, R=out_R, xi=out_xi, v=out_v, P_diag=out_P, final=state, health=health, rest=rest)
 
 
-def _check_extras(t_vis: Array | None, bearing: Array | None, normal: Array | None, bearing_cov: Array | None,
-                  normal_cov: Array | None, range_m: Array | None, range_sigma: Array | None) -> dict[str, Array] | None:
+def _check_extras(
+    t_vis: Array | None,
+    bearing: Array | None,
+    normal: Array | None,
+    bearing_cov: Array | None,
+    normal_cov: Array | None,
+    range_m: Array | None,
+    range_sigma: Array | None,
+) -> dict[str, Array] | None:
     """Validated per-row extras (None: none given); NaN rows are 'not given'."""
     if all(x is None for x in (bearing_cov, normal_cov, range_m, range_sigma)):
         return None
@@ -292,8 +421,12 @@ def _check_extras(t_vis: Array | None, bearing: Array | None, normal: Array | No
         raise InputError("per-frame covariances or ranges need vision times", where="t_vis")
     M = len(t_vis)
     out: dict[str, Array] = {}
-    for name, x, tail in (("bearing_cov", bearing_cov, (3, 3)), ("normal_cov", normal_cov, (3, 3)),
-                          ("range", range_m, ()), ("range_sigma", range_sigma, ())):
+    for name, x, tail in (
+        ("bearing_cov", bearing_cov, (3, 3)),
+        ("normal_cov", normal_cov, (3, 3)),
+        ("range", range_m, ()),
+        ("range_sigma", range_sigma, ()),
+    ):
         if x is None:
             continue
         a = real_array(x, name)
@@ -318,8 +451,13 @@ def _check_extras(t_vis: Array | None, bearing: Array | None, normal: Array | No
 
 
 #: bounds of a frame covariance's two tangent variances [rad^2]: a zero one is a perfect measurement (a singular
-#: update), and beyond a 90 deg standard deviation a direction carries no information the linearisation can use
-TANGENT_VAR_RANGE = (1e-18, (0.5 * np.pi) ** 2)
+#: update), and beyond a 90 deg standard deviation a direction carries no information the linearisation can use.
+#: The lower bound is a standard deviation of 0.1 microradian (a thousandth of a pixel of a 4000-pixel camera):
+#: below it the position-equivalent covariance ``|xi|^2 C`` is under the roundoff of ``P``'s update
+TANGENT_VAR_RANGE = (1e-14, (0.5 * np.pi) ** 2)
+#: largest ratio of the two tangent variances (a frame 10^4 times more precise in one direction than in the other
+#: is no camera's; beyond, the update's innovation covariance loses the digits of its small direction)
+TANGENT_COND_MAX = 1e8
 #: largest range or range standard deviation accepted [m] (100 km: far beyond any landing camera)
 MAX_RANGE = 1e5
 
@@ -343,8 +481,17 @@ def check_tangent_cov(C: Array, direction: Array | None, name: str) -> None:
         raise InputError("covariance not positive semi-definite", where=name)
     lo, hi = TANGENT_VAR_RANGE
     if ev[1] < lo or ev[2] > hi:  # the two largest are the tangent ones (the third is ~0 along the direction)
-        raise InputError(f"the covariance's two tangent variances must be in [{lo:g}, {hi:.3g}] rad^2, got "
-                         f"{ev[1]:.3g} and {ev[2]:.3g}", where=name)
+        raise InputError(
+            f"the covariance's two tangent variances must be in [{lo:g}, {hi:.3g}] rad^2, got "
+            f"{ev[1]:.3g} and {ev[2]:.3g}",
+            where=name,
+        )
+    if ev[2] > TANGENT_COND_MAX * ev[1]:
+        raise InputError(
+            f"the covariance is too ill-conditioned: its tangent variances {ev[1]:.3g} and {ev[2]:.3g} "
+            f"differ by more than a factor {TANGENT_COND_MAX:g}",
+            where=name,
+        )
     if direction is not None and np.all(np.isfinite(direction)):
         u = direction / np.linalg.norm(direction)
         if float(u @ C @ u) > 1e-6 * scale:
@@ -368,7 +515,7 @@ def _extras_row(extras: dict[str, Array] | None, j: int) -> dict[str, object]:
 
 def _extras_array(extras: dict[str, Array] | None, M: int) -> Array:
     """The kernel's (M or 1, N_EXT) extras array (kernel.pack_extras per row)."""
-    from .kernel import N_EXT, pack_extras
+    from .kernel import pack_extras
 
     if extras is None:
         return np.full((1, N_EXT), np.nan)
@@ -387,8 +534,10 @@ def check_compiled(params: ObserverParams) -> None:
 
     missing = unsupported_fields({f.name for f in dataclasses.fields(params)})
     if missing:
-        raise InputError(f"the compiled observer does not implement the option(s) {', '.join(missing)}; "
-                         "use backend='numpy'", where=missing[0])
+        raise InputError(
+            f"the compiled observer does not implement the option(s) {', '.join(missing)}; use backend='numpy'",
+            where=missing[0],
+        )
 
 
 def _directions(x: Array | None, ok: Array | None, M: int, batch_shape: tuple[int, ...]) -> tuple[Array, Array]:
@@ -400,9 +549,20 @@ def _directions(x: Array | None, ok: Array | None, M: int, batch_shape: tuple[in
     return np.ascontiguousarray(d, dtype=np.float64), np.ascontiguousarray(ok, dtype=np.bool_)
 
 
-def _run_kernel(params: ObserverParams, tl: Timeline, state: ObserverState, bearing: Array | None,
-                ok_b: Array | None, normal: Array | None, ok_n: Array | None, record: Array, K: int,
-                record_health: bool, callback: object, extras: dict[str, Array] | None = None) -> tuple[Array, ...]:
+def _run_kernel(
+    params: ObserverParams,
+    tl: Timeline,
+    state: ObserverState,
+    bearing: Array | None,
+    ok_b: Array | None,
+    normal: Array | None,
+    ok_n: Array | None,
+    record: Array,
+    K: int,
+    record_health: bool,
+    callback: object,
+    extras: dict[str, Array] | None = None,
+) -> tuple[Array, ...]:
     from . import kernel
     from .layout import pack_params, pack_states, unpack_states
 
@@ -415,12 +575,30 @@ def _run_kernel(params: ObserverParams, tl: Timeline, state: ObserverState, bear
     nrm, hn = _directions(normal, ok_n, M, batch_shape)
     out_R, out_xi, out_v = np.empty((K, B, 3, 3)), np.empty((K, B, 3)), np.empty((K, B, 3))
     out_P = np.empty((K, B, n))
-    out_h = np.empty((K if record_health else 0, B, kernel.N_HEALTH))
+    out_h = np.empty((K if record_health else 0, B, N_HEALTH))
     out_bias = np.empty((K if record_health and params.estimate_bias else 0, B, BIAS_RECORD))
     imu = tl.imu if tl.imu.ndim == 3 else np.moveaxis(tl.imu.reshape(tl.imu.shape[:2] + (B, 3)), 1, 2)
     imu = np.ascontiguousarray(imu.reshape(len(tl.t), -1, 4, 3), np.float64)  # (K, 1 or B, 4, 3)
-    kernel.run_timeline(S, pack_params(params), np.ascontiguousarray(tl.t, np.float64), imu, np.ascontiguousarray(tl.vis, np.int64), bear, hb,
-                        nrm, hn, _extras_array(extras, M), record, out_R, out_xi, out_v, out_P, out_h, out_bias, kernel.new_work())
+    kernel.run_timeline(
+        S,
+        pack_params(params),
+        np.ascontiguousarray(tl.t, np.float64),
+        imu,
+        np.ascontiguousarray(tl.vis, np.int64),
+        bear,
+        hb,
+        nrm,
+        hn,
+        _extras_array(extras, M),
+        record,
+        out_R,
+        out_xi,
+        out_v,
+        out_P,
+        out_h,
+        out_bias,
+        kernel.new_work(),
+    )
     final = unpack_states(S, n, batch_shape)
 
     def shaped(a: Array) -> Array:
@@ -429,13 +607,21 @@ def _run_kernel(params: ObserverParams, tl: Timeline, state: ObserverState, bear
     return (shaped(out_R), shaped(out_xi), shaped(out_v), shaped(out_P), shaped(out_h), shaped(out_bias), final)
 
 
-def _run_numpy(params: ObserverParams, tl: Timeline, state: ObserverState, bearing: Array | None,
-               ok_b: Array | None, normal: Array | None, ok_n: Array | None, record: Array, K: int,
-               record_health: bool, callback: Callable[[int, ObserverState], None] | None,
-               extras: dict[str, Array] | None = None) -> tuple[Array, ...]:
+def _run_numpy(
+    params: ObserverParams,
+    tl: Timeline,
+    state: ObserverState,
+    bearing: Array | None,
+    ok_b: Array | None,
+    normal: Array | None,
+    ok_n: Array | None,
+    record: Array,
+    K: int,
+    record_health: bool,
+    callback: Callable[[int, ObserverState], None] | None,
+    extras: dict[str, Array] | None = None,
+) -> tuple[Array, ...]:
     """The reference loop over :mod:`.core`'s step functions (records what :func:`.kernel.run_timeline` does)."""
-    from .kernel import N_HEALTH
-
     batch_shape = state.batch_shape
     out_R = np.empty((K,) + batch_shape + (3, 3))
     out_xi = np.empty((K,) + batch_shape + (3,))
@@ -444,7 +630,11 @@ def _run_numpy(params: ObserverParams, tl: Timeline, state: ObserverState, beari
     out_h = np.empty(((K if record_health else 0),) + batch_shape + (N_HEALTH,))
     out_bias = np.empty(((K if record_health and params.estimate_bias else 0),) + batch_shape + (BIAS_RECORD,))
     nan = np.full(batch_shape, np.nan)
-    acc = [nan, nan, 0, 0, 0, 0, 0]  # nis_b, nis_n, fused_b, fused_n, outlier_b, outlier_n, flipped_n
+
+    def since_row() -> dict[int, object]:  # the health columns accumulated since the previous recorded row
+        return {H_NIS_B: nan, H_NIS_N: nan, H_FUSED_B: 0, H_FUSED_N: 0, H_OUT_B: 0, H_OUT_N: 0, H_FLIP_N: 0}
+
+    acc = since_row()
     imu_prev = _imu_at(tl, 0)
     for k in range(len(tl.t)):
         imu_k = _imu_at(tl, k)
@@ -459,45 +649,52 @@ def _run_numpy(params: ObserverParams, tl: Timeline, state: ObserverState, beari
                 g = state.gate
                 state = fuse_vision(state, params, b, n, **kw)
                 dg = state.gate - g
+                out_b, out_n, flip_n = dg[..., G_BEARING_OUTLIER], dg[..., G_NORMAL_OUTLIER], dg[..., G_NORMAL_FLIPPED]
                 if b is not None:
-                    acc[0] = state.nis_bearing
-                    acc[2] = acc[2] + 1 - dg[..., 0]
-                    acc[4] = acc[4] + dg[..., 0]
+                    acc[H_NIS_B] = state.nis_bearing
+                    acc[H_FUSED_B] = acc[H_FUSED_B] + 1 - out_b
+                    acc[H_OUT_B] = acc[H_OUT_B] + out_b
                 if n is not None:
-                    acc[1] = state.nis_normal
-                    acc[3] = acc[3] + 1 - dg[..., 1] - dg[..., 2]
-                    acc[5] = acc[5] + dg[..., 1]
-                    acc[6] = acc[6] + dg[..., 2]
+                    acc[H_NIS_N] = state.nis_normal
+                    acc[H_FUSED_N] = acc[H_FUSED_N] + 1 - out_n - flip_n
+                    acc[H_OUT_N] = acc[H_OUT_N] + out_n
+                    acc[H_FLIP_N] = acc[H_FLIP_N] + flip_n
         imu_prev = imu_k
         r = record[k]
         if r >= 0:
             out_R[r], out_xi[r], out_v[r] = state.R, state.xi, state.v
             out_P[r] = np.diagonal(state.P, axis1=-2, axis2=-1)
             if record_health:
-                cols = [np.full(batch_shape, state.t_bearing), np.full(batch_shape, state.t_normal)] + acc
-                out_h[r] = np.stack([np.broadcast_to(np.asarray(c, float), batch_shape) for c in cols], axis=-1)
+                out_h[r][..., H_T_BEARING] = state.t_bearing
+                out_h[r][..., H_T_NORMAL] = state.t_normal
+                for col, val in acc.items():
+                    out_h[r][..., col] = val
                 if params.estimate_bias:
                     i = params.i_bias
-                    sd_a = np.sqrt(np.maximum(np.diagonal(state.P, axis1=-2, axis2=-1)[..., i:i + 6], 0.0))
+                    sd_a = np.sqrt(np.maximum(np.diagonal(state.P, axis1=-2, axis2=-1)[..., i : i + 6], 0.0))
                     b_gT, var_gT = target_gyro_bias(state.b_gT, state.b_psi, state.P_bg, state.P, params)
-                    sd_g = np.sqrt(np.maximum(np.concatenate(
-                        [np.diagonal(state.P_bg, axis1=-2, axis2=-1)[..., 0:3], var_gT], axis=-1), 0.0))
-                    out_bias[r] = np.concatenate([state.b_gB, b_gT, state.b_aB, state.b_aT, sd_g, sd_a,
-                                                  state.w_exc.reshape(batch_shape + (9,))], axis=-1)
-            acc = [nan, nan, 0, 0, 0, 0, 0]
+                    sd_g = np.sqrt(
+                        np.maximum(
+                            np.concatenate([np.diagonal(state.P_bg, axis1=-2, axis2=-1)[..., 0:3], var_gT], axis=-1),
+                            0.0,
+                        )
+                    )
+                    # in the column order of layout.BIAS_*: estimates, standard deviations, w_exc
+                    out_bias[r] = np.concatenate(
+                        [state.b_gB, b_gT, state.b_aB, state.b_aT, sd_g, sd_a, state.w_exc.reshape(batch_shape + (9,))],
+                        axis=-1,
+                    )
+            acc = since_row()
         if callback is not None:
             callback(k, state)
     return out_R, out_xi, out_v, out_P, out_h, out_bias, state
 
 
 def _health(params: ObserverParams, t: Array, h: Array, bias: Array, batch_shape: tuple[int, ...]) -> dict[str, Array]:
-    """History.health from the per-row record of the kernel (columns kernel.H_*)."""
-    from . import kernel as k
-
+    """History.health from the per-row health record (columns ``layout.H_*``) and bias record (``layout.BIAS_*``)."""
     tt = t.reshape((-1,) + (1,) * len(batch_shape))
-    fused_b, fused_n = h[..., k.H_FUSED_B], h[..., k.H_FUSED_N]
-    rejected = np.where(h[..., k.H_OUT_B] > 0, 1, np.where(h[..., k.H_OUT_N] > 0, 2,
-                                                            np.where(h[..., k.H_FLIP_N] > 0, 3, 0)))
+    fused_b, fused_n = h[..., H_FUSED_B], h[..., H_FUSED_N]
+    rejected = np.where(h[..., H_OUT_B] > 0, 1, np.where(h[..., H_OUT_N] > 0, 2, np.where(h[..., H_FLIP_N] > 0, 3, 0)))
 
     def since_fused(t_last: Array, fused: Array) -> Array:
         # time of the last *fused* sample: the processed time on rows that fused one, carried forward otherwise
@@ -507,15 +704,19 @@ def _health(params: ObserverParams, t: Array, h: Array, bias: Array, batch_shape
         carried = np.take_along_axis(tf, idx, axis=0)
         return tt - carried
 
-    out = {"dt_bearing": since_fused(h[..., k.H_T_BEARING], fused_b),
-           "dt_normal": since_fused(h[..., k.H_T_NORMAL], fused_n),
-           "nis_bearing": h[..., k.H_NIS_B], "nis_normal": h[..., k.H_NIS_N],
-           "fused_bearing": fused_b.astype(np.int64), "fused_normal": fused_n.astype(np.int64),
-           "rejected": rejected.astype(np.int64)}
+    out = {
+        "dt_bearing": since_fused(h[..., H_T_BEARING], fused_b),
+        "dt_normal": since_fused(h[..., H_T_NORMAL], fused_n),
+        "nis_bearing": h[..., H_NIS_B],
+        "nis_normal": h[..., H_NIS_N],
+        "fused_bearing": fused_b.astype(np.int64),
+        "fused_normal": fused_n.astype(np.int64),
+        "rejected": rejected.astype(np.int64),
+    }
     if params.estimate_bias:
-        names = [f"b_{g}_{a}" for g in ("gB", "gT", "aB", "aT") for a in "xyz"]
-        names += [f"sd_{nm}" for nm in names]
+        names = [f"b_{g}_{a}" for g in ("gB", "gT", "aB", "aT") for a in "xyz"]  # BIAS_GB ... BIAS_AT
         out.update({nm: bias[..., i] for i, nm in enumerate(names)})
-        c = bias_excitation(bias[..., 24:33].reshape(bias.shape[:-1] + (3, 3)), params)
+        out.update({f"sd_{nm}": bias[..., BIAS_SD + i] for i, nm in enumerate(names)})
+        c = bias_excitation(bias[..., BIAS_W_EXC:BIAS_W_EXC_STOP].reshape(bias.shape[:-1] + (3, 3)), params)
         out.update({f"b_excitation_{nm}": c[..., j] for j, nm in enumerate(EXCITATION_NAMES)})
     return out

@@ -11,6 +11,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import InputError
+from .validation import MAX_POSITION
 
 
 def _vec3(x: Any, name: str) -> np.ndarray:
@@ -24,19 +25,71 @@ MAX_IMU_GAP = 10.0
 
 
 #: upper limit of the prior variances ``p0_*``: P's Joseph update in double precision loses its positive
-#: definiteness with priors some 1e30 times the measurement noise (measured: a negative diagonal at p0_v = 1e40)
+#: definiteness with priors some 1e30 times the measurement noise (a diagonal entry can turn negative)
 MAX_P0 = 1e8
 
 #: upper limits of the noise figures, far beyond any sensor (a density of 1e300 made every step non-finite, so the
 #: observer refused every sample): angular sigmas [rad], densities as MAX_P0, the gyro density [rad/s/sqrt(Hz)]
-_UPPER = {"normal_noise": 10.0, "bearing_noise": 10.0, "gate_bearing_noise": 10.0, "gyro_noise_density": 10.0,
-          "s_xi": MAX_P0, "s_v": MAX_P0, "s_theta": MAX_P0, "s_theta_adapt": MAX_P0, "s_bg": MAX_P0,
-          "s_ba": MAX_P0, "range_sigma": 1e5, "attitude_noise_tau": 1e3, "D": MAX_P0, "gamma_floor": 1e3,
-          "init_range": 1e5}
+#: The rates (``k_R``, ``ups_leak`` [1/s]) and times (``max_vision_dt``, ``nis_tau``, ``bias_excitation_tau`` [s])
+#: are bounded so that their products with a time step stay finite and meaningful (``k_R = 1e308`` made
+#: ``2 k_R dt`` infinite and ``inf * 0`` NaN at the first normal): a rate of 1e6 /s is a microsecond time constant,
+#: far beyond any camera or IMU rate; a time constant of 1e6 s is eleven days
+_UPPER = {
+    "normal_noise": 10.0,
+    "bearing_noise": 10.0,
+    "gate_bearing_noise": 10.0,
+    "gyro_noise_density": 10.0,
+    "s_xi": MAX_P0,
+    "s_v": MAX_P0,
+    "s_theta": MAX_P0,
+    "s_theta_adapt": MAX_P0,
+    "s_bg": MAX_P0,
+    "s_ba": MAX_P0,
+    "range_sigma": 1e5,
+    "attitude_noise_tau": 1e3,
+    "D": MAX_P0,
+    "gamma_floor": 1e3,
+    "init_range": 1e5,
+    "k_R": 1e6,
+    "ups_leak": 1e6,
+    "max_vision_dt": 1e3,
+    "nis_tau": 1e6,
+    "bias_excitation_tau": 1e6,
+    "linearize_deg": 180.0,
+    "gate_chi2": 1e12,
+    "range_gate_chi2": 1e12,
+}
+
+#: lower limits of the positive gains whose reciprocal enters the step maths: ``(D dt)^-1`` with dt >= 1e-9 s
+#: stays below 1e21 (a bearing of no weight, not an overflow), and ``P0`` entries at least 1e-12 keep ``P``'s
+#: condition number within what double precision can hold against the other states (``MAX_P0 / 1e-12 = 1e20``)
+_LOWER = {
+    "D": 1e-12,
+    "p0_xi": 1e-12,
+    "p0_v": 1e-12,
+    "p0_theta": 1e-12,
+    "p0_bg": 1e-12,
+    "p0_ba": 1e-12,
+    "nis_tau": 1e-9,
+    "bias_excitation_tau": 1e-9,
+    "max_vision_dt": 1e-9,
+}
+
+#: largest ``gate_reacquire`` (a count of consecutive samples; stored as a 64-bit integer in the compiled kernel)
+MAX_GATE_REACQUIRE = 10**9
 
 #: the boolean fields of ObserverParams
-_FLAGS = ("coupled", "gamma_rule", "estimate_bias", "gating", "bearing_bias_compensation", "ups_transport_shrink",
-          "bias_excitation_gate", "kalman_attitude", "yaw_rate_bias_state")
+_FLAGS = (
+    "coupled",
+    "gamma_rule",
+    "estimate_bias",
+    "gating",
+    "bearing_bias_compensation",
+    "ups_transport_shrink",
+    "bias_excitation_gate",
+    "kalman_attitude",
+    "yaw_rate_bias_state",
+)
 
 
 @dataclass(frozen=True)
@@ -153,12 +206,15 @@ class ObserverParams:
             if f.name in ("p_BC",) + _FLAGS:
                 continue
             val = getattr(self, f.name)
-            if isinstance(val, (bool, np.bool_)) or not isinstance(val, numbers.Real):
+            if isinstance(val, (bool, np.bool_, np.timedelta64, np.datetime64)) or not isinstance(val, numbers.Real):
                 raise InputError(f"must be a finite number, got {val!r}"[:120], where=f.name)
             try:
-                fval = float(val)
+                with np.errstate(over="ignore"):
+                    fval = float(val)
             except OverflowError:
                 raise InputError(f"number too large: {val!r}"[:80], where=f.name) from None
+            except (TypeError, ValueError):
+                raise InputError(f"must be a finite number, got {val!r}"[:120], where=f.name) from None
             if not math.isfinite(fval):
                 raise InputError(f"must be a finite number, got {val!r}", where=f.name)
             if f.type == "int":
@@ -167,43 +223,95 @@ class ObserverParams:
                 object.__setattr__(self, f.name, int(val))
             else:
                 object.__setattr__(self, f.name, fval)  # numpy scalars become plain floats
-        positive = ("k_R", "D", "p0_xi", "p0_v", "p0_theta", "init_range", "max_vision_dt", "max_imu_gap", "p0_bg",
-                    "bias_excitation_tau", "nis_tau")
+        positive = (
+            "k_R",
+            "D",
+            "p0_xi",
+            "p0_v",
+            "p0_theta",
+            "init_range",
+            "max_vision_dt",
+            "max_imu_gap",
+            "p0_bg",
+            "bias_excitation_tau",
+            "nis_tau",
+        )
         for name in positive:
             if getattr(self, name) <= 0:
                 raise InputError(f"must be > 0, got {getattr(self, name)!r}", where=name)
-        for name in ("attitude_noise_tau", "range_sigma", "range_gate_chi2", "s_xi", "s_v", "s_theta", "s_theta_adapt", "gamma_floor", "s_bg", "ups_leak", "p0_ba", "s_ba",
-                     "gate_chi2", "normal_noise", "gyro_noise_density", "bearing_noise",
-                     "linearize_deg", "gate_bearing_noise"):
+        for name in (
+            "attitude_noise_tau",
+            "range_sigma",
+            "range_gate_chi2",
+            "s_xi",
+            "s_v",
+            "s_theta",
+            "s_theta_adapt",
+            "gamma_floor",
+            "s_bg",
+            "ups_leak",
+            "p0_ba",
+            "s_ba",
+            "gate_chi2",
+            "normal_noise",
+            "gyro_noise_density",
+            "bearing_noise",
+            "linearize_deg",
+            "gate_bearing_noise",
+        ):
             if getattr(self, name) < 0:
                 raise InputError(f"must be >= 0, got {getattr(self, name)!r}", where=name)
         for name in ("p0_xi", "p0_v", "p0_theta", "p0_bg", "p0_ba"):
             if getattr(self, name) > MAX_P0:
-                raise InputError(f"must be <= {MAX_P0:g} (a larger prior loses the precision of P's update), got "
-                                 f"{getattr(self, name)!r}", where=name)
+                raise InputError(
+                    f"must be <= {MAX_P0:g} (a larger prior loses the precision of P's update), got "
+                    f"{getattr(self, name)!r}",
+                    where=name,
+                )
         for name, bound in _UPPER.items():  # absurd noise figures make every step non-finite
             if getattr(self, name) > bound:
                 raise InputError(f"must be <= {bound:g}, got {getattr(self, name)!r}", where=name)
+        for name, bound in _LOWER.items():  # so small that a reciprocal overflows or P loses its precision
+            if getattr(self, name) < bound:
+                raise InputError(f"must be >= {bound:g}, got {getattr(self, name)!r}", where=name)
         if 0.0 < self.bearing_noise < 1e-9:  # (|xi| sigma)^2 underflows: a singular bearing update
-            raise InputError(f"must be 0 (not declared) or >= 1e-9 rad, got {self.bearing_noise!r}",
-                             where="bearing_noise")
+            raise InputError(
+                f"must be 0 (not declared) or >= 1e-9 rad, got {self.bearing_noise!r}", where="bearing_noise"
+            )
         if self.max_imu_gap > MAX_IMU_GAP:
-            raise InputError(f"must be <= {MAX_IMU_GAP:g} s (longer gaps cannot be integrated: the IMUs are "
-                             f"the model), got {self.max_imu_gap!r}", where="max_imu_gap")
+            raise InputError(
+                f"must be <= {MAX_IMU_GAP:g} s (longer gaps cannot be integrated: the IMUs are "
+                f"the model), got {self.max_imu_gap!r}",
+                where="max_imu_gap",
+            )
         for name in _FLAGS:
             val = getattr(self, name)
             if not isinstance(val, (bool, np.bool_)):
                 raise InputError(f"must be True or False, got {val!r}"[:80], where=name)
             object.__setattr__(self, name, bool(val))
         object.__setattr__(self, "p_BC", tuple(float(x) for x in _vec3(self.p_BC, "p_BC")))
+        if max(abs(x) for x in self.p_BC) > MAX_POSITION:
+            raise InputError(
+                f"the camera lever arm must be within +-{MAX_POSITION:g} m per axis, got {list(self.p_BC)!r}"[:160],
+                where="p_BC",
+            )
         if self.kalman_attitude and self.coupled:
-            raise InputError("the coupled observer's yaw is estimated by its Riccati part; kalman_attitude is for "
-                             "the cascade observer", where="kalman_attitude")
+            raise InputError(
+                "the coupled observer's yaw is estimated by its Riccati part; kalman_attitude is for "
+                "the cascade observer",
+                where="kalman_attitude",
+            )
         if self.attitude_noise_tau > 0 and self.coupled:
-            raise InputError("the coupled observer's Riccati part models its yaw error; attitude_noise_tau is for "
-                             "the cascade observer", where="attitude_noise_tau")
-        if self.gate_reacquire < 1:
-            raise InputError(f"must be an integer >= 1, got {self.gate_reacquire!r}", where="gate_reacquire")
+            raise InputError(
+                "the coupled observer's Riccati part models its yaw error; attitude_noise_tau is for "
+                "the cascade observer",
+                where="attitude_noise_tau",
+            )
+        if not 1 <= self.gate_reacquire <= MAX_GATE_REACQUIRE:
+            raise InputError(
+                f"must be an integer in [1, {MAX_GATE_REACQUIRE:g}], got {self.gate_reacquire!r}"[:120],
+                where="gate_reacquire",
+            )
 
     @property
     def n(self) -> int:
@@ -245,8 +353,9 @@ class ObserverParams:
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(overrides) - names)
         if unknown:
-            raise InputError(f"unknown gain or option {unknown[0]!r}; known: {', '.join(sorted(names))}",
-                             where=unknown[0])
+            raise InputError(
+                f"unknown gain or option {unknown[0]!r}; known: {', '.join(sorted(names))}", where=unknown[0]
+            )
         kw = {**base, **overrides}
         return cls(**kw)
 

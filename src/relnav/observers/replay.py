@@ -31,10 +31,23 @@ class ReplayResult:
     vision_status: list[FusionStatus]
 
 
-def replay(obs: StreamingObserver, t_uav: Array, omega_B: Array, a_B: Array, t_tgt: Array, omega_T: Array,
-           a_T: Array, t_vis: Array | None = None, bearing: Array | None = None, normal: Array | None = None, *,
-           t_tgt_arrival: Array | None = None, t_vis_arrival: Array | None = None,
-           record: bool = True, extras: dict[str, Array] | None = None) -> ReplayResult:
+def replay(
+    obs: StreamingObserver,
+    t_uav: Array,
+    omega_B: Array,
+    a_B: Array,
+    t_tgt: Array,
+    omega_T: Array,
+    a_T: Array,
+    t_vis: Array | None = None,
+    bearing: Array | None = None,
+    normal: Array | None = None,
+    *,
+    t_tgt_arrival: Array | None = None,
+    t_vis_arrival: Array | None = None,
+    record: bool = True,
+    extras: dict[str, Array] | None = None,
+) -> ReplayResult:
     """Give every sample to ``obs`` at its arrival time (default: its capture time) and record the final
     estimate at each UAV IMU time (when it leaves the buffer, or at the end).  Rows of ``bearing``/``normal``
     with NaN are absent; ``extras`` holds optional per-frame ``bearing_cov``, ``normal_cov``, ``range``,

@@ -16,6 +16,13 @@ Time model (docs/streaming.md):
   behind the horizon are rejected as stale.  While held, the unknown target acceleration and rate enter the
   Riccati process noise (``held_accel_density`` [m/s^2/sqrt(Hz)], ``held_rate_density`` [rad/s/sqrt(Hz)] for the
   coupled yaw state), so ``P`` grows and the bearings pull the estimate back when the link resumes.
+* Memory and the cost of a call are bounded: at most ``max_snapshots`` snapshots (the oldest are finalised early,
+  counted in ``status.n_trimmed``), so a replay is at most that many steps; at most ``max_vision_buffer`` held
+  vision samples (a new time beyond is ``REJECTED_BUFFER_FULL``); the start-from-rest samples at most
+  ``rest.REST_MAX_SAMPLES``.
+* After a gap longer than ``max_imu_gap`` (``gap_policy="recover"``) the estimate stays readable: until the other
+  stream passes the restart time, reads give the last estimate at the restart time with ``P`` re-opened
+  (``status.restart_pending``, ``valid`` False).
 """
 
 from __future__ import annotations
@@ -33,9 +40,33 @@ from ..errors import InputError
 from ..excitation import YAW_INFO_MIN
 from . import kernel
 from .core import ObserverState, bias_excitation, initial_state, tilt_variance
-from .layout import STATE_DTYPE, pack_params, pack_states, unpack_states
+from .layout import (
+    G_BEARING_OUTLIER,
+    G_NORMAL_FLIPPED,
+    G_NORMAL_OUTLIER,
+    N_EXT,
+    N_GATE,
+    STATE_DTYPE,
+    X_BEARING_COV,
+    X_BEARING_COV_STOP,
+    X_NORMAL_VAR,
+    X_RANGE_SIGMA,
+    pack_params,
+    pack_states,
+    unpack_states,
+)
 from .params import ObserverParams
-from .validation import MAX_RATE, MAX_SPECIFIC_FORCE, imu_vec, real, unit_vector, vec3
+from .validation import (
+    MAX_POSITION,
+    MAX_RATE,
+    MAX_SPECIFIC_FORCE,
+    MAX_SPEED,
+    imu_vec,
+    real,
+    real_array,
+    unit_vector,
+    vec3,
+)
 
 Array = np.ndarray
 
@@ -50,6 +81,8 @@ class FusionStatus(enum.Enum):
     REJECTED_STALE = "stale"  #: older than ``max_delay`` behind the horizon
     REJECTED_FUTURE = "future"  #: newer than every IMU sample received
     REJECTED_OUT_OF_BUFFER = "out_of_buffer"  #: before the oldest buffered state (e.g. before the time origin)
+    #: a new vision time while ``max_vision_buffer`` samples are already held (state untouched)
+    REJECTED_BUFFER_FULL = "buffer_full"
     #: fusing it made the state non-finite: dropped when the IMU samples reached it (the state is as without it)
     REJECTED_NON_FINITE = "non_finite"
 
@@ -102,6 +135,15 @@ class ObserverStatus:
     #: restarts after an IMU gap longer than max_imu_gap (gap_policy="recover"), and the time of the last one
     recoveries: int = 0
     t_last_recovery: float = math.nan
+    #: a recovery waits for the other IMU stream to pass the restart time: the estimate read meanwhile is the
+    #: last one with P re-opened (``valid`` is False)
+    restart_pending: bool = False
+    #: samples held for the start-from-rest detection (``estimate_bias``; 0 once it is decided), at most
+    #: ``observers.rest.REST_MAX_SAMPLES``
+    buffer_rest: int = 0
+    #: snapshots finalised before ``max_delay`` had passed because the buffer held ``max_snapshots`` (a late
+    #: sample older than the buffer is then REJECTED_OUT_OF_BUFFER)
+    n_trimmed: int = 0
 
 
 @dataclass(frozen=True)
@@ -133,6 +175,35 @@ def _time(t: Any, name: str = "t") -> float:
 
 def _vec(x: Any, name: str) -> Array:
     return np.array(vec3(x, name))
+
+
+def _bounded(x: Any, name: str, bound: float) -> Array:
+    """An initial value: three finite numbers within +-bound (far beyond them the step maths overflow)."""
+    v = _vec(x, name)
+    if np.abs(v).max() > bound:
+        raise InputError(f"must be within +-{bound:g} per axis, got {v.tolist()}", where=name)
+    return v
+
+
+def _count(x: Any, name: str) -> int:
+    """A buffer bound: an integer >= 16 (a smaller buffer could not hold one replay)."""
+    if isinstance(x, (bool, np.bool_)) or not isinstance(x, (int, np.integer)) or not 16 <= x <= 2**31:
+        raise InputError(f"must be an integer in [16, 2**31], got {x!r}"[:120], where=name)
+    return int(x)
+
+
+#: floors of the default bounds of the replay buffer (snapshots: two state records each, ~5 kB) and of the held
+#: vision samples.  The defaults grow with ``max_delay`` so that no well-formed stream reaches them: the snapshots
+#: of SNAPSHOT_RATE fused time points per second of ``max_delay`` (1 kHz on each of two IMU clocks, twice over),
+#: the frames of a VISION_RATE camera over ``max_delay + max_vision_wait`` (twice over).  With the default
+#: max_delay = 0.5 s: 4,096 snapshots (21 MB, a replay of tens of ms) and 256 frames.
+MAX_SNAPSHOTS = 4096
+MAX_VISION_BUFFER = 256
+SNAPSHOT_RATE = 4000.0
+VISION_RATE = 200.0
+#: ceilings of the derived defaults, whatever max_delay says (about 330 MB of snapshots)
+MAX_SNAPSHOTS_DERIVED = 65536
+MAX_VISION_BUFFER_DERIVED = 16384
 
 
 @dataclass
@@ -186,7 +257,7 @@ def _snap_time(s: _Snapshot) -> float:
 
 
 _NO_DIR = np.zeros(3)
-_NO_EXT = np.full(kernel.N_EXT, np.nan)
+_NO_EXT = np.full(N_EXT, np.nan)
 
 
 #: defaults of the ``valid`` rule (also used for the ``valid`` column of relnav estimate): a bearing within this
@@ -204,13 +275,30 @@ class StreamingObserver:
 
     _coupled = False
 
-    def __init__(self, R0: Any = None, xi0: Any = None, v0: Any = None, *, max_delay: float = 0.5,
-                 valid_timeout: float = VALID_TIMEOUT, target_extrapolation: str = "hold",
-                 excitation_window: float | None = None, held_accel_density: float = 2.0,
-                 held_rate_density: float = 0.5, max_predict: float = 1.0, gap_policy: str = "recover",
-                 valid_position_sigma: float = VALID_POSITION_SIGMA, valid_tilt_sigma_deg: float = 10.0,
-                 yaw_info_min: float = YAW_INFO_MIN, excitation_refresh: float = 0.25, max_vision_wait: float = 0.1,
-                 rest_start: bool = True, **gain_overrides: Any) -> None:
+    def __init__(
+        self,
+        R0: Any = None,
+        xi0: Any = None,
+        v0: Any = None,
+        *,
+        max_delay: float = 0.5,
+        valid_timeout: float = VALID_TIMEOUT,
+        target_extrapolation: str = "hold",
+        excitation_window: float | None = None,
+        held_accel_density: float = 2.0,
+        held_rate_density: float = 0.5,
+        max_predict: float = 1.0,
+        gap_policy: str = "recover",
+        valid_position_sigma: float = VALID_POSITION_SIGMA,
+        valid_tilt_sigma_deg: float = 10.0,
+        yaw_info_min: float = YAW_INFO_MIN,
+        excitation_refresh: float = 0.25,
+        max_vision_wait: float = 0.1,
+        rest_start: bool = True,
+        max_snapshots: int | None = None,
+        max_vision_buffer: int | None = None,
+        **gain_overrides: Any,
+    ) -> None:
         base = ObserverParams.coupled_default if self._coupled else ObserverParams.cascade
         self.params: ObserverParams = base(**gain_overrides)
         from .offline import check_compiled
@@ -222,14 +310,19 @@ class StreamingObserver:
             raise InputError("must be >= 0", where="held_accel_density")
         # while the target IMU is held (link lost) its unknown acceleration and rate enter as process noise
         self._params_held = dataclasses.replace(
-            self.params, gamma_rule=False, s_v=self.params.s_v + held_a ** 2,
-            s_xi=self.params.s_xi + 0.01, s_theta=self.params.s_theta + held_r ** 2)
+            self.params,
+            gamma_rule=False,
+            s_v=self.params.s_v + held_a**2,
+            s_xi=self.params.s_xi + 0.01,
+            s_theta=self.params.s_theta + held_r**2,
+        )
         self._prm = pack_params(self.params)
         self._prm_held = pack_params(self._params_held)
         self._work = kernel.new_work()
         self._R0 = None if R0 is None else self._rotation(R0)
-        self._xi0 = None if xi0 is None else _vec(xi0, "xi0")
-        self._v0 = None if v0 is None else _vec(v0, "v0")
+        self._xi0 = None if xi0 is None else _bounded(xi0, "xi0", MAX_POSITION)
+        self._v0 = None if v0 is None else _bounded(v0, "v0", MAX_SPEED)
+        self._n_trimmed = 0
         self.max_delay = _time(max_delay, "max_delay")
         self.valid_timeout = _time(valid_timeout, "valid_timeout")
         self.max_predict = _time(max_predict, "max_predict")
@@ -244,6 +337,8 @@ class StreamingObserver:
         self._recoveries = 0
         self._t_recovery = math.nan
         self._restart: Array | None = None  # state record to restart from after a gap (recovery)
+        self._head_cache: _Snapshot | None = None  # the restart state as a snapshot, for reads (_head)
+        self._restart_n: tuple[int, int] = (0, 0)  # fused (bearing, normal) counts at the restart
         if target_extrapolation not in ("hold", "linear"):
             raise InputError("target_extrapolation must be 'hold' or 'linear'", where="target_extrapolation")
         self.target_extrapolation = target_extrapolation
@@ -268,11 +363,27 @@ class StreamingObserver:
         self.excitation_refresh = _time(excitation_refresh, "excitation_refresh")
         self.max_vision_wait = _time(max_vision_wait, "max_vision_wait")
         # start from rest (estimate_bias): the fused IMU samples are kept until the initial still interval ends
-        self._rest_buf: list[tuple[float, Array]] | None = [] if rest_start and self.params.estimate_bias else None
+        from .rest import RestAccumulator
+
+        self._rest_acc: RestAccumulator | None = RestAccumulator() if rest_start and self.params.estimate_bias else None
         self._rest_next = -math.inf
         self.rest: Any = None  #: the observers.rest.RestStart applied (None: none yet / not applicable)
         if self.max_vision_wait < 0:
             raise InputError("must be >= 0", where="max_vision_wait")
+        # None: derived from max_delay (see MAX_SNAPSHOTS); an explicit bound is taken as given
+        self.max_snapshots = (
+            min(MAX_SNAPSHOTS_DERIVED, max(MAX_SNAPSHOTS, math.ceil(SNAPSHOT_RATE * self.max_delay)))
+            if max_snapshots is None
+            else _count(max_snapshots, "max_snapshots")
+        )
+        self.max_vision_buffer = (
+            min(
+                MAX_VISION_BUFFER_DERIVED,
+                max(MAX_VISION_BUFFER, math.ceil(2 * VISION_RATE * (self.max_delay + self.max_vision_wait))),
+            )
+            if max_vision_buffer is None
+            else _count(max_vision_buffer, "max_vision_buffer")
+        )
         self._exc_cache: Any = None
         self._exc_cache_t = -math.inf
 
@@ -280,20 +391,18 @@ class StreamingObserver:
     @staticmethod
     def _rotation(R: Any) -> Array:
         try:
-            M = np.asarray(R)
-            M = np.asarray(M, dtype=float) if M.dtype.kind in "iuf" else None
-        except (TypeError, ValueError, OverflowError):
-            M = None
-        if M is None:
-            raise InputError(f"expected a 3x3 rotation matrix of real numbers, got {R!r}"[:160], where="R0")
+            M = real_array(R, "R0")
+        except InputError as e:
+            raise InputError(f"expected a 3x3 rotation matrix of real numbers ({e})"[:160], where="R0") from None
         if M.shape != (3, 3) or not np.all(np.isfinite(M)):
             raise InputError("expected a finite 3x3 rotation matrix", where="R0")
         if np.abs(M.T @ M - np.eye(3)).max() > 1e-6 or np.linalg.det(M) <= 0:
             raise InputError("R0 is not a rotation matrix (R^T R != I or det <= 0)", where="R0")
         return M
 
-    def _check_imu(self, stream: _Stream, t: float, names: tuple[str, str], omega: Any, a: Any,
-                   label: str) -> tuple[tuple[float, ...], bool]:
+    def _check_imu(
+        self, stream: _Stream, t: float, names: tuple[str, str], omega: Any, a: Any, label: str
+    ) -> tuple[tuple[float, ...], bool]:
         """Validated sample values and whether it comes after a gap to recover from (nothing is changed here)."""
         w = imu_vec(omega, names[0], MAX_RATE)
         f = imu_vec(a, names[1], MAX_SPECIFIC_FORCE)
@@ -304,18 +413,27 @@ class StreamingObserver:
                 raise InputError(f"{label} IMU time {t!r} is not after the previous sample {last!r}", where="t")
             if t - last > self.params.max_imu_gap:
                 if self.gap_policy == "error" or (not self._snaps and self._restart is None):
-                    raise InputError(f"{label} IMU gap of {t - last:.3g} s exceeds max_imu_gap="
-                                     f"{self.params.max_imu_gap:g} s", where="t")
+                    raise InputError(
+                        f"{label} IMU gap of {t - last:.3g} s exceeds max_imu_gap={self.params.max_imu_gap:g} s",
+                        where="t",
+                    )
                 gap = True
         return w + f, gap
 
     def _recover(self, stream: _Stream, t: float) -> None:
         """An IMU stream resumes after a gap too long to integrate: restart the fused state from the last estimate
         with ``P`` re-opened by ``P0`` (and the tilt variance by 0.25 rad^2), the stream from ``t`` on; buffered
-        snapshots and vision before the restart are finalised or dropped.  Counted in :attr:`status`."""
+        snapshots and vision before the restart are finalised or dropped.  Counted in :attr:`status`.
+
+        Until the other stream passes ``t`` (the fused state restarts there) the estimate read is that restart
+        state, at time ``t``: the last estimate held across the gap (nothing can be integrated over it) with the
+        re-opened ``P`` (:meth:`_head`)."""
         if not self._snaps:  # already restarting (the other stream recovered first): restart this one too
             stream.t.clear()
             stream.x.clear()
+            if self._restart is not None and t > self._restart[0]["t"]:
+                self._restart[0]["t"] = t
+            self._head_cache = None
             return
         last = self._snaps[-1].post.copy()
         n = self.params.n
@@ -323,6 +441,9 @@ class StreamingObserver:
         last[0]["P_att"] = last[0]["P_att"] + 0.25 * np.eye(3)
         last[0]["nis_lp"] = math.inf  # the yaw noise's adaptation starts again (core.yaw_noise)
         last[0]["t_bearing"] = last[0]["t_normal"] = math.nan
+        last[0]["t"] = t  # read at the restart time until the fused state restarts (at or after it)
+        self._head_cache = None
+        self._restart_n = self._snaps[-1].n_post  # the fused counts go on across the restart
         self.flush()
         self._pool.clear()
         self._snaps.clear()
@@ -418,8 +539,17 @@ class StreamingObserver:
         self._advance()
         return FusionStatus.ACCEPTED
 
-    def add_vision(self, t: float, bearing: Any = None, normal: Any = None, *, bearing_cov: Any = None,
-                   normal_cov: Any = None, range: Any = None, range_sigma: Any = None) -> FusionStatus:
+    def add_vision(
+        self,
+        t: float,
+        bearing: Any = None,
+        normal: Any = None,
+        *,
+        bearing_cov: Any = None,
+        normal_cov: Any = None,
+        range: Any = None,
+        range_sigma: Any = None,
+    ) -> FusionStatus:
         """A vision sample captured at ``t``: bearing ``y = xi/|xi|`` and/or normal ``eta = R^T e3`` (body frame).
 
         Optional per frame: ``bearing_cov``/``normal_cov`` (3x3, rank 2, in the tangent plane of the direction,
@@ -451,18 +581,20 @@ class StreamingObserver:
                 return self._reject(FusionStatus.REJECTED_OUT_OF_BUFFER)
         ev = self._vis.get(t)
         if ev is None:
+            if len(self._vis_t) >= self.max_vision_buffer:  # a flood of distinct times: keep what is held
+                return self._reject(FusionStatus.REJECTED_BUFFER_FULL)
             bisect.insort(self._vis_t, t)
             self._vis[t] = [y, eta, ext]
         else:  # a second part of the same sample: merge (the newer value wins, a direction with its covariance)
-            old = np.full(kernel.N_EXT, np.nan) if ev[2] is None else ev[2].copy()
+            old = np.full(N_EXT, np.nan) if ev[2] is None else ev[2].copy()
             if range is not None:
-                old[1] = np.nan  # kernel.pack_extras: a new range comes with its own sigma (or the default)
+                old[X_RANGE_SIGMA] = np.nan  # a new range comes with its own sigma (or the default)
             if y is not None:
                 ev[0] = y
-                old[3:12] = np.nan  # kernel.pack_extras: the bearing's covariance belongs to the old bearing
+                old[X_BEARING_COV:X_BEARING_COV_STOP] = np.nan  # the bearing's covariance belongs to the old bearing
             if eta is not None:
                 ev[1] = eta
-                old[2] = np.nan  # and the normal's variance to the old normal
+                old[X_NORMAL_VAR] = np.nan  # and the normal's variance to the old normal
             ev[2] = old if ext is None else np.where(np.isnan(ext), old, ext)
             if np.all(np.isnan(ev[2])):
                 ev[2] = None
@@ -484,7 +616,7 @@ class StreamingObserver:
                 self._vis_t.remove(t)
                 raise InputError(f"the vision sample at t={t} makes the state non-finite; not fused", where="t")
         else:
-            del self._snaps[i + 1:]
+            del self._snaps[i + 1 :]
         try:
             self._advance()
         except InputError:
@@ -541,8 +673,13 @@ class StreamingObserver:
         if ev is None:
             return False, _NO_DIR, False, _NO_DIR, _NO_EXT
         y, eta, ext = ev
-        return (y is not None, _NO_DIR if y is None else np.array(y),
-                eta is not None, _NO_DIR if eta is None else np.array(eta), _NO_EXT if ext is None else ext)
+        return (
+            y is not None,
+            _NO_DIR if y is None else np.array(y),
+            eta is not None,
+            _NO_DIR if eta is None else np.array(eta),
+            _NO_EXT if ext is None else ext,
+        )
 
     def _counts(self, t: float, n_pre: tuple[int, int]) -> tuple[int, int]:
         ev = self._vis.get(t)
@@ -564,7 +701,7 @@ class StreamingObserver:
             return []
         if len(ts) < 2 or ts[-2] <= lo:
             return [ts[-1]] if ts[-1] <= hi else []
-        return ts[bisect.bisect_right(ts, lo):bisect.bisect_right(ts, hi)]
+        return ts[bisect.bisect_right(ts, lo) : bisect.bisect_right(ts, hi)]
 
     def _process(self, t: float, pre: Array, imu: Array, n_pre: tuple[int, int]) -> bool:
         """Snapshot at ``t`` from the propagated record ``pre``: fuse the vision there; False if not finite."""
@@ -589,8 +726,9 @@ class StreamingObserver:
                 if st.t:
                     st.drop_before(st.t[-1] - self.max_delay)
             if self._vis_t:
-                newest = max(self._uav.t[-1] if self._uav.t else -math.inf,
-                             self._tgt.t[-1] if self._tgt.t else -math.inf)
+                newest = max(
+                    self._uav.t[-1] if self._uav.t else -math.inf, self._tgt.t[-1] if self._tgt.t else -math.inf
+                )
                 k = bisect.bisect_left(self._vis_t, newest - self.max_delay)
                 for t in self._vis_t[:k]:
                     del self._vis[t]
@@ -598,15 +736,22 @@ class StreamingObserver:
             return
         if not self._snaps:
             t0 = max(self._uav.t[0], self._tgt.t[0])
-            if t0 > min(self._uav.t[-1], self._tgt.t[-1]):
+            if t0 > min(self._uav.t[-1], self._tgt.t[-1]) and t0 > self._uav.t[-1] - self.max_delay:
+                self._bound_waiting()
                 return
+            # (with the target more than max_delay behind the UAV's first sample, start with the target IMU held,
+            # as the horizon does when the link is lost, rather than wait and buffer the UAV stream without bound)
+            n0 = (0, 0)
             if self._restart is not None:  # after a recovery: the last estimate, moved to the new time origin
-                state, self._restart = self._restart, None
+                state = self._restart.copy()
                 state[0]["t"] = state[0]["t0"] = t0
+                n0 = self._restart_n
             else:
                 state = pack_states(initial_state(self.params, t0, self._R0, self._xi0, self._v0), self.params.n)
-            if not self._process(t0, state, self._imu_at(t0), (0, 0)):
+            if not self._process(t0, state, self._imu_at(t0), n0):
                 raise InputError(f"the vision sample at t={t0} makes the state non-finite", where="t")
+            self._restart = None
+            self._head_cache = None
         horizon = self._horizon()
         last = self._snaps[-1]
         if horizon <= last.t:
@@ -636,14 +781,14 @@ class StreamingObserver:
             # beyond the last target sample (link lost, target IMU held) the target's motion is unknown:
             # propagate with the inflated process noise of params_held so that P says so
             prm = self._prm if t <= t_tgt_last else self._prm_held
-            ok = kernel.stream_step(prev.post, pre, post, prm, t, prev.imu, imu, has_b, y, has_n, eta, ext,
-                                    self._work)
+            ok = kernel.stream_step(prev.post, pre, post, prm, t, prev.imu, imu, has_b, y, has_n, eta, ext, self._work)
             if not ok and t in self._vis:
                 # the vision sample at t may be what made the state non-finite: step without it, and if that is
                 # finite drop it (counted), so that it cannot block every later step; if not, the IMU is the cause
                 # and the sample stays (the call is refused below)
-                ok = kernel.stream_step(prev.post, pre, post, prm, t, prev.imu, imu, False, _NO_DIR, False, _NO_DIR,
-                                        _NO_EXT, self._work)
+                ok = kernel.stream_step(
+                    prev.post, pre, post, prm, t, prev.imu, imu, False, _NO_DIR, False, _NO_DIR, _NO_EXT, self._work
+                )
                 if ok:
                     del self._vis[t]
                     self._vis_t.remove(t)
@@ -654,20 +799,25 @@ class StreamingObserver:
                 raise InputError(f"the samples up to t={t} make the state non-finite; not fused", where="t")
             self._snaps.append(_Snapshot(t, pre, post, imu, prev.n_post, self._counts(t, prev.n_post)))
             n_new += 1
-        if self._rest_buf is not None:
+        if self._rest_acc is not None:
             self._rest_feed(times)
         self._prune()
 
     def _prune(self) -> None:
         cut = self._snaps[-1].t - self.max_delay
+        i = 0
         if self._snaps[0].t < cut:
             i = bisect.bisect_right(self._snaps, cut, key=_snap_time) - 1
-            if i > 0:
-                for snap in self._snaps[:i]:
-                    self._finalise(snap)
-                    if self.on_final is None:  # nobody holds the records: reuse them
-                        self._release(snap.pre, snap.post)
-                del self._snaps[:i]
+        excess = len(self._snaps) - self.max_snapshots
+        if excess > i:  # more time points within max_delay than the buffer holds: finalise the oldest early
+            self._n_trimmed += excess - i
+            i = excess
+        if i > 0:
+            for snap in self._snaps[:i]:
+                self._finalise(snap)
+                if self.on_final is None:  # nobody holds the records: reuse them
+                    self._release(snap.pre, snap.post)
+            del self._snaps[:i]
         t_base = self._snaps[0].t
         if t_base == self._t_base and len(self._uav.t) < 4096 and len(self._tgt.t) < 4096:
             return  # the buffer's base did not move: nothing older to drop (the cap bounds a stalled horizon)
@@ -685,33 +835,38 @@ class StreamingObserver:
     _REST_MAX = 120.0
 
     def _rest_feed(self, times: list[float]) -> None:
-        """Causal start from rest: buffer the fused IMU samples; when the initial still interval has ended (or after
-        ``_REST_MAX`` s of stillness) set the gyro biases and their covariance of every buffered state from it
-        (:func:`.rest.detect_rest`), so a late sample replayed from any buffered snapshot keeps them."""
-        from .rest import RestThresholds, apply_rest_start_record, detect_rest
+        """Causal start from rest: keep the fused IMU samples (:class:`.rest.RestAccumulator`: time ordered, a
+        replayed time once, at most ``REST_MAX_SAMPLES``); when the initial still interval has ended (or after
+        ``_REST_MAX`` s of stillness, or with the accumulator full) set the gyro biases and their covariance of
+        every buffered state from it (:func:`.rest.detect_rest`), so a late sample replayed from any buffered
+        snapshot keeps them.  A check every ``_REST_EVERY`` s of data costs O(windows), the decision O(samples)
+        once."""
+        from .rest import apply_rest_start_record
 
-        buf = self._rest_buf
-        assert buf is not None
-        for snap in self._snaps[-len(times):] if times else ():
-            buf.append((snap.t, snap.imu))
-        if not buf or buf[-1][0] < self._rest_next:
+        acc = self._rest_acc
+        assert acc is not None
+        last = acc.t_last if acc.n else -math.inf
+        for snap in self._snaps[-len(times) :] if times else ():
+            if snap.t > last or snap.t in self._vis:  # a replay re-fuses held times: only a vision time is new
+                acc.add(snap.t, snap.imu)
+        if not acc.n or (acc.t_last < self._rest_next and not acc.full):
             return
-        self._rest_next = buf[-1][0] + self._REST_EVERY
-        t = np.array([b[0] for b in buf])
-        imu = np.array([b[1] for b in buf])
-        rest = detect_rest(t, imu[:, 0], imu[:, 1], imu[:, 2], imu[:, 3])
-        moving = rest is not None and rest.t_end < t[-1] - 2 * self._REST_EVERY
-        if rest is None and t[-1] - t[0] > RestThresholds().min_duration + 2 * self._REST_EVERY:
-            self._rest_buf = None  # not still long enough at the start: nothing to learn from
+        self._rest_next = acc.t_last + self._REST_EVERY
+        t_end = acc.t_end()
+        span = acc.t_last - acc.t_first
+        moving = t_end is not None and t_end < acc.t_last - 2 * self._REST_EVERY
+        if t_end is None and span > acc.th.min_duration + 2 * self._REST_EVERY:
+            self._rest_acc = None  # not still long enough at the start: nothing to learn from
             return
-        if moving or t[-1] - t[0] >= self._REST_MAX:
+        if moving or span >= self._REST_MAX or acc.full:
+            rest = acc.result() if t_end is not None else None
             if rest is not None:
                 no_normal = not any(s.n_post[1] for s in self._snaps)
                 for snap in self._snaps:
                     apply_rest_start_record(snap.pre, self.params, rest, set_tilt=no_normal)
                     apply_rest_start_record(snap.post, self.params, rest, set_tilt=no_normal)
                 self.rest = rest
-            self._rest_buf = None
+            self._rest_acc = None
 
     @property
     def biases(self) -> Any:
@@ -719,8 +874,23 @@ class StreamingObserver:
         :class:`.core.Biases`; zeros without ``estimate_bias``)."""
         from .core import biases_from_state
 
-        self._rec()
-        return biases_from_state(self._snaps[-1].post, self.params)
+        return biases_from_state(self._rec(), self.params)
+
+    def _bound_waiting(self) -> None:
+        """Both streams have samples but the fused state cannot (re)start yet (one stream has not reached the
+        other's first sample): keep only what the start can use, each stream from the start time on (with one
+        sample before it, for interpolation), a leading target stream's last ``max_delay`` (the UAV is the
+        model: it starts the state), and vision from the start time on."""
+        t0 = max(self._uav.t[0], self._tgt.t[0])
+        self._uav.drop_before(t0)
+        self._tgt.drop_before(t0)
+        if self._tgt.t[-1] - self._uav.t[-1] > self.max_delay:
+            self._tgt.drop_before(self._tgt.t[-1] - self.max_delay)
+            t0 = max(self._uav.t[0], self._tgt.t[0])
+        k = bisect.bisect_left(self._vis_t, t0)
+        for tv in self._vis_t[:k]:
+            del self._vis[tv]
+        del self._vis_t[:k]
 
     def _bound_lost_uav(self) -> None:
         """The UAV stream stopped while the target's goes on: the horizon cannot move (the UAV IMU is the model),
@@ -753,16 +923,33 @@ class StreamingObserver:
             self._finalise(snap)
 
     # ---------------------------------------------------------------------------------- estimates
+    def _head(self) -> _Snapshot | None:
+        """The newest estimate: the last snapshot, or while a recovery waits for the other IMU stream the restart
+        state (:meth:`_recover`), so that an estimate once read stays readable; None before the first one."""
+        if self._snaps:
+            return self._snaps[-1]
+        rec = self._restart
+        if rec is None:
+            return None
+        if self._head_cache is None or self._head_cache.post is not rec:
+            t = float(rec[0]["t"])
+            imu = self._imu_at(t) if self._uav.t and self._tgt.t else np.zeros((4, 3))
+            self._head_cache = _Snapshot(t, rec, rec, imu, self._restart_n, self._restart_n)
+        return self._head_cache
+
     def _rec(self) -> Any:
-        if not self._snaps:
+        head = self._head()
+        if head is None:
             raise InputError("no estimate yet: add IMU samples of both vehicles first", where="t")
-        return self._snaps[-1].post[0]
+        return head.post[0]
 
     @property
     def state(self) -> ObserverState:
         """Frozen state at the fused horizon (a copy)."""
         self._rec()
-        return unpack_states(self._snaps[-1].post, self.params.n, ())
+        head = self._head()
+        assert head is not None
+        return unpack_states(head.post, self.params.n, ())
 
     @property
     def t(self) -> float:
@@ -794,14 +981,21 @@ class StreamingObserver:
         """Predict the estimate to ``horizon <= t <= horizon + max_predict`` with the UAV IMU and the extrapolated
         target IMU, without changing the state."""
         t = _time(t)
-        snap = self._snaps[-1] if self._snaps else None
+        snap = self._head()
         if snap is None:
             raise InputError("no estimate yet", where="t")
         if t < snap.t:
             raise InputError(f"t={t} is before the fused horizon {snap.t}", where="t")
         if t - snap.t > self.max_predict:
-            raise InputError(f"t={t} is {t - snap.t:.3g} s beyond the fused horizon, more than max_predict="
-                             f"{self.max_predict:g} s", where="t")
+            raise InputError(
+                f"t={t} is {t - snap.t:.3g} s beyond the fused horizon, more than max_predict={self.max_predict:g} s",
+                where="t",
+            )
+        if not (self._uav.t and self._tgt.t):  # a restart with a stream not resumed yet: nothing to integrate
+            r, n = snap.post[0], self.params.n
+            return Estimate(
+                t=t, R=np.array(r["R"]), xi=np.array(r["xi"]), v=np.array(r["v"]), P=np.array(r["P"][:n, :n])
+            )
         i = bisect.bisect_right(self._uav.t, snap.t)
         knots = [x for x in self._uav.t[i:] if x < t] + [t]
         t_tgt = self._tgt.t[-1]
@@ -832,13 +1026,17 @@ class StreamingObserver:
 
     @staticmethod
     def _gate_counts(g: Array) -> dict[str, int]:
-        return {"bearing_outlier": int(g[0]), "normal_outlier": int(g[1]), "normal_flipped": int(g[2])}
+        return {
+            "bearing_outlier": int(g[G_BEARING_OUTLIER]),
+            "normal_outlier": int(g[G_NORMAL_OUTLIER]),
+            "normal_flipped": int(g[G_NORMAL_FLIPPED]),
+        }
 
     @property
     def status(self) -> ObserverStatus:
-        snap = self._snaps[-1] if self._snaps else None
+        snap = self._head()
         r = snap.post[0] if snap is not None else None
-        g = r["gate"] if r is not None else np.zeros(5, dtype=np.int64)
+        g = r["gate"] if r is not None else np.zeros(N_GATE, dtype=np.int64)
         now = max(self._uav.t[-1] if self._uav.t else -math.inf, self._tgt.t[-1] if self._tgt.t else -math.inf)
         tb = float(r["t_bearing"]) if r is not None else math.nan
         tn = float(r["t_normal"]) if r is not None else math.nan
@@ -853,9 +1051,14 @@ class StreamingObserver:
             nis_n = float(r["nis_normal"])
             # initialised, a recent bearing, uncertainties under their bounds, and the last normal consistent
             # with the estimate (a 180-deg attitude error is a fixed point of the filter with a small p_tilt)
-            valid = bool(r["R_init"] and r["xi_init"] and since_b <= self.valid_timeout
-                         and sig_p <= self.valid_position_sigma and sig_t <= self.valid_tilt_sigma
-                         and not (nis_n > self.params.gate_chi2))
+            valid = bool(
+                r["R_init"]
+                and r["xi_init"]
+                and since_b <= self.valid_timeout
+                and sig_p <= self.valid_position_sigma
+                and sig_t <= self.valid_tilt_sigma
+                and not (nis_n > self.params.gate_chi2)
+            )
         exc = self._margins()
         gb = None
         if r is not None and self.params.estimate_bias:
@@ -882,24 +1085,28 @@ class StreamingObserver:
             time_since_bearing=since_b,
             time_since_normal=since_n,
             # samples consumed minus those the outlier gate rejected
-            n_fused_bearing=int(snap.n_post[0] - g[0]) if snap else 0,
-            n_fused_normal=int(snap.n_post[1] - g[1] - g[2]) if snap else 0,
+            n_fused_bearing=int(snap.n_post[0] - g[G_BEARING_OUTLIER]) if snap else 0,
+            n_fused_normal=int(snap.n_post[1] - g[G_NORMAL_OUTLIER] - g[G_NORMAL_FLIPPED]) if snap else 0,
             rejected={**self._rejected, **self._gate_counts(g)},
             buffer_snapshots=len(self._snaps),
             buffer_imu_uav=len(self._uav.t),
             buffer_imu_target=len(self._tgt.t),
             buffer_vision=len(self._vis_t),
-            buffer_span=(snap.t - self._snaps[0].t) if snap else 0.0,
+            buffer_span=(snap.t - self._snaps[0].t) if self._snaps else 0.0,
             target_imu_held=self._target_held,
             valid=valid,
             excitation=exc,
             n_vision_waited=self._n_waited,
-            observable=Observability(tilt=bool(since_n <= self.valid_timeout), range=rng_ok, yaw=yaw_ok,
-                                     gyro_bias=gb, range_scale=scale_ok),
+            observable=Observability(
+                tilt=bool(since_n <= self.valid_timeout), range=rng_ok, yaw=yaw_ok, gyro_bias=gb, range_scale=scale_ok
+            ),
             sigma_position=sig_p,
             sigma_tilt_deg=math.degrees(sig_t),
             recoveries=self._recoveries,
             t_last_recovery=self._t_recovery,
+            restart_pending=not self._snaps and self._restart is not None,
+            buffer_rest=0 if self._rest_acc is None else self._rest_acc.n,
+            n_trimmed=self._n_trimmed,
         )
 
 

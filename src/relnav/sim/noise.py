@@ -23,10 +23,10 @@ DEG = math.pi / 180.0
 UG = 9.81e-6
 
 PRESETS: dict[str, ImuNoise] = {
-    "consumer": ImuNoise(gyro_density=0.014 * DEG, accel_density=175 * UG,
-                         gyro_bias_rw=1e-4, accel_bias_rw=1e-3),
-    "tactical": ImuNoise(gyro_density=0.12 * DEG / 60.0, accel_density=0.008 / 60.0,
-                         gyro_bias_rw=2e-6, accel_bias_rw=2e-5),
+    "consumer": ImuNoise(gyro_density=0.014 * DEG, accel_density=175 * UG, gyro_bias_rw=1e-4, accel_bias_rw=1e-3),
+    "tactical": ImuNoise(
+        gyro_density=0.12 * DEG / 60.0, accel_density=0.008 / 60.0, gyro_bias_rw=2e-6, accel_bias_rw=2e-5
+    ),
 }
 
 #: per-run turn-on bias standard deviations per axis (gyro [rad/s], accel [m/s^2]) of each preset
@@ -36,8 +36,13 @@ TURN_ON_BIAS_STD: dict[str, tuple[float, float]] = {
 }
 
 
-def preset(name: str, gyro_bias: tuple[float, float, float] = (0.0, 0.0, 0.0),
-           accel_bias: tuple[float, float, float] = (0.0, 0.0, 0.0), *, turn_on: bool = False) -> ImuNoise:
+def preset(
+    name: str,
+    gyro_bias: tuple[float, float, float] = (0.0, 0.0, 0.0),
+    accel_bias: tuple[float, float, float] = (0.0, 0.0, 0.0),
+    *,
+    turn_on: bool = False,
+) -> ImuNoise:
     """A preset with the given constant turn-on biases; ``turn_on=True`` also sets the preset's per-run
     turn-on bias spread (:data:`TURN_ON_BIAS_STD`), which scenario files naming a preset get by default."""
     try:

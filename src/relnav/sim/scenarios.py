@@ -9,7 +9,6 @@ documented in the README (UAV circle radius 4 m at 5 m above the pad, 0.5 rad/s,
 from __future__ import annotations
 
 import dataclasses
-import tomllib
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -17,7 +16,9 @@ from typing import Any
 
 import numpy as np
 
+from ..config import check_table, check_unknown_keys, convert, did_you_mean, unknown_keys
 from ..errors import ConfigError
+from ..filecheck import read_toml, require_shallow
 from ..observers.params import ObserverParams
 from .sensors import ImuNoise, SensorConfig, SimData, simulate
 from .trajectory import BodyMotion, Signal
@@ -44,15 +45,16 @@ class InitialError:
     def __post_init__(self) -> None:
         lo, hi = (float(x) for x in self.attitude_range_deg)
         if not 0.0 <= lo < hi <= 180.0:
-            raise ConfigError(f"attitude_range_deg must satisfy 0 <= low < high <= 180, got {[lo, hi]}",
-                              where="initial.attitude_range_deg")
+            raise ConfigError(
+                f"attitude_range_deg must satisfy 0 <= low < high <= 180, got {[lo, hi]}",
+                where="initial.attitude_range_deg",
+            )
         if (lo, hi) != (0.0, 180.0) and not self.uniform_attitude:
             raise ConfigError("attitude_range_deg needs uniform_attitude = true", where="initial.attitude_range_deg")
         object.__setattr__(self, "attitude_range_deg", (lo, hi))
         for name in ("attitude_std_deg", "xi_std", "v_std"):
             if not np.isfinite(getattr(self, name)) or getattr(self, name) < 0:
-                raise ConfigError(f"must be a finite number >= 0, got {getattr(self, name)!r}",
-                                  where=f"initial.{name}")
+                raise ConfigError(f"must be a finite number >= 0, got {getattr(self, name)!r}", where=f"initial.{name}")
 
 
 @dataclass(frozen=True)
@@ -113,7 +115,7 @@ BUILTIN: dict[str, Scenario] = {
     "paper-cascade": Scenario(
         name="paper-cascade",
         description="§5 first scenario: UAV on a horizontal circle (omega_B=(0,0,0.5)), platform fixed in space "
-                    "and rolling with omega_T=(-1.5 sin t,0,0); cascade observer, §5 gains.",
+        "and rolling with omega_T=(-1.5 sin t,0,0); cascade observer, §5 gains.",
         uav=_UAV_CIRCLE,
         target=BodyMotion(roll=Signal(amp=(1.5,), freq=(1.0,), phase=(np.pi / 2,))),
         observer="cascade",
@@ -121,7 +123,7 @@ BUILTIN: dict[str, Scenario] = {
     "paper-coupled": Scenario(
         name="paper-coupled",
         description="§5 second scenario: platform yawing at omega_T=(0,0,-0.8) while driving a 5 m circle "
-                    "(a_T = omega_T x v_T - g Q_T^T e3); coupled observer, §5 gains.",
+        "(a_T = omega_T x v_T - g Q_T^T e3); coupled observer, §5 gains.",
         uav=_UAV_CIRCLE,
         target=BodyMotion(circle_radius=5.0, circle_rate=-0.8, yaw_follows_velocity=True),
         observer="coupled",
@@ -143,11 +145,16 @@ def get(name_or_path: str) -> Scenario:
     p = Path(name_or_path)
     if p.suffix == ".toml" or p.exists():
         return load_toml(p)
-    raise ConfigError(f"unknown scenario {name_or_path!r}; built-in: {', '.join(BUILTIN)} (or a .toml file)",
-                      where="scenario")
+    raise ConfigError(
+        f"unknown scenario {name_or_path!r}; built-in: {', '.join(BUILTIN)} (or a .toml file)", where="scenario"
+    )
 
 
 # ---------------------------------------------------------------------------------------- TOML loader
+
+
+#: an IMU table may name a preset besides the ImuNoise fields
+_PRESET_KEY = {ImuNoise: frozenset({"preset"})}
 
 
 def load_toml(path: str | Path) -> Scenario:
@@ -170,13 +177,18 @@ def load_toml(path: str | Path) -> Scenario:
         [initial] # InitialError fields
     """
     p = Path(path)
+    raw = read_toml(p, "scenario")
+    require_shallow(raw, p, "scenario")
+    check_unknown_keys(
+        p,
+        unknown_keys(
+            Scenario, {k: v for k, v in raw.items() if k != "base"}, tables={"gains": ObserverParams}, extra=_PRESET_KEY
+        ),
+    )
     try:
-        raw = tomllib.loads(p.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"no such file: {p}", where="scenario") from None
-    except tomllib.TOMLDecodeError as e:
-        raise ConfigError(f"{p}: not valid TOML: {e}", where="scenario") from None
-    return scenario_from_dict(raw, default_name=p.stem)
+        return scenario_from_dict(raw, default_name=p.stem)
+    except ConfigError as e:
+        raise ConfigError(str(e), where=str(p)) from None
 
 
 def scenario_from_dict(raw: dict[str, Any], default_name: str = "custom") -> Scenario:
@@ -220,8 +232,10 @@ def with_overrides(scenario: Scenario, overrides: dict[str, Any]) -> Scenario:
         for i, part in enumerate(parts[:-1]):
             nxt = node.get(part) if isinstance(node, dict) else None
             if not isinstance(nxt, dict):
-                raise ConfigError("not a table" if part in node else f"unknown key (known: {', '.join(sorted(node))})",
-                                  where=".".join(parts[:i + 1]))
+                raise ConfigError(
+                    "not a table" if part in node else f"unknown key (known: {', '.join(sorted(node))})",
+                    where=".".join(parts[: i + 1]),
+                )
             node = nxt
         if parts[0] != "gains" and parts[-1] not in node:
             known = ", ".join(sorted(node))
@@ -243,13 +257,7 @@ def _where(e: ConfigError, overrides: dict[str, Any]) -> str:
 
 
 def _check_gains(gains: Any) -> None:
-    if not isinstance(gains, dict):
-        raise ConfigError("must be a table", where="gains")
-    hints = typing.get_type_hints(ObserverParams)
-    for k, v in gains.items():
-        if k not in hints:
-            raise ConfigError(f"unknown key (known: {', '.join(sorted(hints))})", where=f"gains.{k}")
-        convert_value(hints[k], v, f"gains.{k}")
+    check_table(gains, typing.get_type_hints(ObserverParams), "gains")
 
 
 def _from_preset(v: dict[str, Any], key: str) -> dict[str, Any]:
@@ -275,7 +283,9 @@ def build_from_table(cls: type, data: Any, path: str) -> Any:
     for k, v in data.items():
         key = f"{path}.{k}" if path else k
         if k not in names:
-            raise ConfigError(f"unknown key (known: {', '.join(sorted(names))})", where=key)
+            raise ConfigError(
+                f"unknown key{did_you_mean(k, sorted(names))} (known: {', '.join(sorted(names))})", where=key
+            )
         kw[k] = convert_value(hints[k], v, key)
     try:
         return cls(**kw)
@@ -286,47 +296,27 @@ def build_from_table(cls: type, data: Any, path: str) -> Any:
 
 
 def convert_value(tp: Any, v: Any, key: str) -> Any:
-    """``v`` checked and converted to the annotation ``tp`` (numbers, booleans, strings, tuples, tables, nested
-    dataclasses; an IMU table may name a ``preset``); anything else passes through."""
-    origin = typing.get_origin(tp)
+    """``v`` checked and converted to the annotation ``tp``: nested dataclasses (an IMU table may name a
+    ``preset``) here, every other value by the one rule of :func:`relnav.config.convert`."""
     if tp is ImuNoise and isinstance(v, dict) and "preset" in v:
         v = _from_preset(v, key)
     if dataclasses.is_dataclass(tp):
         return build_from_table(tp, v, key)
-    if tp is bool:
-        if not isinstance(v, bool):
-            raise ConfigError(f"expected true/false, got {v!r}", where=key)
-        return v
-    if tp is float:
-        if isinstance(v, bool) or not isinstance(v, (int, float, str)):
-            raise ConfigError(f"expected a number, got {v!r}", where=key)
-        if isinstance(v, str):
-            if v.lower() not in ("inf", "+inf", "-inf", "nan"):
-                raise ConfigError(f"expected a number, got {v!r}", where=key)
-        return float(v)
-    if tp is int:
-        if isinstance(v, bool) or not isinstance(v, int):
-            raise ConfigError(f"expected an integer, got {v!r}", where=key)
-        return v
-    if tp is str:
-        if not isinstance(v, str):
-            raise ConfigError(f"expected a string, got {v!r}", where=key)
-        return v
-    if origin is tuple:
-        args = typing.get_args(tp)
-        if not isinstance(v, (list, tuple)):
-            raise ConfigError(f"expected a list, got {v!r}", where=key)
-        if len(args) == 2 and args[1] is Ellipsis:
-            return tuple(convert_value(args[0], x, f"{key}[{i}]") for i, x in enumerate(v))
-        if len(v) != len(args):
-            raise ConfigError(f"expected {len(args)} values, got {len(v)}", where=key)
-        return tuple(convert_value(a, x, f"{key}[{i}]") for i, (a, x) in enumerate(zip(args, v)))
-    if origin is dict:
-        if not isinstance(v, dict):
-            raise ConfigError(f"expected a table, got {v!r}", where=key)
-        return dict(v)
-    return v
+    return convert(v, tp, where=key)
 
 
-__all__ = ["BUILTIN", "ImuNoise", "InitialError", "Scenario", "SensorConfig", "build_from_table", "convert_value",
-           "get", "load_toml", "scenario_from_dict", "with_overrides"]
+__all__ = [
+    "BUILTIN",
+    "ImuNoise",
+    "InitialError",
+    "Scenario",
+    "SensorConfig",
+    "build_from_table",
+    "check_unknown_keys",
+    "convert_value",
+    "get",
+    "load_toml",
+    "scenario_from_dict",
+    "unknown_keys",
+    "with_overrides",
+]

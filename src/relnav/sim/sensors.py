@@ -47,8 +47,14 @@ class ImuNoise:
     def __post_init__(self) -> None:
         object.__setattr__(self, "gyro_bias", _v3(self.gyro_bias))
         object.__setattr__(self, "accel_bias", _v3(self.accel_bias))
-        for name in ("gyro_density", "accel_density", "gyro_bias_rw", "accel_bias_rw", "gyro_bias_std",
-                     "accel_bias_std"):
+        for name in (
+            "gyro_density",
+            "accel_density",
+            "gyro_bias_rw",
+            "accel_bias_rw",
+            "gyro_bias_std",
+            "accel_bias_std",
+        ):
             val = getattr(self, name)
             if not np.isfinite(val) or val < 0:
                 raise ValueError(f"{name} must be a finite number >= 0, got {val!r}")
@@ -64,7 +70,7 @@ class SensorConfig:
     ``bearing_noise``/``normal_noise`` are angular standard deviations per tangent axis [rad].
     ``outlier_rate``: fraction of vision samples whose bearing and normal are replaced by random directions;
     ``flip_rate``: fraction whose normal is replaced by its mirror image about the line of sight (the planar
-    pose ambiguity).  Timing (issue "real-world timing"): ``target_imu_rate`` (default: ``imu_rate``),
+    pose ambiguity).  Timing: ``target_imu_rate`` (default: ``imu_rate``),
     ``imu_jitter`` (std of time-stamp jitter of both IMUs [s]), ``target_link_delay`` (arrival delay of the
     target IMU [s]), ``vision_latency`` (min, max) arrival delay of vision [s], ``dropout_rate`` (fraction of
     vision samples lost at random).
@@ -192,20 +198,31 @@ class CleanStreams:
 def imu_is_random(sensors: SensorConfig) -> bool:
     """True if the IMU streams of two runs with different seeds differ (noise, bias draws, jitter)."""
     return sensors.imu_jitter > 0 or any(
-        getattr(imu, f) > 0 for imu in (sensors.uav_imu, sensors.target_imu)
-        for f in ("gyro_density", "accel_density", "gyro_bias_rw", "accel_bias_rw", "gyro_bias_std",
-                  "accel_bias_std"))
+        getattr(imu, f) > 0
+        for imu in (sensors.uav_imu, sensors.target_imu)
+        for f in ("gyro_density", "accel_density", "gyro_bias_rw", "accel_bias_rw", "gyro_bias_std", "accel_bias_std")
+    )
 
 
 def vision_is_random(sensors: SensorConfig) -> bool:
     """True if the bearing/normal values of two runs with different seeds differ (noise, outliers, flips,
     random dropouts).  Random arrival latency does not count: it changes no value."""
-    return (sensors.bearing_noise > 0 or sensors.normal_noise > 0 or sensors.outlier_rate > 0
-            or sensors.flip_rate > 0 or sensors.dropout_rate > 0)
+    return (
+        sensors.bearing_noise > 0
+        or sensors.normal_noise > 0
+        or sensors.outlier_rate > 0
+        or sensors.flip_rate > 0
+        or sensors.dropout_rate > 0
+    )
 
 
-def clean_streams(uav: BodyMotion, target: BodyMotion, duration: float, sensors: SensorConfig = SensorConfig(),
-                  rng: np.random.Generator | None = None) -> CleanStreams:
+def clean_streams(
+    uav: BodyMotion,
+    target: BodyMotion,
+    duration: float,
+    sensors: SensorConfig = SensorConfig(),
+    rng: np.random.Generator | None = None,
+) -> CleanStreams:
     """Sample both trajectories and the noise-free sensors (see :func:`simulate`).  ``rng`` is only needed
     for time-stamp jitter (``imu_jitter > 0``), which moves the sample times themselves."""
     if sensors.imu_jitter > 0 and rng is None:
@@ -218,8 +235,11 @@ def clean_streams(uav: BodyMotion, target: BodyMotion, duration: float, sensors:
     R, xi, v = relative_truth(ku, kt)
     t_T = None
     rate_T = sensors.imu_rate
-    own_clock = (sensors.target_imu_rate and sensors.target_imu_rate != sensors.imu_rate) \
-        or sensors.imu_jitter > 0 or sensors.target_link_delay > 0
+    own_clock = (
+        (sensors.target_imu_rate and sensors.target_imu_rate != sensors.imu_rate)
+        or sensors.imu_jitter > 0
+        or sensors.target_link_delay > 0
+    )
     if own_clock:
         rate_T = sensors.target_imu_rate or sensors.imu_rate
         t_T = np.arange(int(np.floor(duration * rate_T + 1e-9)) + 1) / rate_T
@@ -236,13 +256,25 @@ def clean_streams(uav: BodyMotion, target: BodyMotion, duration: float, sensors:
     t_vis = np.where(on_grid, t[np.clip(idx, 0, n - 1)], t_vis)
     kuv, ktv = uav.sample(t_vis), target.sample(t_vis)
     Rv, xiv, _ = relative_truth(kuv, ktv)
-    return CleanStreams(t=t, omega_B=ku.omega, a_B=ku.specific_force, omega_T=omega_T, a_T=a_T, t_vis=t_vis,
-                        cam=xiv + np.asarray(sensors.p_BC), eta=np.swapaxes(Rv, -1, -2)[:, :, 2], R=R, xi=xi, v=v,
-                        p_BC=sensors.p_BC, t_T=t_T, rate_T=rate_T)
+    return CleanStreams(
+        t=t,
+        omega_B=ku.omega,
+        a_B=ku.specific_force,
+        omega_T=omega_T,
+        a_T=a_T,
+        t_vis=t_vis,
+        cam=xiv + np.asarray(sensors.p_BC),
+        eta=np.swapaxes(Rv, -1, -2)[:, :, 2],
+        R=R,
+        xi=xi,
+        v=v,
+        p_BC=sensors.p_BC,
+        t_T=t_T,
+        rate_T=rate_T,
+    )
 
 
-def corrupt_vision(clean: CleanStreams, sensors: SensorConfig,
-                   rng: np.random.Generator) -> tuple[Array, Array, Array]:
+def corrupt_vision(clean: CleanStreams, sensors: SensorConfig, rng: np.random.Generator) -> tuple[Array, Array, Array]:
     """Bearing and normal of one run (noise, outliers, flips, dropouts, range limit; NaN rows where missing)
     and the indices of the replaced samples.  Draws exactly what :func:`corrupt` draws for vision (after the
     IMU draws, of which there are none when the IMUs are noise free)."""
@@ -299,14 +331,29 @@ def corrupt(clean: CleanStreams, sensors: SensorConfig, rng: np.random.Generator
     t_vis_arr = clean.t_vis + (rng.uniform(lo, hi, size=m) if hi > lo else lo) if (lo or hi) else None
     bgB, baB, bgT, baT = draw_turn_on_biases(sensors, rng)
     t_T_arr = None if clean.t_T is None else clean.t_T + sensors.target_link_delay
-    return SimData(t=clean.t, omega_B=omega_B + bgB, a_B=a_B + baB, omega_T=omega_T + bgT, a_T=a_T + baT,
-                   t_vis=clean.t_vis,
-                   bearing=bearing, normal=normal, R=clean.R, xi=clean.xi, v=clean.v, p_BC=clean.p_BC,
-                   t_T=clean.t_T, t_T_arrival=t_T_arr, t_vis_arrival=t_vis_arr, outliers=bad)
+    return SimData(
+        t=clean.t,
+        omega_B=omega_B + bgB,
+        a_B=a_B + baB,
+        omega_T=omega_T + bgT,
+        a_T=a_T + baT,
+        t_vis=clean.t_vis,
+        bearing=bearing,
+        normal=normal,
+        R=clean.R,
+        xi=clean.xi,
+        v=clean.v,
+        p_BC=clean.p_BC,
+        t_T=clean.t_T,
+        t_T_arrival=t_T_arr,
+        t_vis_arrival=t_vis_arr,
+        outliers=bad,
+    )
 
 
-def simulate(uav: BodyMotion, target: BodyMotion, duration: float, sensors: SensorConfig = SensorConfig(),
-             seed: int | None = 0) -> SimData:
+def simulate(
+    uav: BodyMotion, target: BodyMotion, duration: float, sensors: SensorConfig = SensorConfig(), seed: int | None = 0
+) -> SimData:
     """Sample both trajectories and synthesise consistent sensors: :func:`clean_streams`, then :func:`corrupt`
     with ``numpy.random.default_rng(seed)``.
 

@@ -71,7 +71,6 @@ class Kinematics:
         return np.einsum("nji,nj->ni", self.Q, f)
 
 
-
 @dataclass(frozen=True)
 class BodyMotion:
     """Position ``p0 + v0 t + circle + per-axis sinusoids`` and attitude ``Rz(yaw) Ry(pitch) Rx(roll)``.
@@ -135,9 +134,12 @@ class BodyMotion:
             psi, dpsi, _ = self.yaw(t)
         Q = rot_z(psi) @ rot_y(th) @ rot_x(phi)
         # body rates of ZYX Euler angles
-        omega = np.stack([
-            dphi - dpsi * np.sin(th),
-            dth * np.cos(phi) + dpsi * np.sin(phi) * np.cos(th),
-            -dth * np.sin(phi) + dpsi * np.cos(phi) * np.cos(th),
-        ], -1)
+        omega = np.stack(
+            [
+                dphi - dpsi * np.sin(th),
+                dth * np.cos(phi) + dpsi * np.sin(phi) * np.cos(th),
+                -dth * np.sin(phi) + dpsi * np.cos(phi) * np.cos(th),
+            ],
+            -1,
+        )
         return Kinematics(t=t, Q=Q, omega=omega, p=p, v=v, acc=acc)

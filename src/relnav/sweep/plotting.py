@@ -8,14 +8,13 @@ median (fraction); otherwise (more keys, or a sampled design): one scatter panel
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
 
 from ..errors import ConfigError
-from .engine import MANIFEST, METRICS, read_results
+from .engine import MANIFEST, METRICS, read_manifest, read_results
 
 LABELS = {
     "attitude_error_deg": "final attitude error [deg]",
@@ -40,8 +39,9 @@ def summarise(df: Any, keys: Sequence[str], metric: str) -> Any:
         else:
             x = np.where(np.isnan(x), np.inf, x)
             q = [float(v) for v in np.percentile(x, [50, 5, 95])]
-        rows.append({"point": point, **{k: g[k].iloc[0] for k in keys}, "median": q[0], "p5": q[1], "p95": q[2],
-                     "runs": len(g)})
+        rows.append(
+            {"point": point, **{k: g[k].iloc[0] for k in keys}, "median": q[0], "p5": q[1], "p95": q[2], "runs": len(g)}
+        )
     return pd.DataFrame(rows)
 
 
@@ -49,8 +49,9 @@ def _numeric(col: Any) -> bool:
     return col.dtype.kind in "if"
 
 
-def plot_sweep(out: str | Path, plot_dir: str | Path | None = None, *,
-               metrics: Sequence[str] | None = None) -> list[Path]:
+def plot_sweep(
+    out: str | Path, plot_dir: str | Path | None = None, *, metrics: Sequence[str] | None = None
+) -> list[Path]:
     """Write ``<plot_dir>/<metric>.png`` (default ``DIR/plots``) for each metric; returns the paths."""
     from ..plot import mpl
 
@@ -58,7 +59,7 @@ def plot_sweep(out: str | Path, plot_dir: str | Path | None = None, *,
     man_path = out / MANIFEST
     if not man_path.exists():
         raise ConfigError(f"{out} is not a sweep directory (no {MANIFEST})", where="DIR")
-    man = json.loads(man_path.read_text())
+    man = read_manifest(out)
     keys: list[str] = man["keys"]
     grid_keys = list(man["spec"]["grid"])
     metrics = list(metrics or METRICS)
@@ -97,8 +98,9 @@ def _line(plt: Any, s: Any, key: str, m: str) -> Any:
     x = s[key].to_numpy() if num else np.arange(len(s))
     ax.plot(x, _finite(s["median"].to_numpy()), marker="o", label="median" if m != "converged" else "fraction")
     if m != "converged":
-        ax.fill_between(x, _finite(s["p5"].to_numpy()), _finite(s["p95"].to_numpy()), alpha=0.25,
-                        label="5th-95th percentile")
+        ax.fill_between(
+            x, _finite(s["p5"].to_numpy()), _finite(s["p95"].to_numpy()), alpha=0.25, label="5th-95th percentile"
+        )
         if m in LOG_METRICS:
             ax.set_yscale("log")
         ax.legend(fontsize=8, frameon=False)
@@ -127,8 +129,15 @@ def _heatmap(plt: Any, s: Any, kx: str, ky: str, m: str) -> Any:
         for j in range(len(xs)):
             val = (np.log10(show[i, j]) if log else show[i, j]) if np.isfinite(show[i, j]) else lo
             bright = hi > lo and (val - lo) / (hi - lo) > 0.6
-            ax.text(j, i, "n/a" if not np.isfinite(Z[i, j]) else f"{Z[i, j]:.3g}", ha="center", va="center",
-                    fontsize=7, color="k" if bright else "w")
+            ax.text(
+                j,
+                i,
+                "n/a" if not np.isfinite(Z[i, j]) else f"{Z[i, j]:.3g}",
+                ha="center",
+                va="center",
+                fontsize=7,
+                color="k" if bright else "w",
+            )
     ax.set_xticks(range(len(xs)), [str(v) for v in xs], fontsize=7)
     ax.set_yticks(range(len(ys)), [str(v) for v in ys], fontsize=7)
     ax.set_xlabel(kx)

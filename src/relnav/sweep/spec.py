@@ -28,7 +28,6 @@ import hashlib
 import itertools
 import json
 import math
-import tomllib
 import typing
 import warnings
 from dataclasses import dataclass
@@ -37,7 +36,9 @@ from typing import Any
 
 import numpy as np
 
+from ..config import check_unknown_keys, convert
 from ..errors import ConfigError
+from ..filecheck import read_toml, require_shallow
 from ..montecarlo import ESTIMATORS
 from ..sim import scenarios
 from ..sim.scenarios import Scenario
@@ -77,9 +78,17 @@ class SweepSpec:
 
     def canonical(self) -> dict[str, Any]:
         """Everything that determines the results, as plain JSON data (compared on resume)."""
-        return {"base": self.base.to_dict(), "runs": self.runs, "seed": self.seed, "estimator": self.estimator,
-                "chunk": self.chunk, "record_rate": self.record_rate, "fixed": _plain(self.fixed),
-                "grid": _plain(self.grid), "random": _plain(self.random)}
+        return {
+            "base": self.base.to_dict(),
+            "runs": self.runs,
+            "seed": self.seed,
+            "estimator": self.estimator,
+            "chunk": self.chunk,
+            "record_rate": self.record_rate,
+            "fixed": _plain(self.fixed),
+            "grid": _plain(self.grid),
+            "random": _plain(self.random),
+        }
 
     def digest(self) -> str:
         return hashlib.sha256(json.dumps(self.canonical(), sort_keys=True).encode()).hexdigest()[:16]
@@ -88,25 +97,22 @@ class SweepSpec:
 def load_spec(path: str | Path) -> SweepSpec:
     """Read and validate a spec file (see the module docstring)."""
     p = Path(path)
+    raw = read_toml(p, "sweep spec")
+    require_shallow(raw, p, "sweep spec")
     try:
-        raw = tomllib.loads(p.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"no such file: {p}", where="spec") from None
-    except tomllib.TOMLDecodeError as e:
-        raise ConfigError(f"{p}: not valid TOML: {e}", where="spec") from None
-    return parse_spec(raw, root=p.parent, source=str(p))
+        return parse_spec(raw, root=p.parent, source=str(p))
+    except ConfigError as e:
+        if e.where == str(p):  # already names the file
+            raise
+        raise ConfigError(str(e), where=str(p)) from None
 
 
 def parse_spec(raw: dict[str, Any], *, root: Path | None = None, source: str = "") -> SweepSpec:
     """Validate a spec given as a dict (the parsed TOML); ``root`` resolves a relative ``base`` file."""
-    for k in raw:
-        if k not in KEYS:
-            raise ConfigError(f"unknown key (known: {', '.join(KEYS)})", where=k)
+    check_unknown_keys(None, [(k, KEYS) for k in raw if k not in KEYS], known=KEYS)
     if "base" not in raw:
         raise ConfigError("missing: the scenario to sweep (a built-in name or a scenario TOML)", where="base")
-    base_name = raw["base"]
-    if not isinstance(base_name, str):
-        raise ConfigError(f"expected a string, got {base_name!r}", where="base")
+    base_name = convert(raw["base"], str, where="base")
     if base_name not in scenarios.BUILTIN and root is not None and not Path(base_name).is_absolute():
         cand = root / base_name
         if cand.exists() or base_name.endswith(".toml"):
@@ -118,13 +124,12 @@ def parse_spec(raw: dict[str, Any], *, root: Path | None = None, source: str = "
     record_rate = _number(raw.get("record_rate", 10.0), "record_rate")
     if record_rate <= 0:
         raise ConfigError("must be > 0", where="record_rate")
-    estimator = raw.get("estimator", "scenario")
-    if estimator not in ESTIMATORS:
-        raise ConfigError(f"expected one of {', '.join(ESTIMATORS)}, got {estimator!r}", where="estimator")
+    estimator = convert(raw.get("estimator", "scenario"), str, where="estimator", choices=ESTIMATORS)
     top: dict[str, Any] = {"runs": runs, "seed": seed}
     if "duration" in raw:
         top["duration"] = _number(raw["duration"], "duration")
     base = scenarios.with_overrides(base, top)
+    _check_dotted_keys(base, raw)
     fixed = _table(raw.get("fixed", {}), "fixed")
     if fixed:
         base = _apply(base, fixed, "fixed")
@@ -138,16 +143,56 @@ def parse_spec(raw: dict[str, Any], *, root: Path | None = None, source: str = "
             raise ConfigError("set in [fixed] and swept", where=k)
     for pt in points:  # every point is a valid scenario (errors name the dotted key)
         _apply(base, pt, "grid")
-    return SweepSpec(base=base, runs=runs, seed=seed, estimator=estimator, chunk=chunk, record_rate=record_rate,
-                     fixed=fixed, grid=grid, random=random, points=points, source=source)
+    return SweepSpec(
+        base=base,
+        runs=runs,
+        seed=seed,
+        estimator=estimator,
+        chunk=chunk,
+        record_rate=record_rate,
+        fixed=fixed,
+        grid=grid,
+        random=random,
+        points=points,
+        source=source,
+    )
+
+
+def _check_dotted_keys(base: Scenario, raw: dict[str, Any]) -> None:
+    """One error naming every unknown dotted key of ``[fixed]``, ``[grid]`` and ``[random]`` when there are
+    several (a single one is reported, with the keys known there, when its point is built)."""
+    from ..observers.params import ObserverParams
+
+    gains = set(typing.get_type_hints(ObserverParams))
+    plain = base.to_dict()
+    unknown = []
+    for table in ("fixed", "grid", "random"):
+        sub = raw.get(table)
+        for key in sub if isinstance(sub, dict) else ():
+            if table == "random" and key in ("n", "method"):
+                continue
+            parts = key.split(".")
+            if parts[0] == "gains":
+                ok = len(parts) == 1 or (len(parts) == 2 and parts[1] in gains)
+            else:
+                node: Any = plain
+                for part in parts:
+                    node = node.get(part, _MISSING) if isinstance(node, dict) else _MISSING
+                ok = node is not _MISSING
+            if not ok:
+                unknown.append(f"{table}.{key}")
+    if len(unknown) > 1:
+        raise ConfigError(f"{len(unknown)} unknown keys: {', '.join(unknown)}")
+
+
+_MISSING = object()
 
 
 def _apply(base: Scenario, overrides: dict[str, Any], table: str) -> Scenario:
     try:
         return scenarios.with_overrides(base, overrides)
     except ConfigError as e:
-        raise ConfigError(f"{e.args[0] if e.args else e}", where=f"{table}.{e.where}" if e.where else table) \
-            from None
+        raise ConfigError(f"{e.args[0] if e.args else e}", where=f"{table}.{e.where}" if e.where else table) from None
 
 
 def _table(v: Any, key: str) -> dict[str, Any]:
@@ -157,15 +202,11 @@ def _table(v: Any, key: str) -> dict[str, Any]:
 
 
 def _int(v: Any, key: str, low: int) -> int:
-    if isinstance(v, bool) or not isinstance(v, int) or v < low:
-        raise ConfigError(f"expected an integer >= {low}, got {v!r}", where=key)
-    return int(v)
+    return int(convert(v, int, where=key, low=low))
 
 
 def _number(v: Any, key: str) -> float:
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-        raise ConfigError(f"expected a finite number, got {v!r}", where=key)
-    return float(v)
+    return float(convert(v, float, where=key, finite=True))
 
 
 def _values(v: Any, key: str) -> list[Any]:
@@ -184,17 +225,16 @@ def _values(v: Any, key: str) -> list[Any]:
     return list(v)
 
 
-def _random_design(raw: dict[str, Any], seed: int, base: Scenario,
-                   grid: dict[str, list[Any]]) -> tuple[dict[str, Any], list[dict[str, Any]]]:
+def _random_design(
+    raw: dict[str, Any], seed: int, base: Scenario, grid: dict[str, list[Any]]
+) -> tuple[dict[str, Any], list[dict[str, Any]]]:
     """The ``[random]`` table and its points (one empty point without it)."""
     if not raw:
         return {}, [{}]
     if "n" not in raw:
         raise ConfigError("missing: the number of sampled points", where="random.n")
     n = _int(raw["n"], "random.n", 1)
-    method = raw.get("method", "sobol")
-    if method not in RANDOM_METHODS:
-        raise ConfigError(f"expected one of {', '.join(RANDOM_METHODS)}, got {method!r}", where="random.method")
+    method = convert(raw.get("method", "sobol"), str, where="random.method", choices=RANDOM_METHODS)
     ranges: dict[str, tuple[float, float, bool]] = {}
     for k, v in raw.items():
         if k in ("n", "method"):
@@ -210,7 +250,7 @@ def _random_design(raw: dict[str, Any], seed: int, base: Scenario,
             raise ConfigError(f"need low < high{' and low > 0 for a log axis' if log else ''}, got {v!r}", where=key)
         ranges[k] = (lo, hi, log)
     if not ranges:
-        raise ConfigError("no ranges to sample (add \"key\" = [low, high])", where="random")
+        raise ConfigError('no ranges to sample (add "key" = [low, high])', where="random")
     from scipy.stats import qmc
 
     rng = np.random.default_rng(np.random.SeedSequence([seed, 0x51D]))

@@ -1,4 +1,4 @@
-"""Vision front end: from marker pixels to the bearing and the pad normal (issue 7).
+"""Vision front end: from marker pixels to the bearing and the pad normal.
 
 Conventions (see ``docs/vision.md``): B = UAV body, T = pad (origin at its centre, plane z = 0, +z into
 the pad), C = OpenCV camera frame. ``R`` maps B-vectors to T, ``xi`` is the pad centre -> body origin in

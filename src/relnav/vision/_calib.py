@@ -39,9 +39,16 @@ except ImportError:  # pragma: no cover - only without relnav.errors
 
 __all__ = ["read_calibration"]
 
-_ROS_MODELS = {"plumb_bob": "pinhole", "rational_polynomial": "pinhole", "radtan": "pinhole",
-               "equidistant": "fisheye", "fisheye": "fisheye", "kannala_brandt": "fisheye",
-               "none": "pinhole", "": "pinhole"}
+_ROS_MODELS = {
+    "plumb_bob": "pinhole",
+    "rational_polynomial": "pinhole",
+    "radtan": "pinhole",
+    "equidistant": "fisheye",
+    "fisheye": "fisheye",
+    "kannala_brandt": "fisheye",
+    "none": "pinhole",
+    "": "pinhole",
+}
 #: models that declare no distortion (Kalibr's ``none``; ROS writes an empty name for an undistorted camera)
 _NO_DISTORTION = ("none", "")
 
@@ -51,8 +58,9 @@ def _err(path: Path, msg: str, where: str | None = None) -> ConfigError:
 
 
 def _num(path: Path, value: Any, n: int | None, where: str) -> np.ndarray:
-    if isinstance(value, (bool, np.bool_)) or (isinstance(value, (list, tuple))
-                                                and any(isinstance(v, (bool, np.bool_)) for v in value)):
+    if isinstance(value, (bool, np.bool_)) or (
+        isinstance(value, (list, tuple)) and any(isinstance(v, (bool, np.bool_)) for v in value)
+    ):
         raise _err(path, "must be numbers, not true/false", where)
     try:
         a = np.array(value, dtype=np.float64).ravel()
@@ -88,8 +96,9 @@ def _dist(path: Path, values: Any, model: str, where: str, declared: Any = None)
     d = _num(path, values if values is not None else [], None, where)
     if declared is not None and str(declared).strip().lower() in _NO_DISTORTION:
         if np.any(d):
-            raise _err(path, f"distortion model {declared!r} declares no distortion, but the coefficients are not zero",
-                       where)
+            raise _err(
+                path, f"distortion model {declared!r} declares no distortion, but the coefficients are not zero", where
+            )
         return None
     if model == "fisheye":
         if d.size not in (0, 4):
@@ -113,8 +122,12 @@ def _ros(path: Path, y: dict) -> dict[str, Any]:
         size = _size(path, y.get("width"), y.get("height"), "width/height")
     name = y.get("distortion_model", "plumb_bob")
     model = _model(path, name, "distortion_model")
-    return {"K": K, "distortion": _dist(path, dvals, model, "distortion_coefficients", name), "size": size,
-            "model": model}
+    return {
+        "K": K,
+        "distortion": _dist(path, dvals, model, "distortion_coefficients", name),
+        "size": size,
+        "model": model,
+    }
 
 
 def _kalibr(path: Path, y: dict, camera: str | int | None) -> dict[str, Any]:
@@ -136,9 +149,12 @@ def _kalibr(path: Path, y: dict, camera: str | int | None) -> dict[str, Any]:
     res = c.get("resolution")
     if not isinstance(res, (list, tuple)) or len(res) != 2:
         raise _err(path, "resolution must be [width, height]", f"{key}.resolution")
-    out: dict[str, Any] = {"K": K, "distortion": _dist(path, c.get("distortion_coeffs"), model,
-                                                      f"{key}.distortion_coeffs", name),
-                           "size": _size(path, res[0], res[1], f"{key}.resolution"), "model": model}
+    out: dict[str, Any] = {
+        "K": K,
+        "distortion": _dist(path, c.get("distortion_coeffs"), model, f"{key}.distortion_coeffs", name),
+        "size": _size(path, res[0], res[1], f"{key}.resolution"),
+        "model": model,
+    }
     if "T_cam_imu" in c:
         T = _num(path, c["T_cam_imu"], 16, f"{key}.T_cam_imu").reshape(4, 4)
         R_ci, t_ci = _rigid(path, T[:3, :3], T[:3, 3], T[3], f"{key}.T_cam_imu")
@@ -152,14 +168,19 @@ def _kalibr(path: Path, y: dict, camera: str | int | None) -> dict[str, Any]:
 ROTATION_TOLERANCE = 1e-3
 
 
-def _rigid(path: Path, R: np.ndarray, t: np.ndarray, last_row: np.ndarray | None,
-           where: str) -> tuple[np.ndarray, np.ndarray]:
+def _rigid(
+    path: Path, R: np.ndarray, t: np.ndarray, last_row: np.ndarray | None, where: str
+) -> tuple[np.ndarray, np.ndarray]:
     """``(R, t)`` of a printed rigid transform, ``R`` re-orthonormalised (the file's digits are rounded)."""
     if last_row is not None and not np.allclose(last_row, [0, 0, 0, 1]):
         raise _err(path, "must be a rigid transform [[R, t], [0, 0, 0, 1]]", where)
     if not np.allclose(R.T @ R, np.eye(3), atol=ROTATION_TOLERANCE) or np.linalg.det(R) < 0:
-        raise _err(path, f"rotation part is not a rotation matrix (|R^T R - I| up to "
-                         f"{float(np.max(np.abs(R.T @ R - np.eye(3)))):.2g}, det {float(np.linalg.det(R)):.3g})", where)
+        raise _err(
+            path,
+            f"rotation part is not a rotation matrix (|R^T R - I| up to "
+            f"{float(np.max(np.abs(R.T @ R - np.eye(3)))):.2g}, det {float(np.linalg.det(R)):.3g})",
+            where,
+        )
     U, _, Vt = np.linalg.svd(R)
     return U @ Vt, t
 
@@ -229,8 +250,9 @@ def _filestorage_nodes(path: Path, fs: Any, camera: str | int | None = None, dep
         # a VINS-Fusion configuration: the intrinsics in the camera file it names, the mounting here
         target = path.parent / ref.string()
         if not target.is_file():
-            raise _err(path, f"cam{index}_calib names {ref.string()!r}, which is not a file next to it",
-                       f"cam{index}_calib")
+            raise _err(
+                path, f"cam{index}_calib names {ref.string()!r}, which is not a file next to it", f"cam{index}_calib"
+            )
         out = _filestorage(target, None, depth + 1)
         out.update(_vins_mounting(path, node, index))
         return out
@@ -257,13 +279,19 @@ def _filestorage_nodes(path: Path, fs: Any, camera: str | int | None = None, dep
             raise _err(path, "no image size (image_width/image_height or image_size)", "image_width")
         s = _num(path, _seq_numbers(path, sz, "image_size") if sz.isSeq() else sz.mat(), 2, "image_size")
         size = _size(path, s[0], s[1], "image_size")
-    return {"K": K, "distortion": _dist(path, dvals, model, "distortion_coefficients", declared), "size": size,
-            "model": model}
+    return {
+        "K": K,
+        "distortion": _dist(path, dvals, model, "distortion_coefficients", declared),
+        "size": size,
+        "model": model,
+    }
 
 
 #: camodocal's parameter names per model: (intrinsic names fx fy cx cy, distortion names in OpenCV's order)
-_CAMODOCAL = {"PINHOLE": ("pinhole", ("fx", "fy", "cx", "cy"), ("k1", "k2", "p1", "p2")),
-              "KANNALA_BRANDT": ("fisheye", ("mu", "mv", "u0", "v0"), ("k2", "k3", "k4", "k5"))}
+_CAMODOCAL = {
+    "PINHOLE": ("pinhole", ("fx", "fy", "cx", "cy"), ("k1", "k2", "p1", "p2")),
+    "KANNALA_BRANDT": ("fisheye", ("mu", "mv", "u0", "v0"), ("k2", "k3", "k4", "k5")),
+}
 
 
 def _camodocal(path: Path, node: Any, model_type: str) -> dict[str, Any]:
@@ -279,17 +307,19 @@ def _camodocal(path: Path, node: Any, model_type: str) -> dict[str, Any]:
     def values(m: Any, names: tuple[str, ...], where: str) -> np.ndarray:
         if m is None or not m.isMap():
             raise _err(path, f"no {where} map", where)
-        return _num(path, [_real(path, m.getNode(n), f"{where}.{n}", f"{where}.{n}") for n in names], len(names),
-                    where)
+        return _num(path, [_real(path, m.getNode(n), f"{where}.{n}", f"{where}.{n}") for n in names], len(names), where)
 
     fx, fy, cx, cy = values(proj, fnames, "projection_parameters")
     d = values(dmap, dnames, "distortion_parameters" if key == "PINHOLE" else "projection_parameters")
     w, h = node("image_width"), node("image_height")
     if w is None or h is None:
         raise _err(path, "no image_width/image_height", "image_width")
-    out: dict[str, Any] = {"K": np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]]),
-                           "distortion": _dist(path, d, model, "distortion_parameters"),
-                           "size": _size(path, w.real(), h.real(), "image_width/image_height"), "model": model}
+    out: dict[str, Any] = {
+        "K": np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]]),
+        "distortion": _dist(path, d, model, "distortion_parameters"),
+        "size": _size(path, w.real(), h.real(), "image_width/image_height"),
+        "model": model,
+    }
     out.update(_vins_mounting(path, node, 0))  # a camera file describes one camera
     return out
 
@@ -300,8 +330,9 @@ def _vins_mounting(path: Path, node: Any, index: int) -> dict[str, Any]:
     None with ``estimate_extrinsic: 2`` (VINS then calibrates them online from no prior, so the file's values are
     not a calibration); a rotation without its translation (or the reverse) is an error."""
     est = node("estimate_extrinsic")
-    if est is not None and ((est.isInt() or est.isReal()) and est.real() == 2
-                            or est.isString() and est.string().strip() == "2"):
+    if est is not None and (
+        (est.isInt() or est.isReal()) and est.real() == 2 or est.isString() and est.string().strip() == "2"
+    ):
         return {}
 
     def values(nd: Any, n: int, where: str) -> np.ndarray:
@@ -320,11 +351,19 @@ def _vins_mounting(path: Path, node: Any, index: int) -> dict[str, Any]:
         return {"R_BC": R, "p_BC": t}
     Rn, tn = node("extrinsicRotation"), node("extrinsicTranslation")
     if (Rn is None) != (tn is None):
-        raise _err(path, "extrinsicRotation and extrinsicTranslation go together: one of them is missing",
-                   "extrinsicRotation" if Rn is None else "extrinsicTranslation")
+        raise _err(
+            path,
+            "extrinsicRotation and extrinsicTranslation go together: one of them is missing",
+            "extrinsicRotation" if Rn is None else "extrinsicTranslation",
+        )
     if Rn is not None:
-        R, t = _rigid(path, values(Rn, 9, "extrinsicRotation").reshape(3, 3),
-                      values(tn, 3, "extrinsicTranslation"), None, "extrinsicRotation")
+        R, t = _rigid(
+            path,
+            values(Rn, 9, "extrinsicRotation").reshape(3, 3),
+            values(tn, 3, "extrinsicTranslation"),
+            None,
+            "extrinsicRotation",
+        )
         return {"R_BC": R, "p_BC": t}
     return {}
 
@@ -343,11 +382,15 @@ def read_calibration(path: str | os.PathLike, *, camera: str | int | None = None
     except (OSError, UnicodeDecodeError) as exc:
         raise ConfigError(f"{p}: cannot read it ({type(exc).__name__})", where="path") from exc
     head = text.lstrip()[:64]
-    if head.startswith("%YAML") or head.startswith("<?xml") or head.startswith("<opencv_storage") \
-            or "!!opencv-matrix" in text:
+    if (
+        head.startswith("%YAML")
+        or head.startswith("<?xml")
+        or head.startswith("<opencv_storage")
+        or "!!opencv-matrix" in text
+    ):
         return _filestorage(p, camera)
     try:
-        import yaml  # noqa: PLC0415 - PyYAML, part of the [vision] extra
+        import yaml  # PyYAML, part of the [vision] extra
     except ImportError as exc:  # pragma: no cover - depends on the environment
         raise ImportError("reading YAML calibration files needs PyYAML: pip install 'relnav[vision]'") from exc
     try:
@@ -361,10 +404,14 @@ def read_calibration(path: str | os.PathLike, *, camera: str | int | None = None
     try:
         if "camera_matrix" in y or "K" in y or "k" in y:
             return _ros(p, y)
-        if any(isinstance(k, str) and k.startswith("cam") and isinstance(v, dict) and "intrinsics" in v
-               for k, v in y.items()):
+        if any(
+            isinstance(k, str) and k.startswith("cam") and isinstance(v, dict) and "intrinsics" in v
+            for k, v in y.items()
+        ):
             return _kalibr(p, y, camera)
     except (AttributeError, TypeError, KeyError) as exc:
         raise _err(p, f"malformed calibration ({type(exc).__name__}: {exc})") from exc
-    raise _err(p, "unknown calibration format (expected ROS camera_info, OpenCV FileStorage, camodocal/VINS or "
-                  "Kalibr camchain)")
+    raise _err(
+        p,
+        "unknown calibration format (expected ROS camera_info, OpenCV FileStorage, camodocal/VINS or Kalibr camchain)",
+    )

@@ -4,10 +4,9 @@ It minimises what :func:`cv2.solvePnPRefineLM` minimises with ``K = I`` and no d
 distances of the normalised image points from the projections of the pad points,
 ``sum_i |pi(R X_i + t) - xy_i|^2``, ``pi(x, y, z) = (x / z, y / z)``. It perturbs the pose as ``measure``'s
 covariance does, ``R <- exp(delta^) R``, ``t <- t + delta_t`` (rotation in C), and scales the damping by the
-diagonal of ``J^T J`` (Marquardt). OpenCV's version spends ~60 us per call in fixed costs (measured: 66 us for
-two iterations on 48 points, 86 us to convergence); this one takes 18 us on the same frames. Where the minimum
-near the start is unique it ends at least as low as OpenCV's, which stops early on some far frames (up to 9 % higher
-cost); tests/test_vision_pose_refine.py.
+diagonal of ``J^T J`` (Marquardt). OpenCV's version spends ~60 us per call in fixed costs; this one takes 18 us
+on the same frames (48 points). Where the minimum near the start is unique it ends at least as low as OpenCV's,
+which stops early on some far frames (up to 9 % higher cost); tests/test_vision_pose_refine.py.
 """
 
 from __future__ import annotations
@@ -15,7 +14,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from .._jit import njit
 
 Array = np.ndarray
 

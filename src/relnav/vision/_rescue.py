@@ -2,23 +2,20 @@
 detector's rejected candidates, by their printed appearance (private to :mod:`.detect`).
 
 Why: the nested markers darken the host's white cells, so OpenCV's bit reader, which thresholds each cell,
-misreads the host where it is small. On rendered ``Pad.landing(1.0)`` frames at 20 m (marker 0 about 15 px, 2.5 px
-per cell) OpenCV finds marker 0's quad but rejects it in 8-12 % of the frames; at 1-2.5 m it never reads it.
+misreads the host where it is small (a few pixels per cell) and, up close, where the nested markers are large.
 
 How: each rejected quad is warped to the host's canonical square and compared, by normalised cross-correlation,
 with the host as printed (its bits and the nested markers drawn on it, area-averaged to the quad's resolution), in
 the four corner orders. A host is accepted when the best order correlates at least :data:`MIN_NCC` and leads the
-other three by :data:`MIN_MARGIN`: a border alone, the same in every order, cannot pass the margin. Measured on
-rendered frames (blur 0.7 px, read and shot noise): marker 0's true quads at 8-25 m score 0.70-0.88 with a lead of
-at least 0.42; the quads of the same layout printed in DICT_5X5_50 reach 0.78 but lead by at most 0.37 (2040
-quads); those of the textured AprilTag photos at most 0.60. The gap in the lead is small (0.42 against 0.37).
+other three by :data:`MIN_MARGIN`: a border alone, the same in every order, cannot pass the margin. The margin sits
+in a narrow gap between the true hosts' lead and that of the same layout printed in another dictionary
+(docs/vision.md has the figures).
 
 What it cannot do: tell the host from a marker of another dictionary whose code differs from the host's in 2-3
 cells. DICT_4X4_1000 holds such codes for DICT_4X4_50's marker 0 (ids 499, 931, 745, 540, 856, 702; AprilTag
-16h5 id 27): alone in view, a 0.54 m id 499 is taken for the host in 13-19 of 40 frames at 20-30 m. A test against
-every other marker of the predefined dictionaries did not separate them either: at 2.5 px per cell the true host
-correlates with some other code about as well as with its own print (lead -0.10 to +0.01 without a blur model,
--0.007 to +0.10 with one, against -0.02 and below for the foreign codes: too thin a margin to rely on). Hence
+16h5 id 27): alone in view at 20-30 m, such a marker is often taken for the host. Testing against every other
+marker of the predefined dictionaries does not separate them either: at 2.5 px per cell the true host correlates
+with some other code about as well as with its own print, too thin a margin to rely on. Hence
 ``detect(..., rescue=False)`` by default: the caller decides whether such markers can be in view.
 """
 
@@ -84,8 +81,9 @@ def _template(pad: Pad, host: int) -> np.ndarray:
         if not (np.all(d.min(axis=0) >= lo) and np.all(d.max(axis=0) <= hi)):
             continue
         n = max(int(round(pad.marker_side(m) * px)), bits.shape[0])
-        small = cv.resize(_marker_bits(pad.dictionary, m).astype(np.uint8) * 255, (n, n),
-                          interpolation=cv.INTER_NEAREST).astype(np.float32)
+        small = cv.resize(
+            _marker_bits(pad.dictionary, m).astype(np.uint8) * 255, (n, n), interpolation=cv.INTER_NEAREST
+        ).astype(np.float32)
         a0, b0 = (int(round(v)) for v in (d[0] - origin) * px)
         a1, b1 = min(a0 + n, L), min(b0 + n, L)
         img[b0:b1, a0:a1] = small[: b1 - b0, : a1 - a0]
@@ -115,8 +113,7 @@ def rescue_hosts(image: np.ndarray, pad: Pad, rejected: Any, hosts: tuple[int, .
         return []
     Q = np.asarray(rejected, dtype=np.float64).reshape(-1, 4, 2)  # all at once: textured images give thousands
     sides = np.mean(np.linalg.norm(Q - np.roll(Q, 1, axis=1), axis=2), axis=1)
-    area = 0.5 * np.sum(Q[..., 0] * np.roll(Q[..., 1], -1, axis=1) - np.roll(Q[..., 0], -1, axis=1) * Q[..., 1],
-                        axis=1)
+    area = 0.5 * np.sum(Q[..., 0] * np.roll(Q[..., 1], -1, axis=1) - np.roll(Q[..., 0], -1, axis=1) * Q[..., 1], axis=1)
     ok = np.flatnonzero((sides >= MIN_SIDE_PX) & (sides <= MAX_SIDE_PX))
     ok = ok[np.argsort(-np.abs(area[ok]), kind="stable")][:MAX_CANDIDATES]
     # counter-clockwise on the image (negative area, y down) -> reversed: the printed TL, TR, BR, BL seen from the

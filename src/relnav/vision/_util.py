@@ -11,6 +11,7 @@ import numpy as np
 try:  # the lead's typed errors; fall back to ValueError if the module is absent
     from relnav.errors import InputError
 except ImportError:  # pragma: no cover - only without relnav.errors
+
     class InputError(ValueError):  # type: ignore[no-redef]
         """Bad argument type or shape."""
 
@@ -28,7 +29,7 @@ def cv2() -> ModuleType:
     global _CV2
     if _CV2 is None:
         try:
-            import cv2 as _cv  # noqa: PLC0415
+            import cv2 as _cv
         except ImportError as exc:  # pragma: no cover - depends on the environment
             raise ImportError(
                 "relnav.vision needs OpenCV: pip install 'relnav[vision]' (opencv-python-headless>=4.8)"
@@ -74,13 +75,14 @@ def angle_between(a: np.ndarray, b: np.ndarray) -> float:
     return math.atan2(math.sqrt(c0 * c0 + c1 * c1 + c2 * c2), a0 * b0 + a1 * b1 + a2 * b2)
 
 
-def relative_pose_at(R: np.ndarray, xi: np.ndarray, tau: Any, v: np.ndarray, w_B: np.ndarray,
-                     w_T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def relative_pose_at(
+    R: np.ndarray, xi: np.ndarray, tau: Any, v: np.ndarray, w_B: np.ndarray, w_T: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Relative pose ``tau`` seconds after ``(R, xi)`` at constant rates (eqs. R_dynamics, dyn_p):
     ``R(tau) = exp(-tau w_T^) R exp(tau w_B^)``, ``xi(tau) = xi + tau (v - w_B x xi)``; ``tau`` a scalar or an
     (N,) array (then (N, 3, 3) and (N, 3)).  The model of :func:`relnav.vision.render`'s motion and of
     :func:`relnav.vision.measure`'s rolling-shutter correction."""
-    from ..lie import exp_so3  # noqa: PLC0415
+    from ..lie import exp_so3
 
     t = np.asarray(tau, dtype=np.float64)[..., None]
     return exp_so3(-t * w_T) @ R @ exp_so3(t * w_B), xi + t * (v - np.cross(w_B, xi))

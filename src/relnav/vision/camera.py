@@ -71,8 +71,8 @@ class Camera:
             lengths = (4,) if self.model == "fisheye" else _DIST_LENGTHS
             if d.size not in lengths or not np.all(np.isfinite(d)):
                 raise InputError(
-                    f"{self.model} distortion must hold {lengths} finite coefficients, got {d.size}",
-                    where="distortion")
+                    f"{self.model} distortion must hold {lengths} finite coefficients, got {d.size}", where="distortion"
+                )
             d.setflags(write=False)
             object.__setattr__(self, "distortion", None if not np.any(d) else d)
         if self.model == "fisheye" and self.distortion is None:
@@ -111,7 +111,7 @@ class Camera:
         file gives. Unreadable files, unknown formats or models and inconsistent values raise
         :class:`relnav.errors.ConfigError` naming the file and the field.
         """
-        from ._calib import read_calibration  # noqa: PLC0415
+        from ._calib import read_calibration
 
         fields = read_calibration(path, camera=camera)
         fields.update(kw)
@@ -161,9 +161,7 @@ class Camera:
         if self.model == "fisheye":
             und = cv.fisheye.undistortPoints(uv[ok].reshape(-1, 1, 2), self.K, self._dist_arg(), criteria=crit)
         else:
-            und = cv.undistortPoints(
-                uv[ok].reshape(-1, 1, 2), self.K, self._dist_arg(), None, None, criteria=crit
-            )
+            und = cv.undistortPoints(uv[ok].reshape(-1, 1, 2), self.K, self._dist_arg(), None, None, criteria=crit)
         out[ok] = und.reshape(-1, 2)
         return out
 
@@ -181,8 +179,9 @@ class Camera:
         uv, front, _ = self.project_jacobian(X_C, jacobian=False)
         return uv, front
 
-    def project_jacobian(self, X_C: np.ndarray, *, jacobian: bool = True
-                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    def project_jacobian(
+        self, X_C: np.ndarray, *, jacobian: bool = True
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         """Pixels (N, 2), the in-front mask and the Jacobians ``d uv / d X_C`` (N, 2, 3) (NaN behind the
         camera; None if ``jacobian`` is False). Distortion included (from :func:`cv2.projectPoints` /
         :func:`cv2.fisheye.projectPoints`, whose Jacobian w.r.t. a translation is exactly ``d uv / d X_C``)."""
@@ -211,8 +210,9 @@ class Camera:
                 cv = cv2()
                 obj = Xf.reshape(-1, 1, 3)
                 if self.model == "fisheye":
-                    pts, jac = cv.fisheye.projectPoints(obj, np.zeros((3, 1)), np.zeros((3, 1)), self.K,
-                                                        self._dist_arg())
+                    pts, jac = cv.fisheye.projectPoints(
+                        obj, np.zeros((3, 1)), np.zeros((3, 1)), self.K, self._dist_arg()
+                    )
                     cols = slice(11, 14)  # f(2) c(2) k(4) om(3) T(3) alpha(1)
                 else:
                     pts, jac = cv.projectPoints(obj, np.zeros(3), np.zeros(3), self.K, self._dist_arg())

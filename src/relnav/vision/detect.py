@@ -36,8 +36,12 @@ _APRILTAG_FAMILY = {
     "DICT_APRILTAG_36h11": "tag36h11",
 }
 
-_REFINE = {"none": "CORNER_REFINE_NONE", "subpix": "CORNER_REFINE_SUBPIX", "contour": "CORNER_REFINE_CONTOUR",
-           "apriltag": "CORNER_REFINE_APRILTAG"}
+_REFINE = {
+    "none": "CORNER_REFINE_NONE",
+    "subpix": "CORNER_REFINE_SUBPIX",
+    "contour": "CORNER_REFINE_CONTOUR",
+    "apriltag": "CORNER_REFINE_APRILTAG",
+}
 
 _DETECTORS: dict[tuple, Any] = {}
 
@@ -94,8 +98,8 @@ def _opencv_detector(dictionary: str, refine: str, fast: bool = False) -> Any:
         params.cornerRefinementMaxIterations = 50
         params.cornerRefinementMinAccuracy = 0.01
         # read the bits of small markers more reliably: 8 px per cell in the rectified marker (default
-        # 4) and a wider ignored cell margin (default 0.13); measured on rendered Pad.landing frames at
-        # 20 m (15 px markers, blur 0.7 px): the large marker read in 28 of 30 frames instead of 5
+        # 4) and a wider ignored cell margin (default 0.13): a 15 px marker (Pad.landing at 20 m) is then
+        # read in nearly every frame instead of rarely, at the same cost (docs/vision.md)
         params.perspectiveRemovePixelPerCell = 8
         params.perspectiveRemoveIgnoredMarginPerCell = 0.25
         if fast:  # ArUco 3: candidates searched on a decimated image, corners refined at full resolution
@@ -110,11 +114,10 @@ def _apriltag_detector(family: str, fast: bool = False) -> Any:
     key = ("apriltag", family, fast)
     if key not in _DETECTORS:
         try:
-            from pupil_apriltags import Detector  # noqa: PLC0415
+            from pupil_apriltags import Detector
         except ImportError as exc:
             raise ImportError("backend 'apriltag' needs pupil-apriltags: pip install 'relnav[apriltag]'") from exc
-        _DETECTORS[key] = Detector(families=family, nthreads=1, quad_decimate=2.0 if fast else 1.0,
-                                   refine_edges=True)
+        _DETECTORS[key] = Detector(families=family, nthreads=1, quad_decimate=2.0 if fast else 1.0, refine_edges=True)
     return _DETECTORS[key]
 
 
@@ -130,8 +133,9 @@ def detect_markers(
     return _detect_markers(image, dictionary, backend, refine, fast)[0]
 
 
-def _detect_markers(image: np.ndarray, dictionary: str, backend: str, refine: str, fast: bool
-                    ) -> tuple[tuple[MarkerDetection, ...], Any, np.ndarray]:
+def _detect_markers(
+    image: np.ndarray, dictionary: str, backend: str, refine: str, fast: bool
+) -> tuple[tuple[MarkerDetection, ...], Any, np.ndarray]:
     """:func:`detect_markers`, with OpenCV's rejected candidates (``()`` for the apriltag backend) and the grey
     image."""
     if not isinstance(fast, (bool, np.bool_)):
@@ -164,11 +168,12 @@ def _detect_markers(image: np.ndarray, dictionary: str, backend: str, refine: st
     else:
         family = _APRILTAG_FAMILY.get(dictionary)
         if family is None:
-            raise InputError(f"backend 'apriltag' handles {tuple(_APRILTAG_FAMILY)}, not {dictionary}",
-                             where="dictionary")
+            raise InputError(
+                f"backend 'apriltag' handles {tuple(_APRILTAG_FAMILY)}, not {dictionary}", where="dictionary"
+            )
         for det in _apriltag_detector(family, bool(fast)).detect(img):
             c = np.asarray(det.corners, dtype=np.float64).reshape(4, 2)
-            # AprilTag 3 lists the corners as (TR, TL, BL, BR) of the printed marker (measured on rendered
+            # AprilTag 3 lists the corners as (TR, TL, BL, BR) of the printed marker (as found on rendered
             # markers and on the reference photos) and puts pixel centres at i + 0.5; OpenCV wants
             # (TL, TR, BR, BL) with pixel centres at i.
             out.append(MarkerDetection(int(det.tag_id), c[[1, 0, 3, 2]] - _APRILTAG_PIXEL_OFFSET))
@@ -177,7 +182,12 @@ def _detect_markers(image: np.ndarray, dictionary: str, backend: str, refine: st
 
 
 def detect(
-    image: np.ndarray, pad: Pad | str, *, backend: str = "opencv", refine: str = "subpix", fast: bool = False,
+    image: np.ndarray,
+    pad: Pad | str,
+    *,
+    backend: str = "opencv",
+    refine: str = "subpix",
+    fast: bool = False,
     rescue: bool = False,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Corners of the pad's markers in ``image``: ``(image_points (N, 2), ids (N,))``.
@@ -215,7 +225,7 @@ def detect(
             seen[d.marker_id] = seen.get(d.marker_id, 0) + 1
         dets = tuple(d for d in dets if d.marker_id in wanted and seen[d.marker_id] == 1)
         if not dets and rescue and backend == "opencv" and len(rejected):
-            from ._rescue import host_markers, rescue_hosts  # noqa: PLC0415
+            from ._rescue import host_markers, rescue_hosts
 
             hosts = host_markers(pad)
             if hosts:

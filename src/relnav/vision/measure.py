@@ -57,8 +57,12 @@ OUTSIDE_IMAGE_LIMIT = 1.0
 
 
 def _nonneg(v: object) -> bool:
-    return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool) and v >= 0 \
+    return (
+        isinstance(v, (int, float, np.integer, np.floating))
+        and not isinstance(v, bool)
+        and v >= 0
         and (math.isfinite(float(v)) or float(v) == math.inf)
+    )
 
 
 @dataclass(frozen=True)
@@ -179,8 +183,11 @@ class CameraMotion:
             object.__setattr__(self, name, tuple(float(x) for x in a))
         if not (_nonneg(self.line_time) and math.isfinite(float(self.line_time))):
             raise InputError("line_time must be a finite number >= 0 (s)", where="line_time")
-        if self.ref_row is not None and not (isinstance(self.ref_row, (int, float, np.integer, np.floating))
-                                             and not isinstance(self.ref_row, bool) and math.isfinite(self.ref_row)):
+        if self.ref_row is not None and not (
+            isinstance(self.ref_row, (int, float, np.integer, np.floating))
+            and not isinstance(self.ref_row, bool)
+            and math.isfinite(self.ref_row)
+        ):
             raise InputError("ref_row must be a finite row index or None", where="ref_row")
 
     @property
@@ -413,8 +420,7 @@ def _residuals(cam: Camera, R_CT: np.ndarray, t: np.ndarray, X: np.ndarray, uv: 
 LM_MAX_ITERATIONS, LM_TOLERANCE = 50, 1e-12
 
 
-def _ippe(cam: Camera, X: np.ndarray, uv: np.ndarray, xy: np.ndarray, refine: bool,
-          notes: list[str]) -> list[_Branch]:
+def _ippe(cam: Camera, X: np.ndarray, uv: np.ndarray, xy: np.ndarray, refine: bool, notes: list[str]) -> list[_Branch]:
     """Both IPPE branches of the planar pose (each refined by LM on the normalised points)."""
     cv = cv2()
     obj = np.ascontiguousarray(X, dtype=np.float64).reshape(-1, 1, 3)
@@ -427,8 +433,10 @@ def _ippe(cam: Camera, X: np.ndarray, uv: np.ndarray, xy: np.ndarray, refine: bo
         notes.append(f"opencv solvePnPGeneric: {str(exc).strip().splitlines()[-1]}")
         return []
     out: list[_Branch] = []
-    starts = [(np.asarray(rvecs[k], dtype=np.float64).reshape(3, 1), np.asarray(tvecs[k], dtype=np.float64).reshape(3, 1))
-              for k in range(int(n))]
+    starts = [
+        (np.asarray(rvecs[k], dtype=np.float64).reshape(3, 1), np.asarray(tvecs[k], dtype=np.float64).reshape(3, 1))
+        for k in range(int(n))
+    ]
     starts = [(r, t) for r, t in starts if np.all(np.isfinite(r)) and np.all(np.isfinite(t))]
     if not starts:
         # OpenCV's IPPE returns NaN for some exactly fronto-parallel views (no ambiguity there): fall
@@ -441,11 +449,17 @@ def _ippe(cam: Camera, X: np.ndarray, uv: np.ndarray, xy: np.ndarray, refine: bo
         R_CT, _ = cv.Rodrigues(rvec)
         t = tvec.ravel()
         if refine:  # the compiled LM (the cost of solvePnPRefineLM with K = I); it keeps a finite start finite
-            from ._pose_nb import refine_pose  # noqa: PLC0415 - numba only when a pose is refined
+            from ._pose_nb import refine_pose  # numba only when a pose is refined
 
             try:
-                R_CT, t, _ = refine_pose(obj.reshape(-1, 3), img.reshape(-1, 2), np.ascontiguousarray(R_CT),
-                                         np.ascontiguousarray(t), LM_MAX_ITERATIONS, LM_TOLERANCE)
+                R_CT, t, _ = refine_pose(
+                    obj.reshape(-1, 3),
+                    img.reshape(-1, 2),
+                    np.ascontiguousarray(R_CT),
+                    np.ascontiguousarray(t),
+                    LM_MAX_ITERATIONS,
+                    LM_TOLERANCE,
+                )
             except np.linalg.LinAlgError:  # a degenerate configuration: keep IPPE's pose, and say so
                 notes.append("pose refinement: singular normal equations; IPPE's pose kept")
         sq = _residuals(cam, R_CT, t, X, uv)
@@ -466,9 +480,16 @@ def _group_rms(sq: np.ndarray, groups: np.ndarray, labels: np.ndarray) -> np.nda
         return np.sqrt(tot / cnt)
 
 
-def _ransac_markers(cam: Camera, X: np.ndarray, uv: np.ndarray, xy: np.ndarray, mk: np.ndarray,
-                    cfg: MeasureConfig, notes: list[str], branches: list[_Branch]
-                    ) -> tuple[np.ndarray, tuple[int, ...]]:
+def _ransac_markers(
+    cam: Camera,
+    X: np.ndarray,
+    uv: np.ndarray,
+    xy: np.ndarray,
+    mk: np.ndarray,
+    cfg: MeasureConfig,
+    notes: list[str],
+    branches: list[_Branch],
+) -> tuple[np.ndarray, tuple[int, ...]]:
     """Inlier mask of the points and the rejected marker ids: markers whose corners disagree with the
     pose agreed by most markers (one hypothesis per complete marker, both branches; then a joint refit).
     ``branches`` is the joint fit of all points (reused when every marker agrees with it)."""
@@ -529,7 +550,7 @@ def _log_prior(theta: np.ndarray, sigma: float, eps: float) -> np.ndarray:
     of std ``sigma`` mixed with a uniform density of weight ``eps`` (a prior that is plain wrong, e.g.
     an observer not yet converged, must not override clear pixels: the prior's log ratio between the
     branches is bounded by about ``log(2 / (eps sigma^2))``)."""
-    g = (1.0 - eps) * np.exp(-theta**2 / (2.0 * sigma * sigma)) / (2.0 * np.pi * sigma * sigma)
+    g = (1.0 - eps) * np.exp(-(theta**2) / (2.0 * sigma * sigma)) / (2.0 * np.pi * sigma * sigma)
     return np.log(g + eps / (4.0 * np.pi))
 
 
@@ -543,11 +564,17 @@ def _pose_cov(cam: Camera, R_CT: np.ndarray, t: np.ndarray, X: np.ndarray, sigma
     ``X_C = exp(delta^) R_CT X + t + delta_t`` (rotation in C, rad; translation in C, m)."""
     if cam.distortion is None and cam.model == "pinhole":  # compiled, without the (N, 2, 6) Jacobian
         K = cam.K
-        from ._pose_nb import pixel_information  # noqa: PLC0415 - numba only when a covariance is computed
+        from ._pose_nb import pixel_information  # numba only when a covariance is computed
 
         # contiguous float64 arguments: another layout would make numba compile a new specialisation mid-flight
-        A = pixel_information(np.ascontiguousarray(X, dtype=np.float64), np.ascontiguousarray(R_CT, dtype=np.float64),
-                              np.ascontiguousarray(t, dtype=np.float64), float(K[0, 0]), float(K[0, 1]), float(K[1, 1]))
+        A = pixel_information(
+            np.ascontiguousarray(X, dtype=np.float64),
+            np.ascontiguousarray(R_CT, dtype=np.float64),
+            np.ascontiguousarray(t, dtype=np.float64),
+            float(K[0, 0]),
+            float(K[0, 1]),
+            float(K[1, 1]),
+        )
         if not np.all(np.isfinite(A)):
             return None
     else:
@@ -591,8 +618,9 @@ def _bearing_cov_pose(cam: Camera, t: np.ndarray, C6: np.ndarray) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------------------------- main
-def _check_inputs(cam: Camera, pad: Pad, image_points: object, ids: object, normal_prior: object,
-                  normal_prior_sigma: object) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, float | None]:
+def _check_inputs(
+    cam: Camera, pad: Pad, image_points: object, ids: object, normal_prior: object, normal_prior_sigma: object
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, float | None]:
     if not isinstance(cam, Camera):
         raise InputError(f"cam must be a relnav.vision.Camera, got {type(cam).__name__}", where="cam")
     if not isinstance(pad, Pad):
@@ -613,25 +641,30 @@ def _check_inputs(cam: Camera, pad: Pad, image_points: object, ids: object, norm
     w, h = cam.size
     lim = OUTSIDE_IMAGE_LIMIT
     with np.errstate(invalid="ignore"):
-        far = np.isfinite(uv).all(axis=1) & ((uv[:, 0] < -lim * w) | (uv[:, 0] > (1 + lim) * w)
-                                             | (uv[:, 1] < -lim * h) | (uv[:, 1] > (1 + lim) * h))
+        far = np.isfinite(uv).all(axis=1) & (
+            (uv[:, 0] < -lim * w) | (uv[:, 0] > (1 + lim) * w) | (uv[:, 1] < -lim * h) | (uv[:, 1] > (1 + lim) * h)
+        )
     if np.any(far):
         k = int(np.flatnonzero(far)[0])
-        raise InputError(f"image_points row {k} = ({uv[k, 0]:.6g}, {uv[k, 1]:.6g}) is far outside the "
-                         f"{w}x{h} image (more than {lim:g} image size beyond its border)", where="image_points")
+        raise InputError(
+            f"image_points row {k} = ({uv[k, 0]:.6g}, {uv[k, 1]:.6g}) is far outside the "
+            f"{w}x{h} image (more than {lim:g} image size beyond its border)",
+            where="image_points",
+        )
     if ids is None:
         if len(uv) != len(pad):
             raise InputError(
-                f"without ids, image_points must give all {len(pad)} pad landmarks in order, got {len(uv)}",
-                where="ids")
+                f"without ids, image_points must give all {len(pad)} pad landmarks in order, got {len(uv)}", where="ids"
+            )
         id_arr = np.asarray(pad.ids)
     else:
         id_arr = np.asarray(ids)
         if id_arr.ndim == 2 and id_arr.shape[1] == 1:
             id_arr = id_arr.ravel()
         if id_arr.shape != (len(uv),) or (id_arr.size and not np.issubdtype(id_arr.dtype, np.integer)):
-            raise InputError(f"ids must be {len(uv)} integers (one per image point), got {id_arr.shape} "
-                             f"{id_arr.dtype}", where="ids")
+            raise InputError(
+                f"ids must be {len(uv)} integers (one per image point), got {id_arr.shape} {id_arr.dtype}", where="ids"
+            )
         id_arr = id_arr.astype(np.int64)
     prior = None
     if normal_prior is not None:
@@ -716,14 +749,14 @@ def measure(
 
 
 #: pose refits of the rolling-shutter correction.  The image motion is predicted from the previous (at first, skewed)
-#: fit, so the error contracts geometrically: on exact rolling-shutter pixels (2 m, 1.5 m/s, 0.8 rad/s) the normal
-#: is off by 0.2-0.9 deg uncorrected, 3-4e-3 deg after one refit, 2e-5 after two, 1e-7 after three; on renders
-#: (1.5 m, 2 m/s, 1 rad/s, corner noise) one refit gives p50 0.18 / p95 0.34 deg and a second changes nothing
+#: fit, so the error contracts geometrically: one refit takes it far below the corner noise's effect, and on
+#: rendered frames a second changes nothing (docs/vision.md)
 ROLLING_SHUTTER_ITERATIONS = 1
 
 
-def _rolling_shutter_correct(cam: Camera, pad: Pad, uv: np.ndarray, id_arr: np.ndarray, R_CT: np.ndarray,
-                             t: np.ndarray, motion: CameraMotion) -> tuple[np.ndarray, float]:
+def _rolling_shutter_correct(
+    cam: Camera, pad: Pad, uv: np.ndarray, id_arr: np.ndarray, R_CT: np.ndarray, t: np.ndarray, motion: CameraMotion
+) -> tuple[np.ndarray, float]:
     """``uv`` moved to the reference row's time: ``uv - (pi(X_C(tau_i)) - pi(X_C(0)))`` for each landmark ``i`` of
     the pad, with ``tau_i = (v_i - ref_row) line_time`` and the pose ``(R_CT, t)`` propagated as in
     :class:`CameraMotion`; rows that are not pad landmarks (or not finite) are left as they are."""
@@ -738,8 +771,9 @@ def _rolling_shutter_correct(cam: Camera, pad: Pad, uv: np.ndarray, id_arr: np.n
     X = pad.points_T[rows[ok]]
     R = (cam.R_BC @ R_CT).T  # B -> T
     xi = -(cam.R_BC @ t) - cam.p_BC
-    R_tau, xi_tau = relative_pose_at(R, xi, tau, np.asarray(motion.v), np.asarray(motion.omega_B),
-                                     np.asarray(motion.omega_T))  # (N, 3, 3), (N, 3)
+    R_tau, xi_tau = relative_pose_at(
+        R, xi, tau, np.asarray(motion.v), np.asarray(motion.omega_B), np.asarray(motion.omega_T)
+    )  # (N, 3, 3), (N, 3)
     # X_C = R_BC^T (R^T X_T - xi - p_BC), at each landmark's own time and at the reference time
     Xb = np.einsum("nji,nj->ni", R_tau, X) - xi_tau - cam.p_BC
     X_tau = Xb @ cam.R_BC
@@ -751,14 +785,22 @@ def _rolling_shutter_correct(cam: Camera, pad: Pad, uv: np.ndarray, id_arr: np.n
     return out, float(np.max(np.linalg.norm(d, axis=1)))
 
 
-def _measure(cam: Camera, pad: Pad, uv: np.ndarray, id_arr: np.ndarray, prior: np.ndarray | None,
-             prior_sigma: float | None, cfg: MeasureConfig, sink: list) -> VisionMeasurement:
-    """:func:`measure` on checked inputs; appends the chosen (or best valid) branch's pose ``(R_CT, t)`` to
-    ``sink`` when there is one."""
-    sig_p = cfg.prior_sigma if prior_sigma is None else prior_sigma
-    n_input = len(uv)
-    notes: list[str] = []
+@dataclass(frozen=True)
+class _Points:
+    """The usable landmarks of a frame (finite pixels, known and unique ids): normalised image points ``xy``, their
+    pixels ``uv``, their pad coordinates ``X`` (T) and their marker ids ``mk`` (0 on a pad of points);
+    ``counts``: the rows given and those rejected for each cause (:class:`MeasurementQuality` fields)."""
 
+    xy: np.ndarray
+    uv: np.ndarray
+    X: np.ndarray
+    mk: np.ndarray
+    counts: dict
+
+
+def _usable_points(cam: Camera, pad: Pad, uv: np.ndarray, id_arr: np.ndarray) -> _Points:
+    """Drop the rows with a non-finite pixel (or one that does not normalise), an unknown or a repeated id."""
+    n_input = len(uv)
     rows = pad.lookup(id_arr) if n_input else np.zeros(0, dtype=np.int64)
     unknown = rows < 0
     _, inv, counts = np.unique(id_arr, return_inverse=True, return_counts=True)
@@ -768,52 +810,100 @@ def _measure(cam: Camera, pad: Pad, uv: np.ndarray, id_arr: np.ndarray, prior: n
     xy = cam.normalize(uv[keep]) if np.any(keep) else np.zeros((0, 2))
     ok_xy = np.all(np.isfinite(xy), axis=1)
     idx = np.flatnonzero(keep)[ok_xy]
-    xy = xy[ok_xy]
-    uv_k = uv[idx]
-    X = pad.points_T[rows[idx]]
-    counts_kw: dict = dict(n_input=n_input, n_nonfinite=int(np.sum(~finite) + np.sum(~ok_xy)),
-                           n_unknown_id=int(np.sum(unknown & finite)), n_duplicate_id=int(np.sum(dup & finite)))
-    rejected: tuple[int, ...] = ()
     mk = (np.asarray(pad.ids)[rows[idx]] // 4) if pad.is_marker_pad else np.zeros(len(idx), dtype=np.int64)
-    n = len(X)
-    if n == 0:
-        q = MeasurementQuality(**counts_kw, n_points=0, normal_dropped=NO_POINTS, bearing_dropped=NO_POINTS)
-        return VisionMeasurement(None, None, q)
-    collinear = n < 3 or _shape(X[:, :2])[1] < 1e-6
-    # ---- planar pose of all points (both branches); RANSAC across markers if they disagree
-    branches = _ippe(cam, X, uv_k, xy, cfg.refine, notes) if n >= 4 and not collinear else []
+    return _Points(
+        xy=xy[ok_xy],
+        uv=uv[idx],
+        X=pad.points_T[rows[idx]],
+        mk=mk,
+        counts=dict(
+            n_input=n_input,
+            n_nonfinite=int(np.sum(~finite) + np.sum(~ok_xy)),
+            n_unknown_id=int(np.sum(unknown & finite)),
+            n_duplicate_id=int(np.sum(dup & finite)),
+        ),
+    )
+
+
+@dataclass(frozen=True)
+class _Fit:
+    """The points kept after the RANSAC across markers (``rejected``: the marker ids dropped), whether they are
+    collinear, and both branches of the planar pose fitted to them (none below 4 points or when collinear)."""
+
+    points: _Points
+    collinear: bool
+    branches: list[_Branch]
+    rejected: tuple[int, ...]
+
+
+def _collinear(X: np.ndarray) -> bool:
+    """Fewer than 3 points, or all on a line: no planar pose, no affine fit."""
+    return len(X) < 3 or _shape(X[:, :2])[1] < 1e-6
+
+
+def _fit_pose(cam: Camera, pad: Pad, pts: _Points, cfg: MeasureConfig, notes: list[str]) -> _Fit:
+    """The planar pose of all points (both branches); on a pad of many markers, a RANSAC across markers drops
+    those that disagree with the consensus and the pose is refitted without them."""
+    collinear = _collinear(pts.X)
+    n = len(pts.X)
+    branches = _ippe(cam, pts.X, pts.uv, pts.xy, cfg.refine, notes) if n >= 4 and not collinear else []
+    rejected: tuple[int, ...] = ()
     if pad.is_marker_pad and n >= 12 and branches:
-        inl, rejected = _ransac_markers(cam, X, uv_k, xy, mk, cfg, notes, branches)
+        inl, rejected = _ransac_markers(cam, pts.X, pts.uv, pts.xy, pts.mk, cfg, notes, branches)
         if rejected:
-            xy, uv_k, X, mk = xy[inl], uv_k[inl], X[inl], mk[inl]
-            n = len(X)
-            collinear = n < 3 or _shape(X[:, :2])[1] < 1e-6
-            branches = _ippe(cam, X, uv_k, xy, cfg.refine, notes) if n >= 4 and not collinear else []
-    counts_kw.update(n_points=n, rejected_markers=rejected, n_markers=len(np.unique(mk)) if pad.is_marker_pad else 0)
-    XY = X[:, :2]
-    spread, aspect = _shape(uv_k)
+            pts = dataclasses.replace(pts, xy=pts.xy[inl], uv=pts.uv[inl], X=pts.X[inl], mk=pts.mk[inl])
+            n = len(pts.X)
+            collinear = _collinear(pts.X)
+            branches = _ippe(cam, pts.X, pts.uv, pts.xy, cfg.refine, notes) if n >= 4 and not collinear else []
+    return _Fit(points=pts, collinear=collinear, branches=branches, rejected=rejected)
 
-    # ---- bearing: ray to the pad centre in C (model fits; replaced by the pose's below when there is one)
+
+def _centre_ray(fit: _Fit, cfg: MeasureConfig) -> tuple[np.ndarray, str]:
+    """The pad centre's ray in C and its method: the centre landmark's own ray if there is one, else the best
+    valid branch's (``bearing_from="pose"``; refined with the chosen branch later), else the best model that
+    the points allow (homography, affine, similarity), else the single landmark's ray."""
+    XY, xy = fit.points.X[:, :2], fit.points.xy
+    n, collinear = len(XY), fit.collinear
     centre = np.flatnonzero(np.linalg.norm(XY, axis=1) < 1e-12)
-    ray = None
     if len(centre):
-        ray, method = unit(np.array([xy[centre[0], 0], xy[centre[0], 1], 1.0])), "centre_landmark"
-    best_valid = min((b for b in branches if b.valid), key=lambda b: b.rss, default=None)
-    if ray is None and cfg.bearing_from == "pose" and best_valid is not None:
-        ray, method = unit(best_valid.t), "pose"  # refined below with the chosen branch
-    if ray is None and n >= 4 and not collinear:
-        ray, method = _centre_ray_homography(XY, xy), "homography"
-    if ray is None and n >= 3 and not collinear:
-        ray, method = _centre_ray_affine(XY, xy), "affine3"
-    if ray is None and n >= 2:
-        ray, method = _centre_ray_similarity(XY, xy), "similarity"
-    if ray is None:
-        ray, method = unit(np.array([xy[0, 0], xy[0, 1], 1.0])), "single_landmark"
-    bearing = -(cam.R_BC @ ray)
+        return unit(np.array([xy[centre[0], 0], xy[centre[0], 1], 1.0])), "centre_landmark"
+    best_valid = min((b for b in fit.branches if b.valid), key=lambda b: b.rss, default=None)
+    if cfg.bearing_from == "pose" and best_valid is not None:
+        return unit(best_valid.t), "pose"
+    if n >= 4 and not collinear:
+        ray = _centre_ray_homography(XY, xy)
+        if ray is not None:
+            return ray, "homography"
+    if n >= 3 and not collinear:
+        return _centre_ray_affine(XY, xy), "affine3"
+    if n >= 2:
+        return _centre_ray_similarity(XY, xy), "similarity"
+    return unit(np.array([xy[0, 0], xy[0, 1], 1.0])), "single_landmark"
 
-    # ---- branch posterior (reprojection likelihood x prior density)
-    valid = sorted((b for b in branches if b.valid), key=lambda b: b.rss)
-    N = 2 * n
+
+@dataclass(frozen=True)
+class _Choice:
+    """The decision between the valid branches (best reprojection first in ``valid``): the corner noise
+    ``sigma`` (px), the posterior ``probs`` and the reprojection-only ``p_lik`` of the two best, the ``choice``
+    and its branch ``b`` (None without a valid one), the ``other`` branch and its probability ``p_other``, and the
+    chosen pose's covariance ``Cb`` (6x6; None without a chosen branch or when singular)."""
+
+    valid: list[_Branch]
+    sigma: float
+    probs: np.ndarray
+    p_lik: np.ndarray
+    choice: int
+    b: _Branch | None
+    other: _Branch | None
+    p_other: float
+    Cb: np.ndarray | None
+
+
+def _choose_branch(cam: Camera, fit: _Fit, prior: np.ndarray | None, sig_p: float, cfg: MeasureConfig) -> _Choice:
+    """The branch posterior: reprojection likelihood (sigma marginalised) x the prior's density on the normal."""
+    X = fit.points.X
+    valid = sorted((b for b in fit.branches if b.valid), key=lambda b: b.rss)
+    N = 2 * len(X)
     sigma = _sigma_hat(valid[0].rss, N, cfg) if valid else float(cfg.pixel_sigma)
     probs = p_lik = np.array([1.0])
     if len(valid) > 1:
@@ -825,91 +915,125 @@ def _measure(cam: Camera, pad: Pad, uv: np.ndarray, id_arr: np.ndarray, prior: n
             probs = _softmax(loglik + _log_prior(th, sig_p, float(cfg.prior_outlier_probability)))
     choice = int(np.argmax(probs))
     b = valid[choice] if valid else None
-    if b is not None:
-        sink.append((b.R_CT, b.t))
-    Cb = _pose_cov(cam, b.R_CT, b.t, X, sigma) if b is not None else None
     other = valid[1 - choice] if len(valid) > 1 else None
-    p_other = float(probs[1 - choice]) if other is not None else 0.0
+    return _Choice(
+        valid=valid,
+        sigma=sigma,
+        probs=probs,
+        p_lik=p_lik,
+        choice=choice,
+        b=b,
+        other=other,
+        p_other=float(probs[1 - choice]) if other is not None else 0.0,
+        Cb=_pose_cov(cam, b.R_CT, b.t, X, sigma) if b is not None else None,
+    )
 
-    def mix(cov: np.ndarray, u: np.ndarray, u_alt: np.ndarray) -> np.ndarray:
-        """Second moment of the two-branch mixture about the chosen direction ``u``."""
-        d = u_alt - u
-        d = d - u * float(u @ d)
-        return cov + p_other * np.outer(d, d)
 
+def _mix(cov: np.ndarray, u: np.ndarray, u_alt: np.ndarray, p_other: float) -> np.ndarray:
+    """Second moment of the two-branch mixture about the chosen direction ``u`` (the other branch's ``u_alt``
+    has probability ``p_other``)."""
+    d = u_alt - u
+    d = d - u * float(u @ d)
+    return cov + p_other * np.outer(d, d)
+
+
+def _bearing(
+    cam: Camera, fit: _Fit, ch: _Choice, ray: np.ndarray, method: str, cfg: MeasureConfig
+) -> tuple[np.ndarray, str, np.ndarray | None]:
+    """The bearing (B), its method and its covariance: the chosen pose's ray and covariance (with the other
+    branch's mixture) for ``bearing_from="pose"``; else the model fit's ray, with the pose's covariance as its
+    first-order bound, or without a pose the ray's noise plus the fit's model error."""
+    bearing = -(cam.R_BC @ ray)
+    b, other, Cb = ch.b, ch.other, ch.Cb
     bearing_cov: np.ndarray | None = None
     if cfg.bearing_from == "pose" and Cb is not None and method != "centre_landmark":
         bearing, method = unit(-(cam.R_BC @ b.t)), "pose"
         bearing_cov = _bearing_cov_pose(cam, b.t, Cb)
         if other is not None:
-            bearing_cov = mix(bearing_cov, bearing, unit(-(cam.R_BC @ other.t)))
+            bearing_cov = _mix(bearing_cov, bearing, unit(-(cam.R_BC @ other.t)), ch.p_other)
     elif Cb is not None:  # a model fit's ray: the pose's covariance is its first-order bound
         bearing_cov = _bearing_cov_pose(cam, b.t, Cb)
     elif method != "single_landmark":
         # no pose: the ray's noise (sigma / f per point, averaged) plus the model error of the fit,
         # of the order of (angular radius rho of the points)^2 (affine) or rho (similarity)
+        xy = fit.points.xy
         rho = float(np.sqrt(np.mean(np.sum((xy - xy.mean(axis=0)) ** 2, axis=1))))
         bias = {"affine3": rho * rho, "similarity": rho}.get(method, 0.0)
-        var = (sigma / cam.focal_px) ** 2 / n + bias * bias
+        var = (ch.sigma / cam.focal_px) ** 2 / len(xy) + bias * bias
         bearing_cov = var * (np.eye(3) - np.outer(bearing, bearing))
+    return bearing, method, bearing_cov
 
-    base = dict(counts_kw, bearing_method=method, spread_px=spread, aspect=aspect, pixel_sigma_px=sigma)
 
-    def done(reason: str | None, **kw: object) -> VisionMeasurement:
-        q = MeasurementQuality(**base, normal_dropped=reason, notes=tuple(notes),
-                               **{k: v for k, v in kw.items() if k in MeasurementQuality.__dataclass_fields__})
-        bc = None if bearing_cov is None else _tangent_cov(bearing_cov)
-        nc = kw.get("normal_cov")
-        return VisionMeasurement(_ro(bearing), kw.get("normal"), q, kw.get("attitude"), kw.get("position"),
-                                 kw.get("cands", ()), bc, None if nc is None else _tangent_cov(nc),
-                                 kw.get("range"), kw.get("range_sigma"))
-
-    # ---- normal: gates, then the ambiguity
+def _normal(
+    cam: Camera, fit: _Fit, ch: _Choice, spread: float, aspect: float, prior: np.ndarray | None, cfg: MeasureConfig
+) -> tuple[str | None, dict]:
+    """The normal's gates, then the ambiguity: ``(why the normal is dropped or None, the result's fields)`` --
+    the quality fields of the branches and, with the normal, the pose's outputs (:func:`_pose_outputs`)."""
+    n = len(fit.points.X)
     if n < 4:
-        return done(TOO_FEW)
-    if collinear:
-        return done(COLLINEAR)
+        return TOO_FEW, {}
+    if fit.collinear:
+        return COLLINEAR, {}
     if spread < cfg.min_spread_px:
-        return done(SMALL_SPREAD)
+        return SMALL_SPREAD, {}
     if aspect < cfg.min_aspect:
-        return done(SLANTED)
-    if not branches:
-        return done(POSE_FAILED)
+        return SLANTED, {}
+    if not fit.branches:
+        return POSE_FAILED, {}
+    valid, other, choice, b = ch.valid, ch.other, ch.choice, ch.b
     if not valid:
-        return done(BEHIND, reprojection_error_px=min(b.err_px for b in branches))
+        return BEHIND, dict(reprojection_error_px=min(b.err_px for b in fit.branches))
     cands = tuple(_ro(v.normal_B) for v in valid)
     e0 = valid[0].err_px
     info: dict = dict(reprojection_error_px=e0, cands=cands)
     if other is not None:
-        info.update(reprojection_error_alt_px=valid[1].err_px, ratio=valid[1].err_px / max(e0, 1e-300),
-                    branch_angle_rad=angle_between(valid[0].normal_B, valid[1].normal_B))
+        info.update(
+            reprojection_error_alt_px=valid[1].err_px,
+            ratio=valid[1].err_px / max(e0, 1e-300),
+            branch_angle_rad=angle_between(valid[0].normal_B, valid[1].normal_B),
+        )
     if e0 > cfg.max_reprojection_px:  # even the best branch does not explain the pixels
-        return done(REPROJECTION, **info)
+        return REPROJECTION, info
     thr = float(cfg.min_branch_probability)
-    info.update(branch=choice, branch_probability=float(probs[choice]),
-                branch_probability_reprojection=float(p_lik[choice]))
+    info.update(
+        branch=choice,
+        branch_probability=float(ch.probs[choice]),
+        branch_probability_reprojection=float(ch.p_lik[choice]),
+    )
     if other is None:
         decided = "single_valid_branch"
     elif info["branch_angle_rad"] < cfg.branch_merge_angle:
         decided = "branches_agree"
-    elif p_lik[choice] >= thr:
+    elif ch.p_lik[choice] >= thr:
         decided = "reprojection"
-    elif probs[choice] >= thr:
+    elif ch.probs[choice] >= thr:
         decided = "posterior"
     else:
-        return done(AMBIGUOUS if prior is None else AMBIGUOUS_PRIOR, **info)
-    info.update(branch=choice, decided_by=decided, reprojection_error_px=b.err_px,
-                reprojection_error_alt_px=other.err_px if other is not None else None)
+        return (AMBIGUOUS if prior is None else AMBIGUOUS_PRIOR), info
+    info.update(
+        branch=choice,
+        decided_by=decided,
+        reprojection_error_px=b.err_px,
+        reprojection_error_alt_px=other.err_px if other is not None else None,
+    )
     if prior is not None:
         info["prior_angle_rad"] = angle_between(b.normal_B, prior)
     if b.err_px > cfg.max_reprojection_px:
-        return done(REPROJECTION, **info)
+        return REPROJECTION, info
+    info.update(_pose_outputs(cam, ch))
+    return None, info
+
+
+def _pose_outputs(cam: Camera, ch: _Choice) -> dict:
+    """The chosen pose as the result gives it: the normal and its covariance (with the other branch's mixture),
+    the attitude, the position, the range and its standard deviation."""
+    b, other, Cb = ch.b, ch.other, ch.Cb
     normal = unit(b.normal_B)
     normal_cov = None
     if Cb is not None:
         normal_cov = _normal_cov(cam, b, Cb)
         if other is not None:
-            normal_cov = mix(normal_cov, normal, other.normal_B)
+            normal_cov = _mix(normal_cov, normal, other.normal_B, ch.p_other)
     R_BT = cam.R_BC @ b.R_CT  # maps T-vectors to B, i.e. R^T
     xi = -(cam.R_BC @ b.t) - cam.p_BC
     rng = float(np.linalg.norm(b.t))
@@ -918,7 +1042,80 @@ def _measure(cam: Camera, pad: Pad, uv: np.ndarray, id_arr: np.ndarray, prior: n
         u = b.t / rng
         var = float(u @ Cb[3:, 3:] @ u)
         if other is not None:  # second moment of the two-branch mixture, as for the directions
-            var += p_other * (float(np.linalg.norm(other.t)) - rng) ** 2
+            var += ch.p_other * (float(np.linalg.norm(other.t)) - rng) ** 2
         rng_sigma = math.sqrt(max(var, 0.0))
-    return done(None, normal=_ro(normal), attitude=_ro(R_BT.T), position=_ro(xi), normal_cov=normal_cov,
-                range=rng, range_sigma=rng_sigma, **info)
+    return dict(
+        normal=_ro(normal),
+        attitude=_ro(R_BT.T),
+        position=_ro(xi),
+        normal_cov=normal_cov,
+        range=rng,
+        range_sigma=rng_sigma,
+    )
+
+
+def _result(
+    base: dict, notes: list[str], bearing: np.ndarray, bearing_cov: np.ndarray | None, reason: str | None, kw: dict
+) -> VisionMeasurement:
+    """The :class:`VisionMeasurement`: quality from ``base`` and the quality fields of ``kw``, outputs from
+    ``kw`` (covariances restricted to their tangent planes)."""
+    q = MeasurementQuality(
+        **base,
+        normal_dropped=reason,
+        notes=tuple(notes),
+        **{k: v for k, v in kw.items() if k in MeasurementQuality.__dataclass_fields__},
+    )
+    bc = None if bearing_cov is None else _tangent_cov(bearing_cov)
+    nc = kw.get("normal_cov")
+    return VisionMeasurement(
+        _ro(bearing),
+        kw.get("normal"),
+        q,
+        kw.get("attitude"),
+        kw.get("position"),
+        kw.get("cands", ()),
+        bc,
+        None if nc is None else _tangent_cov(nc),
+        kw.get("range"),
+        kw.get("range_sigma"),
+    )
+
+
+def _measure(
+    cam: Camera,
+    pad: Pad,
+    uv: np.ndarray,
+    id_arr: np.ndarray,
+    prior: np.ndarray | None,
+    prior_sigma: float | None,
+    cfg: MeasureConfig,
+    sink: list,
+) -> VisionMeasurement:
+    """:func:`measure` on checked inputs; appends the chosen (or best valid) branch's pose ``(R_CT, t)`` to
+    ``sink`` when there is one."""
+    sig_p = cfg.prior_sigma if prior_sigma is None else prior_sigma
+    notes: list[str] = []
+    pts = _usable_points(cam, pad, uv, id_arr)
+    if len(pts.X) == 0:
+        q = MeasurementQuality(**pts.counts, n_points=0, normal_dropped=NO_POINTS, bearing_dropped=NO_POINTS)
+        return VisionMeasurement(None, None, q)
+    fit = _fit_pose(cam, pad, pts, cfg, notes)
+    spread, aspect = _shape(fit.points.uv)
+    ray, method = _centre_ray(fit, cfg)
+    ch = _choose_branch(cam, fit, prior, sig_p, cfg)
+    if ch.b is not None:
+        sink.append((ch.b.R_CT, ch.b.t))
+    bearing, method, bearing_cov = _bearing(cam, fit, ch, ray, method, cfg)
+    mk = fit.points.mk
+    base = dict(
+        pts.counts,
+        n_points=len(fit.points.X),
+        rejected_markers=fit.rejected,
+        n_markers=len(np.unique(mk)) if pad.is_marker_pad else 0,
+        bearing_method=method,
+        spread_px=spread,
+        aspect=aspect,
+        pixel_sigma_px=ch.sigma,
+    )
+    reason, info = _normal(cam, fit, ch, spread, aspect, prior, cfg)
+    return _result(base, notes, bearing, bearing_cov, reason, info)

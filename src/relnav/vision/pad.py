@@ -50,8 +50,9 @@ def _marker_bits(dictionary: str, marker_id: int) -> np.ndarray:
     return cv2().aruco.generateImageMarker(d, int(marker_id), cells, borderBits=1) > 127
 
 
-def _nested_in_white_cell(dictionary: str, big: tuple[int, float, float, float],
-                          small: tuple[int, float, float, float]) -> bool:
+def _nested_in_white_cell(
+    dictionary: str, big: tuple[int, float, float, float], small: tuple[int, float, float, float]
+) -> bool:
     """True when ``small`` (with a quiet zone of a quarter of its side) lies inside white cells of ``big``."""
     mb, sb, xb, yb = big
     _, ss, xs, ys = small
@@ -186,8 +187,10 @@ class Pad:
         rows, cols = int(rows), int(cols)
         _, n_dict = dictionary_bits(dictionary)
         if first_id < 0 or first_id + rows * cols > n_dict:
-            raise InputError(f"{dictionary} holds {n_dict} markers, need ids {first_id}..{first_id + rows * cols - 1}",
-                             where="dictionary")
+            raise InputError(
+                f"{dictionary} holds {n_dict} markers, need ids {first_id}..{first_id + rows * cols - 1}",
+                where="dictionary",
+            )
         pitch = marker_size + gap
         h = marker_size / 2.0
         offs = np.array([[-h, -h], [h, -h], [h, h], [-h, h]])
@@ -203,8 +206,14 @@ class Pad:
         margin = max(gap, marker_size / 4.0) if margin is None else float(margin)
         ex = (cols * pitch - gap) / 2.0 + margin
         ey = (rows * pitch - gap) / 2.0 + margin
-        return cls(np.array(pts), np.array(ids, dtype=np.int64), dictionary=dictionary, marker_ids=tuple(mids),
-                   marker_size=float(marker_size), plate=(-ex, -ey, ex, ey))
+        return cls(
+            np.array(pts),
+            np.array(ids, dtype=np.int64),
+            dictionary=dictionary,
+            marker_ids=tuple(mids),
+            marker_size=float(marker_size),
+            plate=(-ex, -ey, ex, ey),
+        )
 
     @classmethod
     def from_markers(
@@ -247,14 +256,18 @@ class Pad:
             if not (np.isfinite(sz) and sz > 0 and np.isfinite(x) and np.isfinite(y)):
                 raise InputError(f"marker {m}: size must be > 0 and x, y finite", where="markers")
         for i, (m1, s1, x1, y1) in enumerate(rows):
-            for m2, s2, x2, y2 in rows[i + 1:]:
+            for m2, s2, x2, y2 in rows[i + 1 :]:
                 q = max(s1, s2) / 12.0
                 if abs(x1 - x2) < (s1 + s2) / 2 + q and abs(y1 - y2) < (s1 + s2) / 2 + q:
-                    big, small = ((m1, s1, x1, y1), (m2, s2, x2, y2)) if s1 >= s2 else ((m2, s2, x2, y2), (m1, s1, x1, y1))
+                    big, small = (
+                        ((m1, s1, x1, y1), (m2, s2, x2, y2)) if s1 >= s2 else ((m2, s2, x2, y2), (m1, s1, x1, y1))
+                    )
                     if not _nested_in_white_cell(dictionary, big, small):
-                        raise InputError(f"markers {m1} and {m2} overlap (a marker may only lie inside a white "
-                                         "cell of a larger one, with a quiet zone of a quarter of its side)",
-                                         where="markers")
+                        raise InputError(
+                            f"markers {m1} and {m2} overlap (a marker may only lie inside a white "
+                            "cell of a larger one, with a quiet zone of a quarter of its side)",
+                            where="markers",
+                        )
         offs = np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]]) / 2.0
         pts = [np.array([x, y]) + sz * offs[k] for _, sz, x, y in rows for k in range(4)]
         ids = [corner_id(m, k) for m, *_ in rows for k in range(4)]
@@ -263,8 +276,14 @@ class Pad:
         if not (np.isfinite(mg) and mg >= 0):
             raise InputError("margin must be >= 0", where="margin")
         lo, hi = P.min(axis=0) - mg, P.max(axis=0) + mg
-        return cls(P, np.array(ids, dtype=np.int64), dictionary=dictionary, marker_ids=tuple(m for m, *_ in rows),
-                   marker_sizes=tuple(sz for _, sz, _, _ in rows), plate=(lo[0], lo[1], hi[0], hi[1]))
+        return cls(
+            P,
+            np.array(ids, dtype=np.int64),
+            dictionary=dictionary,
+            marker_ids=tuple(m for m, *_ in rows),
+            marker_sizes=tuple(sz for _, sz, _, _ in rows),
+            plate=(lo[0], lo[1], hi[0], hi[1]),
+        )
 
     @classmethod
     def landing(cls, size: float = 1.0, dictionary: str = "DICT_4X4_50") -> "Pad":
@@ -282,8 +301,9 @@ class Pad:
         ``DICT_4X4_50`` (the fewest bits, hence the largest cells) by default; the nested markers sit in
         the white cells of the dictionary's marker 0.
         """
-        if isinstance(size, bool) or not (isinstance(size, (int, float, np.floating, np.integer))
-                                          and np.isfinite(size) and size > 0):
+        if isinstance(size, bool) or not (
+            isinstance(size, (int, float, np.floating, np.integer)) and np.isfinite(size) and size > 0
+        ):
             raise InputError("size must be a finite number > 0 (m)", where="size")
         s = float(size)
         big = 0.54 * s

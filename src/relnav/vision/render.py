@@ -10,6 +10,8 @@ Bitmaps are sized to the marker's projected size, so they are neither aliased no
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from ._util import InputError, cv2, relative_pose_at
@@ -77,15 +79,21 @@ def _layers(cam: Camera, pad: Pad, G: np.ndarray, K_hi: np.ndarray) -> list[tupl
 
 
 def _vec3(value: object, name: str) -> np.ndarray:
-    from ._util import as_matrix  # noqa: PLC0415
+    from ._util import as_matrix
 
     return np.zeros(3) if value is None else np.asarray(as_matrix(value, (3,), name))
 
 
-
-
-def _draw(cam: Camera, pad: Pad, R: np.ndarray, xi: np.ndarray, s: int, background: float,
-          rows: tuple[int, int], layers: list[tuple[np.ndarray, np.ndarray]] | None = None) -> np.ndarray:
+def _draw(
+    cam: Camera,
+    pad: Pad,
+    R: np.ndarray,
+    xi: np.ndarray,
+    s: int,
+    background: float,
+    rows: tuple[int, int],
+    layers: list[tuple[np.ndarray, np.ndarray]] | None = None,
+) -> np.ndarray:
     """Hi-res canvas (float32) of the image rows ``rows[0] .. rows[1]-1`` (camera resolution) at one pose
     (``layers``: the bitmaps, when already made for a nearby pose)."""
     cv = cv2()
@@ -117,16 +125,18 @@ def _draw(cam: Camera, pad: Pad, R: np.ndarray, xi: np.ndarray, s: int, backgrou
                 continue
             Hr = np.array([[1.0, 0.0, -x0], [0.0, 1.0, -y0], [0.0, 0.0, 1.0]]) @ H
             roi = (x1 - x0, y1 - y0)
-            warped = cv.warpPerspective(src, Hr, roi, flags=cv.INTER_LINEAR,
-                                        borderMode=cv.BORDER_CONSTANT, borderValue=0)
-            mask = cv.warpPerspective(ones, Hr, roi, flags=cv.INTER_LINEAR,
-                                      borderMode=cv.BORDER_CONSTANT, borderValue=0)
+            warped = cv.warpPerspective(
+                src, Hr, roi, flags=cv.INTER_LINEAR, borderMode=cv.BORDER_CONSTANT, borderValue=0
+            )
+            mask = cv.warpPerspective(
+                ones, Hr, roi, flags=cv.INTER_LINEAR, borderMode=cv.BORDER_CONSTANT, borderValue=0
+            )
             sub = canvas[y0:y1, x0:x1]
             canvas[y0:y1, x0:x1] = sub * (1.0 - mask) + warped
             continue
         else:
             if rays is None:
-                rays = _pixel_rays(cam, s)[r0 * s:r1 * s]
+                rays = _pixel_rays(cam, s)[r0 * s : r1 * s]
             Hinv = np.linalg.inv(G @ A)  # camera ray (x, y, 1) -> source pixel, homogeneous
             q = rays[..., 0:1] * Hinv[:, 0] + rays[..., 1:2] * Hinv[:, 1] + Hinv[:, 2]
             ok = q[..., 2] > 1e-12  # the ray meets the plane in front of the camera
@@ -206,83 +216,198 @@ def render(
         Fractional fall-off of the illumination in the image corners (a factor ``1 - vignetting r^2``,
         ``r`` = distance from the centre over the half-diagonal).
     """
-    if not isinstance(cam, Camera) or not isinstance(pad, Pad):
-        raise InputError("render(cam: Camera, pad: Pad, R, xi, ...)")
-    blur_sigma, noise_std = _nonneg(blur_sigma, "blur_sigma"), _nonneg(noise_std, "noise_std")
-    if not (isinstance(background, (int, float, np.integer, np.floating)) and 0 <= background <= 255):
-        raise InputError("background must be a grey level in [0, 255]", where="background")
-    exposure, line_time = _nonneg(exposure, "exposure"), _nonneg(line_time, "line_time")
-    shot_noise, vignetting = _nonneg(shot_noise, "shot_noise"), _nonneg(vignetting, "vignetting")
-    if vignetting >= 1:
-        raise InputError("vignetting must be < 1", where="vignetting")
-    try:
-        gx, gy = (float(g) for g in gradient)
-    except (TypeError, ValueError) as exc:
-        raise InputError("gradient must be two numbers (gx, gy)", where="gradient") from exc
-    if not (np.isfinite(gx) and np.isfinite(gy) and abs(gx) < 2 and abs(gy) < 2):
-        raise InputError("gradient fractions must be finite and within (-2, 2)", where="gradient")
-    if (noise_std > 0 or shot_noise > 0) and rng is None:
-        raise InputError("pass a seeded numpy Generator as rng when noise_std or shot_noise > 0", where="rng")
-    if isinstance(supersample, bool) or int(supersample) != supersample or supersample < 1:
-        raise InputError("supersample must be an integer >= 1", where="supersample")
-    if isinstance(max_subframes, bool) or int(max_subframes) != max_subframes or max_subframes < 1:
-        raise InputError("max_subframes must be an integer >= 1", where="max_subframes")
-    v_, wB, wT = _vec3(v, "v"), _vec3(omega_B, "omega_B"), _vec3(omega_T, "omega_T")
-    cam.pad_pose(R, xi)  # validates R and xi
+    a = _RenderArgs.check(
+        cam,
+        pad,
+        R,
+        xi,
+        blur_sigma=blur_sigma,
+        noise_std=noise_std,
+        rng=rng,
+        background=background,
+        supersample=supersample,
+        v=v,
+        omega_B=omega_B,
+        omega_T=omega_T,
+        exposure=exposure,
+        line_time=line_time,
+        shot_noise=shot_noise,
+        gradient=gradient,
+        vignetting=vignetting,
+        max_subframes=max_subframes,
+    )
     R = np.asarray(R, dtype=np.float64)
     xi = np.asarray(xi, dtype=np.float64)
     cv = cv2()
-    s = int(supersample)
+    s = a.supersample
     w, h = cam.size
-    moving = bool(np.any(v_) or np.any(wB) or np.any(wT))
-
-    def image_motion(tau: float) -> float:
-        """Pixels moved by the pad's landmarks over ``tau`` seconds (max over the landmarks in front)."""
-        P = pad.points_T
-        out = 0.0
-        uv0, f0 = cam.project_camera_points(P @ cam.pad_pose(R, xi)[0].T + cam.pad_pose(R, xi)[1])
-        for sgn in (-1.0, 1.0):
-            Rt, xt = relative_pose_at(R, xi, sgn * tau, v_, wB, wT)
-            R_CT, t = cam.pad_pose(Rt, xt)
-            uv1, f1 = cam.project_camera_points(P @ R_CT.T + t)
-            ok = f0 & f1 & cam.in_image(uv0, -w) & cam.in_image(uv1, -w)
-            if np.any(ok):
-                out = max(out, float(np.max(np.linalg.norm(uv1[ok] - uv0[ok], axis=1))))
-        return out
-
+    moving = a.moving
     R_CT0, t0 = cam.pad_pose(R, xi)
     layers = _layers(cam, pad, np.column_stack([R_CT0[:, 0], R_CT0[:, 1], t0]), _hi_K(cam.K, s))
-    half_read = line_time * (h - 1) / 2.0 if moving else 0.0
-    span = (exposure if moving else 0.0) + 2.0 * half_read  # first row opens .. last row closes
+    half_read = a.line_time * (h - 1) / 2.0 if moving else 0.0
+    span = (a.exposure if moving else 0.0) + 2.0 * half_read  # first row opens .. last row closes
     if span <= 0:
-        canvas = _draw(cam, pad, R, xi, s, float(background), (0, h), layers)
+        canvas = _draw(cam, pad, R, xi, s, float(a.background), (0, h), layers)
     else:
-        # full frames at K instants over the span (steps of <= 0.5 px of image motion, at most
-        # max_subframes); each row averages the instants inside its own exposure window (rolling
-        # shutter: row r is exposed around (r - (h-1)/2) line_time), or takes the nearest one
-        K = int(np.clip(np.ceil(2.0 * image_motion(span / 2.0) / 0.5) + 1, 1, int(max_subframes)))
-        step = span / K
-        taus = -span / 2.0 + step * (np.arange(K) + 0.5)
-        t_rows = line_time * (np.arange(h) - (h - 1) / 2.0) if moving else np.zeros(h)
-        if exposure > 0:
-            lo = np.maximum(taus[None, :] - step / 2, t_rows[:, None] - exposure / 2)
-            hi = np.minimum(taus[None, :] + step / 2, t_rows[:, None] + exposure / 2)
-            W = np.clip(hi - lo, 0.0, None)
-        else:
-            W = np.zeros((h, K))
-            W[np.arange(h), np.clip(np.round((t_rows + span / 2.0) / step - 0.5).astype(int), 0, K - 1)] = 1.0
-        W /= W.sum(axis=1, keepdims=True)
-        W_hi = np.repeat(W, s, axis=0).astype(np.float32)  # (h s, K): weight of instant k in each hi-res row
-        canvas = np.zeros((h * s, w * s), np.float32)
-        for k in range(K):
-            rows = np.flatnonzero(W[:, k] > 0)
-            if len(rows) == 0:
-                continue
-            r0, r1 = int(rows[0]), int(rows[-1]) + 1
-            Rt, xt = relative_pose_at(R, xi, float(taus[k]), v_, wB, wT)
-            layer = _draw(cam, pad, Rt, xt, s, float(background), (r0, r1), layers)
-            canvas[r0 * s:r1 * s] += W_hi[r0 * s:r1 * s, k:k + 1] * layer
+        canvas = _draw_exposure(cam, pad, R, xi, a, span, layers)
     img = cv.resize(canvas, (w, h), interpolation=cv.INTER_AREA) if s > 1 else canvas
+    return _sensor(img, a, w, h)
+
+
+@dataclass(frozen=True)
+class _RenderArgs:
+    """The checked options of :func:`render` (see there); ``v``, ``omega_B``, ``omega_T`` as 3-vectors."""
+
+    blur_sigma: float
+    noise_std: float
+    rng: np.random.Generator | None
+    background: float
+    supersample: int
+    v: np.ndarray
+    omega_B: np.ndarray
+    omega_T: np.ndarray
+    exposure: float
+    line_time: float
+    shot_noise: float
+    gx: float
+    gy: float
+    vignetting: float
+    max_subframes: int
+
+    @property
+    def moving(self) -> bool:
+        """Whether the relative pose moves during the frame."""
+        return bool(np.any(self.v) or np.any(self.omega_B) or np.any(self.omega_T))
+
+    @classmethod
+    def check(
+        cls,
+        cam: object,
+        pad: object,
+        R: np.ndarray,
+        xi: np.ndarray,
+        *,
+        blur_sigma: float,
+        noise_std: float,
+        rng: np.random.Generator | None,
+        background: float,
+        supersample: int,
+        v: np.ndarray | None,
+        omega_B: np.ndarray | None,
+        omega_T: np.ndarray | None,
+        exposure: float,
+        line_time: float,
+        shot_noise: float,
+        gradient: tuple[float, float],
+        vignetting: float,
+        max_subframes: int,
+    ) -> _RenderArgs:
+        """Check every argument of :func:`render` in turn (the first bad one raises :class:`InputError`)."""
+        if not isinstance(cam, Camera) or not isinstance(pad, Pad):
+            raise InputError("render(cam: Camera, pad: Pad, R, xi, ...)")
+        blur_sigma, noise_std = _nonneg(blur_sigma, "blur_sigma"), _nonneg(noise_std, "noise_std")
+        if not (isinstance(background, (int, float, np.integer, np.floating)) and 0 <= background <= 255):
+            raise InputError("background must be a grey level in [0, 255]", where="background")
+        exposure, line_time = _nonneg(exposure, "exposure"), _nonneg(line_time, "line_time")
+        shot_noise, vignetting = _nonneg(shot_noise, "shot_noise"), _nonneg(vignetting, "vignetting")
+        if vignetting >= 1:
+            raise InputError("vignetting must be < 1", where="vignetting")
+        try:
+            gx, gy = (float(g) for g in gradient)
+        except (TypeError, ValueError) as exc:
+            raise InputError("gradient must be two numbers (gx, gy)", where="gradient") from exc
+        if not (np.isfinite(gx) and np.isfinite(gy) and abs(gx) < 2 and abs(gy) < 2):
+            raise InputError("gradient fractions must be finite and within (-2, 2)", where="gradient")
+        if (noise_std > 0 or shot_noise > 0) and rng is None:
+            raise InputError("pass a seeded numpy Generator as rng when noise_std or shot_noise > 0", where="rng")
+        if isinstance(supersample, bool) or int(supersample) != supersample or supersample < 1:
+            raise InputError("supersample must be an integer >= 1", where="supersample")
+        if isinstance(max_subframes, bool) or int(max_subframes) != max_subframes or max_subframes < 1:
+            raise InputError("max_subframes must be an integer >= 1", where="max_subframes")
+        v_, wB, wT = _vec3(v, "v"), _vec3(omega_B, "omega_B"), _vec3(omega_T, "omega_T")
+        cam.pad_pose(R, xi)  # validates R and xi
+        return cls(
+            blur_sigma=blur_sigma,
+            noise_std=noise_std,
+            rng=rng,
+            background=background,
+            supersample=int(supersample),
+            v=v_,
+            omega_B=wB,
+            omega_T=wT,
+            exposure=exposure,
+            line_time=line_time,
+            shot_noise=shot_noise,
+            gx=gx,
+            gy=gy,
+            vignetting=vignetting,
+            max_subframes=max_subframes,
+        )
+
+
+def _image_motion(cam: Camera, pad: Pad, R: np.ndarray, xi: np.ndarray, tau: float, a: _RenderArgs) -> float:
+    """Pixels moved by the pad's landmarks over ``tau`` seconds either side of the pose (max over the landmarks
+    in front of the camera and near the image)."""
+    w = cam.size[0]
+    P = pad.points_T
+    out = 0.0
+    uv0, f0 = cam.project_camera_points(P @ cam.pad_pose(R, xi)[0].T + cam.pad_pose(R, xi)[1])
+    for sgn in (-1.0, 1.0):
+        Rt, xt = relative_pose_at(R, xi, sgn * tau, a.v, a.omega_B, a.omega_T)
+        R_CT, t = cam.pad_pose(Rt, xt)
+        uv1, f1 = cam.project_camera_points(P @ R_CT.T + t)
+        ok = f0 & f1 & cam.in_image(uv0, -w) & cam.in_image(uv1, -w)
+        if np.any(ok):
+            out = max(out, float(np.max(np.linalg.norm(uv1[ok] - uv0[ok], axis=1))))
+    return out
+
+
+def _draw_exposure(
+    cam: Camera,
+    pad: Pad,
+    R: np.ndarray,
+    xi: np.ndarray,
+    a: _RenderArgs,
+    span: float,
+    layers: list[tuple[np.ndarray, np.ndarray]],
+) -> np.ndarray:
+    """Hi-res canvas of a moving pose over the ``span`` from the first row's opening to the last row's closing:
+    full frames at ``K`` instants (steps of <= 0.5 px of image motion, at most ``max_subframes``); each row
+    averages the instants inside its own exposure window (rolling shutter: row r is exposed around
+    ``(r - (h-1)/2) line_time``), or takes the nearest one."""
+    w, h = cam.size
+    s = a.supersample
+    exposure, line_time = a.exposure, a.line_time
+    K = int(np.clip(np.ceil(2.0 * _image_motion(cam, pad, R, xi, span / 2.0, a) / 0.5) + 1, 1, int(a.max_subframes)))
+    step = span / K
+    taus = -span / 2.0 + step * (np.arange(K) + 0.5)
+    t_rows = line_time * (np.arange(h) - (h - 1) / 2.0) if a.moving else np.zeros(h)
+    if exposure > 0:
+        lo = np.maximum(taus[None, :] - step / 2, t_rows[:, None] - exposure / 2)
+        hi = np.minimum(taus[None, :] + step / 2, t_rows[:, None] + exposure / 2)
+        W = np.clip(hi - lo, 0.0, None)
+    else:
+        W = np.zeros((h, K))
+        W[np.arange(h), np.clip(np.round((t_rows + span / 2.0) / step - 0.5).astype(int), 0, K - 1)] = 1.0
+    W /= W.sum(axis=1, keepdims=True)
+    W_hi = np.repeat(W, s, axis=0).astype(np.float32)  # (h s, K): weight of instant k in each hi-res row
+    canvas = np.zeros((h * s, w * s), np.float32)
+    for k in range(K):
+        rows = np.flatnonzero(W[:, k] > 0)
+        if len(rows) == 0:
+            continue
+        r0, r1 = int(rows[0]), int(rows[-1]) + 1
+        Rt, xt = relative_pose_at(R, xi, float(taus[k]), a.v, a.omega_B, a.omega_T)
+        layer = _draw(cam, pad, Rt, xt, s, float(a.background), (r0, r1), layers)
+        canvas[r0 * s : r1 * s] += W_hi[r0 * s : r1 * s, k : k + 1] * layer
+    return canvas
+
+
+def _sensor(img: np.ndarray, a: _RenderArgs, w: int, h: int) -> np.ndarray:
+    """The camera-resolution image through the lighting (gradient, vignetting), the optics' blur and the pixel
+    noise (shot, then read), rounded to uint8."""
+    cv = cv2()
+    gx, gy, vignetting = a.gx, a.gy, a.vignetting
     if gx or gy or vignetting:
         U, Vv = np.meshgrid(np.arange(w, dtype=np.float32), np.arange(h, dtype=np.float32))
         light = 1.0 + gx * (U / w - 0.5) + gy * (Vv / h - 0.5)
@@ -290,10 +415,11 @@ def render(
             r2 = ((U - (w - 1) / 2) ** 2 + (Vv - (h - 1) / 2) ** 2) / (((w - 1) / 2) ** 2 + ((h - 1) / 2) ** 2)
             light = light * (1.0 - vignetting * r2)
         img = img * light.astype(np.float32)
-    if blur_sigma > 0:
-        img = cv.GaussianBlur(img, (0, 0), float(blur_sigma))
-    if shot_noise > 0:
-        img = img + (rng.normal(size=img.shape) * np.sqrt(shot_noise * np.clip(img, 0, None))).astype(np.float32)
-    if noise_std > 0:
-        img = img + rng.normal(0.0, noise_std, size=img.shape).astype(np.float32)
+    if a.blur_sigma > 0:
+        img = cv.GaussianBlur(img, (0, 0), float(a.blur_sigma))
+    rng = a.rng
+    if a.shot_noise > 0:
+        img = img + (rng.normal(size=img.shape) * np.sqrt(a.shot_noise * np.clip(img, 0, None))).astype(np.float32)
+    if a.noise_std > 0:
+        img = img + rng.normal(0.0, a.noise_std, size=img.shape).astype(np.float32)
     return np.clip(np.rint(img), 0, 255).astype(np.uint8)

@@ -86,13 +86,13 @@ def vision_from_pose(
     if rng is None and (pixel_noise > 0 or (image and image_noise > 0)):
         raise InputError("pass a seeded numpy Generator as rng when noise is requested", where="rng")
     if image:
-        img = render(cam, pad, R, xi, blur_sigma=blur_sigma, noise_std=image_noise, rng=rng,
-                     **(render_options or {}))
+        img = render(cam, pad, R, xi, blur_sigma=blur_sigma, noise_std=image_noise, rng=rng, **(render_options or {}))
         pts, ids = detect(img, pad, backend=backend)
     else:
         uv, vis = project(cam, pad, R, xi)
         pts, ids = uv[vis], np.asarray(pad.ids)[vis]
     if pixel_noise > 0 and len(pts):
         pts = pts + rng.normal(0.0, pixel_noise, size=pts.shape)
-    return measure(cam, pad, pts, ids, normal_prior, normal_prior_sigma=normal_prior_sigma, config=config,
-                   motion=motion)
+    return measure(
+        cam, pad, pts, ids, normal_prior, normal_prior_sigma=normal_prior_sigma, config=config, motion=motion
+    )

@@ -1,4 +1,7 @@
-"""Shared pieces of the benchmarks: the realistic noise model, batched drivers, tables, JSON, machine info."""
+"""Shared pieces of the benchmarks: the realistic noise model, batched drivers, tables, JSON, machine info.
+
+Public so that studies and tests can run on the benchmarks' noise figures (:func:`realistic_sensors`) and logs
+(:func:`bench_log`) without copying them."""
 
 from __future__ import annotations
 
@@ -44,12 +47,14 @@ NOISE_SOURCES = {
 
 
 def realistic_sensors(base: SensorConfig) -> SensorConfig:
+    """``base`` with both IMUs at :data:`GYRO_DENSITY` / :data:`ACCEL_DENSITY` white noise and the bearing and
+    normal at :data:`VISION_NOISE` (the benchmarks' "consumer MEMS in flight" figures)."""
     imu = ImuNoise(gyro_density=GYRO_DENSITY, accel_density=ACCEL_DENSITY)
-    return dataclasses.replace(base, uav_imu=imu, target_imu=imu, bearing_noise=VISION_NOISE,
-                               normal_noise=VISION_NOISE)
+    return dataclasses.replace(base, uav_imu=imu, target_imu=imu, bearing_noise=VISION_NOISE, normal_noise=VISION_NOISE)
 
 
 def with_(sc: Scenario, duration: float | None = None, sensors: SensorConfig | None = None) -> Scenario:
+    """A copy of ``sc`` with its ``duration`` and/or ``sensors`` replaced (None: kept)."""
     kw: dict[str, Any] = {}
     if duration is not None:
         kw["duration"] = float(duration)
@@ -63,27 +68,60 @@ def stack_runs(runs: Sequence[SimData], field: str) -> Array:
     return np.stack([getattr(r, field) for r in runs], axis=1)
 
 
-def run_observer_batch(params: ObserverParams, runs: Sequence[SimData], R0: Array, xi0: Array, v0: Array,
-                       record_every: int) -> Any:
+def run_observer_batch(
+    params: ObserverParams, runs: Sequence[SimData], R0: Array, xi0: Array, v0: Array, record_every: int
+) -> Any:
     """The observers' pure step functions over runs with *different* noise (the IMU is per batch member,
     which :func:`relnav.observers.offline.run_offline` does not take), on the same time line and ordering."""
     d = runs[0]
     n = len(runs)
     init = core.initial_state(params, float(d.t[0]), R0, xi0, v0, (n,))
-    return drive(init, lambda s, t1, i0, i1: core.propagate(s, params, t1, i0, i1),
-                 lambda s, b, nn: core.fuse_vision(s, params, b, nn), d.t, stack_runs(runs, "omega_B"),
-                 stack_runs(runs, "a_B"), stack_runs(runs, "omega_T"), stack_runs(runs, "a_T"), d.t_vis,
-                 stack_runs(runs, "bearing"), stack_runs(runs, "normal"), n_cov=params.n, batch_shape=(n,),
-                 record_every=record_every)
+    return drive(
+        init,
+        lambda s, t1, i0, i1: core.propagate(s, params, t1, i0, i1),
+        lambda s, b, nn: core.fuse_vision(s, params, b, nn),
+        d.t,
+        stack_runs(runs, "omega_B"),
+        stack_runs(runs, "a_B"),
+        stack_runs(runs, "omega_T"),
+        stack_runs(runs, "a_T"),
+        d.t_vis,
+        stack_runs(runs, "bearing"),
+        stack_runs(runs, "normal"),
+        n_cov=params.n,
+        batch_shape=(n,),
+        record_every=record_every,
+    )
 
 
-def run_ekf_batch(params: EKFParams, runs: Sequence[SimData], R0: Array, xi0: Array, v0: Array,
-                  record_every: int, P0: Array | None = None) -> Any:
+def run_ekf_batch(
+    params: EKFParams,
+    runs: Sequence[SimData],
+    R0: Array,
+    xi0: Array,
+    v0: Array,
+    record_every: int,
+    P0: Array | None = None,
+) -> Any:
+    """The EKF baseline over runs with different noise, as :func:`run_observer_batch`."""
     d = runs[0]
-    return run_ekf_offline(params, d.t, stack_runs(runs, "omega_B"), stack_runs(runs, "a_B"),
-                           stack_runs(runs, "omega_T"), stack_runs(runs, "a_T"), d.t_vis, stack_runs(runs, "bearing"),
-                           stack_runs(runs, "normal"), R0=R0, xi0=xi0, v0=v0, P0=P0, batch_shape=(len(runs),),
-                           record_every=record_every)
+    return run_ekf_offline(
+        params,
+        d.t,
+        stack_runs(runs, "omega_B"),
+        stack_runs(runs, "a_B"),
+        stack_runs(runs, "omega_T"),
+        stack_runs(runs, "a_T"),
+        d.t_vis,
+        stack_runs(runs, "bearing"),
+        stack_runs(runs, "normal"),
+        R0=R0,
+        xi0=xi0,
+        v0=v0,
+        P0=P0,
+        batch_shape=(len(runs),),
+        record_every=record_every,
+    )
 
 
 def errors(h: Any, R: Array, xi: Array, v: Array) -> tuple[Array, Array, Array]:
@@ -97,6 +135,7 @@ def errors(h: Any, R: Array, xi: Array, v: Array) -> tuple[Array, Array, Array]:
 
 
 def machine_info() -> dict[str, Any]:
+    """Platform, Python, CPU model, core counts, numpy version and load average, for a benchmark's JSON."""
     cpu = platform.processor() or ""
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
@@ -109,12 +148,20 @@ def machine_info() -> dict[str, Any]:
         avail = len(os.sched_getaffinity(0))
     except AttributeError:  # pragma: no cover
         avail = os.cpu_count()
-    return {"platform": platform.platform(), "python": platform.python_version(), "cpu": cpu,
-            "cores": os.cpu_count(), "cores_available": avail, "numpy": np.__version__,
-            "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None}
+    return {
+        "platform": platform.platform(),
+        "python": platform.python_version(),
+        "cpu": cpu,
+        "cores": os.cpu_count(),
+        "cores_available": avail,
+        "numpy": np.__version__,
+        "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
+    }
 
 
 def table(headers: Sequence[str], rows: Sequence[Sequence[Any]], title: str = "") -> str:
+    """A plain-text table: the first column left-aligned, the others right-aligned, floats to 3 digits."""
+
     def f(x: Any) -> str:
         if isinstance(x, float):
             if not np.isfinite(x):
@@ -149,6 +196,7 @@ def _plain(x: Any) -> Any:
 
 
 def write_json(out: Path, name: str, obj: dict[str, Any]) -> Path:
+    """Write ``obj`` to ``out/<name>.json`` (numpy values as plain JSON, non-finite floats as null)."""
     out.mkdir(parents=True, exist_ok=True)
     p = out / f"{name}.json"
     p.write_text(json.dumps(_plain(obj), indent=2) + "\n")
@@ -156,6 +204,8 @@ def write_json(out: Path, name: str, obj: dict[str, Any]) -> Path:
 
 
 class Timer:
+    """``with Timer() as t: ...`` leaves the wall time in ``t.dt`` [s]."""
+
     def __enter__(self) -> "Timer":
         self.t0 = time.perf_counter()
         return self
@@ -172,7 +222,27 @@ def bench_log(duration: float, imu_rate: float = 1000.0, vision_rate: float = 50
     from ..sim import scenarios
 
     base = scenarios.get("paper-cascade")
-    sc = with_(base, duration=duration,
-               sensors=dataclasses.replace(base.sensors, imu_rate=imu_rate, vision_rate=vision_rate))
+    sc = with_(
+        base, duration=duration, sensors=dataclasses.replace(base.sensors, imu_rate=imu_rate, vision_rate=vision_rate)
+    )
     d = sc.simulate(seed)
     return streams_log(d.t, d.omega_B, d.a_B, None, d.omega_T, d.a_T, d.t_vis, d.bearing, d.normal)
+
+
+__all__ = [
+    "ACCEL_DENSITY",
+    "GYRO_DENSITY",
+    "NOISE_SOURCES",
+    "VISION_NOISE",
+    "Timer",
+    "bench_log",
+    "errors",
+    "machine_info",
+    "realistic_sensors",
+    "run_ekf_batch",
+    "run_observer_batch",
+    "stack_runs",
+    "table",
+    "with_",
+    "write_json",
+]
