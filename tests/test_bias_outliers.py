@@ -15,6 +15,8 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
+from helpers import run_offline_on, scenario_with_sensors
+
 from relnav import CascadeObserver
 from relnav.lie import angle
 from relnav.observers.layout import G_BEARING_OUTLIER, G_NORMAL_FLIPPED, G_NORMAL_OUTLIER
@@ -23,7 +25,7 @@ from relnav.observers.params import ObserverParams
 from relnav.observers.replay import replay
 from relnav.sim import scenarios
 from relnav.sim.noise import preset
-from relnav.sim.sensors import ImuNoise, SensorConfig
+from relnav.sim.sensors import ImuNoise
 from relnav.tuning import tuned_gains
 
 DEG = math.pi / 180.0
@@ -36,8 +38,7 @@ A_B = (0.1, -0.1, 0.1)
 A_T = (-0.1, 0.1, 0.1)
 
 
-def _scenario(name="paper-cascade", duration=60.0, **sensors):
-    return dataclasses.replace(scenarios.get(name), duration=duration, sensors=SensorConfig(**sensors))
+_scenario = scenario_with_sensors
 
 
 def _errors(h, d, every):
@@ -49,22 +50,7 @@ def _errors(h, d, every):
     return att, pos
 
 
-def _run(d, params, R0, xi0, v0, every=10):
-    return run_offline(
-        params,
-        d.t,
-        d.omega_B,
-        d.a_B,
-        d.omega_T,
-        d.a_T,
-        d.t_vis,
-        d.bearing,
-        d.normal,
-        R0=R0,
-        xi0=xi0,
-        v0=v0,
-        record_every=every,
-    )
+_run = run_offline_on
 
 
 # ----------------------------------------------------------------------------------- bias acceptance
