@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 $(STAMP): pyproject.toml
 	test -x $(PY) || python3 -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q -e '.[dev,docs,plot,progress,pandas,vision,apriltag,logs,sweep]'
+	$(PY) -m pip install -q -e '.[dev,docs,plot,progress,pandas,vision,apriltag,logs,sweep,live]'
 	touch $(STAMP)
 
 venv: $(STAMP)

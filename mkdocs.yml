@@ -119,10 +119,13 @@ nav:
       - Observability monitor: excitation.md
       - Vision front end: vision.md
       - Closed-loop landing: landing.md
+      - Live on the vehicle (MAVLink): live.md
+      - Random scenario bank: scenario-bank.md
       - Sweeps: sweeps.md
       - EKF baseline and Cramér–Rao bound: baseline.md
   - Results:
       - Measured results: results.md
+      - Robustness on random scenarios: robustness.md
       - Known limitations: limitations.md
       - Measurement notes: notes-issue4-5-measurements.md
   - Reference:

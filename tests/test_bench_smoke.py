@@ -35,7 +35,7 @@ def test_compute(tmp_path: Path) -> None:
 def test_scaling_and_run_all(tmp_path: Path) -> None:
     r = scaling.run(True, tmp_path, sizes=(2, 4), duration=0.2)
     assert len(r["points"]) >= 2 and all(p["wall_s"] > 0 for p in r["points"])
-    assert set(NAMES) == {"roa", "accuracy", "compute", "scaling", "vision_loop", "soak"}
+    assert set(NAMES) == {"roa", "accuracy", "compute", "scaling", "vision_loop", "robustness", "soak", "live"}
     out = run_all(True, tmp_path / "all", only=[])
     assert (tmp_path / "all" / "bench.json").exists() and out["quick"] is True
 

@@ -391,7 +391,13 @@ def test_long_run_range_holds_with_the_compensated_bearing():
 
 
 def _level_static_yaw(
-    seed: int, *, shrink: bool = True, gate: bool = True, tuned: str | None = None, observer: str = "cascade"
+    seed: int,
+    *,
+    shrink: bool = True,
+    gate: bool = True,
+    tuned: str | None = None,
+    observer: str = "cascade",
+    **extra: object,
 ) -> tuple[float, float, float]:
     """level-static, 300 s, gyro noise and constant turn-on biases (no random walk, so the truth is a constant
     rate): (slope of the yaw error over 60-300 s, the run's relative yaw-rate bias e3^T(R b_gB - b_gT) there
@@ -419,6 +425,7 @@ def _level_static_yaw(
                 vision_rate=sc.sensors.vision_rate,
             )
         )
+    kw.update(extra)
     make = ObserverParams.coupled_default if observer == "coupled" else ObserverParams.cascade
     h = _run(d, make(**kw), d.R[0], d.xi[0], d.v[0], every=20)
     R = d.R[::20][: len(h.t)]
@@ -459,11 +466,14 @@ def test_excitation_gate_keeps_unobservable_yaw_rate_bias_with_tuned_gains(obser
     stays at its prior and the yaw drifts at the run's own bias.  Measured on seeds 0-3: the estimate within
     0.002 deg/s of zero, the drift 0.03-0.16 (cascade) and 0.15-1.25 deg/min (coupled) off the bias; without the
     gate the estimate reaches 0.10-0.45 deg/s and the drift is 5.8-17.8 deg/min off.  Bounds: 0.02 deg/s and
-    2 deg/min; more than 3 deg/min without the gate (seed 0: 8.0 and 12.5)."""
+    2 deg/min; more than 3 deg/min without the gate (seed 0: 8.0 and 12.5).  Since ``tuned_gains`` gives the coupled
+    observer the yaw-rate bias state with biases (issue 26), the state itself absorbs that drift there (seed 0
+    without the gate: 0.3 deg/min off); the channel is shown for it without the state."""
     slope, true, est = _level_static_yaw(0, tuned=observer, observer=observer)
     assert abs(est) < 0.02, (est, slope, true)
     assert abs(slope - true) < 2.0, (slope, true, est)
-    slope, true, est = _level_static_yaw(0, tuned=observer, observer=observer, gate=False)
+    off = dict(yaw_rate_bias_state=False) if observer == "coupled" else {}
+    slope, true, est = _level_static_yaw(0, tuned=observer, observer=observer, gate=False, **off)
     assert abs(slope - true) > 3.0, (slope, true, est)  # the failure this guards against
 
 

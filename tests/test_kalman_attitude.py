@@ -16,7 +16,6 @@ from scipy.spatial.transform import Rotation
 from scipy.stats import chi2
 
 from relnav.bench.common import ACCEL_DENSITY, GYRO_DENSITY, VISION_NOISE, realistic_sensors, stack_runs
-from relnav.errors import InputError
 from relnav.lie import exp_so3, log_so3
 from relnav.observers import core
 from relnav.observers.offline import run_offline
@@ -112,12 +111,27 @@ def test_kalman_gain_beats_the_fixed_gain_under_noise():
     assert kal < 0.9 * fixed, (np.rad2deg(kal), np.rad2deg(fixed))
 
 
+def _tuned_coupled(**kw: object) -> ObserverParams:
+    g = tuned_gains(
+        "coupled",
+        gyro_noise=GYRO_DENSITY,
+        accel_noise=ACCEL_DENSITY,
+        bearing_noise=VISION_NOISE,
+        normal_noise=VISION_NOISE,
+        vision_rate=30.0,
+    )
+    return ObserverParams.coupled_default(**{**g, **kw})
+
+
+@pytest.mark.parametrize("observer", ["cascade", "coupled"])
 @pytest.mark.parametrize("seed", range(4))
-def test_far_from_convergence_the_flow_keeps_lemma_1(seed):
+def test_far_from_convergence_the_flow_keeps_lemma_1(seed, observer):
     """A normal more than ``KALMAN_YAW_DEG`` from its prediction gets no yaw correction: the update is the paper's
-    exact flow with a gain in (0, 1], so ``tr(I - R_tilde)`` does not increase (Lemma 1), whatever ``P_att``."""
+    exact flow with a gain in (0, 1], so ``tr(I - R_tilde)`` does not increase (Lemma 1), whatever ``P_att``.
+    For the coupled observer the yaw variance is its Riccati's ``P[6, 6]``: taken in, given back, the Riccati
+    ``P`` kept symmetric positive definite (a congruence)."""
     rng = np.random.default_rng(seed)
-    p = _tuned()
+    p = _tuned() if observer == "cascade" else _tuned_coupled()
     w_exc = np.zeros((3, 3))
     w_exc[0] = (1.0, 0.5, 0.0)  # a platform that rolls and pitches: the yaw row is fully weighted (c_yaw ~ 1)
     near = 0
@@ -133,16 +147,26 @@ def test_far_from_convergence_the_flow_keeps_lemma_1(seed):
         tilt = np.arccos(np.clip((R_hat @ eta)[2], -1.0, 1.0))
         A = rng.normal(size=(3, 3))
         s = core.initial_state(p, 0.0).replace(R=R_hat, P_att=A @ A.T + 1e-3 * np.eye(3), w_exc=w_exc)
+        if p.coupled:  # a Riccati P with theta correlated to (xi, v), its yaw variance unlike P_att's
+            B = rng.normal(size=(p.n, p.n))
+            s = s.replace(P=B @ B.T / p.n + 1e-3 * np.eye(p.n))
+        yaw_var = s.P[6, 6] if p.coupled else s.P_att[2, 2]
         out = core.normal_update(s, p, eta, 1.0 / 30.0)
         v0 = np.trace(np.eye(3) - R_hat @ R_true.T)
         v1 = np.trace(np.eye(3) - out.R @ R_true.T)
         if tilt > np.deg2rad(core.KALMAN_YAW_DEG):
             assert v1 <= v0 + 1e-12
             # a tilt-only correction: R_hat eta moves towards e3 about the axis (R_hat eta) x e3, the yaw untouched
-            np.testing.assert_allclose(np.asarray(out.P_att)[2, 2], s.P_att[2, 2], rtol=1e-12)
+            np.testing.assert_allclose(np.asarray(out.P_att)[2, 2], yaw_var, rtol=1e-12)
         else:  # near convergence the yaw row acts: the yaw variance falls (Joseph form of a Kalman row)
             near += 1
-            assert np.asarray(out.P_att)[2, 2] < s.P_att[2, 2]
+            assert np.asarray(out.P_att)[2, 2] < yaw_var
+        if p.coupled:
+            P1 = np.asarray(out.P)
+            assert P1[6, 6] == pytest.approx(np.asarray(out.P_att)[2, 2], rel=1e-12)
+            np.testing.assert_array_equal(P1, P1.T)
+            assert np.linalg.eigvalsh(P1).min() > 0.0
+            np.testing.assert_array_equal(P1[:6, :6], s.P[:6, :6])  # only theta's row and column change
     assert near > 0  # both regimes were drawn
 
 
@@ -190,11 +214,6 @@ def test_yaw_converges_with_the_platforms_rotation():
         yaw[kal] = err[h.t >= 5.0][0], err[-1]
     assert yaw[True][1] < 0.5 and yaw[False][1] < 0.5
     assert yaw[True][0] < yaw[False][0]
-
-
-def test_not_for_the_coupled_observer():
-    with pytest.raises(InputError, match="kalman_attitude"):
-        ObserverParams.coupled_default(kalman_attitude=True)
 
 
 def test_attitude_noise_follows_the_geometry():

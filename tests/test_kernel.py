@@ -286,3 +286,23 @@ def test_per_member_imu_matches_separate_runs(name):
                 _close(getattr(one, f), getattr(h, f)[:, b], f"{backend} member {b} {f}")
     with pytest.raises(InputError, match="omega_B"):
         run_offline(p, d.t, imu[0][:, :2], *imu[1:], d.t_vis, d.bearing, d.normal, batch_shape=(B,))
+
+
+@pytest.mark.parametrize("bias", [False, True])
+@pytest.mark.parametrize("target", ["paper-cascade", "paper-coupled"])
+def test_coupled_observer_with_the_kalman_attitude_gain(target, bias):
+    """The coupled observer with ``kalman_attitude`` (issue 26: its yaw variance taken from its Riccati for the
+    normal's yaw row and given back, theta's covariances scaled alike, the yaw-tilt covariance kept across
+    bearings), on the rolling pad and on the driving one, with sensor noise, with and without bias estimation."""
+    sc = scenarios.get(target)
+    noise = ImuNoise(gyro_density=2e-4, accel_density=2e-3, gyro_bias=(0.004, -0.003, 0.002))
+    sens = dataclasses.replace(sc.sensors, uav_imu=noise, target_imu=noise, bearing_noise=0.005, normal_noise=0.01)
+    sc = dataclasses.replace(sc, observer="coupled", duration=DUR, sensors=sens, gains={})
+    d = sc.simulate(4)
+    p = ObserverParams.coupled_default(
+        kalman_attitude=True, estimate_bias=bias, bearing_noise=0.005, normal_noise=0.01, gyro_noise_density=3e-4
+    )
+    R0, xi0, v0 = _initial(d, seed=2)
+    ref, _, _ = _compare(p, d, R0=R0, xi0=xi0, v0=v0)
+    P = np.asarray(ref.final.P)
+    assert np.linalg.eigvalsh(P).min() > 0.0

@@ -397,7 +397,7 @@ def test_every_field_is_honoured_by_both_paths(name):
     """Changing the field changes the result (on at least one base configuration) and both paths agree."""
     changed = False
     for base in _bases():
-        if name in ("kalman_attitude", "attitude_noise_tau") and base.coupled:  # cascade only (an InputError)
+        if name == "attitude_noise_tau" and base.coupled:  # cascade only (an InputError)
             with pytest.raises(InputError, match=name):
                 dataclasses.replace(base, **{name: PERTURB[name]})
             continue

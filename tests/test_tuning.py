@@ -43,13 +43,33 @@ def test_overrides_build_parameters():
 
 def test_cascade_fixed_gain_tuning_is_kept_on_request():
     """``kalman_attitude=False``: the paper's fixed gain tuned for the cascade (its earlier tuning, which the landing
-    loop keeps); the default sets the gain from ``P_att``; the coupled observer has no such option."""
+    loop keeps); the default sets the gain from ``P_att``, for the coupled observer too (issue 26), whose k_R, the
+    Kalman-Bucy gain, is then the fixed gain's fallback and sets the floor."""
     fixed, kal = tuned_gains("cascade", **NOISE, kalman_attitude=False), tuned_gains("cascade", **NOISE)
     assert fixed["kalman_attitude"] is False and kal["kalman_attitude"] is True
     assert fixed["k_R"] == kal["k_R"] and fixed["s_v"] < kal["s_v"]  # the Kalman tilt loop's yaw error counted more
-    assert "kalman_attitude" not in tuned_gains("coupled", **NOISE)
-    with pytest.raises(InputError, match="kalman_attitude"):
-        tuned_gains("coupled", **NOISE, kalman_attitude=True)
+    c_kal, c_fixed = tuned_gains("coupled", **NOISE), tuned_gains("coupled", **NOISE, kalman_attitude=False)
+    assert c_kal["kalman_attitude"] is True and c_fixed["kalman_attitude"] is False
+    assert c_kal["k_R"] == c_fixed["k_R"]
+    assert ObserverParams.coupled_default(**c_kal).kalman_attitude
+
+
+def test_the_overrides_are_the_complete_configuration():
+    """``estimate_bias`` is returned whenever it is said (and not when it is not: the constructor's default then
+    holds); the datasheet's bias figures become the bias models' variances; with biases the coupled observer
+    carries the yaw-rate bias state."""
+    for obs in ("cascade", "coupled"):
+        for e in (True, False):
+            assert tuned_gains(obs, **NOISE, estimate_bias=e)["estimate_bias"] is e
+        assert "estimate_bias" not in tuned_gains(obs, **NOISE)
+        g = tuned_gains(obs, **NOISE, gyro_bias=0.01, accel_bias=0.2, gyro_bias_rw=1e-4, accel_bias_rw=1e-3)
+        assert g["p0_bg"] == pytest.approx(1e-4) and g["p0_ba"] == pytest.approx(0.04)
+        assert g["s_bg"] == pytest.approx(1e-8) and g["s_ba"] == pytest.approx(1e-6)
+        assert not {"p0_bg", "p0_ba", "s_bg", "s_ba"} & set(tuned_gains(obs, **NOISE))
+    assert tuned_gains("coupled", **NOISE, estimate_bias=True)["yaw_rate_bias_state"] is True
+    assert tuned_gains("coupled", **NOISE, estimate_bias=False)["yaw_rate_bias_state"] is False
+    with pytest.raises(InputError, match="gyro_bias"):
+        tuned_gains("coupled", **NOISE, gyro_bias=-1.0)
 
 
 def test_cascade_output_follows_bias_estimation():
@@ -58,11 +78,11 @@ def test_cascade_output_follows_bias_estimation():
     share of the velocity noise by its geometry (``attitude_noise_tau``) in the first, a share of ``s_v`` else."""
     lin, pl, unsaid = (tuned_gains("cascade", **NOISE, estimate_bias=e) for e in (False, True, None))
     assert "linearize_deg" not in lin and "D" not in lin
-    assert pl == unsaid and pl["linearize_deg"] == 0.0 and pl["D"] == 100.0
+    assert {**unsaid, "estimate_bias": True} == pl and pl["linearize_deg"] == 0.0 and pl["D"] == 100.0
     assert lin["attitude_noise_tau"] > 0 and "attitude_noise_tau" not in pl and lin["s_v"] < pl["s_v"]
     assert "attitude_noise_tau" not in tuned_gains("cascade", **NOISE, kalman_attitude=False)
-    assert "estimate_bias" not in lin  # the caller sets it (a returned value would override theirs)
-    ObserverParams.cascade(estimate_bias=True, **pl)
+    assert lin["estimate_bias"] is False and pl["estimate_bias"] is True and "estimate_bias" not in unsaid
+    ObserverParams.cascade(**pl)
     with pytest.raises(InputError, match="attitude_noise_tau"):
         ObserverParams.coupled_default(attitude_noise_tau=0.1)
 

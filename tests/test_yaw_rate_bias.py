@@ -112,12 +112,10 @@ def test_read_out_folds_the_state_into_the_platform_bias():
     q = ObserverParams.coupled_default(estimate_bias=True, yaw_rate_bias_state=False)
     assert not q.has_yaw_rate_bias and q.n == 13
     assert not ObserverParams.cascade(estimate_bias=True).has_yaw_rate_bias
-    assert (
-        tuned_gains(
-            "coupled", gyro_noise=2e-4, accel_noise=2e-3, bearing_noise=0.005, normal_noise=0.005, vision_rate=30.0
-        )["yaw_rate_bias_state"]
-        is False
-    )
+    # tuned_gains: the state whenever biases may be estimated (issue 26: without it the yaw lags a yaw-rate bias)
+    noise = dict(gyro_noise=2e-4, accel_noise=2e-3, bearing_noise=0.005, normal_noise=0.005, vision_rate=30.0)
+    assert tuned_gains("coupled", **noise)["yaw_rate_bias_state"] is True
+    assert tuned_gains("coupled", **noise, estimate_bias=False)["yaw_rate_bias_state"] is False
 
 
 def test_discretisation_matches_van_loan():

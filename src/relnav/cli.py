@@ -358,18 +358,24 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    roa = {
+    sweep = {
         k: v
         for k, v in dict(
             draws=args.draws, ekf_draws=args.ekf_draws, scheduler=args.scheduler, workers=args.workers
         ).items()
         if v is not None
     }
-    if roa and args.only and "roa" not in args.only:
+    takes = {"roa": ("draws", "ekf_draws", "scheduler", "workers"), "robustness": ("draws", "scheduler", "workers")}
+    named = [n for n in takes if args.only and n in args.only]
+    if sweep and not named:
         raise InputError(
-            "--draws, --ekf-draws, --scheduler and --workers are options of the roa benchmark", where="--only"
+            "--draws, --ekf-draws, --scheduler and --workers are options of the roa and robustness benchmarks",
+            where="--only",
         )
-    run_all(args.quick, out, only=args.only, options={"roa": roa} if roa else None)
+    if "ekf_draws" in sweep and "roa" not in named:
+        raise InputError("--ekf-draws is an option of the roa benchmark", where="--only")
+    options = {n: {k: v for k, v in sweep.items() if k in takes[n]} for n in named} if sweep else None
+    run_all(args.quick, out, only=args.only, options=options)
     return 0
 
 
@@ -611,7 +617,8 @@ def _add_bench(sub: Any) -> None:
         "--draws",
         type=draws,
         metavar="N",
-        help="region of attraction: draws per observer case, equal in each 15-degree bin (1 to 10^8)",
+        help="region of attraction: draws per observer case, equal in each 15-degree bin; robustness: test "
+        "draws (default 200) (1 to 10^8)",
     )
     b.add_argument(
         "--ekf-draws",
@@ -622,13 +629,13 @@ def _add_bench(sub: Any) -> None:
     b.add_argument(
         "--scheduler",
         metavar="ADDRESS",
-        help="region of attraction on a Dask scheduler (tcp://host:port or 'synchronous')",
+        help="region of attraction / robustness on a Dask scheduler (tcp://host:port or 'synchronous')",
     )
     b.add_argument(
         "--workers",
         type=_WORKERS,
         metavar="N",
-        help=f"region of attraction: local Dask workers, 1 to {MAX_WORKERS} (default: the cores)",
+        help=f"region of attraction / robustness: local Dask workers, 1 to {MAX_WORKERS} (default: the cores)",
     )
     b.set_defaults(func=cmd_bench)
 
@@ -638,7 +645,7 @@ def _add_scenarios(sub: Any) -> None:
     c.set_defaults(func=cmd_scenarios)
 
 
-COMMAND_MODULES = ("relnav.landing.command", "relnav.sweep.command", "relnav.logs.command")
+COMMAND_MODULES = ("relnav.landing.command", "relnav.sweep.command", "relnav.logs.command", "relnav.live.command")
 
 #: longest error line (the issue's bound); longer messages are cut, except a trailing list of known names
 MAX_LINE = 200

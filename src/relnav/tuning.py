@@ -15,12 +15,16 @@ reading of the Riccati observer) and the attitude gain is the steady-state Kalma
   attitude has not converged, which large initial errors need);
 * the bearing enters with its declared per-sample noise (``bearing_noise``: covariance ``(|xi_hat| sigma)^2``);
 * the coupled observer's yaw state is a random walk of density ``q`` (``s_theta``), raised to ``S_THETA_MIN``
-  (``s_theta_adapt``) by the share of the bearing innovations the model does not explain (``core.yaw_noise``), and
-  always with bias estimation; with ``initial_yaw_unknown`` its prior is that of an unknown yaw
-  (``P0_THETA = pi^2 / 3``);
-* the cascade observer has no yaw state: its normal's gain comes from its attitude-error covariance
-  (``kalman_attitude``: the tilt's Kalman fraction and, near convergence, the yaw row of the Kalman gain, which
-  the platform's rotation makes non-zero); with bias estimation (or ``estimate_bias`` not said) its velocity
+  (``s_theta_adapt``) by the share of the bearing innovations the model does not explain (``core.yaw_noise``); with
+  bias estimation the relative yaw-rate bias is a Riccati state (``yaw_rate_bias_state``); with
+  ``initial_yaw_unknown`` its prior is that of an unknown yaw (``P0_THETA = pi^2 / 3``);
+* both observers take the normal's gain from the attitude-error covariance (``kalman_attitude``): the tilt's Kalman
+  fraction, large while the tilt is uncertain and the Kalman gain at convergence, never below ``0.05 k_R`` (so
+  Lemma 1's almost-global convergence stands), and near convergence the yaw row of the Kalman gain; the coupled
+  observer's yaw variance there is its Riccati's (issue 26: with the fixed Kalman-Bucy ``k_R`` of the tilt,
+  ~0.1 rad/s for consumer sensors, its attitude error grew from 15 to 42 degrees on a rolling deck);
+* the cascade observer has no yaw state: the yaw row of its normal's Kalman gain (non-zero where the platform's
+  rotation correlates the yaw with the tilt) is how it learns the yaw; with bias estimation (or ``estimate_bias`` not said) its velocity
   noise counts the yaw error as a share of the tilt variance (``CASCADE_YAW_FACTOR``) and it keeps the
   bias-compensated pseudo-linear bearing output with gain ``CASCADE_D`` (long runs, see there); without, its
   output is linearised near convergence and the attitude error enters the velocity noise through the platform's
@@ -102,6 +106,10 @@ def tuned_gains(
     initial_yaw_unknown: bool = False,
     kalman_attitude: bool | None = None,
     estimate_bias: bool | None = None,
+    gyro_bias: float | None = None,
+    accel_bias: float | None = None,
+    gyro_bias_rw: float | None = None,
+    accel_bias_rw: float | None = None,
 ) -> dict[str, Any]:
     """Constructor overrides (``ObserverParams`` field -> value) of ``"cascade"`` or ``"coupled"`` for sensors of
     the given noise: ``gyro_noise`` [rad/s/sqrt(Hz)] and ``accel_noise`` [m/s^2/sqrt(Hz)] are each IMU's own
@@ -111,13 +119,22 @@ def tuned_gains(
     ``initial_yaw_unknown`` (coupled observer): the yaw state's prior is that of an unknown yaw, ``P0_THETA``
     (``pi^2 / 3``), instead of the paper's 0.1 rad^2: use it when the initial relative yaw is not known (no
     ``R0``, or an ``R0`` whose yaw is a guess).
-    ``kalman_attitude`` (cascade observer; default True): the normal's gain from the attitude-error covariance
-    (``ObserverParams.kalman_attitude``); False keeps the paper's fixed gain, tuned for it (``k_R`` within
-    ``CASCADE_K_R``, ``CASCADE_YAW_FACTOR_FIXED``).
-    ``estimate_bias`` (cascade observer): say whether the run estimates the IMU biases (the value is not returned:
-    pass ``estimate_bias`` to the constructor yourself).  ``False``: the bearing output is linearised near
-    convergence, the more accurate; ``True`` or ``None`` (not said): the bias-compensated pseudo-linear output with
-    ``CASCADE_D``, which holds the range on long runs where the range and an accelerometer bias trade (``CASCADE_D``).
+    ``kalman_attitude`` (default True, both observers): the normal's gain from the attitude-error covariance
+    (``ObserverParams.kalman_attitude``): large while the attitude is uncertain, the Kalman gain at convergence,
+    never below ``0.05 k_R`` (Lemma 1's almost-global convergence stands); for the coupled observer the yaw
+    variance it uses is its Riccati's. False keeps the paper's fixed gain (for the cascade tuned for it: ``k_R``
+    within ``CASCADE_K_R``, ``CASCADE_YAW_FACTOR_FIXED``).
+    ``estimate_bias``: whether the run estimates the IMU biases; when given (True or False) it is in the returned
+    overrides, so the dict is the complete configuration.  ``None`` (not said) returns no ``estimate_bias`` (the
+    constructor's default, off) but tunes as if biases may be estimated: for the cascade, the bias-compensated
+    pseudo-linear output with ``CASCADE_D``, which holds the range on long runs where the range and an
+    accelerometer bias trade; ``False`` linearises the cascade's output near convergence, the more accurate.
+    With biases estimated the coupled observer carries the relative yaw-rate bias as a Riccati state
+    (``yaw_rate_bias_state``): without it its yaw lags a yaw-rate bias by ``bias / gain``.
+    Datasheet bias figures (optional; the defaults are the consumer preset's, ``relnav.sim.noise``):
+    ``gyro_bias`` [rad/s] and ``accel_bias`` [m/s^2], the turn-on bias (1 sigma per axis) -> ``p0_bg``,
+    ``p0_ba``; ``gyro_bias_rw`` [rad/s^2/sqrt(Hz)] and ``accel_bias_rw`` [m/s^3/sqrt(Hz)], the bias random walk
+    (or bias instability read as one) -> ``s_bg``, ``s_ba``.  They are returned only when given.
     """
     if observer not in ("cascade", "coupled"):
         raise InputError(f"observer must be 'cascade' or 'coupled', got {observer!r}"[:120], where="observer")
@@ -130,13 +147,18 @@ def tuned_gains(
         raise InputError("must be True or False", where="initial_yaw_unknown")
     if kalman_attitude is not None and not isinstance(kalman_attitude, bool):
         raise InputError("must be True, False or None", where="kalman_attitude")
-    if observer == "coupled" and kalman_attitude:
-        raise InputError(
-            "the coupled observer's yaw is its Riccati's; kalman_attitude is for the cascade", where="kalman_attitude"
-        )
     if estimate_bias is not None and not isinstance(estimate_bias, bool):
         raise InputError("must be True, False or None", where="estimate_bias")
-    kalman = observer == "cascade" and kalman_attitude is not False
+    bias_figures = {}
+    for name, value, field, lo in (
+        ("gyro_bias", gyro_bias, "p0_bg", 1e-12),
+        ("accel_bias", accel_bias, "p0_ba", 1e-12),
+        ("gyro_bias_rw", gyro_bias_rw, "s_bg", 1e-24),
+        ("accel_bias_rw", accel_bias_rw, "s_ba", 1e-24),
+    ):
+        if value is not None:  # a variance (density) from the 1-sigma figure; floored where the observer needs > 0
+            bias_figures[field] = max(_positive(value, name) ** 2, lo)
+    kalman = kalman_attitude is not False
     linearised = observer == "cascade" and estimate_bias is False
     q = 2.0 * g_d**2
     r = s_n**2 / f
@@ -150,10 +172,11 @@ def tuned_gains(
     K = 2.0 * k_R
     p_t = (q + K * K * r) / (2.0 * K)  # steady tilt variance of the fixed-gain loop (sqrt(q r) at the optimum)
     s_v = 2.0 * a_d**2 + yaw * G**2 * p_t / k_R
-    if kalman:  # k_R is then only the floor of the Kalman fraction: the fixed gain's best
+    if kalman and observer == "cascade":  # k_R is then only the floor of the Kalman fraction: the fixed gain's best
         k_R = min(max(k_R, CASCADE_K_R[0]), CASCADE_K_R[1])
     out: dict[str, Any] = dict(
         k_R=k_R,
+        kalman_attitude=kalman,
         gamma_rule=True,
         gamma_floor=GAMMA_FLOOR,
         s_v=s_v / (G**2 * GAMMA_FLOOR),
@@ -167,18 +190,20 @@ def tuned_gains(
         # the yaw random walk is the gyros' q; the floor only while the bearings disagree (s_theta_adapt)
         out["s_theta"] = q
         out["s_theta_adapt"] = max(S_THETA_MIN - q, 0.0)
-        # no relative yaw-rate bias state in the Riccati: on 10-minute runs with biases it costs paper-coupled's
-        # position more than it gains the ship deck's yaw (its yaw and the platform accelerometer's bias form one
-        # unobservable mode there; figures in docs/biases.md).  Harmless without estimate_bias
-        out["yaw_rate_bias_state"] = False
+        # with biases, the relative yaw-rate bias as a Riccati state: without it the yaw lags a yaw-rate bias by
+        # bias / gain, which with the noise-aware (small) yaw noise diverges on a level, turning rover
+        # (docs/robustness.md).  Without bias estimation the field has no effect
+        out["yaw_rate_bias_state"] = estimate_bias is not False
         if initial_yaw_unknown:
             out["p0_theta"] = P0_THETA
     else:
-        out["kalman_attitude"] = kalman
         if kalman and linearised:
             out["attitude_noise_tau"] = CASCADE_ATTITUDE_TAU
         if not linearised:
             out.update(linearize_deg=0.0, D=CASCADE_D)
+    out.update(bias_figures)
+    if estimate_bias is not None:
+        out["estimate_bias"] = estimate_bias
     return out
 
 

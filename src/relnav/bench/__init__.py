@@ -1,4 +1,4 @@
-"""Benchmark suite: region of attraction, accuracy vs the Cramér-Rao bound, compute, scaling.
+"""Benchmark suite: region of attraction, accuracy vs the Cramér-Rao bound, compute, scaling, robustness.
 
 Each module has ``run(quick: bool, out: pathlib.Path) -> dict`` that prints a table and writes
 ``out/<name>.json`` (and a PNG where useful).  ``relnav bench [--quick] [--out DIR]`` calls :func:`run_all`.
@@ -11,9 +11,13 @@ import time
 from pathlib import Path
 from typing import Any, Iterable
 
-NAMES = ("roa", "accuracy", "compute", "scaling", "vision_loop", "soak")
-#: benchmarks run only when named (``--only NAME``), as name -> (module, function): soak takes over an hour
-_ENTRIES: dict[str, tuple[str, str]] = {"soak": ("soak", "run")}
+NAMES = ("roa", "accuracy", "compute", "scaling", "vision_loop", "robustness", "soak", "live")
+#: benchmarks run only when named (``--only NAME``), as name -> (module, function): soak takes over an hour; live
+#: runs the vehicle emulator and the MAVLink bridge as processes on loopback (the ``live`` extra)
+_ENTRIES: dict[str, tuple[str, str]] = {"soak": ("soak", "run"), "live": ("live", "run")}
+#: the small versions run by plain ``relnav bench`` (no ``--only``): name -> keyword arguments by ``quick``;
+#: ``--only robustness`` runs the full size (200 test draws) unless ``--draws`` says otherwise
+_SMALL: dict[str, dict[bool, dict[str, Any]]] = {"robustness": {True: {"draws": 4}, False: {"draws": 12}}}
 
 
 def run_all(
@@ -42,7 +46,10 @@ def run_all(
         mod = importlib.import_module(f"{__name__}.{mod_name}")
         t0 = time.perf_counter()
         print(f"\n=== {n} ===")
-        r = getattr(mod, fn)(quick, out, **(options or {}).get(n, {}))
+        kw = (options or {}).get(n)
+        if kw is None:
+            kw = _SMALL[n][quick] if only is None and n in _SMALL else {}
+        r = getattr(mod, fn)(quick, out, **kw)
         res["wall_s"][n] = time.perf_counter() - t0
         res[n] = {k: v for k, v in r.items() if k != "table"}
     write_json(out, "bench", res)

@@ -2,6 +2,13 @@
 600,000-row log, CSV and Parquet in/out: the whole command's wall time and the read / run / write split),
 Monte Carlo throughput.  ``run_estimate`` gives only the end-to-end figures.
 
+The streaming step is also given as a ratio to a **floor** measured in the same run (issue 27, Targets: bar 8x,
+goal 3x): a compiled 7x7 covariance propagation ``P <- F P F^T + Q dt`` (the coupled observer's Riccati
+dimension, ``F`` built from the sample) on arrays that stay resident between calls, called from Python once
+per sample with the sample as Python floats (:func:`floor_step_us`): what any compiled per-sample step costs
+from Python at least (one dispatch of a compiled function and a little arithmetic), so the ratio measures the
+streaming layer's bookkeeping and validation.
+
 Targets (bar / goal): streaming step 20 / 5 us, offline kernel 1e6 / 3e6 IMU samples/s, ``relnav estimate``
 in :data:`ESTIMATE_TARGETS`.  The numpy reference is measured as it is; the 1-hour 1 kHz figure is extrapolated
 from a shorter log (cost is linear in the number of samples).
@@ -22,12 +29,120 @@ from ..observers.offline import run_offline
 from ..observers.params import ObserverParams
 from ..observers.streaming import CascadeObserver, CoupledObserver
 from ..sim import scenarios
+from .._jit import njit
 from .common import Timer, bench_log, machine_info, table, with_, write_json
 
 STREAMING_GOAL_US = 5.0  # bar 20 us, goal 5 us
+#: streaming step / floor (issue 27 Targets): bar, goal
+FLOOR_RATIO_TARGETS = (8.0, 3.0)
+#: state dimension of the floor (the coupled observer's Riccati: xi, v, theta)
+FLOOR_N = 7
 OFFLINE_GOAL = 3e6  # bar 1e6, goal 3e6 samples/s
 #: relnav estimate end to end, rows/s of the whole command (bar, goal)
 ESTIMATE_TARGETS = {"csv": (2e5, 5e5), "parquet": (5e5, 1.5e6)}
+
+
+@njit(cache=True)
+def _floor_kernel(
+    P: Any,
+    W: Any,
+    F: Any,
+    Q: Any,
+    last: Any,
+    t: float,
+    w0: float,
+    w1: float,
+    w2: float,
+    a0: float,
+    a1: float,
+    a2: float,
+    wt0: float,
+    wt1: float,
+    wt2: float,
+    at0: float,
+    at1: float,
+    at2: float,
+) -> None:  # pragma: no cover - compiled
+    """One sample of the floor: ``P <- F P F^T + Q dt`` in place, ``F = I + A dt`` built from the sample.
+
+    ``A`` has the coupled observer's structure (eqs. pv_observer and §4.4): ``-omega_B^x`` on the position and
+    velocity blocks, the identity from velocity to position, and ``a_T^x e3`` from the angle to the velocity;
+    ``dt`` is the time since the previous sample (kept in ``last``).  ``a_B`` and ``omega_T`` are taken (the
+    step receives them too) but only the gyro and ``a_T`` shape ``A``: the floor is the covariance cost, not
+    the observer's.  Plain loops: at 7x7 no BLAS call pays off."""
+    dt = t - last[0]
+    last[0] = t
+    last[1] += a0 + a1 + a2 + wt0 + wt1 + wt2  # the values are read, as a step would
+    n = P.shape[0]
+    for i in range(n):
+        for j in range(n):
+            F[i, j] = 1.0 if i == j else 0.0
+    for b in range(2):
+        o = 3 * b
+        F[o + 0, o + 1] = w2 * dt
+        F[o + 0, o + 2] = -w1 * dt
+        F[o + 1, o + 0] = -w2 * dt
+        F[o + 1, o + 2] = w0 * dt
+        F[o + 2, o + 0] = w1 * dt
+        F[o + 2, o + 1] = -w0 * dt
+    for k in range(3):
+        F[k, 3 + k] = dt
+    F[3, 6] = at1 * dt  # a_T x e3 = (a_T,y, -a_T,x, 0)
+    F[4, 6] = -at0 * dt
+    for i in range(n):
+        for j in range(n):
+            acc = 0.0
+            for k in range(n):
+                acc += F[i, k] * P[k, j]
+            W[i, j] = acc
+    for i in range(n):
+        for j in range(n):
+            acc = 0.0
+            for k in range(n):
+                acc += W[i, k] * F[j, k]
+            P[i, j] = acc + Q[i, j] * dt
+
+
+def floor_step_us(n: int = 2000, repeats: int = 3, rate_hz: float = 200.0) -> dict[str, Any]:
+    """The floor of the streaming step [us per sample]: :func:`_floor_kernel` on resident arrays, called once
+    per sample from a Python loop with the sample handed over as Python floats (time, both gyros, both
+    accelerometers: what ``add_imu`` receives), on the samples of the paper-cascade scenario at ``rate_hz``;
+    median of ``repeats``.  The first call (compile or cache load) is outside the timing."""
+    import dataclasses
+    import statistics
+
+    base = scenarios.get("paper-cascade")
+    sc = with_(base, duration=n / rate_hz + 0.01, sensors=dataclasses.replace(base.sensors, imu_rate=rate_hz))
+    d = sc.simulate(0)
+    m = min(n, len(d.t))
+    rows = [
+        (float(d.t[k]), *d.omega_B[k].tolist(), *d.a_B[k].tolist(), *d.omega_T[k].tolist(), *d.a_T[k].tolist())
+        for k in range(m)
+    ]
+    Q = np.diag([0.005] * 3 + [0.01] * 3 + [0.001])
+    F, W = np.zeros((FLOOR_N, FLOOR_N)), np.zeros((FLOOR_N, FLOOR_N))
+    _floor_kernel(np.eye(FLOOR_N), W, F, Q, np.zeros(2), *rows[0])  # compile / load outside the timing
+    kern = _floor_kernel
+    pc = time.perf_counter
+    walls = []
+    for _ in range(repeats):
+        P = 2.0 * np.eye(FLOOR_N)
+        last = np.array([rows[0][0] - 1.0 / rate_hz, 0.0])
+        a = pc()
+        for r in rows:
+            kern(P, W, F, Q, last, *r)
+        walls.append(pc() - a)
+        if not np.all(np.isfinite(P)):
+            raise RuntimeError("the floor's covariance is not finite")
+    return {
+        "per_sample_us": statistics.median(walls) / m * 1e6,
+        "per_sample_us_runs": [w / m * 1e6 for w in walls],
+        "samples": m,
+        "state_dim": FLOOR_N,
+        "rate_hz": rate_hz,
+        "what": "compiled P <- F P F^T + Q dt (7x7, F from the sample, resident arrays), one call per sample "
+        "from Python with the sample as 13 Python floats",
+    }
 
 
 def _streaming(n_imu: int, repeats: int = 3) -> dict[str, Any]:
@@ -331,6 +446,10 @@ def run(
         "goals": {"streaming_us": STREAMING_GOAL_US, "offline_samples_per_s": OFFLINE_GOAL},
     }
     res["streaming"] = _streaming(n_stream or (400 if quick else 2000))
+    res["floor"] = floor_step_us(n_stream or (400 if quick else 2000))
+    res["floor"]["ratio_targets"] = {"bar": FLOOR_RATIO_TARGETS[0], "goal": FLOOR_RATIO_TARGETS[1]}
+    for v in res["streaming"].values():
+        v["floor_ratio"] = v["per_imu_sample_us"] / res["floor"]["per_sample_us"]
     res["offline"] = _offline(offline_s or (10.0 if quick else 60.0))
     # the end-to-end log: 600 s (60 s quick), or as short as the offline log when only that is given (smoke tests)
     res["estimate"] = _estimate_end_to_end(
@@ -347,18 +466,22 @@ def run(
             v["per_imu_sample_us"],
             v.get("numpy_reference_us", float("nan")),
             v.get("speedup_vs_numpy", float("nan")),
+            v["floor_ratio"],
             STREAMING_GOAL_US,
         )
         for k, v in res["streaming"].items()
     ]
+    fl = res["floor"]
+    rows.append(("floor (7x7 F P F^T + Q dt)", fl["per_sample_us"], float("nan"), float("nan"), 1.0, float("nan")))
     txt = [
         f"Machine: {m['cpu']}, {m['cores']} cores ({m['cores_available']} available), {m['platform']}, "
         f"numpy {m['numpy']}, load {m['load_average']}",
         table(
-            ["streaming", "per IMU sample [us] (median)", "numpy reference [us]", "ratio", "goal [us]"],
+            ["streaming", "per IMU sample [us] (median)", "numpy reference [us]", "ratio", "/ floor", "goal [us]"],
             rows,
             title="Streaming (200 Hz IMU, 30 Hz vision between the IMU samples; per IMU sample = add_imu + "
-            "its share of add_vision)",
+            "its share of add_vision); / floor: the step over the compiled 7x7 F P F^T + Q dt called once per "
+            f"sample from Python (bar {FLOOR_RATIO_TARGETS[0]:g}x, goal {FLOOR_RATIO_TARGETS[1]:g}x)",
         ),
     ]
     o = res["offline"]

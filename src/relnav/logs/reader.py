@@ -543,6 +543,10 @@ def read_full(path: str | Path, log_map: LogMap | str | Path | None = None) -> L
     notes: list[str] = []
     fmt = detect_format(path)
     if fmt == "tlog":
+        from .tlog import is_record, read_record
+
+        if is_record(path):  # a relnav live flight record: the measurements the live observer was given
+            return read_record(path)
         raise InputError(
             "a .tlog holds no IMU stream relnav can use; give it as vision.log next to the flight log", where=str(path)
         )

@@ -351,7 +351,7 @@ def propagate(
     extra = {}
     if params.estimate_bias:
         extra.update(_propagate_bias_sensitivity(state, params, st))
-    if params.estimate_bias or (params.kalman_attitude and not params.coupled):
+    if params.estimate_bias or params.kalman_attitude:
         extra["w_exc"] = _low_pass_rates(state, params, st)
     return state.replace(t=float(t1), R=R1, xi=_mv(GBt, X), v=_mv(GBt, V), P=P1, P_att=P_att, **extra)
 
@@ -438,7 +438,7 @@ def _propagate_attitude_covariance(state: ObserverState, params: ObserverParams,
     observable under PE eta also moves its variance into the tilt)."""
     h = st.h
     G_att = st.GT
-    if params.kalman_attitude and not params.coupled:
+    if params.kalman_attitude:
         # its yaw-tilt correlation sets the yaw row of the normal's gain: the tilt part of a measured rate is shrunk
         # where it is of the gyro noise's size (a level platform does not correlate them; with the noisy rate it
         # would, at random, and the yaw would wander: transport_rotation)
@@ -619,15 +619,20 @@ def normal_update(
     ``e3`` is tested against its predicted variance ``p_tilt + normal_noise^2`` (chi-square, 2 dof); a rejected
     sample whose mirror image about the predicted line of sight, or whose opposite, passes is counted as a
     flipped normal (the planar-pose ambiguity).
-    With ``kalman_attitude`` (cascade observer) the tilt's fraction is the Kalman one from ``P_att`` and, near
-    convergence, the yaw row of the Kalman gain corrects the yaw too (docs/real-sensors.md).
+    With ``kalman_attitude`` the tilt's fraction is the Kalman one from ``P_att`` and, for the cascade observer near
+    convergence, the yaw row of the Kalman gain corrects the yaw too (docs/real-sensors.md); the coupled observer's
+    yaw is its Riccati's.
     """
     R = state.R
     r = _mv(R, eta)
     s_inn = cross(r, E3)
     nv, k_R = frame_normal_var(normal_cov, params)
-    kalman = params.kalman_attitude and not params.coupled
+    # the tilt's Kalman fraction and the yaw row, for both observers; the coupled observer's yaw variance is its
+    # Riccati's theta's (taken in here, given back below)
+    kalman = params.kalman_attitude
     Pa0 = state.P_att
+    if kalman and params.coupled:
+        Pa0, _ = _yaw_from_riccati(Pa0, state.P)
     if kalman:  # the tilt's Kalman fraction from P_att (floored at the rate of 0.05 k_R)
         nv = max(nv, 1e-18)  # a noise-free normal (normal_noise 0): S_tt stays invertible
         pt = tilt_variance(Pa0)
@@ -651,7 +656,7 @@ def normal_update(
         # with noisy rates the transport also correlates them at random, and a yaw the motion does not reveal must
         # not be corrected from that; the square weights it down further where the excitation is partial
         # (docs/real-sensors.md has the attitude errors with and without it)
-        c_rot = bias_excitation(state.w_exc, params)[..., 0] ** 2
+        c_rot = tilt_rotation_weight(state.w_exc, params) ** 2
         kz = np.where(near[..., None], c_rot[..., None] * kz, 0.0)
         K[..., 2, 0:2] = kz
         ez = np.sum(kz * s_inn[..., 0:2], axis=-1)  # estimated yaw error
@@ -691,9 +696,36 @@ def normal_update(
         gate=gate,
         nis_normal=nis_n,
     )
+    if params.coupled and kalman:
+        out["P"] = _where(accept, _yaw_to_riccati(state.P, P_att), state.P)
     if params.estimate_bias:
         out.update(gyro_bias_update(state, params, s_inn, var, accept, out["R"], IKH))
     return state.replace(**out)
+
+
+def _yaw_from_riccati(P_att: Array, P: Array) -> tuple[Array, Array]:
+    """``P_att`` with the coupled observer's yaw variance taken from its Riccati ``P[6, 6]`` (the owner: its
+    propagation has the yaw noise ``s_theta``, adapted, and the yaw-rate bias), and the yaw-tilt covariances
+    scaled alike, a congruence by ``diag(1, 1, c)`` that keeps ``P_att`` definite; ``c`` is returned."""
+    p22, t = P_att[..., 2, 2], P[..., 6, 6]
+    c = np.where(p22 > 0.0, np.sqrt(np.maximum(t, 0.0) / np.where(p22 > 0.0, p22, 1.0)), 0.0)
+    out = P_att.copy()
+    out[..., 0:2, 2] *= c[..., None]
+    out[..., 2, 0:2] *= c[..., None]
+    out[..., 2, 2] = t
+    return out, c
+
+
+def _yaw_to_riccati(P: Array, P_att: Array) -> Array:
+    """The Riccati ``P`` with its yaw variance from the normal's correction of ``P_att`` (the yaw row) and theta's
+    covariances with the other states scaled alike (the congruence of :func:`_yaw_from_riccati`)."""
+    t, p22 = P[..., 6, 6], P_att[..., 2, 2]
+    c = np.where(t > 0.0, np.sqrt(np.maximum(p22, 0.0) / np.where(t > 0.0, t, 1.0)), 1.0)
+    out = P.copy()
+    out[..., :, 6] *= c[..., None]
+    out[..., 6, :] *= c[..., None]
+    out[..., 6, 6] = np.where(t > 0.0, p22, t)
+    return out
 
 
 def gyro_bias_update(
@@ -756,6 +788,13 @@ def bias_excitation(w_exc: Array, params: ObserverParams) -> Array:
         c_acc = yaw_force_excitation(w_exc, params)
         c[..., 0] = 1.0 - (1.0 - c[..., 0]) * (1.0 - c_acc)
     return c
+
+
+def tilt_rotation_weight(w_exc: Array, params: ObserverParams) -> Array:
+    """``|w_T,xy|^2 / (|w_T,xy|^2 + p0_bg)`` of the low-passed platform rate: how far the platform's tilt rotation
+    reveals the yaw through the normal (eq. PE eta), the rotation part of :func:`bias_excitation`'s ``c_yaw``."""
+    q = w_exc[..., 0, 0] ** 2 + w_exc[..., 0, 1] ** 2
+    return q / (q + params.p0_bg)
 
 
 def yaw_force_excitation(w_exc: Array, params: ObserverParams) -> Array:
@@ -868,7 +907,11 @@ def bearing_update(
     tr_noise = _bias_trace(params, bearing_cov)
     compensate = pseudo_linear & _near_prediction(y, cam, rng2) if tr_noise > 0 else None
     out = _kalman_correct(state, params, P, Pi, z, Rm, y, cam, tr_noise, compensate)
-    if params.coupled:  # the yaw variance is the Riccati's, and its correction is not correlated with the tilt's
+    if params.coupled and params.kalman_attitude:
+        # the yaw variance is the Riccati's; the yaw-tilt covariance that the platform's rotation built (the yaw
+        # row of the normal's gain) is scaled with it (a congruence: P_att stays definite)
+        out["P_att"] = _yaw_from_riccati(state.P_att, out["P"])[0]
+    elif params.coupled:  # the yaw variance is the Riccati's, and its correction is not correlated with the tilt's
         Pa = state.P_att.copy()
         Pa[..., 2, 0:2] = 0.0
         Pa[..., 0:2, 2] = 0.0

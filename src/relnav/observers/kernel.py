@@ -346,7 +346,7 @@ def propagate(s, p, t1, imu0, imu1, w):
     _propagate_attitude_covariance(s, p, w, h)
     if p.estimate_bias:
         _propagate_bias_sensitivity(s, p, w, h)
-    if p.estimate_bias or (p.kalman_attitude and not p.coupled):
+    if p.estimate_bias or p.kalman_attitude:
         _low_pass_rates(s, p, w, h)
     mtv3(GB, w.X, xi)
     mtv3(GB, w.V, v)
@@ -430,7 +430,7 @@ def _propagate_attitude_covariance(s, p, w, h):
     """``P_att <- Gamma_T^T P_att Gamma_T + q h I`` (core._propagate_attitude_covariance)."""
     Pa, M2 = s.P_att, w.M2
     GA = w.GT
-    if p.kalman_attitude and not p.coupled:  # transported by the rate with its noise-level tilt part shrunk
+    if p.kalman_attitude:  # transported by the rate with its noise-level tilt part shrunk
         _shrunk_transport(h, w.u0, w.u1, max(p.gyro_noise_density**2 / (2.0 * h), 1e-300), p._small, w.M3)
         GA = w.M3
     mm3(Pa, GA, M2)
@@ -647,8 +647,12 @@ def normal_update(s, p, eta, dt, w, nvar=math.nan):
     w.s_inn[0], w.s_inn[1], w.s_inn[2] = r1, -r0, 0.0
     sn = math.sqrt(r1 * r1 + r0 * r0)
     th0 = math.atan2(sn, r2)
-    kalman = p.kalman_attitude and not p.coupled
+    kalman = p.kalman_attitude  # the tilt's Kalman fraction and the yaw row (both observers)
     pt = 0.5 * (Pa[0, 0] + Pa[1, 1])  # core.ObserverState.p_tilt
+    pa02, pa12, pa22 = Pa[0, 2], Pa[1, 2], Pa[2, 2]
+    if kalman and p.coupled:  # the yaw variance is the Riccati's (core._yaw_from_riccati)
+        c_in = math.sqrt(max(s.P[6, 6], 0.0) / pa22) if pa22 > 0.0 else 0.0
+        pa02, pa12, pa22 = c_in * pa02, c_in * pa12, s.P[6, 6]
     if kalman:  # the tilt's Kalman fraction, floored at the rate of 0.05 k_R (core.normal_update)
         nn2 = max(nn2, 1e-18)  # a noise-free normal (normal_noise 0): S_tt stays invertible
         kap = max(pt / (pt + nn2), -math.expm1(-2.0 * NORMAL_GAIN_SCALE[0] * p.k_R * dt))
@@ -663,8 +667,8 @@ def normal_update(s, p, eta, dt, w, nvar=math.nan):
         a, b, d = Pa[0, 0] + nn2, Pa[0, 1], Pa[1, 1] + nn2
         det = a * d - b * b
         c_rot = _tilt_rotation_weight(s, p) ** 2  # the yaw's excitation by the platform's tilt rotation, squared
-        kz0 = -c_rot * (d * Pa[0, 2] - b * Pa[1, 2]) / det
-        kz1 = -c_rot * (a * Pa[1, 2] - b * Pa[0, 2]) / det
+        kz0 = -c_rot * (d * pa02 - b * pa12) / det
+        kz1 = -c_rot * (a * pa12 - b * pa02) / det
         ez = kz0 * r1 - kz1 * r0  # k_z . s_inn
         exp_so3(0.0, 0.0, -ez, p._small, M1)
         mm3(M1, R1, w.M2)
@@ -682,7 +686,7 @@ def normal_update(s, p, eta, dt, w, nvar=math.nan):
         # Joseph form of the gain K = [[-kap I2, 0], [kz, 0]] on s = -pi_e3 eps (core.normal_update):
         # P <- A P A^T + nv K pi K^T, A = I + K pi = [[1 - kap, 0, 0], [0, 1 - kap, 0], [kz0, kz1, 1]]
         mk = 1.0 - kap
-        p00, p01, p02, p11, p12, p22 = Pa[0, 0], Pa[0, 1], Pa[0, 2], Pa[1, 1], Pa[1, 2], Pa[2, 2]
+        p00, p01, p02, p11, p12, p22 = Pa[0, 0], Pa[0, 1], pa02, Pa[1, 1], pa12, pa22
         q02 = mk * (kz0 * p00 + kz1 * p01 + p02)
         q12 = mk * (kz0 * p01 + kz1 * p11 + p12)
         q22 = kz0 * kz0 * p00 + 2.0 * kz0 * kz1 * p01 + kz1 * kz1 * p11 + 2.0 * (kz0 * p02 + kz1 * p12) + p22
@@ -692,6 +696,15 @@ def normal_update(s, p, eta, dt, w, nvar=math.nan):
         Pa[0, 2] = Pa[2, 0] = q02 - kap * kz0 * nn2
         Pa[1, 2] = Pa[2, 1] = q12 - kap * kz1 * nn2
         Pa[2, 2] = q22 + (kz0 * kz0 + kz1 * kz1) * nn2
+        if kalman and p.coupled:  # given back to the Riccati, theta's covariances scaled alike (core._yaw_to_riccati)
+            P, t = s.P, s.P[6, 6]
+            if t > 0.0:
+                c = math.sqrt(max(Pa[2, 2], 0.0) / t)
+                for i in range(P.shape[0]):
+                    P[i, 6] *= c
+                for i in range(P.shape[0]):
+                    P[6, i] *= c
+                P[6, 6] = Pa[2, 2]
         if force:  # re-acquired: the tilt is uncertain again (tilt block TILT_VAR0, uncorrelated with the yaw)
             for i in range(3):
                 Pa[0, i] = Pa[i, 0] = Pa[1, i] = Pa[i, 1] = 0.0
@@ -946,7 +959,13 @@ def bearing_update(s, p, y, dt, w, bc):
     if tr_noise > 0 and not _near_prediction(y, w.cam, rng2):
         tr_noise = 0.0  # far from the prediction: the paper's form as it is
     _kalman_correct(s, p, w, tr_noise)
-    if p.coupled:  # the yaw variance is the Riccati's (core.bearing_update)
+    if p.coupled and p.kalman_attitude:  # the yaw variance is the Riccati's, the yaw-tilt covariance scaled with it
+        Pa = s.P_att
+        c = math.sqrt(max(s.P[6, 6], 0.0) / Pa[2, 2]) if Pa[2, 2] > 0.0 else 0.0
+        Pa[0, 2] *= c
+        Pa[1, 2] *= c
+        Pa[2, 0], Pa[2, 1], Pa[2, 2] = Pa[0, 2], Pa[1, 2], s.P[6, 6]
+    elif p.coupled:  # the yaw variance is the Riccati's (core.bearing_update)
         Pa = s.P_att
         Pa[2, 0] = Pa[2, 1] = Pa[0, 2] = Pa[1, 2] = 0.0
         Pa[2, 2] = s.P[6, 6]

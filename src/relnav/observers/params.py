@@ -27,6 +27,10 @@ MAX_IMU_GAP = 10.0
 #: upper limit of the prior variances ``p0_*``: P's Joseph update in double precision loses its positive
 #: definiteness with priors some 1e30 times the measurement noise (a diagonal entry can turn negative)
 MAX_P0 = 1e8
+#: the coupled observer's least yaw random-walk density [rad^2/s] with the yaw-rate bias state and the compensated
+#: pseudo-linear output when ``s_theta_adapt`` is 0 (tuning.S_THETA_MIN; below it that combination diverged on
+#: paper-cascade's 10-minute runs, docs/real-sensors.md "Tried later")
+SAFE_YAW_NOISE = 1e-4
 
 #: upper limits of the noise figures, far beyond any sensor (a density of 1e300 made every step non-finite, so the
 #: observer refused every sample): angular sigmas [rad], densities as MAX_P0, the gyro density [rad/s/sqrt(Hz)]
@@ -157,11 +161,12 @@ class ObserverParams:
     #: accelerometer biases' null space ``(R_hat^T d, d)`` (seen only through the relative rotation), are weighted by
     #: ``|w|^2 / (|w|^2 + prior)`` of the low-passed rates that reveal them
     bias_excitation_gate: bool = True
-    #: cascade observer: the normal's gain from the attitude-error covariance ``P_att`` instead of the fixed
-    #: ``k_R``: the tilt's Kalman fraction ``p_tilt / (p_tilt + normal variance)`` (floored at the rate of
-    #: ``0.05 k_R``) in the paper's exact flow, and, while the normal is within ``core.KALMAN_YAW_DEG`` of its
-    #: prediction, the yaw row of the Kalman gain (the yaw-tilt correlation that the platform's rotation builds in
-    #: ``P_att``); docs/real-sensors.md.  The coupled observer's yaw is its Riccati's: not allowed there
+    #: the normal's gain from the attitude-error covariance ``P_att`` instead of the fixed ``k_R``: the tilt's
+    #: Kalman fraction ``p_tilt / (p_tilt + normal variance)`` (floored at the rate of ``0.05 k_R``, so Lemma 1's
+    #: almost-global convergence stands) in the paper's exact flow, and, while the normal is within
+    #: ``core.KALMAN_YAW_DEG`` of its prediction, the yaw row of the Kalman gain (the yaw-tilt correlation that the
+    #: platform's rotation builds in ``P_att``); docs/real-sensors.md.  For the coupled observer the yaw variance it
+    #: uses is its Riccati's ``P[6, 6]``, given back after the update with theta's covariances scaled alike
     kalman_attitude: bool = False
     #: cascade observer: the attitude error's effect on the velocity model, ``R_hat^T (eps x a_T)``, entered as a
     #: white velocity noise of density ``2 tau R_hat^T a_T^x P_att a_T^x^T R_hat`` (``tau`` its correlation time,
@@ -295,17 +300,26 @@ class ObserverParams:
                 f"the camera lever arm must be within +-{MAX_POSITION:g} m per axis, got {list(self.p_BC)!r}"[:160],
                 where="p_BC",
             )
-        if self.kalman_attitude and self.coupled:
-            raise InputError(
-                "the coupled observer's yaw is estimated by its Riccati part; kalman_attitude is for "
-                "the cascade observer",
-                where="kalman_attitude",
-            )
         if self.attitude_noise_tau > 0 and self.coupled:
             raise InputError(
                 "the coupled observer's Riccati part models its yaw error; attitude_noise_tau is for "
                 "the cascade observer",
                 where="attitude_noise_tau",
+            )
+        if (
+            self.has_yaw_rate_bias
+            and self.s_theta_adapt == 0.0
+            and self.s_theta < SAFE_YAW_NOISE
+            and self.linearize_deg == 0.0
+            and self.bearing_bias_compensation
+            and self.bearing_noise > 0.0
+        ):
+            # measured unsafe (docs/real-sensors.md, "Tried later"): this combination diverged on paper-cascade
+            raise InputError(
+                "the coupled observer with the yaw-rate bias state and the compensated pseudo-linear output "
+                f"(linearize_deg=0, bearing_noise > 0) needs s_theta >= {SAFE_YAW_NOISE:g} or s_theta_adapt > 0: "
+                "with less yaw noise it diverged on 10-minute runs",
+                where="s_theta_adapt",
             )
         if not 1 <= self.gate_reacquire <= MAX_GATE_REACQUIRE:
             raise InputError(

@@ -9,6 +9,9 @@ documented in the README (UAV circle radius 4 m at 5 m above the pad, 0.5 rad/s,
 from __future__ import annotations
 
 import dataclasses
+import json
+import math
+import re
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,7 +24,7 @@ from ..errors import ConfigError
 from ..filecheck import read_toml, require_shallow
 from ..observers.params import ObserverParams
 from .sensors import ImuNoise, SensorConfig, SimData, simulate
-from .trajectory import BodyMotion, Signal
+from .trajectory import BodyMotion, Path as MotionPath, Segment, Signal
 
 
 @dataclass(frozen=True)
@@ -59,7 +62,10 @@ class InitialError:
 
 @dataclass(frozen=True)
 class Scenario:
-    """Everything one Monte Carlo experiment needs."""
+    """Everything one Monte Carlo experiment needs.
+
+    ``tags`` says what a generated scenario was drawn as (:func:`relnav.sim.random_scenario`: platform, sea
+    state, UAV path, sensor class, biases...), for grouping results; empty for the named scenarios."""
 
     name: str
     description: str = ""
@@ -72,6 +78,7 @@ class Scenario:
     initial: InitialError = field(default_factory=InitialError)
     runs: int = 50
     seed: int = 0
+    tags: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if self.observer not in ("cascade", "coupled"):
@@ -92,19 +99,147 @@ class Scenario:
         return simulate(self.uav, self.target, self.duration, self.sensors, self.seed if seed is None else seed)
 
     def to_dict(self) -> dict[str, Any]:
-        return _to_plain(self)
+        """Plain data (JSON-able); fields added after 0.3.0 are left out at their defaults, so that the
+        parameters recorded for (and the sweep hashes of) the existing scenarios do not change."""
+        return _to_plain(self, compact=True)
 
 
-def _to_plain(x: Any) -> Any:
-    if dataclasses.is_dataclass(x):
-        return {f.name: _to_plain(getattr(x, f.name)) for f in dataclasses.fields(x)}
+#: fields added after 0.3.0: left out of :meth:`Scenario.to_dict` when at their default
+_LATER_FIELDS: dict[type, tuple[str, ...]] = {Scenario: ("tags",), BodyMotion: ("path", "yaw_follows_heading")}
+
+
+def _is_default(obj: Any, name: str) -> bool:
+    f = next(f for f in dataclasses.fields(obj) if f.name == name)
+    default = f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default
+    return bool(getattr(obj, name) == default)
+
+
+def _to_plain(x: Any, compact: bool = False, nonfinite_text: bool = True) -> Any:
+    """``x`` as plain data: dataclasses as dicts, tuples as lists, non-finite floats as text (``"inf"``) unless
+    ``nonfinite_text=False``; ``compact`` leaves out the :data:`_LATER_FIELDS` at their defaults."""
+    if dataclasses.is_dataclass(x) and not isinstance(x, type):
+        skip = _LATER_FIELDS.get(type(x), ()) if compact else ()
+        return {
+            f.name: _to_plain(getattr(x, f.name), compact, nonfinite_text)
+            for f in dataclasses.fields(x)
+            if not (f.name in skip and _is_default(x, f.name))
+        }
     if isinstance(x, (tuple, list)):
-        return [_to_plain(v) for v in x]
+        return [_to_plain(v, compact, nonfinite_text) for v in x]
     if isinstance(x, dict):
-        return {k: _to_plain(v) for k, v in x.items()}
-    if isinstance(x, float) and not np.isfinite(x):
+        return {k: _to_plain(v, compact, nonfinite_text) for k, v in x.items()}
+    if isinstance(x, np.generic):
+        x = x.item()
+    if isinstance(x, float) and not np.isfinite(x) and nonfinite_text:
         return str(x)
     return x
+
+
+# ------------------------------------------------------------------------------------------ TOML writer
+
+_BARE_KEY = re.compile(r"[A-Za-z0-9_-]+")
+
+
+def scenario_to_toml(scenario: Scenario) -> str:
+    """The scenario as a TOML file that :func:`load_toml` reads back to an equal :class:`Scenario` (so the same
+    simulation, bit for bit).  Only values that differ from the defaults are written (a table all at its
+    defaults is left out); floats by ``repr``, the shortest text that parses back to the same double, and
+    ``inf``/``nan`` as TOML's own; paths as ``[uav.path]`` with one ``[[uav.path.segments]]`` table per segment;
+    ``tags`` as a table."""
+    plain = _diff(scenario, None)
+    plain = {"name": scenario.name, **{k: v for k, v in plain.items() if k != "name"}}
+    lines = [f"# relnav scenario {scenario.name!r} (relnav.sim.scenario_to_toml; read with load_toml)", ""]
+    _emit_table(plain, [], lines)
+    return "\n".join(lines).rstrip() + "\n"
+
+
+_SAME = object()
+
+
+def _diff(x: Any, default: Any) -> Any:
+    """Plain data of ``x`` without what equals ``default`` (a dataclass: field by field, recursively; ``None``:
+    the class's own defaults), or :data:`_SAME`."""
+    if dataclasses.is_dataclass(x) and not isinstance(x, type) and (default is None or type(default) is type(x)):
+        out = {}
+        for f in dataclasses.fields(x):
+            if default is not None:
+                d = getattr(default, f.name)
+            elif f.default_factory is not dataclasses.MISSING:
+                d = f.default_factory()
+            elif f.default is not dataclasses.MISSING:
+                d = f.default
+            else:
+                d = _SAME  # required: always written
+            v = _diff(getattr(x, f.name), d) if d is not _SAME else _to_plain(getattr(x, f.name), nonfinite_text=False)
+            if v is not _SAME:
+                out[f.name] = v
+        return out if out or default is None else _SAME
+    plain = _to_plain(x, nonfinite_text=False)
+    if default is not _SAME and _same_plain(plain, _to_plain(default, nonfinite_text=False)):
+        return _SAME
+    return plain
+
+
+def _same_plain(a: Any, b: Any) -> bool:
+    """Equal plain data, NaN equal to NaN (so a default NaN is not written out)."""
+    if isinstance(a, float) and isinstance(b, float) and math.isnan(a) and math.isnan(b):
+        return True
+    if isinstance(a, list) and isinstance(b, list):
+        return len(a) == len(b) and all(_same_plain(x, y) for x, y in zip(a, b))
+    if isinstance(a, dict) and isinstance(b, dict):
+        return a.keys() == b.keys() and all(_same_plain(a[k], b[k]) for k in a)
+    return type(a) is type(b) and a == b
+
+
+def save_toml(scenario: Scenario, path: str | Path) -> Path:
+    """Write :func:`scenario_to_toml` of ``scenario`` to ``path`` (returned as a :class:`~pathlib.Path`)."""
+    p = Path(path)
+    p.write_text(scenario_to_toml(scenario), encoding="utf-8")
+    return p
+
+
+def _toml_key(k: str) -> str:
+    return k if _BARE_KEY.fullmatch(k) else _toml_str(k)
+
+
+def _toml_str(s: str) -> str:
+    return json.dumps(s, ensure_ascii=False).replace("\x7f", "\\u007f")
+
+
+def _toml_value(v: Any, where: str) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        return ("nan" if math.isnan(v) else "inf" if v > 0 else "-inf") if not math.isfinite(v) else repr(v)
+    if isinstance(v, str):
+        return _toml_str(v)
+    if isinstance(v, list):
+        return "[" + ", ".join(_toml_value(x, f"{where}[]") for x in v) + "]"
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{_toml_key(str(k))} = {_toml_value(x, where)}" for k, x in v.items()) + "}"
+    raise ConfigError(f"cannot write a {type(v).__name__} to TOML", where=where)
+
+
+def _is_table_array(v: Any) -> bool:
+    return isinstance(v, list) and bool(v) and all(isinstance(x, dict) for x in v)
+
+
+def _emit_table(d: dict[str, Any], path: list[str], lines: list[str]) -> None:
+    """Key/value lines of ``d`` first, then its sub-tables and arrays of tables (TOML's order rule)."""
+    for k, v in d.items():
+        if not isinstance(v, dict) and not _is_table_array(v):
+            lines.append(f"{_toml_key(str(k))} = {_toml_value(v, '.'.join([*path, str(k)]))}")
+    for k, v in d.items():
+        sub = [*path, _toml_key(str(k))]
+        if isinstance(v, dict):
+            lines += ["", f"[{'.'.join(sub)}]"]
+            _emit_table(v, sub, lines)
+        elif _is_table_array(v):
+            for item in v:
+                lines += ["", f"[[{'.'.join(sub)}]]"]
+                _emit_table(item, sub, lines)
 
 
 # ------------------------------------------------------------------------------------------ built-ins
@@ -170,11 +305,16 @@ def load_toml(path: str | Path) -> Scenario:
         observer = "cascade"
         [uav]     # BodyMotion fields; [uav.roll] etc. are Signal tables (offset, rate, amp, freq, phase)
         [target]
+        [uav.path]          # heading0, speed0, yaw_rate0, vz0: a piecewise path (trajectory.Path)
+        [[uav.path.segments]]   # duration, speed, yaw_rate, ramp, vz (one table per segment, in order)
         [sensors] # imu_rate, vision_rate, p_BC, bearing_noise, normal_noise, normal_max_range, dropouts
         [sensors.uav_imu]   # gyro_density, accel_density, gyro_bias, accel_bias, gyro_bias_std, accel_bias_std,
                             # gyro_bias_rw, accel_bias_rw; or preset = "consumer" | "tactical" (+ overrides)
         [gains]   # ObserverParams fields, e.g. k_R = 2.5, D = 50.0
         [initial] # InitialError fields
+        [tags]    # free table: what a generated scenario was drawn as
+
+    :func:`scenario_to_toml` writes this layout.
     """
     p = Path(path)
     raw = read_toml(p, "scenario")
@@ -302,6 +442,11 @@ def convert_value(tp: Any, v: Any, key: str) -> Any:
         v = _from_preset(v, key)
     if dataclasses.is_dataclass(tp):
         return build_from_table(tp, v, key)
+    args = typing.get_args(tp)
+    if typing.get_origin(tp) is tuple and len(args) == 2 and args[1] is Ellipsis and dataclasses.is_dataclass(args[0]):
+        if not isinstance(v, (list, tuple)):
+            raise ConfigError(f"expected a list of tables, got {v!r}", where=key)
+        return tuple(build_from_table(args[0], x, f"{key}[{i}]") for i, x in enumerate(v))
     return convert(v, tp, where=key)
 
 
@@ -309,14 +454,18 @@ __all__ = [
     "BUILTIN",
     "ImuNoise",
     "InitialError",
+    "MotionPath",
     "Scenario",
+    "Segment",
     "SensorConfig",
     "build_from_table",
     "check_unknown_keys",
     "convert_value",
     "get",
     "load_toml",
+    "save_toml",
     "scenario_from_dict",
+    "scenario_to_toml",
     "unknown_keys",
     "with_overrides",
 ]

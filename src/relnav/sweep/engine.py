@@ -35,7 +35,7 @@ from ..errors import ConfigError, RelnavError
 from ..filecheck import read_text
 from ..montecarlo import CONVERGED_DEG, CONVERGED_M, convergence_time, run_batch
 from ..sim.scenarios import Scenario
-from .spec import SweepSpec, column_value, difference
+from .spec import GeneratedSpec, SweepSpec, column_value, difference, resolve
 
 Array = np.ndarray
 
@@ -82,7 +82,7 @@ class SweepReport:
     runs: int
 
 
-def make_tasks(spec: SweepSpec) -> list[Task]:
+def make_tasks(spec: SweepSpec | GeneratedSpec) -> list[Task]:
     """Every task of the sweep, in point order, each of at most ``spec.chunk`` runs."""
     return [
         Task(f"p{p:06d}-r{a:07d}", p, a, min(spec.runs, a + spec.chunk))
@@ -118,9 +118,53 @@ def run_task(
     }
 
 
-def _table(spec: SweepSpec, task: Task, cols: dict[str, Array]) -> Any:
+def run_generated_task(task: str, seeds: list[int], first: int, options: dict[str, Any]) -> dict[str, Any]:
+    """What a worker runs for a :class:`GeneratedSpec` task: the scoring function ``task`` on ``seeds``
+    (``first``: the index of ``seeds[0]`` in the sweep, for the ``run`` column), its columns checked."""
+    cols = resolve(task)(list(seeds), dict(options))
+    if not isinstance(cols, dict) or "seed" not in cols:
+        raise RelnavError(f"{task} returned no 'seed' column")
+    n = len(cols["seed"])
+    if any(len(v) != n for v in cols.values()):
+        raise RelnavError(f"{task} returned columns of different lengths")
+    index = {int(s): first + i for i, s in enumerate(seeds)}
+    cols = dict(cols)
+    cols["run"] = [index[int(s)] for s in cols["seed"]]
+    return cols
+
+
+def _generated_table(spec: GeneratedSpec, task: Task, cols: dict[str, Any]) -> Any:
+    """A generated task's rows: ``point``, ``run`` (the draw's index in the sweep), ``seed``, then the spec's
+    columns (a 1-D array per row becomes a list column)."""
     import pyarrow as pa
 
+    n = len(cols["seed"])
+    data: dict[str, Any] = {"point": pa.array(np.full(n, task.point, dtype=np.int32))}
+    data["run"] = pa.array(np.asarray(cols["run"], dtype=np.int64))
+    data["seed"] = pa.array(np.asarray(cols["seed"], dtype=np.int64))
+    for k in spec.columns:
+        if k not in cols:
+            raise RelnavError(f"{spec.task} returned no column {k!r}")
+        v = cols[k]
+        if n and isinstance(v[0], (np.ndarray, list, tuple)):
+            data[k] = pa.array([np.asarray(x, dtype=float) for x in v], type=pa.list_(pa.float64()))
+        else:
+            data[k] = pa.array(list(v.tolist() if isinstance(v, np.ndarray) else v))
+    return pa.table(data)
+
+
+def _columns(spec: SweepSpec | GeneratedSpec) -> list[str]:
+    """The columns of every result file of ``spec``."""
+    if isinstance(spec, GeneratedSpec):
+        return spec.result_columns
+    return ["point", *spec.keys, *RUN_COLUMNS[1:]]
+
+
+def _table(spec: SweepSpec | GeneratedSpec, task: Task, cols: dict[str, Array]) -> Any:
+    import pyarrow as pa
+
+    if isinstance(spec, GeneratedSpec):
+        return _generated_table(spec, task, cols)
     n = task.stop - task.start
     pt = spec.points[task.point]
     data: dict[str, Any] = {"point": pa.array(np.full(n, task.point, dtype=np.int32))}
@@ -165,7 +209,7 @@ def _reason(e: BaseException) -> str:
     return re.sub(r"^Could not open Parquet input source '[^']*': ", "", text)[:100]
 
 
-def _damage(path: Path, task: Task, names: list[str]) -> str | None:
+def _damage(path: Path, task: Task, names: list[str], seeds: list[int] | None = None) -> str | None:
     """Why a finished task's result file cannot be used (None: it is sound): read whole, every page checksum
     verified, the columns and the rows those of ``task``."""
     import pyarrow.parquet as pq
@@ -178,15 +222,21 @@ def _damage(path: Path, task: Task, names: list[str]) -> str | None:
         return f"columns {table.column_names[:4]}... are not this sweep's"
     runs = table.column("run").to_numpy(zero_copy_only=False)
     points = table.column("point").to_numpy(zero_copy_only=False)
+    if seeds is not None:  # a generated task: rows of this point's draws, every draw present
+        got = set(table.column("seed").to_numpy(zero_copy_only=False).tolist())
+        if not (np.all(points == task.point) and got == set(seeds)):
+            return f"its rows are not those of point {task.point} (draws {seeds[0]}..{seeds[-1]})"
+        return None
     if not (np.array_equal(runs, np.arange(task.start, task.stop)) and np.all(points == task.point)):
         return f"its rows are not those of point {task.point}, runs {task.start}-{task.stop - 1}"
     return None
 
 
-def _finished(spec: SweepSpec, out: Path, results: Path) -> set[str]:
+def _finished(spec: SweepSpec | GeneratedSpec, out: Path, results: Path) -> set[str]:
     """The ids of the tasks with a sound result file; damaged files are moved to ``DIR/damaged/`` (warning)."""
     tasks = {t.id: t for t in make_tasks(spec)}
-    names = ["point", *spec.keys, *RUN_COLUMNS[1:]]
+    names = _columns(spec)
+    gen = isinstance(spec, GeneratedSpec)
     done: set[str] = set()
     moved: list[tuple[Path, str]] = []
     for f in sorted(results.glob("part-*.parquet")):
@@ -194,7 +244,7 @@ def _finished(spec: SweepSpec, out: Path, results: Path) -> set[str]:
         task = tasks.get(tid)
         if task is None:
             continue  # not a task of this spec: left alone, as before
-        why = _damage(f, task, names)
+        why = _damage(f, task, names, spec.points[task.point]["seeds"] if gen else None)
         if why is None:
             done.add(tid)
             continue
@@ -215,7 +265,7 @@ def _finished(spec: SweepSpec, out: Path, results: Path) -> set[str]:
     return done
 
 
-def prepare(spec: SweepSpec, out: str | Path) -> tuple[Path, set[str]]:
+def prepare(spec: SweepSpec | GeneratedSpec, out: str | Path) -> tuple[Path, set[str]]:
     """Create or check ``out``: its manifest must hold the same canonical spec.  Returns the results directory
     and the ids of the tasks already finished there (each result file read and checked; see the module doc)."""
     out = Path(out)
@@ -240,6 +290,7 @@ def prepare(spec: SweepSpec, out: str | Path) -> tuple[Path, set[str]]:
                     "spec": canon,
                     "digest": spec.digest(),
                     "keys": spec.keys,
+                    **({"columns": _columns(spec)} if isinstance(spec, GeneratedSpec) else {}),
                     "points": [{k: column_value(v) for k, v in p.items()} for p in spec.points],
                     "source": spec.source,
                 },
@@ -399,7 +450,7 @@ def _close(client: Any, cluster: Any) -> None:
 
 
 def run_sweep(
-    spec: SweepSpec,
+    spec: SweepSpec | GeneratedSpec,
     out: str | Path,
     *,
     workers: int | None = None,
@@ -415,6 +466,7 @@ def run_sweep(
     the results, so ``out`` is local to the caller); ``"synchronous"`` -- in this process, no Dask; or a
     ``dask.distributed.Client`` to use as it is.  Ctrl-C keeps every finished task; a re-run resumes.
     ``dashboard``: a port for Dask's dashboard on 127.0.0.1 (local cluster only; default: none).
+    A :class:`relnav.sweep.spec.GeneratedSpec` runs its own scoring function per task (same files, resume).
     """
     if workers is not None and workers < 1:
         raise ConfigError(f"must be >= 1, got {workers}", where="--workers")
@@ -426,7 +478,13 @@ def run_sweep(
     todo = [t for t in all_tasks if t.id not in done]
     skipped = len(done & known)
     bar = _Progress(len(all_tasks), skipped, progress)
-    scen = {p: spec.scenario(p) for p in sorted({t.point for t in todo})}
+    gen = isinstance(spec, GeneratedSpec)
+    scen = {} if gen else {p: spec.scenario(p) for p in sorted({t.point for t in todo})}
+    first = {}
+    if gen:
+        pos = 0
+        for i, pt in enumerate(spec.points):
+            first[i], pos = pos, pos + len(pt["seeds"])
 
     ran = [0]
 
@@ -436,8 +494,13 @@ def run_sweep(
         bar.update()
 
     def args(t: Task) -> tuple[Any, ...]:
+        if gen:
+            return spec.task, spec.points[t.point]["seeds"], first[t.point], spec.options
         return scen[t.point], spec.seed, t.start, t.stop, spec.estimator, spec.record_rate
 
+    fn = run_generated_task if gen else run_task
+    if todo and gen and spec.warm:  # once here, before workers start (they load what it caches)
+        resolve(spec.warm)()
     if todo and scheduler in (None, "synchronous"):
         from .. import _jit
 
@@ -448,9 +511,9 @@ def run_sweep(
             pass
         elif scheduler == "synchronous":
             for t in todo:
-                finish(t, run_task(*args(t)))
+                finish(t, fn(*args(t)))
         else:
-            _run_dask(todo, args, finish, workers, scheduler, spec.digest(), dashboard, log)
+            _run_dask(todo, args, finish, workers, scheduler, spec.digest(), dashboard, log, fn)
     except KeyboardInterrupt:  # also SIGTERM in the CLI
         bar.close()
         if log is not None:
@@ -487,6 +550,7 @@ def _run_dask(
     digest: str,
     dashboard: int | None = None,
     log: Callable[[str], None] | None = None,
+    fn: Callable[..., Any] = run_task,
 ) -> None:
     from dask.distributed import Client, as_completed
 
@@ -499,7 +563,7 @@ def _run_dask(
         t = next(queue, None)
         if t is None:
             return None
-        fut = client.submit(run_task, *args(t), key=f"relnav-sweep-{digest}-{t.id}", pure=False)
+        fut = client.submit(fn, *args(t), key=f"relnav-sweep-{digest}-{t.id}", pure=False)
         futures[fut] = t
         return fut
 
@@ -545,7 +609,10 @@ def read_results(out: str | Path) -> Any:
     files = sorted(results.glob("part-*.parquet"))
     if not files:
         raise ConfigError(f"no results in {results}", where="DIR")
-    names = ["point", *read_manifest(out)["keys"], *RUN_COLUMNS[1:]] if (Path(out) / MANIFEST).exists() else None
+    names = None
+    if (Path(out) / MANIFEST).exists():
+        man = read_manifest(out)
+        names = man["columns"] if isinstance(man.get("columns"), list) else ["point", *man["keys"], *RUN_COLUMNS[1:]]
     redo = "run the same relnav sweep again to redo its task"
     tables = []
     for f in files:
@@ -573,6 +640,7 @@ __all__ = [
     "prepare",
     "read_manifest",
     "read_results",
+    "run_generated_task",
     "run_sweep",
     "run_task",
 ]

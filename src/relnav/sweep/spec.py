@@ -318,4 +318,103 @@ def column_value(v: Any) -> Any:
     return json.dumps(v) if isinstance(v, (list, dict)) else v
 
 
-__all__ = ["DEFAULT_CHUNK", "KEYS", "SweepSpec", "column_value", "difference", "load_spec", "parse_spec"]
+# ------------------------------------------------------------------------------------ generated sweeps
+
+
+@dataclass(frozen=True)
+class GeneratedSpec:
+    """A sweep over **generated** scenarios: point ``i`` is the draw ``seeds[i]`` of a scenario generator, and a
+    task runs the scoring function ``task`` (``"module:function"``, importable on every worker) on one chunk of
+    draws: ``task(seeds: list[int], options: dict) -> dict[str, list]``, one row per scored item (several rows
+    per draw are allowed, e.g. one per estimator), with at least the columns ``seed`` and ``columns``.  Columns
+    may hold one number, string or bool per row, or a 1-D array per row (a time series: a Parquet list column).
+
+    It has the parts of :class:`SweepSpec` the engine needs (``points``, ``runs = 1``, ``chunk``, ``keys``,
+    ``canonical``, ``digest``), so :func:`relnav.sweep.engine.run_sweep` runs it on the same machinery: Dask or
+    local workers, one Parquet file per finished task, resume, damaged files redone.  ``options`` is plain JSON
+    data (part of the digest: another option is another sweep); ``warm`` an optional ``"module:function"``
+    called once in the client before workers start (e.g. to compile a numba kernel into the disk cache)."""
+
+    task: str
+    seeds: tuple[int, ...]
+    columns: tuple[str, ...]
+    options: dict[str, Any]
+    chunk: int = 1
+    warm: str = ""
+    name: str = "generated"
+    source: str = ""
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.task, str) or ":" not in self.task:
+            raise ConfigError(f"expected 'module:function', got {self.task!r}", where="task")
+        if not self.seeds:
+            raise ConfigError("no draws", where="seeds")
+        seeds = tuple(int(s) for s in self.seeds)
+        if len(set(seeds)) != len(seeds):
+            raise ConfigError("repeated seed", where="seeds")
+        object.__setattr__(self, "seeds", seeds)
+        object.__setattr__(self, "columns", tuple(str(c) for c in self.columns))
+        if "seed" in self.columns or "point" in self.columns or "run" in self.columns:
+            raise ConfigError("'point', 'run' and 'seed' are the engine's columns", where="columns")
+        if not isinstance(self.chunk, int) or self.chunk < 1:
+            raise ConfigError(f"must be an integer >= 1, got {self.chunk!r}", where="chunk")
+        object.__setattr__(self, "options", _plain(self.options))
+
+    @property
+    def runs(self) -> int:
+        """One run per point: a point is a chunk of draws (see :attr:`points`)."""
+        return 1
+
+    @property
+    def points(self) -> tuple[dict[str, Any], ...]:
+        """One point per chunk of ``chunk`` consecutive seeds, ``{"seeds": [...]}``."""
+        s = self.seeds
+        return tuple({"seeds": list(s[i : i + self.chunk])} for i in range(0, len(s), self.chunk))
+
+    @property
+    def keys(self) -> list[str]:
+        return []
+
+    @property
+    def result_columns(self) -> list[str]:
+        """Every column of a result file, in order."""
+        return ["point", "run", "seed", *self.columns]
+
+    def canonical(self) -> dict[str, Any]:
+        return {
+            "generated": self.name,
+            "task": self.task,
+            "seeds": list(self.seeds),
+            "columns": list(self.columns),
+            "options": self.options,
+            "chunk": self.chunk,
+            # read_manifest checks for a grid table: a generated sweep has none
+            "grid": {},
+        }
+
+    def digest(self) -> str:
+        return hashlib.sha256(json.dumps(self.canonical(), sort_keys=True).encode()).hexdigest()[:16]
+
+
+def resolve(ref: str) -> Any:
+    """The object named by ``"module:attribute"`` (a :class:`GeneratedSpec`'s ``task`` or ``warm``)."""
+    import importlib
+
+    mod, _, attr = ref.partition(":")
+    try:
+        return getattr(importlib.import_module(mod), attr)
+    except (ImportError, AttributeError) as e:
+        raise ConfigError(f"cannot import {ref!r}: {e}", where="task") from None
+
+
+__all__ = [
+    "DEFAULT_CHUNK",
+    "KEYS",
+    "GeneratedSpec",
+    "SweepSpec",
+    "column_value",
+    "difference",
+    "load_spec",
+    "parse_spec",
+    "resolve",
+]
