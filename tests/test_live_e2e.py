@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import importlib.util
 import json
 import signal
 import subprocess
@@ -324,5 +325,9 @@ def test_bench_live_rows(tmp_path: Path) -> None:
     sig = r["signing"]
     assert sig["spoofed_sent"] > 0 and sig["spoofed_fused"] == 0
     assert sig["bridge_bad_signature"] >= sig["spoofed_sent"] // 2  # counted, not silently dropped
+    cam = r["camera"]  # the camera session: a pre-rendered video through the bridge's camera process
+    if importlib.util.find_spec("cv2") is not None:
+        assert cam["frames"] > 0 and cam["dropped"] is not None and cam["late"] is not None
+        assert cam["vision_fused"] > 0  # its detections reached the observer
     js = json.loads((tmp_path / "live.json").read_text())
     assert "IMU received -> output sent" in js["table"] and js["signing"]["spoofed_fused"] == 0

@@ -26,6 +26,7 @@ The camera row of the Targets (pre-rendered video through the bridge's camera pr
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
 import json
 import os
 import signal
@@ -53,6 +54,8 @@ TARGETS: dict[str, tuple[float, float]] = {
 CLOCK_OFFSET_S = 1000.0
 #: how long the emulator waits for the bridge to answer TIMESYNC (a cold start compiles the kernel)
 BRIDGE_WAIT_S = 240.0
+#: the camera video runs this much longer than the camera session (the bridge starts before the emulator) [s]
+BRIDGE_VIDEO_SLACK_S = 20.0
 #: growth of the bridge's resident memory across the cut still called bounded [kB]
 RSS_SLACK_KB = 10_000
 
@@ -355,6 +358,68 @@ def _verdict(value: Any, key: str) -> str:
     return "goal" if value <= goal else ("bar" if value <= bar else "MISSED")
 
 
+#: the camera row's video: a rendered 2x2 ArUco pad seen from 2 m, 640x480 at 30 fps (camera = body frame)
+CAMERA_K = ((500.0, 0.0, 320.0), (0.0, 500.0, 240.0), (0.0, 0.0, 1.0))
+CAMERA_XI = (0.05, -0.03, -2.0)
+
+
+def camera_video(tmp: Path, seconds: float) -> tuple[Path, Path, int]:
+    """A pre-rendered 640x480, 30 fps video of the pad as the hovering UAV's camera sees it (the frames are the
+    scenario's truth: the pad still and level, the UAV 2 m above it), and the log map that names that camera and
+    pad; ``(video, map, frames)``.  Rendered once, before the session, so the bridge's camera process only decodes
+    and detects (the cost the row measures)."""
+    import cv2
+
+    from ..vision import Camera, Pad, render
+
+    cam = Camera(K=np.asarray(CAMERA_K), size=(640, 480))
+    pad = Pad.aruco_grid(2, 2, 0.2, 0.05)
+    frame = cv2.cvtColor(render(cam, pad, np.eye(3), np.asarray(CAMERA_XI)), cv2.COLOR_GRAY2BGR)
+    video = tmp / "pad.avi"
+    n = int(round(seconds * 30.0))
+    w = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 30.0, (640, 480))
+    for _ in range(n):
+        w.write(frame)
+    w.release()
+    (tmp / "cam.toml").write_text("K = [500.0, 0, 320, 0, 500, 240, 0, 0, 1]\nsize = [640, 480]\n")
+    (tmp / "map.toml").write_text('[camera]\nfile = "cam.toml"\n[pad]\nlayout = "aruco_grid"\n')
+    return video, tmp / "map.toml", n
+
+
+def _camera_row(s: Session | None, frames: int, imu_period_ms: float) -> dict[str, Any]:
+    """Frames dropped by the camera process (of those in the video) and outputs sent later than one IMU period
+    after the UAV IMU sample they reflect (the IMU path held up)."""
+    if s is None or not s.stats:
+        return {
+            "frames": 0,
+            "video_frames": frames,
+            "dropped": None,
+            "dropped_fraction": None,
+            "late": None,
+            "late_fraction": None,
+        }
+    counts = s.stats.get("counts", {})
+    dropped = counts.get("camera_frames_dropped")
+    # the frames the camera process decoded while the bridge ran: its detections (fused, rejected, queued,
+    # unusable) and its drops (the video is longer than the session; frames never read are not drops)
+    seen = sum(int(counts.get(k, 0)) for k in ("vision_fused", "vision_rejected", "vision_queued", "vision_unusable"))
+    offered = seen + int(dropped or 0)
+    lat = np.asarray(s.stats.get("latency_us", []), dtype=float) / 1e3
+    late = int(np.sum(lat > imu_period_ms)) if lat.size else None
+    return {
+        "frames": offered,
+        "video_frames": frames,
+        "dropped": dropped,
+        "dropped_fraction": None if dropped is None else dropped / max(offered, 1),
+        "vision_fused": counts.get("vision_fused"),
+        "outputs": int(lat.size),
+        "late": late,
+        "late_fraction": None if late is None else late / max(int(lat.size), 1),
+        "imu_period_ms": imu_period_ms,
+        "latency_p99_ms": _pct(lat, 99),
+    }
+
+
 def run(
     quick: bool,
     out: Path,
@@ -364,7 +429,7 @@ def run(
     signing_duration: float | None = None,
     n_floor: int = 2000,
 ) -> dict[str, Any]:
-    """Run the three sessions (``duration``: the main one's, default 60 s, 20 s ``quick``; ``cut_duration``
+    """Run the four sessions (``duration``: the main one's, default 60 s, 20 s ``quick``; ``cut_duration``
     14 / 10 s; ``signing_duration`` 10 / 6 s), print the Targets table and write ``out/live.json``.
     ``n_floor``: samples of the floor and of the in-process streaming step."""
     from ..sim import scenarios
@@ -410,6 +475,23 @@ def run(
         )
         m = sessions["main"]
         res["position"] = position_row(m, tlog, tmp)
+        cam_s = cut_s
+        frames = 0
+        if importlib.util.find_spec("cv2") is not None:
+            video, live_map, frames = camera_video(tmp, cam_s + BRIDGE_VIDEO_SLACK_S)
+            from ..sim.trajectory import BodyMotion
+
+            # the UAV hovering 2 m above the still, level pad: the video's own view
+            hover = dataclasses.replace(
+                with_(base, duration=cam_s, sensors=sensors), uav=BodyMotion(p0=CAMERA_XI), target=BodyMotion()
+            )
+            sessions["camera"] = run_session(
+                "camera",
+                {"scenario": hover, "clock_offset": CLOCK_OFFSET_S, "seed": 0, "duration": cam_s, "settle": cam_s / 2},
+                bridge_extra=("--vision", f"camera:{video}", "--map", str(live_map)),
+                tmp=tmp,
+            )
+    res["camera"] = _camera_row(sessions.get("camera"), frames, 1e3 / sensors.imu_rate)
     res["latency"] = _latency_row(m)
     res["step"] = _step_row(m, floor["per_sample_us"], step)
     res["stamps"] = _stamp_row(m)
@@ -472,7 +554,7 @@ def run(
             "0 / 0",
             "ok" if sig["spoofed_fused"] == 0 else "MISSED or not measured",
         ),
-        ("camera 640x480 30 fps: dropped / late", "-", "not measured by this benchmark", "<= 10 % / 0", "-"),
+        _camera_table_row(res["camera"]),
     ]
     txt = table(
         ["Targets (relnav bench --only live)", "value", "detail", "bar / goal", "verdict"],
@@ -491,6 +573,27 @@ def run(
     res["table"] = txt
     write_json(out, "live", res)
     return res
+
+
+def _camera_table_row(c: dict[str, Any]) -> tuple[str, str, str, str, str]:
+    if c.get("dropped_fraction") is None or c.get("late") is None:
+        return (
+            "camera 640x480 30 fps: dropped / late",
+            "-",
+            "not measured (no OpenCV or no bridge stats)",
+            "<= 10 % / 0",
+            "-",
+        )
+    ok_bar = c["dropped_fraction"] <= 0.10 and c["late"] == 0
+    ok_goal = c["dropped"] == 0 and c["late"] == 0
+    return (
+        "camera 640x480 30 fps: frames dropped / outputs late",
+        f"{100 * c['dropped_fraction']:.1f} % / {c['late']}",
+        f"{c['dropped']} of {c['frames']} frames read dropped, {c['vision_fused']} fused; {c['late']} of {c['outputs']} "
+        f"outputs more than one IMU period ({c['imu_period_ms']:g} ms) after their IMU sample",
+        "<= 10 % / 0",
+        "goal" if ok_goal else ("bar" if ok_bar else "MISSED"),
+    )
 
 
 __all__ = [
