@@ -175,3 +175,21 @@ def test_tuned_coupled_innovations_are_consistent(seed):
     )
     assert 1.0 < float(h.final.nis_lp) < 3.5
     assert float(core.yaw_noise(h.final, p)) < g["s_theta"] + 0.5 * g["s_theta_adapt"]
+
+
+def test_the_unsafe_yaw_noise_combination_is_refused():
+    """The coupled observer with the yaw-rate bias state, the compensated pseudo-linear output and too little yaw
+    noise diverged on paper-cascade's 10-minute runs (docs/real-sensors.md, "Tried later"): refused, naming the
+    field; the paper's yaw noise, or the NIS-driven share, makes it safe, and tuned_gains never returns it."""
+    unsafe = dict(estimate_bias=True, linearize_deg=0.0, bearing_noise=0.005, s_theta=1e-7, s_theta_adapt=0.0)
+    with pytest.raises(InputError, match="s_theta") as e:
+        ObserverParams.coupled_default(**unsafe)
+    assert e.value.where == "s_theta_adapt"
+    ObserverParams.coupled_default(**{**unsafe, "s_theta": 1e-3})
+    ObserverParams.coupled_default(**{**unsafe, "s_theta_adapt": 1e-4})
+    ObserverParams.coupled_default(**{**unsafe, "yaw_rate_bias_state": False})
+    ObserverParams.coupled_default(**{**unsafe, "linearize_deg": 10.0})
+    for e_b in (True, False, None):
+        for kal in (True, False):
+            g = tuned_gains("coupled", **NOISE, estimate_bias=e_b, kalman_attitude=kal)
+            ObserverParams.coupled_default(**{**g, "linearize_deg": 0.0})

@@ -619,9 +619,10 @@ def normal_update(
     ``e3`` is tested against its predicted variance ``p_tilt + normal_noise^2`` (chi-square, 2 dof); a rejected
     sample whose mirror image about the predicted line of sight, or whose opposite, passes is counted as a
     flipped normal (the planar-pose ambiguity).
-    With ``kalman_attitude`` the tilt's fraction is the Kalman one from ``P_att`` and, for the cascade observer near
-    convergence, the yaw row of the Kalman gain corrects the yaw too (docs/real-sensors.md); the coupled observer's
-    yaw is its Riccati's.
+    With ``kalman_attitude`` the tilt's fraction is the Kalman one from ``P_att`` and, near convergence, the yaw row
+    of the Kalman gain corrects the yaw too (docs/real-sensors.md); for the coupled observer the yaw variance used
+    is its Riccati's ``P[6, 6]`` (:func:`_yaw_from_riccati`), and the corrected one goes back there
+    (:func:`_yaw_to_riccati`).
     """
     R = state.R
     r = _mv(R, eta)
