@@ -112,7 +112,8 @@ def test_report_fields(sweep_dir: Path) -> None:
         if key.endswith("no-biases"):
             assert "ratio_to_crlb_att_p50_p95" in c
     ob = s["observability"]
-    assert 1 in ob["not_cascade_yaw"] and set(ob["tests"]) == {"cascade_yaw", "coupled_yaw", "range"}
+    assert 1 in ob["not_cascade_yaw"] and set(ob["tests"]) == {"cascade_yaw", "coupled_yaw", "range", "tilt"}
+    assert ob["not_tilt"] == []  # the stand-in draws have normals throughout
     txt = RB.report_table(s)
     assert "cascade/biases" in txt and "ekf/no-biases" in txt
 
@@ -130,3 +131,22 @@ def test_resume_and_spec_digest(sweep_dir: Path) -> None:
     with pytest.warns(UserWarning, match="damaged"):
         rep = run_sweep(sp, sweep_dir, scheduler="synchronous", progress=False, log=None)
     assert rep.ran == 1 and len(read_results(sweep_dir)) == 3 * len(RB.CONFIGS)
+
+
+def test_the_tilt_needs_normals() -> None:
+    """The cascade and the coupled observer take their tilt from the normal only: a draw whose normals are missing
+    (beyond ``normal_max_range``, long dropouts) on more than half of the windows is not judged for them; the EKF
+    still is.  ``normal_availability`` counts windows with at least ``NORMAL_RATE_MIN`` normals per second."""
+    t = np.arange(0.0, 60.0, 1.0 / 30.0)
+    n = np.tile([0.0, 0.0, 1.0], (len(t), 1))
+    assert RB.normal_availability(t, n, 0.0, 60.0) == 1.0
+    gone = n.copy()
+    gone[t >= 20.0] = np.nan  # no normal after 20 s: a window from s holds (20 - s) 30 normals, >= 10 up to s = 19
+    frac = RB.normal_availability(t, gone, 0.0, 60.0)
+    assert frac == 20.0 / 51.0, frac  # of the 51 windows starting at 0, 1, ..., 50 s
+    sparse = n.copy()
+    sparse[np.arange(len(t)) % 60 != 0] = np.nan  # one every 2 s: below 1 Hz everywhere
+    assert RB.normal_availability(t, sparse, 0.0, 60.0) == 0.0
+    ob = RB.Observability(True, True, True, True, True, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, tilt=False, normal_windows=0.2)
+    assert not RB.judged("cascade", False, ob) and not RB.judged("coupled", True, ob)
+    assert RB.judged("ekf", False, ob)

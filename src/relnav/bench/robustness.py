@@ -33,7 +33,13 @@ a test passes when it holds on at least half of the covered windows):
 * range: PE of the bearing (``pe_pv_ok``) and ``pe_pv_v / pe_pv >= RANGE_V_RATIO_MIN`` (not a straight pass at
   constant velocity); with biases also ``pe_pv_ab / pe_pv >= RANGE_AB_RATIO_MIN``.
 
-An estimator is *judged* on a draw when its yaw and the range pass (the EKF: either yaw test).  The rest are
+* tilt (the cascade and the coupled observer only): normals available, at least :data:`NORMAL_RATE_MIN` per
+  second in the window, on at least half of the windows.  The two observers take their tilt from the normal
+  alone (the paper's complementary filter); beyond the draw's ``normal_max_range`` or in long dropouts their
+  attitude is not observable to them (the EKF estimates it from the bearings' dynamics as well).
+
+An estimator is *judged* on a draw when its yaw, its tilt and the range pass (the EKF: either yaw test and the
+range).  The rest are
 reported apart: their divergence count and the growth of the error from the second to the last quarter.
 """
 
@@ -60,6 +66,8 @@ DIVERGED_RANGE_FRACTION = 0.10
 EXC_WINDOW = 10.0
 EXC_STEP = 1.0
 EXC_FRACTION = 0.5
+#: the tilt test: normals per second a window needs (the observers' only tilt measurement) [Hz]
+NORMAL_RATE_MIN = 1.0
 #: the cascade's yaw counts as observable on a window when the normals of that window alone would fix the yaw to
 #: this standard deviation [rad] (1 deg): ``sigma_n / sqrt(pe_eta * f_v * window) <= YAW_STD_MAX``, i.e. a
 #: Fisher information ``pe_eta * f_v * window / sigma_n^2`` of the yaw from the normal's motion (see
@@ -95,6 +103,7 @@ COLUMNS = (
     "obs_cascade_yaw",
     "obs_coupled_yaw",
     "obs_range",
+    "obs_tilt",
     "judged",
     "exc_pe_eta",
     "exc_yaw_info",
@@ -102,6 +111,7 @@ COLUMNS = (
     "exc_pe_pv",
     "exc_range_v_ratio",
     "exc_range_ab_ratio",
+    "exc_normal_windows",
     "wall_s",
     "t_s",
     "att_err_deg",
@@ -304,6 +314,20 @@ class Observability:
     pe_pv: float
     range_v_ratio: float
     range_ab_ratio: float
+    #: normals available (:func:`normal_availability`); set from the draw's vision, not its truth
+    tilt: bool = True
+    normal_windows: float = 1.0
+
+
+def normal_availability(t_vis: Any, normal: Any, t0: float, t1: float) -> float:
+    """The fraction of :data:`EXC_WINDOW` windows (every :data:`EXC_STEP` s over ``[t0, t1]``) holding at least
+    ``NORMAL_RATE_MIN * EXC_WINDOW`` normals."""
+    tv = np.asarray(t_vis, float)
+    ok = np.isfinite(np.asarray(normal, float)).all(axis=-1) if len(tv) else np.zeros(0, bool)
+    tn = np.sort(tv[ok])
+    starts = np.arange(float(t0), max(float(t1) - EXC_WINDOW, float(t0)) + 1e-9, EXC_STEP)
+    n = np.searchsorted(tn, starts + EXC_WINDOW) - np.searchsorted(tn, starts)
+    return float(np.mean(n >= NORMAL_RATE_MIN * EXC_WINDOW)) if len(starts) else 0.0
 
 
 def pe_eta_min(normal_noise: float, vision_rate: float, window: float = EXC_WINDOW) -> float:
@@ -368,9 +392,9 @@ def judged(estimator: str, biases: bool, ob: Observability) -> bool:
     """Whether ``estimator``'s state is observable on the draw (its yaw and the range pass their tests)."""
     rng = ob.range_bias if biases else ob.range
     if estimator == "cascade":
-        return ob.cascade_yaw and rng
+        return ob.cascade_yaw and ob.tilt and rng
     if estimator == "coupled":
-        return (ob.coupled_yaw_bias if biases else ob.coupled_yaw) and rng
+        return (ob.coupled_yaw_bias if biases else ob.coupled_yaw) and ob.tilt and rng
     return (ob.cascade_yaw or ob.coupled_yaw) and rng
 
 
@@ -431,6 +455,8 @@ def score_draw(seed: int, options: dict[str, Any]) -> list[dict[str, Any]]:
     init = draw_initial_runs(S.initial, d0.R[0], [int(seed)])
     R0, xi0, v0 = init.R0[0], init.xi0[0], init.v0[0]
     ob = observability(truth, S.sensors.normal_noise, S.sensors.vision_rate)
+    nw = normal_availability(d0.t_vis, d0.normal, float(d0.t[0]), float(d0.t[-1]))
+    ob = dataclasses.replace(ob, tilt=nw >= EXC_FRACTION, normal_windows=nw)
     idx = np.arange(0, len(d0.t), every)
     t_rec = d0.t[idx]
     T = t_rec[-1] - t_rec[0]
@@ -455,6 +481,8 @@ def score_draw(seed: int, options: dict[str, Any]) -> list[dict[str, Any]]:
         "obs_cascade_yaw": ob.cascade_yaw,
         "obs_coupled_yaw": ob.coupled_yaw,
         "obs_range": ob.range,
+        "obs_tilt": ob.tilt,
+        "exc_normal_windows": ob.normal_windows,
         "exc_pe_eta": ob.pe_eta,
         "exc_yaw_info": ob.yaw_info,
         "exc_yaw_info_ab": ob.yaw_info_ab,
@@ -614,10 +642,13 @@ def summarise(df: Any) -> dict[str, Any]:
             "the windows (horizontal platform acceleration)",
             "range": "pe_pv_ok and pe_pv_v/pe_pv >= RANGE_V_RATIO_MIN (with biases also pe_pv_ab/pe_pv >= "
             "RANGE_AB_RATIO_MIN) on >= half of the windows (the bearing moves, not a straight pass)",
+            "tilt": f"cascade and coupled: >= {NORMAL_RATE_MIN:g} normal per second on >= half of the windows of the "
+            "draw's vision (their only tilt measurement)",
         },
         "not_cascade_yaw": [int(s) for s in first.index[~first["obs_cascade_yaw"].astype(bool)]],
         "not_coupled_yaw": [int(s) for s in first.index[~first["obs_coupled_yaw"].astype(bool)]],
         "not_range": [int(s) for s in first.index[~first["obs_range"].astype(bool)]],
+        "not_tilt": [int(s) for s in first.index[~first["obs_tilt"].astype(bool)]] if "obs_tilt" in first else [],
     }
     return out
 
@@ -790,7 +821,8 @@ def run(
     ob = summary["observability"]
     print(
         f"not judged (state unobservable on the truth): cascade yaw {len(ob['not_cascade_yaw'])}, coupled yaw "
-        f"{len(ob['not_coupled_yaw'])}, range {len(ob['not_range'])} of {summary['draws']} draws "
+        f"{len(ob['not_coupled_yaw'])}, range {len(ob['not_range'])}, tilt (no normals) {len(ob.get('not_tilt', []))}"
+        f" of {summary['draws']} draws "
         "(seeds in robustness.json)"
     )
     res: dict[str, Any] = {
