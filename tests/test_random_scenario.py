@@ -437,3 +437,22 @@ def test_to_dict_of_existing_scenarios_is_unchanged() -> None:
         assert "tags" not in d and "path" not in d["uav"] and "yaw_follows_heading" not in d["target"]
     d = draw(2, "truck").to_dict()
     assert d["tags"]["platform"] == "truck" and d["target"]["path"]["segments"]
+
+
+def test_no_frame_after_the_last_imu_sample():
+    """A duration off the IMU grid (the bank draws them) used to leave the last frame after the last IMU sample,
+    which ``run_offline`` refuses; the simulator no longer takes it.  Checked on a direct case (13 Hz vision,
+    68.539 s at 200 Hz: the frame at 68.538 s is past the IMU's 68.535 s) and on the bank's draws that had it."""
+    from relnav.observers.offline import run_offline
+    from relnav.observers.params import ObserverParams
+    from relnav.sim.sensors import SensorConfig, simulate
+    from relnav.sim.trajectory import BodyMotion
+
+    uav = BodyMotion(p0=(0.0, 0.0, -5.0), circle_radius=2.0, circle_rate=0.5)
+    d = simulate(uav, BodyMotion(), 68.539, SensorConfig(imu_rate=200.0, vision_rate=13.0))
+    assert d.t_vis[-1] <= d.t[-1] and len(d.t_vis) == 891  # 892 frames before, the last at 68.538 s
+    h = run_offline(ObserverParams.cascade(), d.t, d.omega_B, d.a_B, d.omega_T, d.a_T, d.t_vis, d.bearing, d.normal)
+    assert np.all(np.isfinite(h.xi))
+    for seed in (2, 10):
+        e = sim.random_scenario(seed).simulate()
+        assert e.t_vis[-1] <= e.t[-1]

@@ -254,6 +254,9 @@ def clean_streams(
     idx = np.rint(t_vis * sensors.imu_rate).astype(int)
     on_grid = np.abs(idx / sensors.imu_rate - t_vis) < 1e-9
     t_vis = np.where(on_grid, t[np.clip(idx, 0, n - 1)], t_vis)
+    # a duration off the IMU grid can leave the last frame after the last IMU sample, which no observer can fuse
+    # (run_offline refuses it): the frame is not taken
+    t_vis = t_vis[t_vis <= t[-1]]
     kuv, ktv = uav.sample(t_vis), target.sample(t_vis)
     Rv, xiv, _ = relative_truth(kuv, ktv)
     return CleanStreams(
