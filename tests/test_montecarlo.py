@@ -301,3 +301,20 @@ def test_stratified_attitude_draws_follow_the_conditional_uniform_law() -> None:
     assert sum(uniform_so3_fraction(15.0 * i, 15.0 * (i + 1)) for i in range(12)) == pytest.approx(1.0)
     with pytest.raises(ValueError, match="attitude_range_deg"):
         InitialError(attitude_range_deg=(15.0, 30.0))  # needs uniform_attitude
+
+
+@pytest.mark.parametrize("estimator", ["scenario", "ekf"])
+def test_target_imu_on_its_own_clock(estimator):
+    """A target IMU at half the UAV's rate (``target_imu_rate``) used to be a shape error in the offline runs; it
+    is now resampled at the UAV IMU times (``relnav.sim.sensors.on_uav_clock``, linear interpolation) and the runs
+    converge as on one clock: noise-free paper-cascade, the final attitude within 0.05 deg and position within
+    5 cm of the single-clock runs' (interpolating the 100 Hz rates costs some 1e-3 of the motion)."""
+    from relnav.montecarlo import run_batch
+
+    base = dataclasses.replace(get("paper-cascade"), duration=20.0)
+    own = dataclasses.replace(base, sensors=dataclasses.replace(base.sensors, target_imu_rate=100.0))
+    a = run_batch(base, 3, range(4), estimator=estimator)
+    b = run_batch(own, 3, range(4), estimator=estimator)
+    assert np.all(np.isfinite(b.errors["attitude"])) and np.all(np.isfinite(b.errors["position"]))
+    assert np.max(np.abs(b.errors["attitude"][-1] - a.errors["attitude"][-1])) < 0.05
+    assert np.max(np.abs(b.errors["position"][-1] - a.errors["position"][-1])) < 0.05

@@ -36,7 +36,16 @@ from .errors import InputError
 from .lie import angle
 from .observers.offline import run_offline
 from .sim.scenarios import InitialError, Scenario
-from .sim.sensors import CleanStreams, SimData, clean_streams, corrupt, corrupt_vision, imu_is_random, vision_is_random
+from .sim.sensors import (
+    CleanStreams,
+    SimData,
+    clean_streams,
+    corrupt,
+    corrupt_vision,
+    imu_is_random,
+    on_uav_clock,
+    vision_is_random,
+)
 
 Array = np.ndarray
 
@@ -453,10 +462,15 @@ def run_batch(
         shared = _replace(
             datas[0], **{k: _stack(datas, k) for k in ("omega_B", "a_B", "omega_T", "a_T", "bearing", "normal")}
         )
+    # a target IMU on its own clock (own rate, jitter, link delay) at the UAV IMU times: the offline estimators
+    # take both IMUs on one time line (a different rate was a shape error; jittered times were taken as the UAV's)
     if shared is not None:
-        R, xi, v = fn(shared, draw.R0, draw.xi0, draw.v0, every)
+        R, xi, v = fn(on_uav_clock(shared), draw.R0, draw.xi0, draw.v0, every)
     else:
-        parts = [fn(d, draw.R0[i : i + 1], draw.xi0[i : i + 1], draw.v0[i : i + 1], every) for i, d in enumerate(datas)]
+        parts = [
+            fn(on_uav_clock(d), draw.R0[i : i + 1], draw.xi0[i : i + 1], draw.v0[i : i + 1], every)
+            for i, d in enumerate(datas)
+        ]
         R, xi, v = (np.concatenate([p[j] for p in parts], axis=1) for j in range(3))
     idx = np.arange(0, len(truth.t), every)
     err = error_series(R, xi, v, truth.R[idx], truth.xi[idx], truth.v[idx])

@@ -276,10 +276,11 @@ def noise_free(sc: Any) -> Any:
 
 
 def on_uav_clock(d: Any) -> Any:
-    """``d`` with a target IMU on its own clock (``t_T``) resampled at the UAV IMU times by linear interpolation
-    (held at the ends): the offline estimators take both IMUs on one time line, as ``relnav estimate`` does.
-    Vision samples after the last IMU sample are dropped."""
-    keep = np.asarray(d.t_vis) <= d.t[-1]  # a duration off the IMU grid can leave a last vision sample after it
+    """:func:`relnav.sim.sensors.on_uav_clock` (the target IMU at the UAV IMU times), with vision samples after the
+    last IMU sample dropped (the simulator no longer makes them; kept for data made before)."""
+    from ..sim.sensors import on_uav_clock as resample
+
+    keep = np.asarray(d.t_vis) <= d.t[-1]
     if not keep.all():
         d = dataclasses.replace(
             d,
@@ -288,15 +289,7 @@ def on_uav_clock(d: Any) -> Any:
             normal=d.normal[keep],
             t_vis_arrival=None if d.t_vis_arrival is None else d.t_vis_arrival[keep],
         )
-    if getattr(d, "t_T", None) is None:
-        return d
-    tT = np.asarray(d.t_T, float)
-
-    def at(x: Any) -> Any:
-        x = np.asarray(x, float)
-        return np.stack([np.interp(d.t, tT, x[:, i]) for i in range(3)], axis=1)
-
-    return dataclasses.replace(d, omega_T=at(d.omega_T), a_T=at(d.a_T), t_T=None, t_T_arrival=None)
+    return resample(d)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -7,6 +7,7 @@ noise, outliers and dropouts are options of :class:`SensorConfig`.  :func:`simul
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -373,3 +374,21 @@ def _jitter(t: Array, std: float, period: float, rng: np.random.Generator) -> Ar
     tj = t + np.clip(rng.normal(scale=std, size=t.shape), -0.45 * period, 0.45 * period)
     tj[0] = t[0]
     return tj
+
+
+def on_uav_clock(d: SimData) -> SimData:
+    """``d`` with a target IMU on its own clock (``t_T``: its own rate, jitter or link delay) resampled at the UAV
+    IMU times by linear interpolation (held at the ends): the offline estimators take both IMUs on one time line,
+    as ``relnav estimate`` does (the streaming classes take each stream on its own clock).  ``d`` itself when the
+    target IMU already shares the UAV's times."""
+    if d.t_T is None:
+        return d
+    tT = np.asarray(d.t_T, float)
+
+    def at(x: Array) -> Array:  # (len(t_T), ...) -> (len(t), ...): per batch member too
+        x = np.asarray(x, float)
+        cols = x.reshape(len(tT), -1)
+        out = np.stack([np.interp(d.t, tT, cols[:, i]) for i in range(cols.shape[1])], axis=1)
+        return out.reshape((len(d.t),) + x.shape[1:])
+
+    return dataclasses.replace(d, omega_T=at(d.omega_T), a_T=at(d.a_T), t_T=None, t_T_arrival=None)
