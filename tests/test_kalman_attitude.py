@@ -129,7 +129,8 @@ def test_far_from_convergence_the_flow_keeps_lemma_1(seed, observer):
     """A normal more than ``KALMAN_YAW_DEG`` from its prediction gets no yaw correction: the update is the paper's
     exact flow with a gain in (0, 1], so ``tr(I - R_tilde)`` does not increase (Lemma 1), whatever ``P_att``.
     For the coupled observer the yaw variance is its Riccati's ``P[6, 6]``: taken in, given back, the Riccati
-    ``P`` kept symmetric positive definite (a congruence)."""
+    ``P`` kept symmetric positive definite (a congruence); and the yaw row acts only while that variance is within
+    ``KALMAN_YAW_DEG`` too (an unknown yaw's prior is outside the linearisation)."""
     rng = np.random.default_rng(seed)
     p = _tuned() if observer == "cascade" else _tuned_coupled()
     w_exc = np.zeros((3, 3))
@@ -147,14 +148,17 @@ def test_far_from_convergence_the_flow_keeps_lemma_1(seed, observer):
         tilt = np.arccos(np.clip((R_hat @ eta)[2], -1.0, 1.0))
         A = rng.normal(size=(3, 3))
         s = core.initial_state(p, 0.0).replace(R=R_hat, P_att=A @ A.T + 1e-3 * np.eye(3), w_exc=w_exc)
-        if p.coupled:  # a Riccati P with theta correlated to (xi, v), its yaw variance unlike P_att's
+        if p.coupled:  # a Riccati P with theta correlated to (xi, v), its yaw variance unlike P_att's: known to
+            # within a few degrees on some draws, an unknown yaw's on others (the yaw row then stays off)
             B = rng.normal(size=(p.n, p.n))
-            s = s.replace(P=B @ B.T / p.n + 1e-3 * np.eye(p.n))
+            B[6] *= 10.0 ** rng.uniform(-2.5, 0.5)
+            s = s.replace(P=B @ B.T / p.n + 1e-6 * np.eye(p.n))
         yaw_var = s.P[6, 6] if p.coupled else s.P_att[2, 2]
+        yaw_known = not p.coupled or yaw_var <= np.deg2rad(core.KALMAN_YAW_DEG) ** 2
         out = core.normal_update(s, p, eta, 1.0 / 30.0)
         v0 = np.trace(np.eye(3) - R_hat @ R_true.T)
         v1 = np.trace(np.eye(3) - out.R @ R_true.T)
-        if tilt > np.deg2rad(core.KALMAN_YAW_DEG):
+        if tilt > np.deg2rad(core.KALMAN_YAW_DEG) or not yaw_known:
             assert v1 <= v0 + 1e-12
             # a tilt-only correction: R_hat eta moves towards e3 about the axis (R_hat eta) x e3, the yaw untouched
             np.testing.assert_allclose(np.asarray(out.P_att)[2, 2], yaw_var, rtol=1e-12)

@@ -584,9 +584,9 @@ def _count(gate: Array, rejected: Array, slot: int, run_slot: int, reason: Array
     return g
 
 
-#: with ``kalman_attitude`` (cascade observer), the yaw row of the normal's gain applies while the normal is within
-#: this angle of its prediction [deg]: the linearisation it rests on holds there; farther away only the tilt flow
-#: (Lemma 1's argument) corrects the attitude
+#: with ``kalman_attitude``, the yaw row of the normal's gain applies while the normal is within this angle of its
+#: prediction [deg] (and, for the coupled observer, its yaw standard deviation within it too): the linearisation it
+#: rests on holds there; farther away only the tilt flow (Lemma 1's argument) corrects the attitude
 KALMAN_YAW_DEG = 10.0
 
 #: bounds of the per-frame gain scale ``(normal_noise / sigma_frame)^2`` of the attitude filter (normal_cov given):
@@ -653,6 +653,9 @@ def normal_update(
         Stt = Pa0[..., 0:2, 0:2] + nv * np.eye(2)
         kz = -np.linalg.solve(Stt, Pa0[..., 0:2, 2:3])[..., 0]
         near = np.arccos(np.clip(r[..., 2], -1.0, 1.0)) <= math.radians(KALMAN_YAW_DEG)
+        if params.coupled:  # and the yaw known to that angle: its prior may be an unknown yaw's (P0_THETA), where
+            # the linearised yaw-tilt correlation does not hold (a 20 deg start once ended 180 deg off in yaw)
+            near = near & (Pa0[..., 2, 2] <= math.radians(KALMAN_YAW_DEG) ** 2)
         # weighted by the square of the yaw's excitation by the platform's tilt rotation (bias_excitation's c_yaw):
         # with noisy rates the transport also correlates them at random, and a yaw the motion does not reveal must
         # not be corrected from that; the square weights it down further where the excitation is partial

@@ -663,7 +663,10 @@ def normal_update(s, p, eta, dt, w, nvar=math.nan):
     exp_so3(scale * r1, scale * -r0, 0.0, p._small, M1)
     mm3(M1, R, R1)  # flowed attitude
     kz0, kz1 = 0.0, 0.0
-    if kalman and th0 <= math.radians(KALMAN_YAW_DEG):  # the yaw row of the Kalman gain, -S_tt^-1 P_att[0:2, 2]
+    near = th0 <= math.radians(KALMAN_YAW_DEG)
+    if p.coupled:  # and the yaw known to that angle (core.normal_update)
+        near = near and pa22 <= math.radians(KALMAN_YAW_DEG) ** 2
+    if kalman and near:  # the yaw row of the Kalman gain, -S_tt^-1 P_att[0:2, 2]
         a, b, d = Pa[0, 0] + nn2, Pa[0, 1], Pa[1, 1] + nn2
         det = a * d - b * b
         c_rot = _tilt_rotation_weight(s, p) ** 2  # the yaw's excitation by the platform's tilt rotation, squared
