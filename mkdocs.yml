@@ -143,4 +143,5 @@ nav:
           - relnav.logs: reference/api/logs.md
           - relnav.landing: reference/api/landing.md
           - relnav.sweep: reference/api/sweep.md
+          - relnav.live: reference/api/live.md
           - relnav.errors: reference/api/errors.md
