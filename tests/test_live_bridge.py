@@ -326,7 +326,9 @@ def test_signing_spoofed_imu_not_fused_and_other_systems_ignored(sim: Any, tmp_p
 
 def test_link_drop_and_resume(sim: Any) -> None:
     port = free_port()
-    bridge, fake = run_pair(cfg_for(port, autopilot="ardupilot"), {"pause": (4.0, 2.0)}, sim, 9.0)
+    # 10 s after the link comes back: the recovered observer needs its normal inside the gate again before it is
+    # valid (several seconds after a restart, more on a loaded machine), so the margin is wide (no timing bound)
+    bridge, fake = run_pair(cfg_for(port, autopilot="ardupilot"), {"pause": (4.0, 2.0)}, sim, 16.0)
     outs = [(t, m) for t, m in fake.received if m.get_type() == "LANDING_TARGET"]
     assert outs
     t_start = min(t for t, _ in fake.received)
