@@ -3,7 +3,8 @@
 Layers: :mod:`.vehicle` (multirotor rigid body with an autopilot's inner loops), :mod:`.attitude` (the onboard
 attitude filter on the UAV's own IMU), :mod:`.deck` (deck motion and the platform IMU), :mod:`.scenarios`
 (built-in ``ship-ss4``, ``truck``, ``rover-turning`` and TOML files), :mod:`.guidance` (approach, track, descend,
-wave off), :mod:`.estimators` (relnav observers, EKF, truth behind one small interface), :mod:`.loop` (one
+wave off), :mod:`.estimators` (relnav observers, EKF, truth behind one small interface), :mod:`.lte` (the
+PX4-structure landing target estimator, today's practice), :mod:`.loop` (one
 landing, sensors in the loop), :mod:`.montecarlo` (seeded runs over processes, ``summary.json``) and
 :mod:`.plot` (figures, animation).  ``relnav land`` is :mod:`.command`.
 
@@ -31,6 +32,12 @@ _EXPORTS = {
     "LandingResult": "loop",
     "run_campaign": "montecarlo",
     "CampaignResult": "montecarlo",
+    "clopper_pearson": "montecarlo",
+    "LTEEstimator": "lte",
+    "LTEParams": "lte",
+    "Maneuver": "deck",
+    "bank_deck": "scenarios",
+    "bank_deck_toml": "scenarios",
 }
 
 

@@ -12,7 +12,7 @@ import os
 from pathlib import Path
 from typing import Any
 
-ESTIMATOR_CHOICES = ("relnav", "cascade", "coupled", "ekf", "truth")
+ESTIMATOR_CHOICES = ("relnav", "cascade", "coupled", "ekf", "lte", "lte-static", "truth")
 
 
 #: bounds of --runs and --workers (said in --help)
@@ -64,7 +64,8 @@ def register(sub: Any) -> None:
         "--estimator",
         default="relnav",
         choices=ESTIMATOR_CHOICES,
-        help="relnav = the observer the scenario names; truth = oracle feedback",
+        help="relnav = the observer the scenario names; lte = PX4-structure landing target estimator "
+        "(moving mode; lte-static: its stationary mode); truth = oracle feedback",
     )
     p.add_argument("--out", default="land-out", help="output directory")
     p.add_argument(
@@ -72,6 +73,19 @@ def register(sub: Any) -> None:
         type=_count(1, MAX_WORKERS, "workers"),
         default=None,
         help=f"worker processes, 1 to {MAX_WORKERS} (default: min(2, CPUs))",
+    )
+    p.add_argument(
+        "--scheduler",
+        default=None,
+        metavar="ADDR",
+        help="run on a Dask cluster (tcp://host:port of its scheduler; its workers need relnav) instead of local "
+        "processes; the results are the same",
+    )
+    p.add_argument(
+        "--chunk",
+        type=_count(1, MAX_RUNS, "chunk"),
+        default=10,
+        help="runs per Dask task with --scheduler (default 10)",
     )
     p.add_argument("--animate", action="store_true", help="also write DIR/landing.gif of the first run")
     p.add_argument(
@@ -114,7 +128,15 @@ def cmd_land(args: argparse.Namespace) -> int:
         if importlib.util.find_spec("cv2") is None:
             raise InputError("needs OpenCV: pip install 'relnav[vision]'", where="--images")
     res = run_campaign(
-        sc, args.estimator, runs=args.runs, seed=args.seed, workers=workers, progress=not args.quiet, images=args.images
+        sc,
+        args.estimator,
+        runs=args.runs,
+        seed=args.seed,
+        workers=workers,
+        progress=not args.quiet,
+        images=args.images,
+        scheduler=args.scheduler,
+        chunk=args.chunk,
     )
     summary = res.summary()
     (out / "summary.json").write_text(json.dumps(labelled_summary(summary), indent=2))

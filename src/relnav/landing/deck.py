@@ -21,7 +21,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from ..sim.trajectory import Signal
+from ..sim.trajectory import BodyMotion, Signal
 from ..lie import rot_x, rot_y, rot_z
 
 Array = np.ndarray
@@ -56,6 +56,102 @@ class Vibration:
         return out[0], out[1], out[2]
 
 
+def _cos_ramp(x: Array) -> tuple[Array, Array, Array, Array, Array]:
+    """The cosine ramp ``S(x) = (1 - cos(pi x))/2`` on [0, 1] (0 before, 1 after), its first three derivatives
+    and its integral ``I(x) = int_0^x S``: a speed ramped with it over ``T`` has a peak acceleration ``pi/2``
+    times the mean (braking), a displacement ``w`` ramped with it a peak acceleration ``pi^2 w / (2 T^2)``
+    (a lane change)."""
+    xc = np.clip(x, 0.0, 1.0)
+    inside = (x > 0) & (x < 1)
+    S = 0.5 * (1.0 - np.cos(np.pi * xc))
+    dS = np.where(inside, 0.5 * np.pi * np.sin(np.pi * xc), 0.0)
+    ddS = np.where(inside, 0.5 * np.pi**2 * np.cos(np.pi * xc), 0.0)
+    dddS = np.where(inside, -0.5 * np.pi**3 * np.sin(np.pi * xc), 0.0)
+    integral = np.where(x <= 0, 0.0, np.where(x >= 1, x - 0.5, 0.5 * xc - np.sin(np.pi * xc) / (2 * np.pi)))
+    return S, dS, ddS, dddS, integral
+
+
+@dataclass(frozen=True)
+class Maneuver:
+    """A road vehicle's braking and lane changes (``truck-braking``), on top of :class:`DeckMotion`'s motion.
+
+    Braking: from the deck's ``speed`` down by ``brake_by`` [m/s] with a cosine speed ramp whose peak
+    deceleration is ``brake_decel`` [m/s^2], a hold of ``brake_hold`` s, and back the same way; the start is
+    drawn per run uniformly in ``brake_start`` [s] (``brake_by = 0``: none).  Lane changes: ``lane_changes``
+    changes of ``lane_width`` [m] (alternating sides: out and back) of ``lane_change_time`` s each, started at
+    times drawn per run uniformly in ``lane_window`` [s] (at least one change duration apart); the deck yaws
+    with the lateral velocity (``yaw = sway_rate / speed``, the heading of its path).  ``start_times``: the
+    realised times (braking first, then the lane changes), set by :meth:`DeckMotion.realise`."""
+
+    brake_by: float = 0.0
+    brake_decel: float = 3.0
+    brake_hold: float = 4.0
+    brake_start: tuple[float, float] = (4.0, 20.0)
+    lane_changes: int = 0
+    lane_width: float = 3.5
+    lane_change_time: float = 4.0
+    lane_window: tuple[float, float] = (0.0, 40.0)
+    start_times: tuple[float, ...] = ()
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "brake_start", tuple(float(x) for x in self.brake_start))
+        object.__setattr__(self, "lane_window", tuple(float(x) for x in self.lane_window))
+        object.__setattr__(self, "start_times", tuple(float(x) for x in self.start_times))
+        if self.brake_by < 0 or not self.brake_decel > 0 or self.brake_hold < 0:
+            raise ValueError("deck.maneuver: brake_by >= 0, brake_decel > 0, brake_hold >= 0")
+        if self.lane_changes < 0 or not self.lane_change_time > 0:
+            raise ValueError("deck.maneuver: lane_changes >= 0, lane_change_time > 0")
+        for name in ("brake_start", "lane_window"):
+            lo_hi = getattr(self, name)
+            if len(lo_hi) != 2 or lo_hi[1] < lo_hi[0]:
+                raise ValueError(f"deck.maneuver.{name} must be (low, high) with low <= high")
+
+    @property
+    def active(self) -> bool:
+        return self.brake_by > 0 or self.lane_changes > 0
+
+    @property
+    def brake_time(self) -> float:
+        """Duration of one speed ramp [s]: ``pi/2 * brake_by / brake_decel`` (peak deceleration ``brake_decel``)."""
+        return 0.5 * math.pi * self.brake_by / self.brake_decel
+
+    def draw(self, rng: np.random.Generator) -> Maneuver:
+        """This manoeuvre with its start times drawn."""
+        times: list[float] = []
+        if self.brake_by > 0:
+            times.append(float(rng.uniform(*self.brake_start)))
+        lane = np.sort(rng.uniform(*self.lane_window, size=self.lane_changes))
+        for i in range(1, len(lane)):  # keep the changes apart
+            lane[i] = max(lane[i], lane[i - 1] + self.lane_change_time)
+        return replace(self, start_times=tuple(times) + tuple(float(x) for x in lane))
+
+    def profiles(self, t: Array, speed: float) -> tuple[tuple[Array, Array, Array], ...]:
+        """``(surge, sway, yaw)``, each ``(value, rate, second derivative)`` on ``t`` for the drawn times (the
+        surge is the along-track displacement relative to driving on at ``speed``)."""
+        z = np.zeros_like(t)
+        su, dsu, ddsu = z.copy(), z.copy(), z.copy()
+        sw, dsw, ddsw, dddsw = z.copy(), z.copy(), z.copy(), z.copy()
+        times = list(self.start_times)
+        if self.brake_by > 0 and times:
+            t0 = times.pop(0)
+            T = self.brake_time
+            for start, sign in ((t0, -1.0), (t0 + T + self.brake_hold, 1.0)):
+                S, dS, _, _, integral = _cos_ramp((t - start) / T)
+                su += sign * self.brake_by * T * integral
+                dsu += sign * self.brake_by * S
+                ddsu += sign * self.brake_by * dS / T
+        for i, start in enumerate(times):
+            T = self.lane_change_time
+            S, dS, ddS, dddS, _ = _cos_ramp((t - start) / T)
+            w = self.lane_width * (1.0 if i % 2 == 0 else -1.0)
+            sw += w * S
+            dsw += w * dS / T
+            ddsw += w * ddS / T**2
+            dddsw += w * dddS / T**3
+        v = max(speed, 1.0)
+        return (su, dsu, ddsu), (sw, dsw, ddsw), (dsw / v, ddsw / v, dddsw / v)
+
+
 @dataclass(frozen=True)
 class DeckMotion:
     """Deck motion model (see the module docstring).  Signal frequencies are in rad/s (as in relnav.sim);
@@ -76,6 +172,13 @@ class DeckMotion:
     derivative_cutoff: float = 1.0
     #: extent of the deck around the pad (length along x_T, width along y_T) [m]: contact outside it is a miss
     deck_size: tuple[float, float] = (20.0, 12.0)
+    #: braking and lane changes (road vehicles)
+    maneuver: Maneuver = field(default_factory=Maneuver)
+    #: a :class:`relnav.sim.trajectory.BodyMotion` (e.g. a platform of :func:`relnav.sim.random_scenario`): when
+    #: set (not the default), the deck moves as it does and the signals, vibration and manoeuvre above are not
+    #: used; each run starts it at a time drawn uniformly in ``body_time_offset`` [s] (the deck phase)
+    body: BodyMotion = field(default_factory=BodyMotion)
+    body_time_offset: tuple[float, float] = (0.0, 0.0)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "imu_position", tuple(float(x) for x in self.imu_position))
@@ -86,9 +189,22 @@ class DeckMotion:
             raise ValueError("deck.imu_position needs 3 values")
         if self.derivative_cutoff <= 0:
             raise ValueError("deck.derivative_cutoff must be > 0")
+        object.__setattr__(self, "body_time_offset", tuple(float(x) for x in self.body_time_offset))
+        lo_hi = self.body_time_offset
+        if len(lo_hi) != 2 or not 0 <= lo_hi[0] <= lo_hi[1]:
+            raise ValueError("deck.body_time_offset must be (low, high) with 0 <= low <= high")
+
+    @property
+    def uses_body(self) -> bool:
+        """Whether the deck moves as ``body`` (a motion other than the default)."""
+        return self.body != BodyMotion()
 
     def realise(self, rng: np.random.Generator) -> "DeckMotion":
-        """This motion with random phases (``random_phase``) and one vibration realisation folded in."""
+        """This motion with random phases (``random_phase``) and one vibration realisation folded in (a ``body``
+        motion: its start time drawn in ``body_time_offset``)."""
+        if self.uses_body:
+            off = float(rng.uniform(*self.body_time_offset))
+            return replace(self, body_time_offset=(off, off))
 
         def ph(s: Signal) -> Signal:
             if not s.amp or not self.random_phase:
@@ -110,17 +226,27 @@ class DeckMotion:
             sway=ph(self.sway),
             vibration=Vibration(),
             random_phase=False,
+            maneuver=self.maneuver.draw(rng)
+            if self.maneuver.active and not self.maneuver.start_times
+            else self.maneuver,
         )
 
     def sample(self, t: Array) -> "DeckTrajectory":
         """Truth on the (uniform) time grid ``t``."""
         t = np.asarray(t, dtype=float)
+        if self.uses_body:
+            return self._sample_body(t)
         psi, dpsi, ddpsi = self.heading(t)
         phi, dphi, ddphi = self.roll(t)
         th, dth, ddth = self.pitch(t)
         hv, dhv, ddhv = self.heave(t)
         su, dsu, ddsu = self.surge(t)
         sw, dsw, ddsw = self.sway(t)
+        yaw_extra = (np.zeros_like(t),) * 3
+        if self.maneuver.active:
+            (a, b, c_), (d, e, f), yaw_extra = self.maneuver.profiles(t, self.speed)
+            su, dsu, ddsu = su + a, dsu + b, ddsu + c_
+            sw, dsw, ddsw = sw + d, dsw + e, ddsw + f
         c, s = np.cos(psi), np.sin(psi)
         # horizontal motion: speed along the heading plus surge/sway in the heading frame
         vx = self.speed * c + c * dsu - s * dsw - dpsi * (s * su + c * sw)
@@ -152,6 +278,8 @@ class DeckMotion:
         p[:, 0] += c[0] * su[0] - s[0] * sw[0]
         p[:, 1] += s[0] * su[0] + c[0] * sw[0]
         p[:, 2] = hv
+        # the attitude's heading: the course plus the yaw of a lane change (the deck points along its path)
+        psi, dpsi, ddpsi = psi + yaw_extra[0], dpsi + yaw_extra[1], ddpsi + yaw_extra[2]
         Q = rot_z(psi) @ rot_y(th) @ rot_x(phi)
         cphi, sphi, cth, sth = np.cos(phi), np.sin(phi), np.cos(th), np.sin(th)
         omega = np.stack([dphi - dpsi * sth, dth * cphi + dpsi * sphi * cth, -dth * sphi + dpsi * cphi * cth], -1)
@@ -166,6 +294,23 @@ class DeckMotion:
         )
         return DeckTrajectory(
             t=t, Q=Q, omega=omega, domega=domega, p=p, v=v, acc=acc, imu_position=np.asarray(self.imu_position)
+        )
+
+    def _sample_body(self, t: Array) -> "DeckTrajectory":
+        """Truth of a ``body`` deck from ``body_time_offset[0]`` on; the angular acceleration (only the lever-arm
+        terms of the platform IMU use it) by differences of the exact rates."""
+        kin = self.body.sample(t + self.body_time_offset[0])
+        domega = np.gradient(kin.omega, t, axis=0) if len(t) > 2 else np.zeros_like(kin.omega)
+        p = kin.p - kin.p[0] * np.array([1.0, 1.0, 0.0])  # start above the origin (heave kept)
+        return DeckTrajectory(
+            t=t,
+            Q=kin.Q,
+            omega=kin.omega,
+            domega=domega,
+            p=p,
+            v=kin.v,
+            acc=kin.acc,
+            imu_position=np.asarray(self.imu_position),
         )
 
 
@@ -217,4 +362,4 @@ def transfer_to_pad(omega_meas: Array, a_meas: Array, r: Array, rate: float, cut
     return a_meas - np.cross(dw, r) - np.cross(w_f, np.cross(w_f, r))
 
 
-__all__ = ["DeckMotion", "DeckTrajectory", "Vibration", "transfer_to_pad"]
+__all__ = ["DeckMotion", "DeckTrajectory", "Maneuver", "Vibration", "transfer_to_pad"]

@@ -16,7 +16,7 @@ from typing import Any, Callable
 import numpy as np
 
 Array = np.ndarray
-ESTIMATORS = ("relnav", "cascade", "coupled", "ekf", "truth")
+ESTIMATORS = ("relnav", "cascade", "coupled", "ekf", "lte", "lte-static", "truth")
 
 
 class Estimator:
@@ -27,6 +27,16 @@ class Estimator:
     def add_uav(self, t: float, omega: Array, acc: Array) -> None: ...
 
     def add_target(self, t: float, omega: Array, acc: Array) -> None: ...
+
+    def add_onboard(self, t: float, Q_hat: Array, acc_B: Array, v_ned: Array | None = None) -> None:
+        """The onboard attitude filter's attitude with the body specific force (the vehicle's NED acceleration)
+        and its NED velocity: used by estimators built on the vehicle's own navigation (``lte``)."""
+
+    def add_range(self, t: float, range_m: float, sigma: float) -> None:
+        """A downward rangefinder reading (along the body z axis) [m] with its sigma."""
+
+    def onboard_attitude(self, Q_hat: Array) -> None:
+        """The onboard attitude at the control instant."""
 
     def add_vision(
         self,
@@ -39,7 +49,8 @@ class Estimator:
         normal_cov: Array | None = None,
     ) -> None: ...
 
-    def estimate(self, t: float) -> tuple[Array, Array, Array, bool] | None:  # pragma: no cover
+    def estimate(self, t: float) -> tuple[Array | None, Array, Array, bool] | None:  # pragma: no cover
+        """``(R, xi, v, valid)`` at ``t``; ``R`` is None for an estimator without a relative attitude."""
         raise NotImplementedError
 
 

@@ -117,7 +117,7 @@ class Feedback:
     """What the vehicle knows at a control instant."""
 
     t: float
-    R: Array  # R_hat (B -> T)
+    R: Array | None  # R_hat (B -> T); None: no relative attitude estimate (lte)
     xi: Array  # xi_hat (B)
     v: Array  # v_hat (B)
     valid: bool
@@ -169,15 +169,16 @@ class Controller:
     # ----------------------------------------------------------------------------- outer loop
     def update(self, fb: Feedback | None, Q_hat: Array) -> None:
         """Guidance and position control at a control instant; ``fb`` is None before the first estimate."""
-        if fb is None or self.a_T_f is None:
+        if fb is None or (self.a_T_f is None and fb.R is not None):
             self.f_L = np.array([0.0, 0.0, -GRAVITY])
             return
         t = fb.t
         pos = Q_hat @ fb.xi
         vel = Q_hat @ fb.v
         self.height = -pos[2]
-        Q_T = Q_hat @ fb.R.T  # deck attitude in L
-        self.yaw_des = _yaw(Q_T)
+        # deck attitude in L; without a relative attitude (lte) the heading is held (no yaw command)
+        Q_T = None if fb.R is None else Q_hat @ fb.R.T
+        self.yaw_des = None if Q_T is None else _yaw(Q_T)
         self._guide(fb, pos, t)
         self.f_L = self._specific_force(fb, pos, vel, Q_T, t)
 
@@ -242,11 +243,13 @@ class Controller:
         ``hover_hold`` s."""
         p = self.p
         self.ref, self.ref_v = hover, np.zeros(3)
-        ok = (
-            fb.valid
-            and fb.time_since_bearing < p.lost_timeout
-            and np.linalg.norm(pos - self._with_spiral(t, hover)[0]) < p.hover_tolerance
-        )
+        err = pos - self._with_spiral(t, hover)[0]
+        # a position-only estimate (lte: no platform IMU, so the deck's heave is not fed forward and the height
+        # follows it with the PID's lag) is held to the horizontal tolerance only, as PX4's precision landing
+        # accepts the target by a horizontal radius (PLD_HACC_RAD)
+        if fb.R is None:
+            err = err[:2]
+        ok = fb.valid and fb.time_since_bearing < p.lost_timeout and np.linalg.norm(err) < p.hover_tolerance
         if self._hold_in_tolerance(bool(ok), t, p.hover_hold):
             self._set("descend", t)
 
@@ -275,7 +278,7 @@ class Controller:
             self.ref = pos.copy()
             self.ref[:2] = 0.0
 
-    def _specific_force(self, fb: Feedback, pos: Array, vel: Array, Q_T: Array, t: float) -> Array:
+    def _specific_force(self, fb: Feedback, pos: Array, vel: Array, Q_T: Array | None, t: float) -> Array:
         """The desired specific force in L: a PID on the relative position about the reference plus the
         excitation circle, the feed-forward of the platform's specific force, and the tilt limit."""
         p = self.p
@@ -295,7 +298,14 @@ class Controller:
         # until the estimate is valid its relative attitude may be tens of degrees off (no normal yet), and a
         # tilted R_hat^T a_T would push the vehicle sideways at g sin(error): feed forward gravity along the
         # onboard filter's vertical instead (the deck's heave acceleration is then left to the PID)
-        f_L = a_rel + (Q_T @ self.a_T_f if fb.valid else np.array([0.0, 0.0, -float(np.linalg.norm(self.a_T_f))]))
+        # without a relative attitude or the platform IMU (lte): gravity only, as an autopilot's position loop
+        if Q_T is None or self.a_T_f is None:
+            ff = np.array([0.0, 0.0, -GRAVITY])
+        elif fb.valid:
+            ff = Q_T @ self.a_T_f
+        else:
+            ff = np.array([0.0, 0.0, -float(np.linalg.norm(self.a_T_f))])
+        f_L = a_rel + ff
         # tilt limit in L: the specific force points up (-z); keep its horizontal part within tan(tilt) |f_z|
         fz = min(f_L[2], -0.2 * GRAVITY)
         h = math.hypot(f_L[0], f_L[1])

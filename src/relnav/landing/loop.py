@@ -129,13 +129,19 @@ def _image_capture(
     rng: np.random.Generator,
     range_noise: float,
     onboard: tuple[Array, Array, Array] | None = None,
+    max_normal_range: float = math.inf,
+    max_normal_sigma: float = math.inf,
 ) -> tuple[Any, ...] | None:
     """One rendered capture through detect + measure: ``(bearing, normal, range, range_sigma, bearing_cov,
     normal_cov)`` or None when the pad is not found; ``prior`` is the estimate's normal (B), weighed at 5 deg;
     5 ms exposure, rolling shutter, rendered with the true motion ``(v, omega_B, omega_T)``.  ``onboard``: the
     motion as known on board (estimated ``v``, measured gyro rates) for the rolling-shutter correction of
     :func:`relnav.vision.measure` (None: uncorrected).  The frame's covariances go to the observers (gates,
-    Riccati update, the normal's gain), so an uncertain frame neither trips the gate nor the ``valid`` status."""
+    Riccati update, the normal's gain), so an uncertain frame neither trips the gate nor the ``valid`` status.
+    ``max_normal_range`` [m] and ``max_normal_sigma`` [rad]: a frame's normal and pose range are dropped (the
+    bearing kept) beyond that measured range or when the normal's own sigma (``sqrt(tr(normal_cov)/2)``)
+    exceeds it -- far pads are a few tens of pixels wide and their normals unreliable beyond what the
+    first-order covariance says."""
     from ..vision import CameraMotion, vision_from_pose
 
     motion = (
@@ -159,14 +165,19 @@ def _image_capture(
     )
     if m.bearing is None:
         return None
+    normal, normal_cov = m.normal, m.normal_cov
+    if normal is not None:
+        sig = math.sqrt(0.5 * float(np.trace(normal_cov))) if normal_cov is not None else 0.0
+        if (m.range is not None and m.range > max_normal_range) or sig > max_normal_sigma:
+            normal, normal_cov = None, None
     r_meas = r_sig = None
-    if m.normal is not None and m.range is not None and range_noise > 0:  # the pad pose's range
+    if normal is not None and m.range is not None and range_noise > 0:  # the pad pose's range
         # the pose's first-order sigma, doubled: blur and rolling shutter are not in the corner-noise model, so
         # beyond a few metres the first-order sigma is too small (docs/vision.md); at least the scenario's
         # relative figure
         r_meas = m.range
         r_sig = max(range_noise * r_meas, 2.0 * (m.range_sigma or 0.0))
-    return m.bearing, m.normal, r_meas, r_sig, m.bearing_cov, m.normal_cov
+    return m.bearing, normal, r_meas, r_sig, m.bearing_cov, normal_cov
 
 
 @dataclass(frozen=True)
@@ -291,6 +302,20 @@ def _start(sc: LandingScenario, deck: Any, wind0: Array, rng: np.random.Generato
     return _Start(state=s, R_hat=R0_hat, xi_hat=xi0_hat, v_hat=v0_hat, filter_Q=Q_B @ exp_so3(tilt_err))
 
 
+def _level_handover(sc: LandingScenario, world: _World, start: _Start) -> _Start:
+    """The hand-over relative attitude rotated (least rotation) so that it maps the vehicle's first measured
+    specific force onto the platform's: ``R a_B = a_T`` holds for two unaccelerated bodies, so the tilt of
+    ``R_hat`` is observable before any normal (an 18 deg hand-over error otherwise puts ``g sin 18 deg`` into the
+    velocity model until the first normal, and the estimate runs off by metres); the heading is left as it is.
+    The heave and roll accelerations of the deck (a few tenths of m/s^2) leave a few degrees."""
+    from ..lie import rotation_between
+
+    f_B = specific_force(sc.vehicle, start.state, world.wind[0]) + world.uav.accel[: world.dec].mean(axis=0)
+    a_T = world.platform.accel_block[0]
+    R = rotation_between(start.R_hat @ f_B, a_T) @ start.R_hat
+    return _Start(state=start.state, R_hat=R, xi_hat=start.xi_hat, v_hat=start.v_hat, filter_Q=start.filter_Q)
+
+
 def _estimators(
     estimator: str,
     sc: LandingScenario,
@@ -311,6 +336,11 @@ def _estimators(
         est: Any = StreamingEstimator(
             which, {"p_BC": sn.p_BC, **sc.gains}, start.R_hat, start.xi_hat, start.v_hat, sc.observer_options
         )
+    elif which in ("lte", "lte-static"):
+        from .lte import LTEEstimator
+
+        params = sc.lte_params("static" if which == "lte-static" else None)
+        est = LTEEstimator(params, np.asarray(sn.p_BC, float), start.xi_hat, start.v_hat)
     elif which == "ekf":
         sens = ekf_sensors(uav_noise, platform_noise, sn.bearing_noise, sn.normal_noise, sn.p_BC)
         est = EKFEstimator(
@@ -449,8 +479,11 @@ class _Recorder:
             rec["p_rel_hat"].append(Rz.T @ (s.Q @ fb.xi))
             rec["pos_err"].append(float(np.linalg.norm(fb.xi - xi)))
             rec["vel_err"].append(float(np.linalg.norm(fb.v - v)))
-            dR = fb.R @ R.T
-            rec["att_err"].append(math.degrees(math.acos(min(1.0, max(-1.0, (np.trace(dR) - 1) / 2)))))
+            if fb.R is None:  # an estimator without a relative attitude (lte)
+                rec["att_err"].append(math.nan)
+            else:
+                dR = fb.R @ R.T
+                rec["att_err"].append(math.degrees(math.acos(min(1.0, max(-1.0, (np.trace(dR) - 1) / 2)))))
         else:
             rec["p_rel_hat"].append(np.full(3, np.nan))
             rec["pos_err"].append(math.nan)
@@ -481,13 +514,52 @@ class _World:
     platform: _PlatformImu
     uav: _UavImuErrors
     captures: _CaptureSchedule
+    rangefinder: _Rangefinder
+
+
+@dataclass(frozen=True)
+class _Rangefinder:
+    """The downward rangefinder's readings (ticks, noise, dropouts) and the vehicle's navigation-velocity
+    errors (the static mode of ``lte``), drawn up front from their own stream (a seventh child of the run's
+    seed sequence: the other six streams, and so every other estimator's world, are unchanged)."""
+
+    every: int  #: a reading every ``every`` ticks
+    unit_noise: Array  #: (n,) standard normal draws
+    lost: Array  #: (n,) bool
+    nav_velocity: Array  #: (n, 3) standard normal draws (scaled by the lte's nav_velocity_noise)
+    #: (n, 3) rotation vector (inertial) of the navigation filter's attitude error: first-order Gauss-Markov
+    #: processes of RMS ``nav_tilt_error_deg`` (x, y) and ``nav_heading_error_deg`` (z), time constant
+    #: ``nav_error_tau``
+    nav_attitude_error: Array
+
+
+def _gauss_markov(n: int, h: float, tau: float, rms: Array, rng: np.random.Generator) -> Array:
+    """(n, m) first-order Gauss-Markov processes of stationary RMS ``rms`` (m,), started in steady state."""
+    from scipy.signal import lfilter
+
+    a = math.exp(-h / tau)
+    w = rng.standard_normal((n, len(rms))) * rms * math.sqrt(1.0 - a * a)
+    w[0] = rng.standard_normal(len(rms)) * rms
+    return lfilter([1.0], [1.0, -a], w, axis=0)
+
+
+def _rangefinder(sn: Any, n: int, rng: np.random.Generator) -> _Rangefinder:
+    h = 1.0 / sn.imu_rate
+    rms = np.radians([sn.nav_tilt_error_deg, sn.nav_tilt_error_deg, sn.nav_heading_error_deg])
+    return _Rangefinder(
+        every=max(1, int(round(sn.imu_rate / sn.rangefinder_rate))),
+        unit_noise=rng.standard_normal(n),
+        lost=rng.random(n) < sn.rangefinder_dropout,
+        nav_velocity=rng.standard_normal((n, 3)),
+        nav_attitude_error=_gauss_markov(n, h, sn.nav_error_tau, rms, rng),
+    )
 
 
 def _world(sc: LandingScenario, ss: np.random.SeedSequence) -> tuple[_World, np.random.Generator]:
     """The world of one run from its seed sequence (independent child streams for the deck phase, the initial
     condition, both IMUs, vision and wind); also returns the initial-condition stream."""
     sn = sc.sensors
-    r_deck, r_init, r_imu_b, r_imu_t, r_vis, r_wind = (np.random.default_rng(s) for s in ss.spawn(6))
+    r_deck, r_init, r_imu_b, r_imu_t, r_vis, r_wind, r_range = (np.random.default_rng(s) for s in ss.spawn(7))
     h = 1.0 / sn.imu_rate
     n = int(math.ceil(sc.time_limit * sn.imu_rate)) + 1
     t_grid = np.arange(n) * h
@@ -497,7 +569,11 @@ def _world(sc: LandingScenario, ss: np.random.SeedSequence) -> tuple[_World, np.
     platform = _platform_imu(sc, deck, t_grid, dec, r_imu_t)
     uav = _uav_imu_errors(sn, n, r_imu_b)
     captures = _capture_schedule(sc, n, r_vis)
-    return _World(h=h, n=n, deck=deck, wind=wind, dec=dec, platform=platform, uav=uav, captures=captures), r_init
+    rangefinder = _rangefinder(sn, n, r_range)
+    world = _World(
+        h=h, n=n, deck=deck, wind=wind, dec=dec, platform=platform, uav=uav, captures=captures, rangefinder=rangefinder
+    )
+    return world, r_init
 
 
 class _Flight:
@@ -537,28 +613,37 @@ class _Flight:
         self.last_fb: Feedback | None = None
         self.shadow_fb: Feedback | None = None
         self.touchdown: _Touchdown | None = None
+        #: the flown estimator uses the platform IMU (the controller's feed-forward); not the lte
+        self.platform_feed = getattr(self.est, "uses_platform", True)
+        #: an lte configured with the onboard attitude (``[lte] attitude = "onboard"``) has no navigation filter
+        lte = self.shadow if self.shadow.name == "lte" else self.est
+        self.nav_onboard = getattr(getattr(lte, "p", None), "attitude", "navigation") == "onboard"
 
     def truth(self) -> tuple[Array, Array, Array]:
         """The true relative state now (the truth estimator's oracle)."""
         return _rel_truth(self.w.deck, self.k, self.s)
 
-    def fly(self) -> str:
-        """Tick until touchdown, a miss, a fly-away or the time limit; the reason."""
+    def fly(self, stop_at: float = math.inf) -> str:
+        """Tick until touchdown, a miss, a fly-away or the time limit (or ``stop_at`` s: "stopped"); the reason."""
         w = self.w
         for k in range(w.n):
             t = k * w.h
+            if t > stop_at:
+                return "stopped"
             self.k = k
             R, xi, v = self.truth()
             end = self._end(t, R, xi, v)
             if end is not None:
                 return end
             w_m = self._uav_imu(k, t)
+            if k % w.rangefinder.every == 0:
+                self._rangefinder(k, t)
             self._platform_arrivals(t)
             seen = self._capture(k, t, R, xi, v, w_m)
             self._vision_arrivals(t)
             if k % self.ctrl_dec == 0:
                 self._outer_loop(t)
-            thrust_cmd, rate_cmd = self.ctrl.command(self.att.Q)
+            thrust_cmd, rate_cmd = self.ctrl.command(self._control_attitude())
             if self.recorder is not None and k % self.rec_every == 0:
                 fb = self.last_fb if self.shadow is self.est else self.shadow_fb
                 self.recorder.add(t, w.deck, k, self.s, R, xi, v, fb, self.ctrl.phase, seen)
@@ -601,9 +686,43 @@ class _Flight:
         self.acc_w += w_m
         self.acc_a += a_m
         if k % dec == dec - 1:
-            self.shadow.add_uav(float(t - 0.5 * (dec - 1) * h), self.acc_w / dec, self.acc_a / dec)
+            tb = float(t - 0.5 * (dec - 1) * h)
+            self.shadow.add_uav(tb, self.acc_w / dec, self.acc_a / dec)
+            v_nav = None
+            if self.shadow.name == "lte":
+                v_nav = self.s.v + self.shadow.p.nav_velocity_noise * w.rangefinder.nav_velocity[k]
+            self.shadow.add_onboard(tb, self._nav_attitude(k), self.acc_a / dec, v_nav)
             self.acc_w, self.acc_a = np.zeros(3), np.zeros(3)
         return w_m
+
+    def _control_attitude(self) -> Array:
+        """The attitude the controller flies on: the onboard complementary filter's, or for an estimator built
+        on the vehicle's GNSS-aided navigation (``lte``: a PX4 vehicle runs everything on EKF2) the navigation
+        filter's."""
+        return self.att.Q if self.platform_feed else self._nav_attitude(self.k)
+
+    def _nav_attitude(self, k: int) -> Array:
+        """The attitude of the vehicle's GNSS-aided navigation filter (what PX4's EKF2 gives its landing target
+        estimator): the true attitude with the slowly varying tilt and heading errors of :class:`_Rangefinder`.
+        (Not the onboard complementary filter's: without GNSS that one tilts by ``|v_dot|/g`` in accelerated
+        flight, and the NED acceleration it gives is wrong by ``g`` times that.)"""
+        if self.nav_onboard:
+            return self.att.Q
+        return exp_so3(self.w.rangefinder.nav_attitude_error[k]) @ self.s.Q
+
+    def _rangefinder(self, k: int, t: float) -> None:
+        """A downward rangefinder reading (body z axis to the deck plane) to the recorded estimator, unless lost
+        or out of range."""
+        rf, sn = self.w.rangefinder, self.sn
+        if rf.lost[k]:
+            return
+        from .lte import deck_range
+
+        r = deck_range(self.s.p, self.s.Q, self.w.deck.p[k], self.w.deck.Q[k])
+        if not r <= sn.rangefinder_max:
+            return
+        sigma = sn.rangefinder_noise + sn.rangefinder_rel_noise * r
+        self.shadow.add_range(t, max(0.0, r + sigma * float(rf.unit_noise[k])), sigma)
 
     def _platform_arrivals(self, t: float) -> None:
         """Hand the platform IMU blocks that have arrived by ``t`` to the estimator and the controller."""
@@ -612,7 +731,8 @@ class _Flight:
         while self.i_target < nb and pf.arrival[self.i_target] <= t + 1e-12:
             i = self.i_target
             self.shadow.add_target(float(pf.t_block[i]), pf.omega_block[i], pf.accel_block[i])
-            self.ctrl.target_imu(1.0 / self.sn.estimator_rate, pf.accel_block[i])
+            if self.platform_feed:
+                self.ctrl.target_imu(1.0 / self.sn.estimator_rate, pf.accel_block[i])
             self.i_target += 1
 
     def _capture(self, k: int, t: float, R: Array, xi: Array, v: Array, w_m: Array) -> tuple[bool, bool]:
@@ -634,10 +754,12 @@ class _Flight:
                 v,
                 self.s.omega,
                 self.w.deck.omega[k],
-                None if fb is None else fb.R.T[:, 2],
+                None if fb is None or fb.R is None else fb.R.T[:, 2],
                 cs.rng,
                 self.sn.range_noise,
                 None if fb is None or not fb.valid else (fb.v, w_m, self.w.platform.omega[k]),
+                max_normal_range=self.sn.image_normal_max_range,
+                max_normal_sigma=math.radians(self.sn.image_normal_max_sigma_deg),
             )
         else:
             payload = _synthetic_capture(self.view, self.sn, self.w.deck, k, self.s, R, xi, cs.rng)
@@ -658,11 +780,15 @@ class _Flight:
 
     def _outer_loop(self, t: float) -> None:
         """A control instant: read the estimates and run the guidance."""
+        # the estimate is expressed in the body frame with the attitude the estimator works in (lte: the
+        # navigation filter's); the controller rotates it into its own level frame
+        self.est.onboard_attitude(self._nav_attitude(self.k))
         e = self.est.estimate(t)
         if self.shadow is not self.est:
+            self.shadow.onboard_attitude(self._nav_attitude(self.k))
             self.shadow_fb = _feedback(t, self.shadow.estimate(t), self.t_last_bearing)
         self.last_fb = _feedback(t, e, self.t_last_bearing)
-        self.ctrl.update(self.last_fb, self.att.Q)
+        self.ctrl.update(self.last_fb, self._control_attitude())
 
 
 def _result(run: int, reason: str, td: _Touchdown | None, wave_offs: int, series: dict[str, Array]) -> LandingResult:
@@ -710,6 +836,7 @@ def run_landing(
     record: bool = True,
     truth_feedback: bool = False,
     images: bool = False,
+    stop_at: float = math.inf,
 ) -> LandingResult:
     """Fly one landing.  ``seed``: an int or a :class:`numpy.random.SeedSequence` (the run's own).
 
@@ -718,7 +845,8 @@ def run_landing(
     of ``Pad.landing(pad_size)`` (motion blur of a 5 ms exposure, rolling shutter) through
     :func:`relnav.vision.detect` and :func:`relnav.vision.measure` (normal prior: the estimate's normal, 5 deg;
     the range from the pad pose with ``range_noise``) instead of the synthetic field-of-view model (needs the
-    ``vision`` extra)."""
+    ``vision`` extra).  ``stop_at``: end the flight after that many seconds (reason ``"stopped"``; the world
+    is drawn for the whole time limit, so the first seconds are those of the full landing)."""
     from .estimators import ESTIMATORS
 
     if estimator not in ESTIMATORS:
@@ -726,8 +854,10 @@ def run_landing(
     ss = seed if isinstance(seed, np.random.SeedSequence) else np.random.SeedSequence(int(seed))
     world, r_init = _world(scenario, ss)
     start = _start(scenario, world.deck, world.wind[0], r_init)
+    if scenario.initial.level_handover:
+        start = _level_handover(scenario, world, start)
     flight = _Flight(scenario, world, start, estimator, record, truth_feedback, images)
-    reason = flight.fly()
+    reason = flight.fly(stop_at)
     series = flight.recorder.series() if flight.recorder is not None else {}
     return _result(run, reason, flight.touchdown, flight.ctrl.wave_offs, series)
 

@@ -1,4 +1,5 @@
-"""Landing scenarios: built-ins (``ship-ss4``, ``truck``, ``rover-turning``) and TOML files.
+"""Landing scenarios: built-ins (``ship-ss4``, ``ship-ss5``, ``truck``, ``truck-braking``, ``rover-turning``) and
+TOML files.
 
 A scenario fixes the deck motion, the vehicle, the wind, the sensors in the loop, the initial condition and
 the estimate's initial error distribution, the guidance parameters, the observer that ``--estimator relnav``
@@ -20,7 +21,7 @@ from ..errors import ConfigError
 from ..filecheck import read_toml, require_shallow
 from ..sim.scenarios import build_from_table as _build
 from ..sim.trajectory import Signal
-from .deck import DeckMotion, Vibration
+from .deck import DeckMotion, Maneuver, Vibration
 from .guidance import GuidanceParams
 from .vehicle import VehicleParams, Wind
 
@@ -72,6 +73,26 @@ class LandingSensors:
     #: relative std of the camera-to-pad range of a pad pose (measured with the normal, i.e. when the pad or its
     #: centre marker is in view); 0: no range (bearing-only); fused with ``add_vision(..., range=, range_sigma=)``
     range_noise: float = 0.02
+    #: downward rangefinder (``--estimator lte``): along the body z axis to the deck plane at ``rangefinder_rate``
+    #: [Hz], noise ``rangefinder_noise`` [m] + ``rangefinder_rel_noise`` of the range, a fraction
+    #: ``rangefinder_dropout`` of readings lost, none beyond ``rangefinder_max`` [m]
+    rangefinder_rate: float = 50.0
+    rangefinder_noise: float = 0.02
+    rangefinder_rel_noise: float = 0.005
+    rangefinder_dropout: float = 0.05
+    rangefinder_max: float = 30.0
+    #: attitude of the vehicle's GNSS-aided navigation filter as ``--estimator lte`` gets it (PX4: EKF2): tilt
+    #: and heading errors [deg RMS], Gauss-Markov with time constant ``nav_error_tau`` [s]
+    #: ``--images``: a frame's normal (and pose range) is used up to this measured range [m] and normal sigma
+    #: [deg] (inf: always, the default).  8 m: beyond it the pose ranges' errors, 60 ms apart, read as metres per
+    #: second of velocity before the pad leaves the image in the first pitch (docs/landing.md; ship-ss4 image runs
+    #: 8 and 10 of seed 0 fail with inf and land with 8 m; not the default: run 0 with 8 m had not finished
+    #: after 6 min of CPU, unexplained)
+    image_normal_max_range: float = math.inf
+    image_normal_max_sigma_deg: float = math.inf
+    nav_tilt_error_deg: float = 0.3
+    nav_heading_error_deg: float = 2.0
+    nav_error_tau: float = 20.0
 
     def __post_init__(self) -> None:
         from ..sim.noise import PRESETS
@@ -103,9 +124,28 @@ class LandingSensors:
             raise ValueError("sensors.dropout_rate in [0, 1), target_link_delay >= 0")
         if not 0 < self.fov_half_deg < 90:
             raise ValueError("sensors.fov_half_deg must be in (0, 90)")
-        for name in ("gyro_bias_std", "accel_bias_std", "bearing_noise", "normal_noise", "min_range", "range_noise"):
+        for name in (
+            "gyro_bias_std",
+            "accel_bias_std",
+            "bearing_noise",
+            "normal_noise",
+            "min_range",
+            "range_noise",
+            "rangefinder_noise",
+            "rangefinder_rel_noise",
+            "nav_tilt_error_deg",
+            "nav_heading_error_deg",
+        ):
             if getattr(self, name) < 0:
                 raise ValueError(f"sensors.{name} must be >= 0")
+        if not (self.rangefinder_rate > 0 and self.rangefinder_max > 0 and 0 <= self.rangefinder_dropout < 1):
+            raise ValueError("sensors: rangefinder_rate and rangefinder_max > 0, rangefinder_dropout in [0, 1)")
+        if not (self.image_normal_max_range > 0 and self.image_normal_max_sigma_deg > 0):
+            raise ValueError("sensors.image_normal_max_range and image_normal_max_sigma_deg must be > 0")
+        if not self.nav_error_tau > 0:
+            raise ValueError("sensors.nav_error_tau must be > 0")
+        if self.rangefinder_rate > self.imu_rate:
+            raise ValueError("sensors.rangefinder_rate must not exceed imu_rate")
 
 
 @dataclass(frozen=True)
@@ -126,6 +166,10 @@ class InitialCondition:
     xi_std: float = 1.0
     v_std: float = 0.3
     filter_tilt_std_deg: float = 1.0
+    #: level the hand-over relative attitude with both IMUs' first specific forces before the first normal
+    #: (``R a_B = a_T`` for two unaccelerated bodies: the tilt part of ``R`` is observable at once, the heading
+    #: part is not); off by default (the results of docs/landing.md's table are without it)
+    level_handover: bool = False
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "position", tuple(float(x) for x in self.position))
@@ -162,6 +206,8 @@ class LandingScenario:
     #: EKFParams overrides of ``--estimator ekf`` (its noise figures otherwise come from the sensors by its
     #: one tuning rule, which knows white noise only)
     ekf: dict[str, Any] = field(default_factory=dict)
+    #: LTEParams overrides of ``--estimator lte`` (PX4-structure landing target estimator, :mod:`.lte`)
+    lte: dict[str, Any] = field(default_factory=dict)
     time_limit: float = 60.0
     runs: int = 100
     seed: int = 0
@@ -174,6 +220,19 @@ class LandingScenario:
         if self.runs < 1:
             raise ConfigError("must be >= 1", where="runs")
         self.observer_params("cascade")  # validates the gains
+        self.lte_params()  # validates the lte table
+
+    def lte_params(self, mode: str | None = None) -> Any:
+        """The :class:`.lte.LTEParams` of this scenario (``mode`` overrides the table's)."""
+        from .lte import LTEParams
+
+        kw = dict(self.lte)
+        if mode is not None:
+            kw["mode"] = mode
+        try:
+            return LTEParams(**kw)
+        except (TypeError, ValueError) as e:
+            raise ConfigError(str(e), where="lte") from None
 
     def observer_params(self, which: str) -> Any:
         from ..observers.params import ObserverParams
@@ -280,6 +339,26 @@ BUILTIN: dict[str, LandingScenario] = {
         gains=tuned_landing_gains("cascade"),
         ekf=EKF_TUNING,
     ),
+    "ship-ss5": LandingScenario(
+        name="ship-ss5",
+        description="Ship in sea state 5 at 5 m/s, heading +-5 deg (90 s period); deck roll +-8 deg, pitch "
+        "+-3 deg, heave +-1.5 m as sums of sinusoids with 8-20 s periods; the ship's IMU 15 m forward of and 2 m "
+        "above the pad; a 3 m/s wind with 1.2 m/s gusts; consumer IMUs; cascade observer.",
+        deck=DeckMotion(
+            speed=5.0,
+            heading=_sig([(5 * DEG, 1 / 90)]),
+            roll=_sig([(5.0 * DEG, 1 / 12), (2.2 * DEG, 1 / 9), (0.8 * DEG, 1 / 8)]),
+            pitch=_sig([(1.8 * DEG, 1 / 10), (1.2 * DEG, 1 / 14)]),
+            heave=_sig([(0.9, 1 / 11), (0.6, 1 / 17)]),
+            sway=_sig([(0.5, 1 / 20)]),
+            imu_position=(15.0, 0.0, -2.0),
+            deck_size=(20.0, 14.0),
+        ),
+        wind=Wind(mean=(1.8, 2.4, 0.0), gust_std=1.2, gust_tau=2.0),
+        observer="cascade",
+        gains=tuned_landing_gains("cascade"),
+        ekf=EKF_TUNING,
+    ),
     "truck": LandingScenario(
         name="truck",
         description="Truck driving straight at 10 m/s; road vibration (heave 2 mm RMS, roll/pitch 0.15 deg RMS "
@@ -293,6 +372,26 @@ BUILTIN: dict[str, LandingScenario] = {
             vibration=Vibration(heave_rms=0.002, roll_rms=0.15 * DEG, pitch_rms=0.15 * DEG, band=(3.0, 12.0)),
             imu_position=(0.0, 0.0, 0.3),
             deck_size=(8.0, 2.5),
+        ),
+        observer="cascade",
+        gains=tuned_landing_gains("cascade"),
+        ekf=EKF_TUNING,
+    ),
+    "truck-braking": LandingScenario(
+        name="truck-braking",
+        description="Truck at 15 m/s braking at up to 3 m/s^2 to 5 m/s, 4 s at 5 m/s and back to 15 m/s "
+        "(start drawn in 4-20 s), two 3.5 m lane changes of 4 s (out and back, drawn in 0-40 s) with the deck "
+        "yawing along its path; body roll/pitch and road vibration as on `truck`; consumer IMUs; cascade "
+        "observer.",
+        deck=DeckMotion(
+            speed=15.0,
+            roll=_sig([(0.5 * DEG, 0.3)]),
+            pitch=_sig([(0.5 * DEG, 0.45)]),
+            heave=_sig([(0.01, 0.8)]),
+            vibration=Vibration(heave_rms=0.002, roll_rms=0.15 * DEG, pitch_rms=0.15 * DEG, band=(3.0, 12.0)),
+            imu_position=(0.0, 0.0, 0.3),
+            deck_size=(8.0, 2.5),
+            maneuver=Maneuver(brake_by=10.0, brake_decel=3.0, brake_hold=4.0, brake_start=(4.0, 20.0), lane_changes=2),
         ),
         observer="cascade",
         gains=tuned_landing_gains("cascade"),
@@ -342,6 +441,7 @@ def load_toml(path: str | Path) -> LandingScenario:
     fields).  Unknown keys and wrong types are :class:`ConfigError` naming the key."""
     from ..baselines.ekf import EKFParams
     from ..observers.params import ObserverParams
+    from .lte import LTEParams
 
     p = Path(path)
     raw = read_toml(p, "landing scenario")
@@ -351,7 +451,12 @@ def load_toml(path: str | Path) -> LandingScenario:
         unknown_keys(
             LandingScenario,
             {k: v for k, v in raw.items() if k != "base"},
-            tables={"gains": ObserverParams, "ekf": EKFParams, "observer_options": OBSERVER_OPTIONS},
+            tables={
+                "gains": ObserverParams,
+                "ekf": EKFParams,
+                "lte": LTEParams,
+                "observer_options": OBSERVER_OPTIONS,
+            },
         ),
     )
     try:
@@ -392,6 +497,9 @@ def scenario_from_dict(raw: dict[str, Any], default_name: str = "custom") -> Lan
 
     merged["gains"] = check_table(merged.get("gains", {}), typing.get_type_hints(ObserverParams), "gains")
     merged["ekf"] = check_table(merged.get("ekf", {}), typing.get_type_hints(EKFParams), "ekf")
+    from .lte import LTEParams
+
+    merged["lte"] = check_table(merged.get("lte", {}), typing.get_type_hints(LTEParams), "lte")
     # checked, but kept as written (the streaming observer's own keyword checks follow)
     check_table(merged.get("observer_options", {}), _OPTION_TYPES, "observer_options")
     return _build(LandingScenario, merged, "")
@@ -402,14 +510,117 @@ def _merge(a: dict[str, Any], b: dict[str, Any]) -> dict[str, Any]:
     for k, v in b.items():
         out[k] = (
             _merge(out[k], v)
-            if isinstance(v, dict) and isinstance(out.get(k), dict) and k not in ("gains", "ekf", "observer_options")
+            if isinstance(v, dict)
+            and isinstance(out.get(k), dict)
+            and k not in ("gains", "ekf", "lte", "observer_options")
             else v
         )
     return out
 
 
+# ------------------------------------------------------------------------------------- bank decks
+
+#: the built-in scenario each platform kind of the scenario bank starts from (deck size, IMU, observer)
+BANK_BASE = {"ship": "ship-ss4", "truck": "truck", "rover": "rover-turning", "static": "ship-ss4"}
+
+
+def bank_deck(
+    seed: int, platform: str = "ship", base: str | None = None, time_limit: float = 60.0, offset: float = 20.0
+) -> LandingScenario:
+    """A landing scenario whose deck is the platform of :func:`relnav.sim.random_scenario` draw ``seed``
+    (``platform`` forced; docs/scenario-bank.md): the built-in ``base`` (default :data:`BANK_BASE`) with
+    ``deck.body`` = the draw's target motion, the platform IMU at the pad, and each run starting the motion at a
+    time drawn in ``[0, offset]`` s.  Development seeds (``DEV_SEEDS``) for tuning, test seeds (>= 1,000,000)
+    for reporting, as in the bank."""
+    from ..sim import random_scenario
+
+    sim_sc = random_scenario(seed, platform=platform, duration=time_limit + offset + 1.0)
+    b = base if base is not None else BANK_BASE[platform]
+    if b not in BUILTIN:
+        raise ConfigError(f"unknown base scenario {b!r} (built-in: {', '.join(BUILTIN)})", where="base")
+    sc = BUILTIN[b]
+    deck = dataclasses.replace(
+        sc.deck, body=sim_sc.target, body_time_offset=(0.0, float(offset)), imu_position=(0.0, 0.0, 0.0)
+    )
+    return dataclasses.replace(
+        sc,
+        name=f"bank-{platform}-{seed}",
+        description=f"deck of {sim_sc.description.split(',')[0]} (relnav.sim.random_scenario({seed}, "
+        f"platform={platform!r})) on the {b} scenario",
+        deck=deck,
+        time_limit=float(time_limit),
+    )
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(float(v)) if isinstance(v, float) else str(v)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {type(v).__name__} to TOML")
+
+
+def _diff_plain(x: Any, default: Any) -> Any:
+    """Plain data of the dataclass ``x`` without the fields equal to ``default``'s."""
+    if dataclasses.is_dataclass(x) and type(default) is type(x):
+        out = {}
+        for f in dataclasses.fields(x):
+            a, b = getattr(x, f.name), getattr(default, f.name)
+            if a != b:
+                out[f.name] = _diff_plain(a, b)
+        return out
+    return _plain(x)
+
+
+def _is_tables(v: Any) -> bool:
+    return isinstance(v, list) and bool(v) and all(isinstance(e, dict) for e in v)
+
+
+def _emit(d: dict[str, Any], path: list[str], lines: list[str]) -> None:
+    """Key/value lines of ``d``, then its tables and arrays of tables (TOML's order)."""
+    is_tables = _is_tables
+    for k, v in d.items():
+        if not isinstance(v, dict) and not is_tables(v):
+            lines.append(f"{k} = {_toml_value(v)}")
+    for k, v in d.items():
+        sub = [*path, k]
+        if isinstance(v, dict):
+            lines += ["", f"[{'.'.join(sub)}]"]
+            _emit(v, sub, lines)
+        elif is_tables(v):
+            for item in v:
+                lines += ["", f"[[{'.'.join(sub)}]]"]
+                _emit(item, sub, lines)
+
+
+def bank_deck_toml(
+    seed: int, platform: str = "ship", path: str | Path | None = None, base: str | None = None, **kw: Any
+) -> str:
+    """:func:`bank_deck` as a landing-scenario TOML file (``base = ...`` plus the ``[deck]`` that differs from
+    it, the body motion as ``[deck.body]``); written to ``path`` when given.  ``relnav land --scenario FILE``
+    reads it back to the same scenario."""
+    sc = bank_deck(seed, platform, base=base, **kw)
+    b = base if base is not None else BANK_BASE[platform]
+    ref = BUILTIN[b]
+    top = {"base": b, "name": sc.name, "description": sc.description, "time_limit": sc.time_limit}
+    top["deck"] = _diff_plain(sc.deck, ref.deck)
+    lines = [f"# relnav landing scenario {sc.name!r} (relnav.landing.scenarios.bank_deck_toml)", ""]
+    _emit(top, [], lines)
+    text = "\n".join(lines).rstrip() + "\n"
+    if path is not None:
+        Path(path).write_text(text)
+    return text
+
+
 __all__ = [
+    "BANK_BASE",
     "BUILTIN",
+    "bank_deck",
+    "bank_deck_toml",
     "InitialCondition",
     "LandingScenario",
     "LandingSensors",

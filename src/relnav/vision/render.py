@@ -21,6 +21,23 @@ from .pad import Pad
 __all__ = ["render"]
 
 _RAY_CACHE: dict[tuple, np.ndarray] = {}
+#: ArUco bitmaps (float32, read-only) by (dictionary, marker id, side in pixels): the same every frame
+_MARKER_CACHE: dict[tuple[str, int, int], np.ndarray] = {}
+
+
+_ONES_CACHE: dict[tuple[int, ...], np.ndarray] = {}
+
+
+def _ones(shape: tuple[int, ...]) -> np.ndarray:
+    """A read-only float32 array of ones (a bitmap's coverage), shared between frames."""
+    a = _ONES_CACHE.get(shape)
+    if a is None:
+        if len(_ONES_CACHE) > 512:
+            _ONES_CACHE.clear()
+        a = np.ones(shape, np.float32)
+        a.setflags(write=False)
+        _ONES_CACHE[shape] = a
+    return a
 
 
 def _hi_K(K: np.ndarray, s: int) -> np.ndarray:
@@ -73,7 +90,14 @@ def _layers(cam: Camera, pad: Pad, G: np.ndarray, K_hi: np.ndarray) -> list[tupl
             mx0, my0 = float(c[0, 0]), float(c[0, 1])
             Lm = projected_size(mx0, my0, mx0 + size, my0 + size)
             cell = int(np.clip(np.ceil(Lm / cells), 1, 64))
-            bmp = cv.aruco.generateImageMarker(d, int(m), cells * cell, borderBits=1).astype(np.float32)
+            key = (str(pad.dictionary), int(m), cells * cell)
+            bmp = _MARKER_CACHE.get(key)
+            if bmp is None:
+                bmp = cv.aruco.generateImageMarker(d, int(m), cells * cell, borderBits=1).astype(np.float32)
+                bmp.setflags(write=False)
+                if len(_MARKER_CACHE) > 512:
+                    _MARKER_CACHE.clear()
+                _MARKER_CACHE[key] = bmp
             out.append((bmp, src_to_T(mx0, my0, size / (cells * cell), size / (cells * cell))))
     return out
 
@@ -93,17 +117,19 @@ def _draw(
     background: float,
     rows: tuple[int, int],
     layers: list[tuple[np.ndarray, np.ndarray]] | None = None,
+    cols: tuple[int, int] | None = None,
 ) -> np.ndarray:
-    """Hi-res canvas (float32) of the image rows ``rows[0] .. rows[1]-1`` (camera resolution) at one pose
-    (``layers``: the bitmaps, when already made for a nearby pose)."""
+    """Hi-res canvas (float32) of the image rows ``rows[0] .. rows[1]-1`` and columns ``cols`` (default all;
+    camera resolution) at one pose (``layers``: the bitmaps, when already made for a nearby pose)."""
     cv = cv2()
     w, h = cam.size
     r0, r1 = rows
+    c0, c1 = (0, w) if cols is None else cols
     R_CT, t = cam.pad_pose(R, xi)
     G = np.column_stack([R_CT[:, 0], R_CT[:, 1], t])  # T-plane (x, y, 1) -> camera frame
     K_hi = _hi_K(cam.K, s)
-    shift = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, -r0 * s], [0.0, 0.0, 1.0]])
-    size = (w * s, (r1 - r0) * s)
+    shift = np.array([[1.0, 0.0, -c0 * s], [0.0, 1.0, -r0 * s], [0.0, 0.0, 1.0]])
+    size = ((c1 - c0) * s, (r1 - r0) * s)
     canvas = np.full((size[1], size[0]), float(background), np.float32)
     rays = None
     if layers is None:
@@ -114,7 +140,7 @@ def _draw(
         hs, ws = src.shape
         corners = np.array([[-0.5, -0.5, 1], [ws - 0.5, -0.5, 1], [ws - 0.5, hs - 0.5, 1], [-0.5, hs - 0.5, 1]])
         depth = (corners @ A.T) @ G.T
-        ones = np.ones_like(src)
+        ones = _ones(src.shape)
         if cam.distortion is None and np.all(depth[:, 2] > 1e-6):
             H = shift @ K_hi @ G @ A
             q = corners @ H.T
@@ -136,7 +162,7 @@ def _draw(
             continue
         else:
             if rays is None:
-                rays = _pixel_rays(cam, s)[r0 * s : r1 * s]
+                rays = _pixel_rays(cam, s)[r0 * s : r1 * s, c0 * s : c1 * s]
             Hinv = np.linalg.inv(G @ A)  # camera ray (x, y, 1) -> source pixel, homogeneous
             q = rays[..., 0:1] * Hinv[:, 0] + rays[..., 1:2] * Hinv[:, 1] + Hinv[:, 2]
             ok = q[..., 2] > 1e-12  # the ray meets the plane in front of the camera
@@ -247,11 +273,59 @@ def render(
     half_read = a.line_time * (h - 1) / 2.0 if moving else 0.0
     span = (a.exposure if moving else 0.0) + 2.0 * half_read  # first row opens .. last row closes
     if span <= 0:
-        canvas = _draw(cam, pad, R, xi, s, float(a.background), (0, h), layers)
+        win = _window(cam, pad, [(R, xi)])
+        rows, cols = ((0, h), None) if win is None else win
+        canvas = _draw(cam, pad, R, xi, s, float(a.background), rows, layers, cols)
     else:
-        canvas = _draw_exposure(cam, pad, R, xi, a, span, layers)
-    img = cv.resize(canvas, (w, h), interpolation=cv.INTER_AREA) if s > 1 else canvas
+        canvas, win = _draw_exposure(cam, pad, R, xi, a, span, layers)
+    part = (
+        cv.resize(canvas, (canvas.shape[1] // s, canvas.shape[0] // s), interpolation=cv.INTER_AREA)
+        if s > 1
+        else canvas
+    )
+    if win is None:
+        img = part
+    else:  # outside the plate's outline every pixel is the background: render the window only
+        img = np.full((h, w), float(a.background), np.float32)
+        (r0, r1), (c0, c1) = win
+        img[r0:r1, c0:c1] = part
     return _sensor(img, a, w, h)
+
+
+#: with the plate's outline covering more than this fraction of the image, the whole image is rendered
+_WINDOW_MAX_FRACTION = 0.95
+#: margin of the window around the plate's outline [camera pixels] (the bitmaps' linear interpolation)
+_WINDOW_MARGIN = 3
+
+
+def _window(
+    cam: Camera, pad: Pad, poses: list[tuple[np.ndarray, np.ndarray]]
+) -> tuple[tuple[int, int], tuple[int, int]] | None:
+    """``(rows, cols)`` (camera pixels, half-open) that hold the plate's outline at every one of ``poses``, with
+    a margin; outside it the canvas is the background, so only the window need be drawn (the images are the
+    same).  None (draw the whole image) with lens distortion (straight edges do not stay straight), with a
+    plate corner behind or at the camera, or when the window would cover most of the image anyway."""
+    if cam.distortion is not None:
+        return None
+    w, h = cam.size
+    x0, y0, x1, y1 = pad.plate
+    corners = np.array([[x0, y0, 0.0], [x1, y0, 0.0], [x1, y1, 0.0], [x0, y1, 0.0]])
+    lo, hi = np.array([np.inf, np.inf]), np.array([-np.inf, -np.inf])
+    for R, xi in poses:
+        R_CT, t = cam.pad_pose(R, xi)
+        pc = corners @ R_CT.T + t
+        if np.any(pc[:, 2] <= 1e-6):
+            return None
+        uv = (pc @ cam.K.T)[:, :2] / pc[:, 2:3]
+        lo, hi = np.minimum(lo, uv.min(axis=0)), np.maximum(hi, uv.max(axis=0))
+    m = _WINDOW_MARGIN
+    c0, r0 = (max(int(np.floor(v)) - m, 0) for v in lo)
+    c1, r1 = int(min(np.ceil(hi[0]) + m + 1, w)), int(min(np.ceil(hi[1]) + m + 1, h))
+    if c1 <= c0 or r1 <= r0:  # the plate is outside the image: a window of one pixel (all background)
+        r0, r1, c0, c1 = 0, 1, 0, 1
+    if (c1 - c0) * (r1 - r0) > _WINDOW_MAX_FRACTION * w * h:
+        return None
+    return (r0, r1), (c0, c1)
 
 
 @dataclass(frozen=True)
@@ -370,11 +444,12 @@ def _draw_exposure(
     a: _RenderArgs,
     span: float,
     layers: list[tuple[np.ndarray, np.ndarray]],
-) -> np.ndarray:
+) -> tuple[np.ndarray, tuple[tuple[int, int], tuple[int, int]] | None]:
     """Hi-res canvas of a moving pose over the ``span`` from the first row's opening to the last row's closing:
     full frames at ``K`` instants (steps of <= 0.5 px of image motion, at most ``max_subframes``); each row
     averages the instants inside its own exposure window (rolling shutter: row r is exposed around
-    ``(r - (h-1)/2) line_time``), or takes the nearest one."""
+    ``(r - (h-1)/2) line_time``), or takes the nearest one.  Only the window (:func:`_window`) holding the plate
+    at every instant is drawn; returns the canvas and the window (None: the whole image)."""
     w, h = cam.size
     s = a.supersample
     exposure, line_time = a.exposure, a.line_time
@@ -391,16 +466,20 @@ def _draw_exposure(
         W[np.arange(h), np.clip(np.round((t_rows + span / 2.0) / step - 0.5).astype(int), 0, K - 1)] = 1.0
     W /= W.sum(axis=1, keepdims=True)
     W_hi = np.repeat(W, s, axis=0).astype(np.float32)  # (h s, K): weight of instant k in each hi-res row
-    canvas = np.zeros((h * s, w * s), np.float32)
+    poses = [relative_pose_at(R, xi, float(tau), a.v, a.omega_B, a.omega_T) for tau in taus]
+    win = _window(cam, pad, poses)
+    (wr0, wr1), cols = ((0, h), None) if win is None else win
+    wc0, wc1 = (0, w) if cols is None else cols
+    canvas = np.zeros(((wr1 - wr0) * s, (wc1 - wc0) * s), np.float32)
     for k in range(K):
-        rows = np.flatnonzero(W[:, k] > 0)
+        rows = np.flatnonzero(W[wr0:wr1, k] > 0)
         if len(rows) == 0:
             continue
-        r0, r1 = int(rows[0]), int(rows[-1]) + 1
-        Rt, xt = relative_pose_at(R, xi, float(taus[k]), a.v, a.omega_B, a.omega_T)
-        layer = _draw(cam, pad, Rt, xt, s, float(a.background), (r0, r1), layers)
-        canvas[r0 * s : r1 * s] += W_hi[r0 * s : r1 * s, k : k + 1] * layer
-    return canvas
+        r0, r1 = wr0 + int(rows[0]), wr0 + int(rows[-1]) + 1
+        Rt, xt = poses[k]
+        layer = _draw(cam, pad, Rt, xt, s, float(a.background), (r0, r1), layers, cols)
+        canvas[(r0 - wr0) * s : (r1 - wr0) * s] += W_hi[r0 * s : r1 * s, k : k + 1] * layer
+    return canvas, win
 
 
 def _sensor(img: np.ndarray, a: _RenderArgs, w: int, h: int) -> np.ndarray:
