@@ -633,7 +633,7 @@ def normal_update(
     kalman = params.kalman_attitude
     Pa0 = state.P_att
     if kalman and params.coupled:
-        Pa0, _ = _yaw_from_riccati(Pa0, state.P)
+        Pa0 = _yaw_from_riccati(Pa0, state.P)
     if kalman:  # the tilt's Kalman fraction from P_att (floored at the rate of 0.05 k_R)
         nv = max(nv, 1e-18)  # a noise-free normal (normal_noise 0): S_tt stays invertible
         pt = tilt_variance(Pa0)
@@ -707,17 +707,17 @@ def normal_update(
     return state.replace(**out)
 
 
-def _yaw_from_riccati(P_att: Array, P: Array) -> tuple[Array, Array]:
+def _yaw_from_riccati(P_att: Array, P: Array) -> Array:
     """``P_att`` with the coupled observer's yaw variance taken from its Riccati ``P[6, 6]`` (the owner: its
     propagation has the yaw noise ``s_theta``, adapted, and the yaw-rate bias), and the yaw-tilt covariances
-    scaled alike, a congruence by ``diag(1, 1, c)`` that keeps ``P_att`` definite; ``c`` is returned."""
+    scaled alike, a congruence by ``diag(1, 1, c)`` that keeps ``P_att`` definite."""
     p22, t = P_att[..., 2, 2], P[..., 6, 6]
     c = np.where(p22 > 0.0, np.sqrt(np.maximum(t, 0.0) / np.where(p22 > 0.0, p22, 1.0)), 0.0)
     out = P_att.copy()
     out[..., 0:2, 2] *= c[..., None]
     out[..., 2, 0:2] *= c[..., None]
     out[..., 2, 2] = t
-    return out, c
+    return out
 
 
 def _yaw_to_riccati(P: Array, P_att: Array) -> Array:
@@ -914,7 +914,7 @@ def bearing_update(
     if params.coupled and params.kalman_attitude:
         # the yaw variance is the Riccati's; the yaw-tilt covariance that the platform's rotation built (the yaw
         # row of the normal's gain) is scaled with it (a congruence: P_att stays definite)
-        out["P_att"] = _yaw_from_riccati(state.P_att, out["P"])[0]
+        out["P_att"] = _yaw_from_riccati(state.P_att, out["P"])
     elif params.coupled:  # the yaw variance is the Riccati's, and its correction is not correlated with the tilt's
         Pa = state.P_att.copy()
         Pa[..., 2, 0:2] = 0.0
