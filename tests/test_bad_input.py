@@ -595,40 +595,60 @@ def test_degenerate_offline_extras_are_rejected():
             )
 
 
+def _corrupted(obs, field):
+    """The observer's packed parameters with ``field`` NaN: every step that reads it is non-finite in the compiled
+    code itself (the checks under test are compiled, so they cannot be simulated by patching a Python function)."""
+    prm = obs._prm.copy()
+    prm[0][field] = np.nan
+    return prm
+
+
 def test_a_frame_that_makes_the_step_non_finite_is_dropped_not_kept(obs, monkeypatch):
-    """Whatever passes validation and still makes a step non-finite (simulated here by the kernel refusing every
-    step with a bearing): the frame is dropped and counted (``non_finite``), the step is taken without it, and the
-    observer goes on -- it used to keep the frame and refuse every later IMU sample."""
-    from relnav.observers import kernel, streaming
-
+    """Whatever passes validation and still makes a step non-finite (here a NaN bearing information ``D``: every
+    step with a bearing is non-finite, every other one finite): the frame is dropped and counted (``non_finite``),
+    the step is taken without it, and the observer goes on -- it used to keep the frame and refuse every later IMU
+    sample."""
     d = data()
-    real_step = kernel.stream_step
-
-    def refuse_bearings(*a):
-        return False if a[7] else real_step(*a)
-
-    monkeypatch.setattr(streaming.kernel, "stream_step", refuse_bearings)
+    monkeypatch.setattr(obs, "_prm", _corrupted(obs, "D"))
     k = N_FED
     assert obs.add_vision(d.t[k], d.bearing[0]) == FusionStatus.QUEUED
     for j in range(k, k + 5):
         assert obs.add_imu(d.t[j], d.omega_B[j], d.a_B[j], d.omega_T[j], d.a_T[j]) == FusionStatus.ACCEPTED
     assert obs.t == d.t[k + 4] and np.all(np.isfinite(obs.P))
-    assert obs.status.rejected["non_finite"] == 1
+    assert obs.status.rejected["non_finite"] == 1 and d.t[k] not in obs._vis
 
 
 def test_a_refused_imu_sample_is_not_stored(obs, monkeypatch):
-    """An IMU sample whose step is non-finite is an InputError and leaves the observer as it was: the same sample can
-    be given again (it used to be stored anyway, and then refused as "not after the previous sample")."""
-    from relnav.observers import streaming
-
+    """An IMU sample whose step is non-finite (here: a NaN velocity process noise) is an InputError and leaves the
+    observer as it was: the same sample can be given again (it used to be stored anyway, and then refused as "not
+    after the previous sample")."""
     before = snapshot(obs)
     t, *imu = next_imu()
-    monkeypatch.setattr(streaming.kernel, "stream_step", lambda *a: False)
+    monkeypatch.setattr(obs, "_prm", _corrupted(obs, "s_v"))
     with pytest.raises(InputError, match="non-finite"):
         obs.add_imu(t, *imu)
     assert_unchanged(before, obs)
     monkeypatch.undo()
     assert obs.add_imu(t, *imu) == FusionStatus.ACCEPTED and obs.t == t
+
+
+@pytest.mark.parametrize("split", [False, True])
+def test_a_refused_imu_sample_is_not_stored_on_either_clock(split, monkeypatch):
+    """The same on the separate-clock calls (``add_imu_uav`` then ``add_imu_target``, the live bridge's path): the
+    refused target sample is not kept, the UAV one is, and the target sample given again is fused."""
+    obs = fed_observer()
+    t, wB, aB, wT, aT = next_imu()
+    assert obs.add_imu_uav(t, wB, aB) == FusionStatus.ACCEPTED
+    before = snapshot(obs)
+    monkeypatch.setattr(obs, "_prm", _corrupted(obs, "s_v"))
+    with pytest.raises(InputError, match="non-finite"):
+        obs.add_imu_target(t, wT, aT)
+    assert_unchanged(before, obs)
+    monkeypatch.undo()
+    if split:  # the next UAV sample first: the target sample then fuses up to t
+        t2, wB2, aB2, *_ = next_imu(N_FED + 1)
+        obs.add_imu_uav(t2, wB2, aB2)
+    assert obs.add_imu_target(t, wT, aT) == FusionStatus.ACCEPTED and obs.t == t
 
 
 def test_a_new_bearing_replaces_its_old_covariance(obs):
@@ -661,13 +681,11 @@ def test_prior_variances_are_bounded(name):
 def test_an_imu_caused_failure_keeps_the_vision_sample(obs, monkeypatch):
     """When the step fails with and without the vision sample at its time, the IMU is the cause: the call is
     refused and the queued vision sample is kept, not counted as ``non_finite``."""
-    from relnav.observers import streaming
-
     d = data()
     k = N_FED
     assert obs.add_vision(d.t[k], d.bearing[0]) == FusionStatus.QUEUED
     before = snapshot(obs)
-    monkeypatch.setattr(streaming.kernel, "stream_step", lambda *a: False)
+    monkeypatch.setattr(obs, "_prm", _corrupted(obs, "s_v"))
     with pytest.raises(InputError, match="non-finite"):
         obs.add_imu(d.t[k], d.omega_B[k], d.a_B[k], d.omega_T[k], d.a_T[k])
     assert_unchanged(before, obs)

@@ -239,8 +239,13 @@ def test_timesync_answers_requests_and_rejects_foreign_replies() -> None:
 @pytest.mark.parametrize("autopilot", ["px4", "ardupilot", "px4-vte"])
 def test_outputs_per_autopilot(sim: Any, autopilot: str) -> None:
     port = free_port()
-    bridge, fake = run_pair(cfg_for(port, autopilot=autopilot), {}, sim, 5.0)
+    # (px4: the benchmark's --time-floor too, which must not change what is sent)
+    bridge, fake = run_pair(cfg_for(port, autopilot=autopilot, time_floor=autopilot == "px4"), {}, sim, 5.0)
     st = bridge.stats()
+    if autopilot == "px4":  # the floor timed beside every UAV IMU step
+        assert len(st["floor_us"]) == len(st["step_us"]) > 0 and min(st["floor_us"]) > 0
+    else:
+        assert st["floor_us"] == []
     # TIMESYNC: the bridge answered ours, originated its own, and found the 1000 s offset
     assert fake.timesync_replies, "the bridge answered no TIMESYNC request"
     assert st["counts"]["timesync_answered"] >= len(fake.timesync_replies)

@@ -304,28 +304,23 @@ def test_distinct_vision_times_are_bounded():
     assert CascadeObserver().max_vision_buffer == 256
 
 
-def test_late_frames_with_the_imu_stalled_are_bounded_per_call(monkeypatch):
+def test_late_frames_with_the_imu_stalled_are_bounded_per_call():
     """Each late frame at a new time inserted a snapshot and replayed everything after it: 3,010 snapshots after
-    3,000 calls and quadratic CPU.  Now the snapshots are bounded and so are the kernel steps of one call."""
+    3,000 calls and quadratic CPU.  Now the snapshots are bounded and so are the compiled steps of one call (the
+    buffers' step counter, ``ring.IX_STEPS``)."""
+    from relnav.observers import ring
+
     o = CascadeObserver(max_snapshots=64, max_vision_buffer=64)
     for k in range(40):
         o.add_imu(0.005 * k, Z, G, Z, G)
-    steps = [0]
-    real_step = kernel.stream_step
-
-    def counting(*a):
-        steps[0] += 1
-        return real_step(*a)
-
-    monkeypatch.setattr(kernel, "stream_step", counting)
     worst = 0
     for k in range(500):
-        steps[0] = 0
+        before = int(o._ix[ring.IX_STEPS])
         o.add_vision(0.195 - 0.19 * (k + 1) / 501, bearing=[0, 0, 1.0])
-        worst = max(worst, steps[0])
+        worst = max(worst, int(o._ix[ring.IX_STEPS]) - before)
         st_ = o.status
         assert st_.buffer_snapshots <= 64 and st_.buffer_vision <= 64
-    assert worst <= 64 and o.status.n_trimmed > 0
+    assert 0 < worst <= 64 and o.status.n_trimmed > 0
     _read_all(o)
 
 

@@ -400,11 +400,13 @@ def _warm_streaming() -> None:
 
     obs = CascadeObserver(max_delay=0.4)
     z, g = np.zeros(3), np.array([0.0, 0.0, 9.81])
-    for t in (0.0, 0.01, 0.02):
+    for t in (0.0, 0.01, 0.02):  # the start, then the one-call path of each clock (observers.ring.push_advance)
         obs.add_imu_uav(t, z, g)
         obs.add_imu_target(t, z, g)
-    obs.add_vision(0.01, [0.0, 0.0, 1.0], [0.0, 0.0, 1.0], range=5.0, range_sigma=0.1)
-    obs.add_imu_uav(0.03, z, g)
+    obs.add_vision(0.01, [0.0, 0.0, 1.0], [0.0, 0.0, 1.0], range=5.0, range_sigma=0.1)  # late: ring.replay
+    obs.add_vision(0.025, [0.0, 0.0, 1.0])  # queued, then fused by the general path's advance
+    obs.add_imu(0.03, z, g, z, g)
+    obs.add_imu_uav(0.04, z, g)
     obs.estimate_at(obs.status.t_horizon + 0.005)
 
 
@@ -434,6 +436,13 @@ def stderr_note(message: str) -> None:
     print(message, file=sys.stderr, flush=True)
 
 
+def streaming_entries() -> list[Any]:
+    """The compiled functions the streaming classes call (their cache state says whether a compile is due)."""
+    from .observers import kernel, ring
+
+    return [kernel.stream_fuse, kernel.predict, ring.push_advance, ring.advance, ring.replay, ring.prune]
+
+
 def ensure_compiled(
     report: Callable[[str], None] | None = stderr_note,
     *,
@@ -452,9 +461,7 @@ def ensure_compiled(
     a three-sample log through the same compiled code and keeps nothing."""
     from .observers import kernel
 
-    entries = ([kernel.run_timeline] if offline else []) + (
-        [kernel.stream_step, kernel.stream_fuse, kernel.predict] if streaming else []
-    )
+    entries = ([kernel.run_timeline] if offline else []) + (streaming_entries() if streaming else [])
     vis = _vision_entries() if vision else []
     cold = not all(is_cached(d) for d in entries + vis)
     if cold and report is not None:
@@ -485,5 +492,6 @@ __all__ = [
     "njit",
     "private_cache_root",
     "stderr_note",
+    "streaming_entries",
     "trusted_dir",
 ]

@@ -267,10 +267,10 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
 def _note_if_cold(*, streaming: bool) -> None:
     """Say so before the kernel's one-time compile (about a minute of silence otherwise); only a cheap look at the
     cache here, so a bad file is still reported at once rather than after the compile."""
-    from ._jit import COMPILE_NOTE, is_cached, stderr_note
+    from ._jit import COMPILE_NOTE, is_cached, stderr_note, streaming_entries
     from .observers import kernel
 
-    entries = [kernel.stream_step, kernel.stream_fuse, kernel.predict] if streaming else [kernel.run_timeline]
+    entries = streaming_entries() if streaming else [kernel.run_timeline]
     if not all(is_cached(d) for d in entries):
         stderr_note(COMPILE_NOTE)
 

@@ -8,7 +8,8 @@ computer and an autopilot would not (both cores are in use: the figures are an u
   (:func:`relnav.bench.common.realistic_sensors`), 200 Hz IMU, 30 Hz vision, the emulator's clock 1000 s ahead.
   Rows: IMU message received -> the output reflecting it sent, p99 (the bridge's own per-output timing,
   ``latency_us``); the streaming step on the live path (the bridge's ``step_us``) over the floor of
-  :func:`relnav.bench.compute.floor_step_us` measured here before the sessions; the position error of what is
+  :func:`relnav.bench.compute.floor_step_us` timed beside it in the bridge (``--time-floor``: the same kernel,
+  woken from the same event-loop wait; the verdict's ratio) and in a tight loop here before the sessions; the position error of what is
   sent after convergence over the offline run on the same data at the same times -- ``relnav estimate`` of the
   bridge's ``--log`` flight record (the measurements the live observer got, the same estimator: what the
   output path costs), with the scenario's paper-gain :func:`relnav.observers.offline.run_offline` from the
@@ -299,12 +300,16 @@ def _latency_row(s: Session) -> dict[str, Any]:
 
 def _step_row(s: Session, floor_us: float, compute_step_us: float) -> dict[str, Any]:
     steps = (s.stats or {}).get("step_us") or []
+    floors = (s.stats or {}).get("floor_us") or []  # the floor timed beside each step in the bridge (--time-floor)
     live = statistics.median(steps) if steps else None
+    live_floor = statistics.median(floors) if floors else None
     return {
         "floor_us": floor_us,
         "live_step_median_us": live,
         "live_step_p99_us": _pct(steps, 99) if steps else None,
         "live_ratio": None if live is None else live / floor_us,
+        "live_floor_median_us": live_floor,
+        "live_ratio_same_path": None if live is None or not live_floor else live / live_floor,
         "in_process_step_us": compute_step_us,
         "in_process_ratio": compute_step_us / floor_us,
     }
@@ -456,7 +461,7 @@ def run(
             "main": run_session(
                 "main",
                 {**common, "duration": main_s, "settle": main_s / 2.0},
-                bridge_extra=("--log", str(tlog)),
+                bridge_extra=("--log", str(tlog), "--time-floor"),
                 tmp=tmp,
             ),
             "cut": run_session(
@@ -507,7 +512,11 @@ def run(
         for k, s in sessions.items()
     }
     lat, stp, pos, stm, cut, sig = (res[k] for k in ("latency", "step", "position", "stamps", "cut", "signing"))
-    step_ratio = stp["live_ratio"] if stp["live_ratio"] is not None else stp["in_process_ratio"]
+    # the verdict on the step over the floor timed beside it on the same live path (both woken from the event
+    # loop's wait, caches cold); the step over the floor timed in a tight loop is shown too
+    step_ratio = next(
+        r for r in (stp["live_ratio_same_path"], stp["live_ratio"], stp["in_process_ratio"]) if r is not None
+    )
     rows = [
         (
             "IMU received -> output sent, p99 [ms]",
@@ -519,8 +528,9 @@ def run(
         (
             "streaming step / floor",
             _fmt(step_ratio),
-            f"step {_fmt(stp['live_step_median_us'])} us live, {_fmt(stp['in_process_step_us'])} us in process; "
-            f"floor {_fmt(stp['floor_us'])} us",
+            f"step {_fmt(stp['live_step_median_us'])} us live / floor beside it {_fmt(stp['live_floor_median_us'])} "
+            f"us; in process {_fmt(stp['in_process_step_us'])} / {_fmt(stp['floor_us'])} us "
+            f"= {_fmt(stp['in_process_ratio'])}",
             "<= 8 / <= 3",
             _verdict(step_ratio, "step_over_floor"),
         ),

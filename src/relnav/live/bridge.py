@@ -203,6 +203,9 @@ class LiveConfig:
     #: window [s] of the excitation monitor behind the range / yaw observability of the health (None: off; it
     #: costs ~0.1 ms per IMU sample and ~1 ms per health message)
     excitation: float | None = None
+    #: also time the compiled floor of ``relnav bench`` (``bench.compute.floor_step_us``'s kernel) beside each
+    #: UAV IMU step, on the same live path (stats ``floor_us``): the step's ratio to it under the same conditions
+    time_floor: bool = False
 
     def __post_init__(self) -> None:
         if not self.connect:
@@ -300,6 +303,8 @@ class Bridge:
         self._uav_times: set[float] = set()  # UAV sample times not yet final (keep_finals only)
         self.latency_us: deque[int] = deque(maxlen=MAX_TIMINGS)
         self.step_us: deque[float] = deque(maxlen=MAX_TIMINGS)
+        self.floor_us: deque[float] = deque(maxlen=MAX_TIMINGS)
+        self._floor: Any = None  # (kernel, P, W, F, Q, last) of the floor, with cfg.time_floor
         self._stop = threading.Event()
         self.t0_us = self.clock.us()
         self._pad = self.cfg.pad_sysid
@@ -350,6 +355,14 @@ class Bridge:
             return
         self._started = True
         warm_up(self.cfg.observer, self.gains)
+        if self.cfg.time_floor:
+            from ..bench.compute import FLOOR_N, _floor_kernel
+
+            n = FLOOR_N
+            fl = (_floor_kernel, 2.0 * np.eye(n), np.zeros((n, n)), np.zeros((n, n)), 0.005 * np.eye(n), np.zeros(2))
+            fl[0](*fl[1:], 0.0, *(0.0,) * 12)  # compile or load the cache outside the timing
+            fl[5][:] = 0.0
+            self._floor = fl
         if self.cfg.log is not None:
             self._rec = record.FlightRecord(self.cfg.log, self.d, self.cfg.system)
             self._rec.write_config(
@@ -595,6 +608,9 @@ class Bridge:
                                                      (m.xgyro, m.ygyro, m.zgyro), (m.xacc, m.yacc, m.zacc)))  # fmt: skip
         inp = record.imu_input(rec)
         t_obs = record.obs_time(inp.t_us, self.t0_us)
+        fl = self._floor
+        if fl is not None and self.counts.imu_uav % 2:  # the floor first on odd samples, after the step on even
+            self._time_floor(t_obs, inp.omega, inp.acc)
         c0 = time.perf_counter()
         try:
             self._obs.add_imu_uav(t_obs, inp.omega, inp.acc)
@@ -603,6 +619,8 @@ class Bridge:
             self._reason = f"UAV IMU sample refused: {e}"
             return
         self.step_us.append((time.perf_counter() - c0) * 1e6)
+        if fl is not None and not self.counts.imu_uav % 2:
+            self._time_floor(t_obs, inp.omega, inp.acc)
         if self.keep_finals:
             self._uav_times.add(t_obs)
         self.counts.imu_uav += 1
@@ -621,6 +639,14 @@ class Bridge:
             if self._due_since_us is None:
                 self._due_since_us = t_arr
         self._try_output(t_arr)
+
+    def _time_floor(self, t: float, omega: tuple[float, ...], acc: tuple[float, ...]) -> None:
+        kern, P, W, F, Q, last = self._floor
+        c0 = time.perf_counter()
+        kern(P, W, F, Q, last, t, *omega, *acc, 0.0, 0.0, 0.0, 0.0, 0.0, -G)
+        self.floor_us.append((time.perf_counter() - c0) * 1e6)
+        if not np.isfinite(P[0, 0]) or P[0, 0] > 1e12:  # the floor's P only grows: start it again
+            P[...] = 2.0 * np.eye(len(P))
 
     def _try_output(self, now: int) -> None:
         """Send the output that is due, once every vision sample captured before the latest UAV IMU sample is
@@ -914,6 +940,7 @@ class Bridge:
             "not_sent": dict(self.not_sent),
             "latency_us": list(self.latency_us),
             "step_us": [round(x, 2) for x in self.step_us],
+            "floor_us": [round(x, 2) for x in self.floor_us],
             "max_rss_kb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,
             "record": None if self._rec is None else str(self._rec.path),
             "gains": _plain(self.gains),

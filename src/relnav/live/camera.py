@@ -57,12 +57,24 @@ def _is_file(src: str) -> bool:
     return not src.isdigit() and "://" not in src and "!" not in src  # not a device, URL or GStreamer pipeline
 
 
+#: the camera process's nice increment (lower priority than the bridge's IMU path)
+CAMERA_NICE = 10
+
+
 def _child(
     src: str, live_map: Any, clock: tuple[int, int], out: Any, dropped: Any, stop: Any, images: Any = None
 ) -> None:
     import collections
+    import os
     import threading
 
+    # detection must never hold the IMU path: where the cores are short (a companion with 2), the scheduler
+    # favours the bridge over this process and its threads (a nice value is per thread on Linux: set before any
+    # is started), and OpenCV's own worker threads are not multiplied on top of the bridge
+    try:
+        os.nice(CAMERA_NICE)
+    except (OSError, AttributeError):  # not permitted or not available: run at the same priority
+        pass
     from ..logs.reader import _camera_and_pad
     from ..vision import detect, measure
     from .bridge import BridgeClock
@@ -75,6 +87,12 @@ def _child(
     except Exception as e:  # noqa: BLE001 - reported to the bridge as one line (InputError, ConfigError, OSError)
         out.put(("error", str(e)))
         return
+    try:
+        import cv2
+
+        cv2.setNumThreads(1)
+    except ImportError:  # reported by _open_source below
+        pass
     ensure_compiled(None, offline=False, streaming=False, vision=True)  # before the first frame, not on it
     cap = _open_source(src)
     if cap is None:

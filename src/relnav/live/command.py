@@ -61,6 +61,7 @@ def config_from_args(args: argparse.Namespace) -> Any:
         imu_rate=args.imu_rate,
         max_delay=args.max_delay,
         excitation=args.excitation,
+        time_floor=args.time_floor,
     )
 
 
@@ -146,6 +147,12 @@ def add_live_arguments(s: argparse.ArgumentParser) -> None:
         metavar="S",
         help="excitation monitor window [s]: the health then says whether range and yaw are observable (costs "
         "~0.1 ms per IMU sample)",
+    )
+    s.add_argument(
+        "--time-floor",
+        action="store_true",
+        help="benchmark aid: also time the compiled floor of `relnav bench` beside each UAV IMU step, on the same "
+        "live path (--stats: floor_us beside step_us)",
     )
 
 

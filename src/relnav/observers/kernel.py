@@ -1224,13 +1224,24 @@ def _finite(s, n):
 
 
 @njit(cache=True, error_model="numpy")
+def copy_record(dst, i, src, j):
+    """``dst[i] = src[j]`` for state records, as their raw 8-byte words: numba's record assignment copies the
+    nested arrays field by field, ~1.6 us per 2.5 kB record here against ~0.1 us (measured; bit-exact either way,
+    the padding bytes included here)."""
+    d = dst.view(np.int64).reshape((dst.shape[0], -1))
+    s = src.view(np.int64).reshape((src.shape[0], -1))
+    for k in range(d.shape[1]):
+        d[i, k] = s[j, k]
+
+
+@njit(cache=True, error_model="numpy")
 def stream_step(src, pre, post, P, t1, imu0, imu1, has_b, y, has_n, eta, ext, W):
     """One streaming step: ``pre = propagate(src, t1)``, ``post = fuse_vision(pre)`` (1-element record arrays;
     ``src`` is not modified).  Returns False when the result is not finite (the caller then keeps its state)."""
-    pre[0] = src[0]
+    copy_record(pre, 0, src, 0)
     p, w = P[0], W[0]
     propagate(pre[0], p, t1, imu0, imu1, w)
-    post[0] = pre[0]
+    copy_record(post, 0, pre, 0)
     if has_b or has_n or ext[X_RANGE] == ext[X_RANGE]:
         fuse_vision(post[0], p, has_b, y, has_n, eta, w, ext)
     return _finite(post[0], p._n)
@@ -1239,7 +1250,7 @@ def stream_step(src, pre, post, P, t1, imu0, imu1, has_b, y, has_n, eta, ext, W)
 @njit(cache=True, error_model="numpy")
 def stream_fuse(pre, post, P, has_b, y, has_n, eta, ext, W):
     """``post = fuse_vision(pre)`` (re-fusing the vision at a snapshot's own time); False if not finite."""
-    post[0] = pre[0]
+    copy_record(post, 0, pre, 0)
     if has_b or has_n or ext[X_RANGE] == ext[X_RANGE]:
         fuse_vision(post[0], P[0], has_b, y, has_n, eta, W[0], ext)
     return _finite(post[0], P[0]._n)
@@ -1249,7 +1260,7 @@ def stream_fuse(pre, post, P, has_b, y, has_n, eta, ext, W):
 def predict(src, out, P, t, knots, imu_knots, imu0, W):
     """``out = src`` propagated through the IMU samples ``imu_knots`` (K, 4, 3) at ``knots`` (K,) (the last knot is
     the prediction time), starting from the sample ``imu0`` at ``src.t``; used by ``estimate_at``."""
-    out[0] = src[0]
+    copy_record(out, 0, src, 0)
     prev = imu0
     for k in range(knots.shape[0]):
         propagate(out[0], P[0], knots[k], prev, imu_knots[k], W[0])
@@ -1315,6 +1326,7 @@ def unsupported_fields(params_fields: frozenset[str] | set[str]) -> list[str]:
 
 __all__ = [
     "N_EXT",
+    "copy_record",
     "N_HEALTH",
     "PARAMS_READ",
     "WORK_DTYPE",

@@ -31,14 +31,14 @@ import bisect
 import dataclasses
 import enum
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Callable, Mapping, NamedTuple
 
 import numpy as np
 
 from ..errors import InputError
 from ..excitation import YAW_INFO_MIN
-from . import kernel
+from . import kernel, ring
 from .core import ObserverState, bias_excitation, initial_state, tilt_variance
 from .layout import (
     G_BEARING_OUTLIER,
@@ -61,6 +61,7 @@ from .validation import (
     MAX_RATE,
     MAX_SPECIFIC_FORCE,
     MAX_SPEED,
+    imu_sample,
     imu_vec,
     real,
     real_array,
@@ -206,44 +207,9 @@ MAX_SNAPSHOTS_DERIVED = 65536
 MAX_VISION_BUFFER_DERIVED = 16384
 
 
-@dataclass
-class _Stream:
-    """Samples of one IMU, time ordered: times and (omega, a) as six plain floats (cheap to append and hold)."""
-
-    t: list[float] = field(default_factory=list)
-    x: list[tuple[float, ...]] = field(default_factory=list)
-
-    def at(self, t: float) -> tuple[float, ...]:
-        """First-order hold; exact at sample times; held beyond the last sample (extrapolation)."""
-        ts = self.t
-        if t >= ts[-1]:
-            return self.x[-1]
-        i = bisect.bisect_left(ts, t)
-        if ts[i] == t:
-            return self.x[i]
-        if i == 0:
-            return self.x[0]
-        t0, t1 = ts[i - 1], ts[i]
-        u = (t - t0) / (t1 - t0)
-        a, b = self.x[i - 1], self.x[i]
-        return tuple(p + u * (q - p) for p, q in zip(a, b))
-
-    def extrapolate_linear(self, t: float) -> tuple[float, ...]:
-        if len(self.t) < 2 or t <= self.t[-1]:
-            return self.at(t)
-        t0, t1 = self.t[-2], self.t[-1]
-        u = (t - t1) / (t1 - t0)
-        a, b = self.x[-2], self.x[-1]
-        return tuple(q + u * (q - p) for p, q in zip(a, b))
-
-    def drop_before(self, t: float) -> None:
-        """Drop samples older than the last one at or before ``t`` (kept for interpolation)."""
-        i = bisect.bisect_right(self.t, t) - 1
-        if i > 0:
-            del self.t[:i], self.x[:i]
-
-
 class _Snapshot(NamedTuple):
+    """The newest estimate as read (:meth:`StreamingObserver._head`): views of a ring slot or of the restart state."""
+
     t: float
     pre: Array  # (1,) state record propagated to t, before the vision at t
     post: Array  # (1,) state record after the vision at t
@@ -252,12 +218,12 @@ class _Snapshot(NamedTuple):
     n_post: tuple[int, int]
 
 
-def _snap_time(s: _Snapshot) -> float:
-    return s.t
-
-
 _NO_DIR = np.zeros(3)
+_ZERO6 = (0.0,) * 6
+_NAMES_B = ("omega_B", "a_B")
+_NAMES_T = ("omega_T", "a_T")
 _NO_EXT = np.full(N_EXT, np.nan)
+_NO_EXT_T = (math.nan,) * N_EXT
 
 
 #: defaults of the ``valid`` rule (also used for the ``valid`` column of relnav estimate): a bearing within this
@@ -322,7 +288,6 @@ class StreamingObserver:
         self._R0 = None if R0 is None else self._rotation(R0)
         self._xi0 = None if xi0 is None else _bounded(xi0, "xi0", MAX_POSITION)
         self._v0 = None if v0 is None else _bounded(v0, "v0", MAX_SPEED)
-        self._n_trimmed = 0
         self.max_delay = _time(max_delay, "max_delay")
         self.valid_timeout = _time(valid_timeout, "valid_timeout")
         self.max_predict = _time(max_predict, "max_predict")
@@ -342,11 +307,17 @@ class StreamingObserver:
         if target_extrapolation not in ("hold", "linear"):
             raise InputError("target_extrapolation must be 'hold' or 'linear'", where="target_extrapolation")
         self.target_extrapolation = target_extrapolation
-        self._uav = _Stream()
-        self._tgt = _Stream()
-        self._snaps: list[_Snapshot] = []
-        self._pool: list[Array] = []  # state records of pruned snapshots, reused (allocation is the hot cost)
-        self._t_base = math.nan  # time of the oldest snapshot at the last pruning
+        # the buffers (observers.ring): both IMU streams and the snapshots, in arrays the compiled step advances
+        self._ix = ring.new_index()
+        self._uav = ring.ImuBuffer(self._ix, ring.IX_ULO, ring.IX_UHI)
+        self._tgt = ring.ImuBuffer(self._ix, ring.IX_TLO, ring.IX_THI)
+        self._snaps = ring.SnapshotRing(self._ix)
+        self._bufs: tuple[Array, ...] = ()
+        self._uav.on_grow = self._tgt.on_grow = self._snaps.on_grow = self._take_buffers
+        self._tu = self._tt = -math.inf  # newest sample times, newest snapshot time: copies for the fast path
+        self._t_snap = math.nan
+        self._fast = False
+        self._advanced = False  # add_vision advanced the buffers: take the copies again (_sync)
         self._vis_t: list[float] = []
         self._vis: dict[float, list[tuple[float, float, float] | None]] = {}
         self._rejected: dict[str, int] = {s.value: 0 for s in FusionStatus if s.rejected}
@@ -386,6 +357,7 @@ class StreamingObserver:
         )
         self._exc_cache: Any = None
         self._exc_cache_t = -math.inf
+        self._take_buffers()
 
     # ------------------------------------------------------------------------------------ validation
     @staticmethod
@@ -401,14 +373,14 @@ class StreamingObserver:
         return M
 
     def _check_imu(
-        self, stream: _Stream, t: float, names: tuple[str, str], omega: Any, a: Any, label: str
+        self, stream: ring.ImuBuffer, t: float, names: tuple[str, str], omega: Any, a: Any, label: str
     ) -> tuple[tuple[float, ...], bool]:
         """Validated sample values and whether it comes after a gap to recover from (nothing is changed here)."""
         w = imu_vec(omega, names[0], MAX_RATE)
         f = imu_vec(a, names[1], MAX_SPECIFIC_FORCE)
         gap = False
-        if stream.t:
-            last = stream.t[-1]
+        if stream:
+            last = stream.last_t
             if t <= last:
                 raise InputError(f"{label} IMU time {t!r} is not after the previous sample {last!r}", where="t")
             if t - last > self.params.max_imu_gap:
@@ -420,7 +392,7 @@ class StreamingObserver:
                 gap = True
         return w + f, gap
 
-    def _recover(self, stream: _Stream, t: float) -> None:
+    def _recover(self, stream: ring.ImuBuffer, t: float) -> None:
         """An IMU stream resumes after a gap too long to integrate: restart the fused state from the last estimate
         with ``P`` re-opened by ``P0`` (and the tilt variance by 0.25 rad^2), the stream from ``t`` on; buffered
         snapshots and vision before the restart are finalised or dropped.  Counted in :attr:`status`.
@@ -429,13 +401,13 @@ class StreamingObserver:
         state, at time ``t``: the last estimate held across the gap (nothing can be integrated over it) with the
         re-opened ``P`` (:meth:`_head`)."""
         if not self._snaps:  # already restarting (the other stream recovered first): restart this one too
-            stream.t.clear()
-            stream.x.clear()
+            stream.clear()
             if self._restart is not None and t > self._restart[0]["t"]:
                 self._restart[0]["t"] = t
             self._head_cache = None
             return
-        last = self._snaps[-1].post.copy()
+        snaps = self._snaps
+        last = snaps.post(snaps.hi - 1).copy()
         n = self.params.n
         last[0]["P"][:n, :n] += self.params.P0
         last[0]["P_att"] = last[0]["P_att"] + 0.25 * np.eye(3)
@@ -443,25 +415,135 @@ class StreamingObserver:
         last[0]["t_bearing"] = last[0]["t_normal"] = math.nan
         last[0]["t"] = t  # read at the restart time until the fused state restarts (at or after it)
         self._head_cache = None
-        self._restart_n = self._snaps[-1].n_post  # the fused counts go on across the restart
+        self._restart_n = snaps.n_post(snaps.hi - 1)  # the fused counts go on across the restart
         self.flush()
-        self._pool.clear()
-        self._snaps.clear()
+        snaps.clear()
         self._restart = last
-        stream.t.clear()
-        stream.x.clear()
+        stream.clear()
         other = self._tgt if stream is self._uav else self._uav
         other.drop_before(t)  # keep the other stream's sample at or before t (for interpolation) and newer ones
-        k = bisect.bisect_left(self._vis_t, t)
-        for tv in self._vis_t[:k]:
-            del self._vis[tv]
-        del self._vis_t[:k]
+        self._drop_vision_before(t)
         self._target_held = False
         self._recoveries += 1
         self._t_recovery = t
 
+    def _drop_vision_before(self, t: float) -> None:
+        k = bisect.bisect_left(self._vis_t, t)
+        for tv in self._vis_t[:k]:
+            del self._vis[tv]
+        del self._vis_t[:k]
+
     # ---------------------------------------------------------------------------------- public input
     def add_imu(self, t: float, omega_B: Any, a_B: Any, omega_T: Any, a_T: Any) -> FusionStatus:
+        """Both IMUs sampled at ``t`` (strictly increasing).  The first call only sets the time origin.
+
+        After a target-link loss (the target IMU held) the target part resumes as :meth:`add_imu_target` does."""
+        if self._fast:  # the common case in one compiled call (observers.ring.push_advance); else the general path
+            tf = t if type(t) is float and t - t == 0.0 else _time(t)
+            tu, tt, gap = self._tu, self._tt, self.params.max_imu_gap
+            if tf > tu and tf > tt and tf - tu <= gap and tf - tt <= gap:
+                xB = imu_sample(omega_B, a_B, _NAMES_B)
+                xT = imu_sample(omega_T, a_T, _NAMES_T)
+                self._fast_step(3, tf, xB, xT, tf)
+                self._tu = self._tt = tf
+                return FusionStatus.ACCEPTED
+        try:
+            return self._add_imu_slow(t, omega_B, a_B, omega_T, a_T)
+        finally:
+            self._sync()
+
+    def add_imu_uav(self, t: float, omega_B: Any, a_B: Any) -> FusionStatus:
+        """A UAV IMU sample on its own clock (strictly increasing times)."""
+        if self._fast:
+            tf = _time(t)
+            tu, tt, md = self._tu, self._tt, self.max_delay
+            # no gap, the target neither held (behind by more than max_delay) nor ahead by more than max_delay
+            if tf > tu and tf - tu <= self.params.max_imu_gap and tf - md <= tt <= tf + md:
+                x = imu_sample(omega_B, a_B, _NAMES_B)
+                self._fast_step(1, tf, x, _ZERO6, min(tf, tt))
+                self._tu = tf
+                return FusionStatus.ACCEPTED
+        try:
+            return self._add_imu_uav_slow(t, omega_B, a_B)
+        finally:
+            self._sync()
+
+    def add_imu_target(self, t: float, omega_T: Any, a_T: Any) -> FusionStatus:
+        """A target IMU sample (strictly increasing times), possibly late by up to ``max_delay``."""
+        if self._fast:
+            tf = _time(t)
+            tu, tt, md = self._tu, self._tt, self.max_delay
+            if tf > tt and tf - tt <= self.params.max_imu_gap and tu - md <= tf <= tu + md:
+                x = imu_sample(omega_T, a_T, _NAMES_T)
+                self._fast_step(2, tf, x, _ZERO6, min(tu, tf))
+                self._tt = tf
+                return FusionStatus.ACCEPTED
+        try:
+            return self._add_imu_target_slow(t, omega_T, a_T)
+        finally:
+            self._sync()
+
+    def _fast_step(self, which: int, t: float, x: tuple[float, ...], y: tuple[float, ...], horizon: float) -> None:
+        """Append the sample(s) and advance to ``horizon`` in one compiled call (what :meth:`_advance` does on
+        this path: the target IMU not held, the buffers started, no gap)."""
+        snaps, t_snap = self._snaps, self._t_snap
+        vt = self._vis_t
+        v = self._new_times(vt, t_snap, horizon) if vt and vt[-1] > t_snap else []
+        VP = self._vision_rows(v) if v else ring.NO_VISION
+        room = len(v) + 8  # new snapshots: the sample's time, the vision times (doubled while it is not enough)
+        while True:
+            code = ring.push_advance(
+                *self._bufs,
+                VP,
+                which,
+                t,
+                *x,
+                *y,
+                horizon,
+                self.max_delay,
+                self.max_snapshots,
+                self._prm,
+                self._work,
+            )
+            if code != ring.NEED_ROOM:
+                break
+            self._uav.room()
+            self._tgt.room()
+            snaps.make_room(room)
+            room *= 2
+        if v:
+            self._drop_marked(v, VP)
+        if code == ring.NOT_FINITE:  # nothing was kept: the state is as it was before this call
+            t_bad = float(snaps.RT[self._ix[ring.IX_FAIL]])
+            raise InputError(f"the samples up to t={t_bad} make the state non-finite; not fused", where="t")
+        if horizon > t_snap:
+            self._t_snap = horizon
+        if self._rest_acc is not None:
+            self._rest_feed(int(self._ix[ring.IX_NEW]))
+        if code:  # snapshots left the buffer: finalise them, drop the vision before the oldest kept
+            if self.on_final is not None or self._monitor is not None:
+                for k in range(int(self._ix[ring.IX_FINAL]), int(self._ix[ring.IX_RLO])):
+                    self._finalise(k)
+            # (no snapshot is older than horizon - max_delay but the one before it: a test without a buffer read)
+            if vt and vt[0] < horizon - self.max_delay and vt[0] < snaps.t_first:
+                self._drop_vision_before(snaps.t_first)
+
+    def _take_buffers(self) -> None:
+        """The buffer arrays the compiled calls take first, in their order (taken again whenever one is replaced
+        by a larger one: ``on_grow`` of the buffers)."""
+        sn = self._snaps
+        self._bufs = (sn.RT, sn.RI, sn.RN, sn.RPRE, sn.RPOST, self._uav.S, self._tgt.S, self._ix)
+
+    def _sync(self) -> None:
+        """The Python copies the fast path reads (newest sample times, newest snapshot time, whether the fast
+        path applies), taken again from the buffers after a call on the general path."""
+        rlo, rhi, ulo, uhi, tlo, thi = self._ix[: ring.IX_THI + 1].tolist()
+        self._tu = self._uav.S[uhi - 1, 0].item() if uhi > ulo else -math.inf
+        self._tt = self._tgt.S[thi - 1, 0].item() if thi > tlo else -math.inf
+        self._t_snap = self._snaps.RT[rhi - 1].item() if rhi > rlo else math.nan
+        self._fast = rhi > rlo and not self._target_held and self._restart is None
+
+    def _add_imu_slow(self, t: float, omega_B: Any, a_B: Any, omega_T: Any, a_T: Any) -> FusionStatus:
         """Both IMUs sampled at ``t`` (strictly increasing).  The first call only sets the time origin.
 
         After a target-link loss (the target IMU held) the target part resumes as :meth:`add_imu_target` does."""
@@ -469,8 +551,7 @@ class StreamingObserver:
         xB, gap_B = self._check_imu(self._uav, t, ("omega_B", "a_B"), omega_B, a_B, "UAV")
         if self._target_held and self._snaps and not gap_B:
             xT = imu_vec(omega_T, "omega_T", MAX_RATE) + imu_vec(a_T, "a_T", MAX_SPECIFIC_FORCE)
-            self._uav.t.append(t)
-            self._uav.x.append(xB)
+            self._uav.append(t, xB)
             return self._resume_target(t, xT)
         if self._target_held and gap_B:
             xT, gap_T = imu_vec(omega_T, "omega_T", MAX_RATE) + imu_vec(a_T, "a_T", MAX_SPECIFIC_FORCE), True
@@ -480,36 +561,32 @@ class StreamingObserver:
             self._recover(self._uav, t)
         if gap_T:
             self._recover(self._tgt, t)
-        self._uav.t.append(t)
-        self._uav.x.append(xB)
-        self._tgt.t.append(t)
-        self._tgt.x.append(xT)
+        self._uav.append(t, xB)
+        self._tgt.append(t, xT)
         self._advance_or_undo(self._uav, self._tgt)
         return FusionStatus.ACCEPTED
 
-    def _advance_or_undo(self, *streams: _Stream) -> None:
+    def _advance_or_undo(self, *streams: ring.ImuBuffer) -> None:
         """:meth:`_advance` after new IMU samples were appended to ``streams``; if it raises (the samples make the
         state non-finite), the samples are removed again, so a rejected call leaves the observer as it was."""
         try:
             self._advance()
         except InputError:
             for st in streams:
-                st.t.pop()
-                st.x.pop()
+                st.pop()
             raise
 
-    def add_imu_uav(self, t: float, omega_B: Any, a_B: Any) -> FusionStatus:
+    def _add_imu_uav_slow(self, t: float, omega_B: Any, a_B: Any) -> FusionStatus:
         """A UAV IMU sample on its own clock (strictly increasing times)."""
         t = _time(t)
         x, gap = self._check_imu(self._uav, t, ("omega_B", "a_B"), omega_B, a_B, "UAV")
         if gap:
             self._recover(self._uav, t)
-        self._uav.t.append(t)
-        self._uav.x.append(x)
+        self._uav.append(t, x)
         self._advance_or_undo(self._uav)
         return FusionStatus.ACCEPTED
 
-    def add_imu_target(self, t: float, omega_T: Any, a_T: Any) -> FusionStatus:
+    def _add_imu_target_slow(self, t: float, omega_T: Any, a_T: Any) -> FusionStatus:
         """A target IMU sample (strictly increasing times), possibly late by up to ``max_delay``."""
         t = _time(t)
         if self._target_held and self._snaps:
@@ -518,28 +595,64 @@ class StreamingObserver:
         x, gap = self._check_imu(self._tgt, t, ("omega_T", "a_T"), omega_T, a_T, "target")
         if gap:
             self._recover(self._tgt, t)
-        self._tgt.t.append(t)
-        self._tgt.x.append(x)
+        self._tgt.append(t, x)
         self._advance_or_undo(self._tgt)
         return FusionStatus.ACCEPTED
 
     def _resume_target(self, t: float, x: tuple[float, ...]) -> FusionStatus:
         # the link was lost and the horizon went on with the target IMU held: samples behind it are stale;
         # a newer one resumes the stream from a held sample at the horizon (no gap check across the loss)
-        horizon = self._snaps[-1].t
+        horizon = self._snaps.t_last
         if t <= horizon:
             self._advance()
             return self._reject(FusionStatus.REJECTED_STALE)
-        if horizon > self._tgt.t[-1]:
-            self._tgt.t.append(horizon)
-            self._tgt.x.append(self._tgt.at(horizon))
-        self._tgt.t.append(t)
-        self._tgt.x.append(x)
+        if horizon > self._tgt.last_t:
+            self._tgt.append(horizon, self._tgt.at(horizon))
+        self._tgt.append(t, x)
         self._target_held = False
         self._advance()
         return FusionStatus.ACCEPTED
 
     def add_vision(
+        self,
+        t: float,
+        bearing: Any = None,
+        normal: Any = None,
+        *,
+        bearing_cov: Any = None,
+        normal_cov: Any = None,
+        range: Any = None,
+        range_sigma: Any = None,
+    ) -> FusionStatus:
+        """A vision sample captured at ``t``: bearing ``y = xi/|xi|`` and/or normal ``eta = R^T e3`` (body frame).
+
+        Optional per frame: ``bearing_cov``/``normal_cov`` (3x3, rank 2, in the tangent plane of the direction,
+        rad^2; e.g. ``relnav.vision.measure``'s) replace the fixed noise in the gates, the Riccati update and the
+        attitude gain; ``range`` [m] (camera to pad centre, e.g. a pad pose's translation) with ``range_sigma`` [m]
+        (default ``params.range_sigma``) is fused too (:func:`.core.range_update`; opt-in: bearing-only otherwise).
+
+        Fused at its own time when it is within ``max_delay`` of the fused horizon (replaying later samples),
+        queued if newer than the horizon (also when newer than the latest IMU sample, by at most
+        ``max_vision_wait``: it waits until both IMU streams have passed it), rejected (state untouched, counted in
+        :attr:`status`) when stale, further in the future, or before the buffer.
+        """
+        try:
+            return self._add_vision_slow(
+                t,
+                bearing,
+                normal,
+                bearing_cov=bearing_cov,
+                normal_cov=normal_cov,
+                range=range,
+                range_sigma=range_sigma,
+            )
+        finally:  # the copies the fast path reads: only an advance (not a rejection, queueing or replay) moves them
+            if self._advanced:
+                self._sync()
+                self._advanced = False
+            self._fast = self._t_snap == self._t_snap and not self._target_held and self._restart is None
+
+    def _add_vision_slow(
         self,
         t: float,
         bearing: Any = None,
@@ -570,21 +683,24 @@ class StreamingObserver:
             ext = self._extras(y, eta, bearing_cov, normal_cov, range, range_sigma)
         if y is None and eta is None and range is None:
             return FusionStatus.EMPTY
-        latest = max(self._uav.t[-1] if self._uav.t else -math.inf, self._tgt.t[-1] if self._tgt.t else -math.inf)
+        # (the newest times as the last call left them: self._sync and the fast path keep these copies)
+        tu, tt, t_snap = self._tu, self._tt, self._t_snap
+        latest = max(tu, tt)
         if t > latest + self.max_vision_wait or latest == -math.inf:
             return self._reject(FusionStatus.REJECTED_FUTURE)
-        if self._snaps:
-            horizon = self._snaps[-1].t
-            if t < horizon - self.max_delay:
+        snaps = self._snaps
+        started = t_snap == t_snap  # NaN: no snapshot (not started, or restarting after a gap)
+        if started:
+            if t < t_snap - self.max_delay:
                 return self._reject(FusionStatus.REJECTED_STALE)
-            if t < self._snaps[0].t:
+            if t < snaps.t_first:
                 return self._reject(FusionStatus.REJECTED_OUT_OF_BUFFER)
         ev = self._vis.get(t)
         if ev is None:
             if len(self._vis_t) >= self.max_vision_buffer:  # a flood of distinct times: keep what is held
                 return self._reject(FusionStatus.REJECTED_BUFFER_FULL)
             bisect.insort(self._vis_t, t)
-            self._vis[t] = [y, eta, ext]
+            self._vis[t] = [y, eta, ext, None]  # the last: the compiled loop's row of it (_vision_rows)
         else:  # a second part of the same sample: merge (the newer value wins, a direction with its covariance)
             old = np.full(N_EXT, np.nan) if ev[2] is None else ev[2].copy()
             if range is not None:
@@ -598,37 +714,62 @@ class StreamingObserver:
             ev[2] = old if ext is None else np.where(np.isnan(ext), old, ext)
             if np.all(np.isnan(ev[2])):
                 ev[2] = None
-        if not self._snaps or t > self._snaps[-1].t:
+            ev[3] = None
+        if not started or t > t_snap:
             if t > latest:  # waits for IMU samples past it: nothing can be fused now
                 self._n_waited += 1
                 return FusionStatus.QUEUED
+            self._advanced = True
             self._advance()
-            return FusionStatus.FUSED if self._snaps and t <= self._snaps[-1].t else FusionStatus.QUEUED
-        # late: restart from the last snapshot before t (or from the state before the vision at t)
-        i = bisect.bisect_right(self._snaps, t, key=_snap_time) - 1
-        snap = self._snaps[i]
-        keep = self._snaps[i:]
-        if snap.t == t:  # re-fuse everything at t from the state before it
-            del self._snaps[i:]
-            if not self._process(t, snap.pre, snap.imu, snap.n_pre):
-                self._snaps.extend(keep)
-                del self._vis[t]
-                self._vis_t.remove(t)
-                raise InputError(f"the vision sample at t={t} makes the state non-finite; not fused", where="t")
+            return FusionStatus.FUSED if self._snaps and t <= self._snaps.t_last else FusionStatus.QUEUED
+        # late: replay from the last snapshot before t (or from the state before the vision at t) in one compiled
+        # call (observers.ring.replay), which puts the replaced snapshots back if the replay is refused
+        if tt < tu - self.max_delay:  # as _horizon: the target link lost, its IMU held
+            self._target_held = True
+            horizon = tu - self.max_delay
         else:
-            del self._snaps[i + 1 :]
-        try:
-            self._advance()
-        except InputError:
-            self._snaps[i:] = keep
+            horizon = min(tu, tt)
+        vt = self._vis_t
+        v = vt[bisect.bisect_left(vt, t) : bisect.bisect_right(vt, horizon)]  # this sample, then the later ones
+        VP = self._vision_rows(v)
+        room = 2 * len(VP) + 16  # the replaced snapshots' copies and the new ones (doubled while not enough)
+        while True:
+            code = ring.replay(
+                snaps.RT,
+                snaps.RI,
+                snaps.RN,
+                snaps.RPRE,
+                snaps.RPOST,
+                self._uav.S,
+                self._tgt.S,
+                self._ix,
+                VP,
+                horizon,
+                self._target_held,
+                self.max_delay,
+                self.max_snapshots,
+                self._prm,
+                self._prm_held,
+                self._work,
+            )
+            if code != ring.NEED_ROOM:
+                break
+            snaps.make_room(room)
+            room *= 2
+        self._drop_marked(v, VP)
+        if code == ring.NOT_FINITE:
             del self._vis[t]
             self._vis_t.remove(t)
-            raise
-        if self.on_final is None:  # the replaced snapshots' records are free again (the restart point's pre is not)
-            for old in keep[1:]:
-                self._release(old.pre, old.post)
-            if snap.t == t:
-                self._release(snap.post)
+            t_bad = float(snaps.RT[self._ix[ring.IX_FAIL]])
+            what = f"the vision sample at t={t}" if t_bad == t else f"the samples up to t={t_bad}"
+            raise InputError(f"{what} makes the state non-finite; not fused", where="t")
+        if self._rest_acc is not None:
+            self._rest_feed(int(self._ix[ring.IX_NEW]))
+        if code:
+            self._pruned()
+        if horizon <= t:  # nothing new to fuse (as _advance: the UAV stream may have stopped)
+            self._bound_lost_uav()
+        self._t_snap = max(t_snap, horizon)  # the replay fused up to the horizon (the streams kept their ends)
         return FusionStatus.FUSED
 
     # -------------------------------------------------------------------------------- fusion engine
@@ -672,7 +813,7 @@ class StreamingObserver:
         ev = self._vis.get(t)
         if ev is None:
             return False, _NO_DIR, False, _NO_DIR, _NO_EXT
-        y, eta, ext = ev
+        y, eta, ext = ev[0], ev[1], ev[2]
         return (
             y is not None,
             _NO_DIR if y is None else np.array(y),
@@ -681,18 +822,23 @@ class StreamingObserver:
             _NO_EXT if ext is None else ext,
         )
 
-    def _counts(self, t: float, n_pre: tuple[int, int]) -> tuple[int, int]:
-        ev = self._vis.get(t)
-        if ev is None:
-            return n_pre
-        return n_pre[0] + (ev[0] is not None), n_pre[1] + (ev[1] is not None)
-
-    def _record(self) -> Array:
-        return self._pool.pop() if self._pool else np.empty(1, STATE_DTYPE)
-
-    def _release(self, *records: Array) -> None:
-        if len(self._pool) < 4096:
-            self._pool.extend(records)
+    def _vision_rows(self, times: list[float]) -> Array:
+        """The held vision samples at ``times`` as the compiled loop's rows (:data:`.ring.V_WIDTH` columns)."""
+        rows = []
+        for tv in times:
+            ev = self._vis[tv]
+            if ev[3] is None:  # built once per sample (a merge of a second part resets it)
+                y, eta, ext = ev[0], ev[1], ev[2]
+                ev[3] = np.array(
+                    (tv,)
+                    + ((0.0,) * 4 if y is None else (1.0, *y))
+                    + ((0.0,) * 4 if eta is None else (1.0, *eta))
+                    + (_NO_EXT_T if ext is None else tuple(ext.tolist()))
+                    + (0.0,)  # V_DROPPED
+                )
+            rows.append(ev[3])
+        # one row: a view of it (a dropped mark written there goes with the sample, which is then deleted)
+        return rows[0][None, :] if len(rows) == 1 else np.stack(rows)
 
     @staticmethod
     def _new_times(ts: list[float], lo: float, hi: float) -> list[float]:
@@ -703,40 +849,43 @@ class StreamingObserver:
             return [ts[-1]] if ts[-1] <= hi else []
         return ts[bisect.bisect_right(ts, lo) : bisect.bisect_right(ts, hi)]
 
-    def _process(self, t: float, pre: Array, imu: Array, n_pre: tuple[int, int]) -> bool:
-        """Snapshot at ``t`` from the propagated record ``pre``: fuse the vision there; False if not finite."""
-        post = self._record()
-        has_b, y, has_n, eta, ext = self._vision_args(t)
-        if not kernel.stream_fuse(pre, post, self._prm, has_b, y, has_n, eta, ext, self._work):
+    def _start(self, t0: float, state: Array, n0: tuple[int, int]) -> bool:
+        """The first snapshot, at ``t0``, from the state record ``state``: fuse the vision there; False if not
+        finite (nothing added)."""
+        snaps = self._snaps
+        snaps.make_room(1)
+        k = snaps.hi
+        has_b, y, has_n, eta, ext = self._vision_args(t0)
+        snaps.RPRE[k] = state[0]
+        if not kernel.stream_fuse(snaps.pre(k), snaps.post(k), self._prm, has_b, y, has_n, eta, ext, self._work):
             return False
-        self._snaps.append(_Snapshot(t, pre, post, imu, n_pre, self._counts(t, n_pre)))
+        snaps.RT[k] = t0
+        snaps.RI[k] = self._imu_at(t0)
+        snaps.RN[k] = (n0[0], n0[1], n0[0] + has_b, n0[1] + has_n)
+        self._ix[ring.IX_RHI] = k + 1
         return True
 
     def _horizon(self) -> float:
-        tu, tt = self._uav.t[-1], self._tgt.t[-1]
+        tu, tt = self._uav.last_t, self._tgt.last_t
         if tt < tu - self.max_delay:  # target link lost: follow the UAV, target IMU held
             self._target_held = True
             return tu - self.max_delay
         return min(tu, tt)
 
     def _advance(self) -> None:
-        if not self._uav.t or not self._tgt.t:
+        uav, tgt, snaps = self._uav, self._tgt, self._snaps
+        if not uav or not tgt:
             # one stream has not started yet: keep only the last max_delay of the other one and of vision
-            for st in (self._uav, self._tgt):
-                if st.t:
-                    st.drop_before(st.t[-1] - self.max_delay)
+            for st in (uav, tgt):
+                if st:
+                    st.drop_before(st.last_t - self.max_delay)
             if self._vis_t:
-                newest = max(
-                    self._uav.t[-1] if self._uav.t else -math.inf, self._tgt.t[-1] if self._tgt.t else -math.inf
-                )
-                k = bisect.bisect_left(self._vis_t, newest - self.max_delay)
-                for t in self._vis_t[:k]:
-                    del self._vis[t]
-                del self._vis_t[:k]
+                newest = max(uav.last_t if uav else -math.inf, tgt.last_t if tgt else -math.inf)
+                self._drop_vision_before(newest - self.max_delay)
             return
-        if not self._snaps:
-            t0 = max(self._uav.t[0], self._tgt.t[0])
-            if t0 > min(self._uav.t[-1], self._tgt.t[-1]) and t0 > self._uav.t[-1] - self.max_delay:
+        if not snaps:
+            t0 = max(uav.first_t, tgt.first_t)
+            if t0 > min(uav.last_t, tgt.last_t) and t0 > uav.last_t - self.max_delay:
                 self._bound_waiting()
                 return
             # (with the target more than max_delay behind the UAV's first sample, start with the target IMU held,
@@ -748,93 +897,78 @@ class StreamingObserver:
                 n0 = self._restart_n
             else:
                 state = pack_states(initial_state(self.params, t0, self._R0, self._xi0, self._v0), self.params.n)
-            if not self._process(t0, state, self._imu_at(t0), n0):
+            if not self._start(t0, state, n0):
                 raise InputError(f"the vision sample at t={t0} makes the state non-finite", where="t")
             self._restart = None
             self._head_cache = None
         horizon = self._horizon()
-        last = self._snaps[-1]
-        if horizon <= last.t:
+        if horizon <= snaps.t_last:
             self._prune()
             self._bound_lost_uav()
             return
-        uav_t, tgt_t = self._uav.t, self._tgt.t
-        lo = last.t
-        a, b = self._new_times(uav_t, lo, horizon), self._new_times(tgt_t, lo, horizon)
-        v = self._new_times(self._vis_t, lo, horizon)
-        if a == b and not v and not self._target_held:
-            times = a  # the common case: both IMUs sampled at the same new time
-        else:
-            ts = set(a)
-            ts.update(b)
-            ts.update(v)
-            if self._target_held:
-                ts.add(horizon)
-            times = sorted(ts)
-        n_new = 0
-        t_tgt_last = tgt_t[-1]
-        for t in times:
-            prev = self._snaps[-1]
-            imu = self._imu_at(t)
-            pre, post = self._record(), self._record()
-            has_b, y, has_n, eta, ext = self._vision_args(t)
-            # beyond the last target sample (link lost, target IMU held) the target's motion is unknown:
-            # propagate with the inflated process noise of params_held so that P says so
-            prm = self._prm if t <= t_tgt_last else self._prm_held
-            ok = kernel.stream_step(prev.post, pre, post, prm, t, prev.imu, imu, has_b, y, has_n, eta, ext, self._work)
-            if not ok and t in self._vis:
-                # the vision sample at t may be what made the state non-finite: step without it, and if that is
-                # finite drop it (counted), so that it cannot block every later step; if not, the IMU is the cause
-                # and the sample stays (the call is refused below)
-                ok = kernel.stream_step(
-                    prev.post, pre, post, prm, t, prev.imu, imu, False, _NO_DIR, False, _NO_DIR, _NO_EXT, self._work
-                )
-                if ok:
-                    del self._vis[t]
-                    self._vis_t.remove(t)
-                    self._reject(FusionStatus.REJECTED_NON_FINITE)
-            if not ok:  # keep the state as it was before this call: drop what this call added
-                if n_new:
-                    del self._snaps[-n_new:]
-                raise InputError(f"the samples up to t={t} make the state non-finite; not fused", where="t")
-            self._snaps.append(_Snapshot(t, pre, post, imu, prev.n_post, self._counts(t, prev.n_post)))
-            n_new += 1
+        # the compiled loop (observers.ring.advance): every new time point up to the horizon, then the pruning
+        v = self._new_times(self._vis_t, snaps.t_last, horizon)
+        VP = self._vision_rows(v) if v else ring.NO_VISION
+        while True:
+            code = ring.advance(
+                snaps.RT,
+                snaps.RI,
+                snaps.RN,
+                snaps.RPRE,
+                snaps.RPOST,
+                uav.S,
+                tgt.S,
+                self._ix,
+                VP,
+                horizon,
+                self._target_held,
+                self.max_delay,
+                self.max_snapshots,
+                self._prm,
+                self._prm_held,
+                self._work,
+            )
+            if code != ring.NEED_ROOM:
+                break
+            snaps.make_room(len(uav) + len(tgt) + len(v) + 1)
+        if v:
+            self._drop_marked(v, VP)
+        if code == ring.NOT_FINITE:  # nothing was added: the state is as it was before this call
+            t_bad = float(snaps.RT[self._ix[ring.IX_FAIL]])
+            raise InputError(f"the samples up to t={t_bad} make the state non-finite; not fused", where="t")
         if self._rest_acc is not None:
-            self._rest_feed(times)
-        self._prune()
+            self._rest_feed(int(self._ix[ring.IX_NEW]))
+        self._pruned()
+
+    def _drop_marked(self, times: list[float], VP: Array) -> None:
+        """A vision sample whose step was not finite, and the step without it finite, was not fused: drop it, so
+        that it cannot block every later step (if the IMU is the cause the sample stays and the call is refused)."""
+        for j, tv in enumerate(times):
+            if VP[j, ring.V_DROPPED]:
+                del self._vis[tv]
+                self._vis_t.remove(tv)
+                self._reject(FusionStatus.REJECTED_NON_FINITE)
 
     def _prune(self) -> None:
-        cut = self._snaps[-1].t - self.max_delay
-        i = 0
-        if self._snaps[0].t < cut:
-            i = bisect.bisect_right(self._snaps, cut, key=_snap_time) - 1
-        excess = len(self._snaps) - self.max_snapshots
-        if excess > i:  # more time points within max_delay than the buffer holds: finalise the oldest early
-            self._n_trimmed += excess - i
-            i = excess
-        if i > 0:
-            for snap in self._snaps[:i]:
-                self._finalise(snap)
-                if self.on_final is None:  # nobody holds the records: reuse them
-                    self._release(snap.pre, snap.post)
-            del self._snaps[:i]
-        t_base = self._snaps[0].t
-        if t_base == self._t_base and len(self._uav.t) < 4096 and len(self._tgt.t) < 4096:
-            return  # the buffer's base did not move: nothing older to drop (the cap bounds a stalled horizon)
-        self._t_base = t_base
-        self._uav.drop_before(t_base)
-        self._tgt.drop_before(t_base)
-        if self._vis_t and self._vis_t[0] < t_base:
-            k = bisect.bisect_left(self._vis_t, t_base)
-            for t in self._vis_t[:k]:
-                del self._vis[t]
-            del self._vis_t[:k]
+        snaps = self._snaps
+        ring.prune(snaps.RT, self._uav.S, self._tgt.S, self._ix, self.max_delay, self.max_snapshots)
+        self._pruned()
+
+    def _pruned(self) -> None:
+        """After a pruning (:func:`.ring.prune`): finalise the snapshots that left, drop the vision before the
+        oldest one kept."""
+        a, b = int(self._ix[ring.IX_FINAL]), int(self._ix[ring.IX_RLO])
+        if b > a and (self.on_final is not None or self._monitor is not None):
+            for k in range(a, b):
+                self._finalise(k)
+        if self._vis_t and self._vis_t[0] < self._snaps.t_first:
+            self._drop_vision_before(self._snaps.t_first)
 
     #: rest detection: re-examine the buffered samples every this many seconds; give up after this long
     _REST_EVERY = 0.5
     _REST_MAX = 120.0
 
-    def _rest_feed(self, times: list[float]) -> None:
+    def _rest_feed(self, first_new: int) -> None:
         """Causal start from rest: keep the fused IMU samples (:class:`.rest.RestAccumulator`: time ordered, a
         replayed time once, at most ``REST_MAX_SAMPLES``); when the initial still interval has ended (or after
         ``_REST_MAX`` s of stillness, or with the accumulator full) set the gyro biases and their covariance of
@@ -845,10 +979,12 @@ class StreamingObserver:
 
         acc = self._rest_acc
         assert acc is not None
+        snaps = self._snaps
         last = acc.t_last if acc.n else -math.inf
-        for snap in self._snaps[-len(times) :] if times else ():
-            if snap.t > last or snap.t in self._vis:  # a replay re-fuses held times: only a vision time is new
-                acc.add(snap.t, snap.imu)
+        for k in range(first_new, snaps.hi):
+            t = float(snaps.RT[k])
+            if t > last or t in self._vis:  # a replay re-fuses held times: only a vision time is new
+                acc.add(t, snaps.RI[k].copy())
         if not acc.n or (acc.t_last < self._rest_next and not acc.full):
             return
         self._rest_next = acc.t_last + self._REST_EVERY
@@ -861,10 +997,12 @@ class StreamingObserver:
         if moving or span >= self._REST_MAX or acc.full:
             rest = acc.result() if t_end is not None else None
             if rest is not None:
-                no_normal = not any(s.n_post[1] for s in self._snaps)
-                for snap in self._snaps:
-                    apply_rest_start_record(snap.pre, self.params, rest, set_tilt=no_normal)
-                    apply_rest_start_record(snap.post, self.params, rest, set_tilt=no_normal)
+                # every snapshot still held (also those the pruning just let go, finalised after this)
+                first = int(self._ix[ring.IX_FINAL])
+                no_normal = not snaps.RN[first : snaps.hi, 3].any()
+                for k in range(first, snaps.hi):
+                    apply_rest_start_record(snaps.pre(k), self.params, rest, set_tilt=no_normal)
+                    apply_rest_start_record(snaps.post(k), self.params, rest, set_tilt=no_normal)
                 self.rest = rest
             self._rest_acc = None
 
@@ -881,59 +1019,65 @@ class StreamingObserver:
         other's first sample): keep only what the start can use, each stream from the start time on (with one
         sample before it, for interpolation), a leading target stream's last ``max_delay`` (the UAV is the
         model: it starts the state), and vision from the start time on."""
-        t0 = max(self._uav.t[0], self._tgt.t[0])
-        self._uav.drop_before(t0)
-        self._tgt.drop_before(t0)
-        if self._tgt.t[-1] - self._uav.t[-1] > self.max_delay:
-            self._tgt.drop_before(self._tgt.t[-1] - self.max_delay)
-            t0 = max(self._uav.t[0], self._tgt.t[0])
-        k = bisect.bisect_left(self._vis_t, t0)
-        for tv in self._vis_t[:k]:
-            del self._vis[tv]
-        del self._vis_t[:k]
+        uav, tgt = self._uav, self._tgt
+        t0 = max(uav.first_t, tgt.first_t)
+        uav.drop_before(t0)
+        tgt.drop_before(t0)
+        if tgt.last_t - uav.last_t > self.max_delay:
+            tgt.drop_before(tgt.last_t - self.max_delay)
+            t0 = max(uav.first_t, tgt.first_t)
+        self._drop_vision_before(t0)
 
     def _bound_lost_uav(self) -> None:
         """The UAV stream stopped while the target's goes on: the horizon cannot move (the UAV IMU is the model),
         so keep only what a resumption could use: the last max_delay of the target stream and of vision (a
         resumption after more than max_imu_gap restarts anyway)."""
-        tu, tt = self._uav.t[-1], self._tgt.t[-1]
+        tu, tt = self._uav.last_t, self._tgt.last_t
         if tt - tu > self.max_delay:
             self._tgt.drop_before(max(tt - self.max_delay, tu))
-            k = bisect.bisect_left(self._vis_t, max(tt - self.max_delay, self._snaps[-1].t))
+            keep_t = self._snaps.t_last  # never drop a sample at the horizon's own time
+            k = bisect.bisect_left(self._vis_t, max(tt - self.max_delay, keep_t))
             if k:
-                keep_t = self._snaps[-1].t  # never drop a sample at the horizon's own time
                 for tv in self._vis_t[:k]:
                     if tv > keep_t:
                         del self._vis[tv]
                 self._vis_t[:k] = [tv for tv in self._vis_t[:k] if tv <= keep_t]
 
-    def _finalise(self, snap: _Snapshot) -> None:
-        """A snapshot leaves the buffer: its estimate is final (no late sample can reach it any more)."""
+    def _finalise(self, k: int) -> None:
+        """Snapshot ``k`` leaves the buffer: its estimate is final (no late sample can reach it any more).
+        ``on_final`` gets a view of its record, valid during the call (copy what you keep)."""
+        snaps = self._snaps
+        t = float(snaps.RT[k])
         if self.on_final is not None:
-            self.on_final(snap.t, snap.post)
-        if self._monitor is not None and snap.t > self._monitor_t:
-            ev = self._vis.get(snap.t)
+            self.on_final(t, snaps.post(k))
+        if self._monitor is not None and t > self._monitor_t:
+            ev = self._vis.get(t)
             y = None if ev is None or ev[0] is None else np.array(ev[0])
-            self._monitor.update(snap.t, snap.imu[0], snap.imu[2], snap.imu[3], y, snap.post[0]["R"])
-            self._monitor_t = snap.t
+            imu = snaps.RI[k].copy()  # the monitor keeps the last rates: not a view of a slot reused later
+            self._monitor.update(t, imu[0], imu[2], imu[3], y, snaps.RPOST[k]["R"].copy())
+            self._monitor_t = t
 
     def flush(self) -> None:
         """Finalise every buffered snapshot (end of a log: nothing later can arrive)."""
-        for snap in self._snaps:
-            self._finalise(snap)
+        for k in range(self._snaps.lo, self._snaps.hi):
+            self._finalise(k)
 
     # ---------------------------------------------------------------------------------- estimates
     def _head(self) -> _Snapshot | None:
         """The newest estimate: the last snapshot, or while a recovery waits for the other IMU stream the restart
         state (:meth:`_recover`), so that an estimate once read stays readable; None before the first one."""
-        if self._snaps:
-            return self._snaps[-1]
+        snaps = self._snaps
+        if snaps:
+            k = snaps.hi - 1
+            return _Snapshot(
+                float(snaps.RT[k]), snaps.pre(k), snaps.post(k), snaps.RI[k], snaps.n_pre(k), snaps.n_post(k)
+            )
         rec = self._restart
         if rec is None:
             return None
         if self._head_cache is None or self._head_cache.post is not rec:
             t = float(rec[0]["t"])
-            imu = self._imu_at(t) if self._uav.t and self._tgt.t else np.zeros((4, 3))
+            imu = self._imu_at(t) if self._uav and self._tgt else np.zeros((4, 3))
             self._head_cache = _Snapshot(t, rec, rec, imu, self._restart_n, self._restart_n)
         return self._head_cache
 
@@ -991,14 +1135,15 @@ class StreamingObserver:
                 f"t={t} is {t - snap.t:.3g} s beyond the fused horizon, more than max_predict={self.max_predict:g} s",
                 where="t",
             )
-        if not (self._uav.t and self._tgt.t):  # a restart with a stream not resumed yet: nothing to integrate
+        if not (self._uav and self._tgt):  # a restart with a stream not resumed yet: nothing to integrate
             r, n = snap.post[0], self.params.n
             return Estimate(
                 t=t, R=np.array(r["R"]), xi=np.array(r["xi"]), v=np.array(r["v"]), P=np.array(r["P"][:n, :n])
             )
-        i = bisect.bisect_right(self._uav.t, snap.t)
-        knots = [x for x in self._uav.t[i:] if x < t] + [t]
-        t_tgt = self._tgt.t[-1]
+        ut = self._uav.times()
+        later = ut[int(np.searchsorted(ut, snap.t, side="right")) :]
+        knots = later[later < t].tolist() + [t]
+        t_tgt = self._tgt.last_t
         ext = self._tgt.extrapolate_linear if self.target_extrapolation == "linear" else self._tgt.at
         imus = np.array([self._uav.at(tk) + ext(tk) for tk in knots]).reshape(len(knots), 4, 3)
         kn = np.array(knots)
@@ -1037,7 +1182,7 @@ class StreamingObserver:
         snap = self._head()
         r = snap.post[0] if snap is not None else None
         g = r["gate"] if r is not None else np.zeros(N_GATE, dtype=np.int64)
-        now = max(self._uav.t[-1] if self._uav.t else -math.inf, self._tgt.t[-1] if self._tgt.t else -math.inf)
+        now = max(self._uav.last_t if self._uav else -math.inf, self._tgt.last_t if self._tgt else -math.inf)
         tb = float(r["t_bearing"]) if r is not None else math.nan
         tn = float(r["t_normal"]) if r is not None else math.nan
         since_b = now - tb if r is not None and not math.isnan(tb) else math.inf
@@ -1080,8 +1225,8 @@ class StreamingObserver:
             yaw_ok = None
         return ObserverStatus(
             t_horizon=snap.t if snap else math.nan,
-            t_latest_uav=self._uav.t[-1] if self._uav.t else math.nan,
-            t_latest_target=self._tgt.t[-1] if self._tgt.t else math.nan,
+            t_latest_uav=self._uav.last_t if self._uav else math.nan,
+            t_latest_target=self._tgt.last_t if self._tgt else math.nan,
             time_since_bearing=since_b,
             time_since_normal=since_n,
             # samples consumed minus those the outlier gate rejected
@@ -1089,10 +1234,10 @@ class StreamingObserver:
             n_fused_normal=int(snap.n_post[1] - g[G_NORMAL_OUTLIER] - g[G_NORMAL_FLIPPED]) if snap else 0,
             rejected={**self._rejected, **self._gate_counts(g)},
             buffer_snapshots=len(self._snaps),
-            buffer_imu_uav=len(self._uav.t),
-            buffer_imu_target=len(self._tgt.t),
+            buffer_imu_uav=len(self._uav),
+            buffer_imu_target=len(self._tgt),
             buffer_vision=len(self._vis_t),
-            buffer_span=(snap.t - self._snaps[0].t) if self._snaps else 0.0,
+            buffer_span=(snap.t - self._snaps.t_first) if self._snaps else 0.0,
             target_imu_held=self._target_held,
             valid=valid,
             excitation=exc,
@@ -1106,7 +1251,7 @@ class StreamingObserver:
             t_last_recovery=self._t_recovery,
             restart_pending=not self._snaps and self._restart is not None,
             buffer_rest=0 if self._rest_acc is None else self._rest_acc.n,
-            n_trimmed=self._n_trimmed,
+            n_trimmed=int(self._ix[ring.IX_TRIMMED]),
         )
 
 

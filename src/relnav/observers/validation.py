@@ -129,6 +129,32 @@ def imu_vec(x: Any, name: str, bound: float) -> tuple[float, float, float]:
     return a, b, c
 
 
+def imu_sample(omega: Any, a: Any, names: tuple[str, str]) -> tuple[float, ...]:
+    """An IMU sample (rate, specific force) as six floats, each within its plausible bound: :func:`imu_vec` on
+    both, with a hot path for lists or tuples of Python floats (a NaN or infinity fails the bound test and takes
+    the general path, which names it)."""
+    to, ta = type(omega), type(a)
+    if (to is list or to is tuple) and (ta is list or ta is tuple) and len(omega) == 3 and len(a) == 3:
+        w0, w1, w2 = omega
+        a0, a1, a2 = a
+        if (
+            type(w0) is float
+            and type(w1) is float
+            and type(w2) is float
+            and type(a0) is float
+            and type(a1) is float
+            and type(a2) is float
+            and -MAX_RATE <= w0 <= MAX_RATE
+            and -MAX_RATE <= w1 <= MAX_RATE
+            and -MAX_RATE <= w2 <= MAX_RATE
+            and -MAX_SPECIFIC_FORCE <= a0 <= MAX_SPECIFIC_FORCE
+            and -MAX_SPECIFIC_FORCE <= a1 <= MAX_SPECIFIC_FORCE
+            and -MAX_SPECIFIC_FORCE <= a2 <= MAX_SPECIFIC_FORCE
+        ):
+            return w0, w1, w2, a0, a1, a2
+    return imu_vec(omega, names[0], MAX_RATE) + imu_vec(a, names[1], MAX_SPECIFIC_FORCE)
+
+
 def unit_vector(x: Any, name: str) -> tuple[float, float, float]:
     """A direction: three finite numbers with length within :data:`UNIT_TOLERANCE` of 1, normalised."""
     a, b, c = vec3(x, name)
