@@ -26,15 +26,26 @@ GRAVITY = 9.81
 @dataclass(frozen=True)
 class AttitudeFilterParams:
     """Gains [1/s] of the explicit complementary filter; ``accel_gate``: relative deviation of ``|a_B|`` from
-    ``g`` at which the accelerometer correction fades to zero."""
+    ``g`` at which the accelerometer correction fades to zero; ``maneuver_gate`` [m/s^2]: the horizontal
+    acceleration the vehicle *commands* at which it fades to zero too (inf: not used).
+
+    Why the second gate: a multirotor's accelerometer sees the thrust (and a little rotor drag), not gravity.
+    Leaning 20 deg to accelerate at constant height, ``|a_B| = g / cos 20 deg`` is within 6 % of ``g`` -- the
+    first gate barely fades -- and within ``1 / k_P`` seconds the filter takes the thrust axis for the vertical.
+    The controller then believes itself level while it leans and cannot brake (ship-ss4 image run 0: 13 deg of
+    tilt error 3 s into the approach, a 14 m overshoot).  The commanded acceleration is known on board, so the
+    correction can be suspended while it is large (the gyro, calibrated at rest, holds the tilt meanwhile:
+    ~0.06 deg/s at the turn-on bias).  Opt-in (``VehicleParams.attitude_maneuver_gate``): on the vector-loop
+    ship-ss4 runs it did not help (docs/landing.md)."""
 
     k_P: float = 1.0
     k_I: float = 0.05
     accel_gate: float = 0.15
+    maneuver_gate: float = math.inf
 
     def __post_init__(self) -> None:
-        if self.k_P <= 0 or self.k_I < 0 or self.accel_gate <= 0:
-            raise ValueError("attitude filter: k_P > 0, k_I >= 0, accel_gate > 0")
+        if self.k_P <= 0 or self.k_I < 0 or self.accel_gate <= 0 or not self.maneuver_gate > 0:
+            raise ValueError("attitude filter: k_P > 0, k_I >= 0, accel_gate > 0, maneuver_gate > 0")
 
 
 class AttitudeFilter:
@@ -68,13 +79,16 @@ class AttitudeFilter:
         Rx = np.array([[1.0, 0.0, 0.0], [0.0, cr, -sr], [0.0, sr, cr]])
         return Rz @ Ry @ Rx
 
-    def update(self, dt: float, omega_B: Array, a_B: Array) -> None:
+    def update(self, dt: float, omega_B: Array, a_B: Array, maneuver: float = 0.0) -> None:
+        """One IMU interval ``dt``: gyro ``omega_B``, accelerometer ``a_B``; ``maneuver`` [m/s^2] the horizontal
+        acceleration the controller commands (fades the accelerometer correction, ``maneuver_gate``)."""
         p = self.params
         n = math.sqrt(float(a_B @ a_B))
         w_corr = np.zeros(3)
         dev = abs(n - GRAVITY) / GRAVITY
-        if n > 1e-6 and dev < p.accel_gate:
-            weight = 1.0 - dev / p.accel_gate
+        fade = 1.0 - min(1.0, maneuver / p.maneuver_gate) if math.isfinite(p.maneuver_gate) else 1.0
+        if n > 1e-6 and dev < p.accel_gate and fade > 0.0:
+            weight = (1.0 - dev / p.accel_gate) * fade
             u = -a_B / n
             u_hat = self.Q[2, :]  # Q^T e3
             w_corr = weight * np.cross(u, u_hat)

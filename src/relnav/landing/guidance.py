@@ -85,6 +85,12 @@ class GuidanceParams:
     max_accel: float = 3.0
     #: largest acceleration the integrator may command (drag, biases) [m/s^2]
     max_integral: float = 2.5
+    #: largest horizontal relative acceleration commanded while the estimate is not valid [m/s^2] (a
+    #: pitch-limited approach; inf: no limit, the default -- measured in docs/landing.md: 1.5 lands the image runs
+    #: it was made for, but less excitation lets bearing-only ranges diverge on vector runs)
+    max_accel_unconverged: float = math.inf
+    #: conditional integration: the integrator holds while the pad is out of view or the PID saturates
+    anti_windup: bool = True
     k_att: float = 7.0
     k_yaw: float = 1.0
     #: cutoff of the low-pass on the platform IMU's specific force (removes vibration) [Hz]
@@ -103,6 +109,7 @@ class GuidanceParams:
             "omega_n",
             "zeta",
             "max_accel",
+            "max_accel_unconverged",
             "k_att",
             "target_accel_cutoff",
         ):
@@ -287,13 +294,26 @@ class Controller:
             ref, ref_v, ref_a = self._with_spiral(t, self.ref, self.ref_v)
         kp, kd = p.omega_n**2, 2.0 * p.zeta * p.omega_n
         e, ev = pos - ref, vel - ref_v
-        if self.phase != "wait":
+        # conditional integration (anti-windup): the integrator is for the slow forces of a tracked hover (drag,
+        # biases); it does not integrate while the pad is out of view (the error is a dead-reckoned estimate's)
+        # nor while the PID saturates (a large error is the approach's, not a bias).  Integrating there wound it
+        # up to its limit in every axis on ship-ss4 image run 0 and held the vehicle 40 m off the pad
+        saturated = np.linalg.norm(ref_a - kp * e - kd * ev - p.k_i * self.integ) > p.max_accel
+        if self.phase != "wait" and (not p.anti_windup or (fb.time_since_bearing <= p.lost_timeout and not saturated)):
             lim = p.max_integral / max(p.k_i, 1e-9)
             self.integ = np.clip(self.integ + e * self.dt, -lim, lim)
         a_rel = ref_a - kp * e - kd * ev - p.k_i * self.integ
         n = np.linalg.norm(a_rel)
         if n > p.max_accel:
             a_rel *= p.max_accel / n
+        # pitch-limited until the estimate is valid: the horizontal acceleration, i.e. the tilt, stays within
+        # atan(max_accel_unconverged / g).  A steep lean tilts the camera away from a pad ahead (the pad leaves
+        # the image in the first seconds, when the estimate cannot yet dead-reckon) and, held for seconds, tilts
+        # the onboard filter's vertical towards the thrust axis (its accelerometer sees the thrust, not gravity:
+        # 13-25 deg of tilt error on ship-ss4 image run 0, and the vehicle could no longer brake)
+        h = math.hypot(a_rel[0], a_rel[1])
+        if not fb.valid and h > p.max_accel_unconverged:
+            a_rel[:2] *= p.max_accel_unconverged / h
         # required specific force (eqs. dyn_v): f_B = Q_hat^T a_rel + R_hat^T a_T, expressed in L
         # until the estimate is valid its relative attitude may be tens of degrees off (no normal yet), and a
         # tilted R_hat^T a_T would push the vehicle sideways at g sin(error): feed forward gravity along the

@@ -23,7 +23,7 @@ import numpy as np
 
 from ..lie import exp_so3, rot_z
 from ..sim.sensors import perturb_direction
-from .attitude import AttitudeFilter
+from .attitude import AttitudeFilter, AttitudeFilterParams
 from .guidance import PHASES, Controller, Feedback
 from .scenarios import LandingScenario
 from .vehicle import VehicleState, specific_force, step, trim
@@ -103,12 +103,18 @@ def _in_view(d_B: Array, axis_B: Array, cos_fov: float) -> bool:
 def _image_camera(sn: Any) -> tuple[Any, Any]:
     """The camera and pad of ``images=True``: a 640x480 pinhole whose shorter half-side spans the scenario's
     ``fov_half_deg`` (f = 240 px / tan(fov), 201 px for 50 deg: the synthetic model's cone fits in the image)
-    looking along the body z axis tilted forward by ``camera_tilt_deg``, at ``p_BC``; ``Pad.landing(pad_size)``."""
+    looking along the body z axis tilted forward by ``camera_tilt_deg``, at ``p_BC``; ``Pad.landing(pad_size)``.
+    With ``image_long_side_forward`` the image's long side (640 px, 58 deg half-angle) lies along the body x
+    axis, the direction of the approach and of the pitch that accelerates into it (a forward lean turns the
+    camera backwards, away from a pad ahead); otherwise along the body y axis (the short side, 50 deg, forward)."""
     from ..lie import rot_y
     from ..vision import Camera, Pad
 
-    down = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])  # camera x = body y, z = body z
-    R_BC = rot_y(math.radians(sn.camera_tilt_deg)) @ down
+    if getattr(sn, "image_long_side_forward", False):
+        mount = np.eye(3)  # camera x = body x (640 px), y = body y, z = body z
+    else:
+        mount = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])  # camera x = body y, z = body z
+    R_BC = rot_y(math.radians(sn.camera_tilt_deg)) @ mount
     f = 240.0 / math.tan(math.radians(sn.fov_half_deg))
     return Camera.default(f=f, R_BC=R_BC, p_BC=np.asarray(sn.p_BC, float)), Pad.landing(sn.pad_size)
 
@@ -450,6 +456,7 @@ class _Recorder:
         "bearing_seen",
         "normal_seen",
         "deck_heave",
+        "filter_tilt_err",
     )
 
     def __init__(self) -> None:
@@ -467,9 +474,10 @@ class _Recorder:
         fb: Feedback | None,
         phase: str,
         seen: tuple[bool, bool],
+        filter_tilt: float = math.nan,
     ) -> None:
         """Append tick ``k``: truth and estimate in the deck's level heading frame, their errors, the phase, the
-        deck's attitude and heave, and what the camera saw."""
+        deck's attitude and heave, what the camera saw, and the onboard attitude filter's tilt error [deg]."""
         rec = self.rec
         psi = math.atan2(deck.Q[k, 1, 0], deck.Q[k, 0, 0])
         Rz = rot_z(psi)
@@ -496,6 +504,7 @@ class _Recorder:
         rec["deck_heave"].append(float(deck.p[k, 2]))
         rec["bearing_seen"].append(seen[0])
         rec["normal_seen"].append(seen[1])
+        rec["filter_tilt_err"].append(filter_tilt)
 
     def series(self) -> dict[str, Array]:
         return {k: np.asarray(v) for k, v in self.rec.items()}
@@ -559,7 +568,13 @@ def _world(sc: LandingScenario, ss: np.random.SeedSequence) -> tuple[_World, np.
     """The world of one run from its seed sequence (independent child streams for the deck phase, the initial
     condition, both IMUs, vision and wind); also returns the initial-condition stream."""
     sn = sc.sensors
-    r_deck, r_init, r_imu_b, r_imu_t, r_vis, r_wind, r_range = (np.random.default_rng(s) for s in ss.spawn(7))
+    # the children ss.spawn(7) gives on a fresh sequence, derived without spawning: spawn() advances the
+    # sequence's counter, so flying the same SeedSequence object twice drew a different world the second time
+    kids = [
+        np.random.SeedSequence(ss.entropy, spawn_key=(*ss.spawn_key, ss.n_children_spawned + j), pool_size=ss.pool_size)
+        for j in range(7)
+    ]
+    r_deck, r_init, r_imu_b, r_imu_t, r_vis, r_wind, r_range = (np.random.default_rng(s) for s in kids)
     h = 1.0 / sn.imu_rate
     n = int(math.ceil(sc.time_limit * sn.imu_rate)) + 1
     t_grid = np.arange(n) * h
@@ -593,7 +608,7 @@ class _Flight:
         sn = sc.sensors
         self.sc, self.sn, self.veh, self.w = sc, sn, sc.vehicle, world
         self.k, self.s = 0, start.state
-        self.att = AttitudeFilter(start.filter_Q)
+        self.att = AttitudeFilter(start.filter_Q, AttitudeFilterParams(maneuver_gate=self.veh.attitude_maneuver_gate))
         self.est, self.shadow = _estimators(
             estimator, sc, start, world.uav.noise, world.platform.noise, truth_feedback, self.truth
         )
@@ -646,7 +661,9 @@ class _Flight:
             thrust_cmd, rate_cmd = self.ctrl.command(self._control_attitude())
             if self.recorder is not None and k % self.rec_every == 0:
                 fb = self.last_fb if self.shadow is self.est else self.shadow_fb
-                self.recorder.add(t, w.deck, k, self.s, R, xi, v, fb, self.ctrl.phase, seen)
+                self.recorder.add(
+                    t, w.deck, k, self.s, R, xi, v, fb, self.ctrl.phase, seen, self.att.tilt_error_deg(self.s.Q)
+                )
             if k == w.n - 1:
                 break
             self.s = step(self.veh, self.s, w.h, thrust_cmd, rate_cmd, w.wind[k])
@@ -682,7 +699,9 @@ class _Flight:
         w_m = self.s.omega + w.uav.gyro[k]
         a_m = f_B + w.uav.accel[k]
         if k > 0:
-            self.att.update(h, w_m, a_m)
+            # the horizontal acceleration the controller commands (its specific force in the level frame): the
+            # filter's accelerometer correction fades with it (AttitudeFilterParams.maneuver_gate)
+            self.att.update(h, w_m, a_m, maneuver=math.hypot(self.ctrl.f_L[0], self.ctrl.f_L[1]))
         self.acc_w += w_m
         self.acc_a += a_m
         if k % dec == dec - 1:

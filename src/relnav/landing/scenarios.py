@@ -84,12 +84,17 @@ class LandingSensors:
     #: attitude of the vehicle's GNSS-aided navigation filter as ``--estimator lte`` gets it (PX4: EKF2): tilt
     #: and heading errors [deg RMS], Gauss-Markov with time constant ``nav_error_tau`` [s]
     #: ``--images``: a frame's normal (and pose range) is used up to this measured range [m] and normal sigma
-    #: [deg] (inf: always, the default).  8 m: beyond it the pose ranges' errors, 60 ms apart, read as metres per
-    #: second of velocity before the pad leaves the image in the first pitch (docs/landing.md; ship-ss4 image runs
-    #: 8 and 10 of seed 0 fail with inf and land with 8 m; not the default: run 0 with 8 m had not finished
-    #: after 6 min of CPU, unexplained)
+    #: [deg] (inf: always, the default).  An ablation (docs/landing.md): with the short image side forward,
+    #: 8 m made ship-ss4 image runs 8 and 10 of seed 0 land; the long side forward and the pitch-limited
+    #: approach land them without it.  (Run 0 with 8 m "not finishing" was the renderer drawing the pad seen
+    #: edge-on, half behind the camera, over the whole image per pixel, now windowed.)
     image_normal_max_range: float = math.inf
     image_normal_max_sigma_deg: float = math.inf
+    #: ``--images``: the image's long side (640 px) along the body x axis, the approach's direction (the
+    #: rendered camera only; the synthetic model's 50 deg cone fits in the image either way).  False: the
+    #: short side forward, as before issue 30's second round (ship-ss4 image runs 0, 8, 10 of seed 0 lost the
+    #: pad off the short side while leaning into the approach; docs/landing.md)
+    image_long_side_forward: bool = True
     nav_tilt_error_deg: float = 0.3
     nav_heading_error_deg: float = 2.0
     nav_error_tau: float = 20.0

@@ -33,7 +33,10 @@ GRAVITY = 9.81
 @dataclass(frozen=True)
 class VehicleParams:
     """A ~1.5 kg quadrotor.  ``twr``: thrust-to-weight ratio; time constants in s; ``max_tilt_deg`` is the
-    autopilot's tilt limit (applied by the controller); ``gear`` are the landing-gear contact points in B [m]."""
+    autopilot's tilt limit (applied by the controller); ``gear`` are the landing-gear contact points in B [m];
+    ``attitude_maneuver_gate`` [m/s^2]: the commanded horizontal acceleration at which the onboard attitude
+    filter's accelerometer correction fades out (:class:`relnav.landing.attitude.AttitudeFilterParams`; inf,
+    the default: never; 1.5 is measured in docs/landing.md)."""
 
     mass: float = 1.5
     inertia: tuple[float, float, float] = (0.029, 0.029, 0.055)
@@ -51,9 +54,10 @@ class VehicleParams:
         (-0.18, 0.18, 0.15),
         (-0.18, -0.18, 0.15),
     )
+    attitude_maneuver_gate: float = math.inf
 
     def __post_init__(self) -> None:
-        for name in ("mass", "twr", "tau_thrust", "tau_rate", "max_rate", "max_tilt_deg"):
+        for name in ("mass", "twr", "tau_thrust", "tau_rate", "max_rate", "max_tilt_deg", "attitude_maneuver_gate"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"vehicle.{name} must be > 0")
         if not 1.0 < self.twr:

@@ -5,7 +5,9 @@ to the image by the plane-to-image homography ``K [r1 r2 t]`` (:func:`cv2.warpPe
 image ``supersample`` times larger that is then area-averaged to the camera resolution (anti-aliasing,
 unbiased corner positions). With lens distortion, or when part of a layer lies behind the camera, the
 same homography is applied per pixel by :func:`cv2.remap` from the undistorted rays of the pixels.
-Bitmaps are sized to the marker's projected size, so they are neither aliased nor blurry.
+Bitmaps are sized to the marker's projected size, so they are neither aliased nor blurry. Only the window
+that holds the plate's part inside the view frustum is drawn (:func:`_window`, :func:`_clip_to_view`); outside
+it every pixel is the background, so the images are those of the whole frame.
 """
 
 from __future__ import annotations
@@ -140,6 +142,10 @@ def _draw(
         hs, ws = src.shape
         corners = np.array([[-0.5, -0.5, 1], [ws - 0.5, -0.5, 1], [ws - 0.5, hs - 0.5, 1], [-0.5, hs - 0.5, 1]])
         depth = (corners @ A.T) @ G.T
+        # wholly behind the camera, with the bilinear support one source pixel around it: no ray meets it in front
+        ring = np.array([[-1.5, -1.5, 1], [ws + 0.5, -1.5, 1], [ws + 0.5, hs + 0.5, 1], [-1.5, hs + 0.5, 1]])
+        if np.all(((ring @ A.T) @ G.T)[:, 2] <= 0.0):
+            continue
         ones = _ones(src.shape)
         if cam.distortion is None and np.all(depth[:, 2] > 1e-6):
             H = shift @ K_hi @ G @ A
@@ -298,27 +304,65 @@ _WINDOW_MAX_FRACTION = 0.95
 _WINDOW_MARGIN = 3
 
 
+def _clip_to_view(cam: Camera, poly: np.ndarray, margin: float) -> np.ndarray:
+    """The part of the convex polygon ``poly`` (camera frame, (n, 3)) inside the camera's view frustum -- in front
+    of the near plane ``z = 1e-6`` and within the image rectangle widened by ``margin`` pixels -- by
+    Sutherland-Hodgman clipping against the five half-spaces ``a . X >= 0``: pixel ``u >= u_min`` is
+    ``(K_0 - u_min e_3) . X >= 0`` for ``X_z > 0``, and so on.  (k, 3), k = 0 when nothing is in view."""
+    w, h = cam.size
+    K = cam.K
+    e3 = np.array([0.0, 0.0, 1.0])
+    planes = [
+        (e3, -1e-6),
+        (K[0] - (-0.5 - margin) * e3, 0.0),
+        ((w - 0.5 + margin) * e3 - K[0], 0.0),
+        (K[1] - (-0.5 - margin) * e3, 0.0),
+        ((h - 0.5 + margin) * e3 - K[1], 0.0),
+    ]
+    pts = [np.asarray(p, dtype=np.float64) for p in poly]
+    for a, b in planes:
+        if not pts:
+            break
+        d = [float(a @ p) + b for p in pts]
+        out: list[np.ndarray] = []
+        for i, p in enumerate(pts):
+            q, dp, dq = pts[i - 1], d[i], d[i - 1]
+            if (dp >= 0) != (dq >= 0):  # the edge q -> p crosses the plane
+                out.append(q + (p - q) * (dq / (dq - dp)))
+            if dp >= 0:
+                out.append(p)
+        pts = out
+    return np.array(pts).reshape(-1, 3)
+
+
 def _window(
     cam: Camera, pad: Pad, poses: list[tuple[np.ndarray, np.ndarray]]
 ) -> tuple[tuple[int, int], tuple[int, int]] | None:
-    """``(rows, cols)`` (camera pixels, half-open) that hold the plate's outline at every one of ``poses``, with
-    a margin; outside it the canvas is the background, so only the window need be drawn (the images are the
-    same).  None (draw the whole image) with lens distortion (straight edges do not stay straight), with a
-    plate corner behind or at the camera, or when the window would cover most of the image anyway."""
+    """``(rows, cols)`` (camera pixels, half-open) that hold the visible part of the plate at every one of
+    ``poses``, with a margin; outside it the canvas is the background, so only the window need be drawn (the
+    images are the same).  The plate is clipped to the view frustum first (:func:`_clip_to_view`), so a plate
+    partly behind the camera -- seen edge-on from beside the pad, where the per-pixel path of :func:`_draw` runs
+    -- still gets a window (before, that drew the whole image per layer and subframe: ~1 s a frame).  None (draw
+    the whole image) with lens distortion (straight edges do not stay straight) or when the window would cover
+    most of the image anyway."""
     if cam.distortion is not None:
         return None
     w, h = cam.size
     x0, y0, x1, y1 = pad.plate
     corners = np.array([[x0, y0, 0.0], [x1, y0, 0.0], [x1, y1, 0.0], [x0, y1, 0.0]])
     lo, hi = np.array([np.inf, np.inf]), np.array([-np.inf, -np.inf])
+    m = _WINDOW_MARGIN
     for R, xi in poses:
         R_CT, t = cam.pad_pose(R, xi)
         pc = corners @ R_CT.T + t
-        if np.any(pc[:, 2] <= 1e-6):
-            return None
+        if np.any(pc[:, 2] <= 1e-6):  # partly behind the camera: its part in view
+            pc = _clip_to_view(cam, pc, m + 1.0)
+            if len(pc) == 0:
+                continue
         uv = (pc @ cam.K.T)[:, :2] / pc[:, 2:3]
         lo, hi = np.minimum(lo, uv.min(axis=0)), np.maximum(hi, uv.max(axis=0))
-    m = _WINDOW_MARGIN
+    if not np.all(np.isfinite(lo)):  # nothing of the plate in view at any instant
+        return (0, 1), (0, 1)
     c0, r0 = (max(int(np.floor(v)) - m, 0) for v in lo)
     c1, r1 = int(min(np.ceil(hi[0]) + m + 1, w)), int(min(np.ceil(hi[1]) + m + 1, h))
     if c1 <= c0 or r1 <= r0:  # the plate is outside the image: a window of one pixel (all background)
