@@ -195,3 +195,47 @@ def test_the_step_counter_counts_one_step_per_new_time():
     t_late = float(0.5 * (d.t[195] + d.t[196]))  # between the samples 195 and 196: replays 196..200 and itself
     assert obs.add_vision(t_late, d.bearing[0]) == FusionStatus.FUSED
     assert int(obs._ix[ring.IX_STEPS]) - s0 == 6
+
+
+def test_trimmed_buffer_drops_the_vision_before_it():
+    """With ``max_snapshots`` trimming the buffer short of ``max_delay``, the vision samples before the oldest
+    snapshot kept must go with it (they can no longer be fused): kept, they filled ``max_vision_buffer`` and in-time
+    frames were refused as ``buffer_full`` (found by a differential review against the Python bookkeeping)."""
+    Z, G = [0.0, 0.0, 0.0], [0.0, 0.0, -9.81]
+    obs = CascadeObserver(max_delay=0.5, max_snapshots=16, max_vision_buffer=16)
+    statuses = []
+    for k in range(400):
+        t = k / 1000
+        obs.add_imu(t, Z, G, Z, G)
+        if k % 10 == 5:
+            statuses.append(obs.add_vision(t, [0.0, 0.0, 1.0]))
+    st = obs.status
+    assert st.rejected["buffer_full"] == 0 and all(s is FusionStatus.FUSED for s in statuses)
+    assert st.n_fused_bearing == len(statuses) == 40 and st.buffer_vision <= 2
+
+
+@pytest.mark.parametrize("call", ["add_imu", "add_imu_uav"])
+def test_a_raising_callback_leaves_the_sample_in_and_its_time_taken(call):
+    """If ``on_final`` raises inside a call, the sample is already fused: the same time given again is refused as
+    not after the previous sample (the fast path's copies of the newest times are set before the callbacks)."""
+    Z, G = [0.0, 0.0, 0.0], [0.0, 0.0, -9.81]
+    obs = CascadeObserver(max_delay=0.01)
+    for k in range(20):
+        obs.add_imu(k / 1000, Z, G, Z, G)
+    fired = []
+
+    def once(t, rec):
+        if not fired:
+            fired.append(t)
+            raise RuntimeError("a callback failed")
+
+    if call == "add_imu_uav":  # the target first: the UAV sample then moves the horizon (and the pruning)
+        obs.add_imu_target(0.020, Z, G)
+    obs.on_final = once
+    args = (Z, G, Z, G) if call == "add_imu" else (Z, G)
+    with pytest.raises(RuntimeError):
+        getattr(obs, call)(0.020, *args)
+    with pytest.raises(InputError, match="not after the previous sample"):
+        getattr(obs, call)(0.020, *args)
+    uav = obs._uav.times()
+    assert np.all(np.diff(uav) > 0)

@@ -276,7 +276,9 @@ def replay(RT, RI, RN, RPRE, RPOST, US, TS, IX, VP, horizon, held, max_delay, ma
     n_old = rhi - i  # slots i .. rhi-1 are replaced (slot i's post only, with refuse)
     iu = _first_after(US, IX[IX_ULO], IX[IX_UHI], RT[i])
     it = _first_after(TS, IX[IX_TLO], IX[IX_THI], RT[i])
-    if i + 1 + (IX[IX_UHI] - iu) + (IX[IX_THI] - it) + VP.shape[0] + 1 > cap - n_old:
+    # room for the new snapshots below the scratch copies, and the copies beyond the live slots (a held target
+    # leaves snapshots that are no stream sample: the replaced ones may outnumber the new ones)
+    if max(rhi, i + 1 + (IX[IX_UHI] - iu) + (IX[IX_THI] - it) + VP.shape[0] + 1) > cap - n_old:
         return NEED_ROOM
     scratch = cap - n_old
     _copy_slots(RT, RI, RN, RPRE, RPOST, i, scratch, n_old)

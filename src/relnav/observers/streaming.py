@@ -445,7 +445,6 @@ class StreamingObserver:
                 xB = imu_sample(omega_B, a_B, _NAMES_B)
                 xT = imu_sample(omega_T, a_T, _NAMES_T)
                 self._fast_step(3, tf, xB, xT, tf)
-                self._tu = self._tt = tf
                 return FusionStatus.ACCEPTED
         try:
             return self._add_imu_slow(t, omega_B, a_B, omega_T, a_T)
@@ -461,7 +460,6 @@ class StreamingObserver:
             if tf > tu and tf - tu <= self.params.max_imu_gap and tf - md <= tt <= tf + md:
                 x = imu_sample(omega_B, a_B, _NAMES_B)
                 self._fast_step(1, tf, x, _ZERO6, min(tf, tt))
-                self._tu = tf
                 return FusionStatus.ACCEPTED
         try:
             return self._add_imu_uav_slow(t, omega_B, a_B)
@@ -476,7 +474,6 @@ class StreamingObserver:
             if tf > tt and tf - tt <= self.params.max_imu_gap and tu - md <= tf <= tu + md:
                 x = imu_sample(omega_T, a_T, _NAMES_T)
                 self._fast_step(2, tf, x, _ZERO6, min(tu, tf))
-                self._tt = tf
                 return FusionStatus.ACCEPTED
         try:
             return self._add_imu_target_slow(t, omega_T, a_T)
@@ -516,6 +513,11 @@ class StreamingObserver:
         if code == ring.NOT_FINITE:  # nothing was kept: the state is as it was before this call
             t_bad = float(snaps.RT[self._ix[ring.IX_FAIL]])
             raise InputError(f"the samples up to t={t_bad} make the state non-finite; not fused", where="t")
+        # the copies first: the sample is in, whatever a callback below raises
+        if which & 1:
+            self._tu = t
+        if which & 2:
+            self._tt = t
         if horizon > t_snap:
             self._t_snap = horizon
         if self._rest_acc is not None:
@@ -524,8 +526,7 @@ class StreamingObserver:
             if self.on_final is not None or self._monitor is not None:
                 for k in range(int(self._ix[ring.IX_FINAL]), int(self._ix[ring.IX_RLO])):
                     self._finalise(k)
-            # (no snapshot is older than horizon - max_delay but the one before it: a test without a buffer read)
-            if vt and vt[0] < horizon - self.max_delay and vt[0] < snaps.t_first:
+            if vt and vt[0] < snaps.t_first:  # (also when max_snapshots trimmed the buffer short of max_delay)
                 self._drop_vision_before(snaps.t_first)
 
     def _take_buffers(self) -> None:
