@@ -1235,19 +1235,6 @@ def copy_record(dst, i, src, j):
 
 
 @njit(cache=True, error_model="numpy")
-def stream_step(src, pre, post, P, t1, imu0, imu1, has_b, y, has_n, eta, ext, W):
-    """One streaming step: ``pre = propagate(src, t1)``, ``post = fuse_vision(pre)`` (1-element record arrays;
-    ``src`` is not modified).  Returns False when the result is not finite (the caller then keeps its state)."""
-    copy_record(pre, 0, src, 0)
-    p, w = P[0], W[0]
-    propagate(pre[0], p, t1, imu0, imu1, w)
-    copy_record(post, 0, pre, 0)
-    if has_b or has_n or ext[X_RANGE] == ext[X_RANGE]:
-        fuse_vision(post[0], p, has_b, y, has_n, eta, w, ext)
-    return _finite(post[0], p._n)
-
-
-@njit(cache=True, error_model="numpy")
 def stream_fuse(pre, post, P, has_b, y, has_n, eta, ext, W):
     """``post = fuse_vision(pre)`` (re-fusing the vision at a snapshot's own time); False if not finite."""
     copy_record(post, 0, pre, 0)
@@ -1338,6 +1325,5 @@ __all__ = [
     "propagate",
     "run_timeline",
     "stream_fuse",
-    "stream_step",
     "unsupported_fields",
 ]

@@ -453,14 +453,8 @@ class StreamingObserver:
 
     def add_imu_uav(self, t: float, omega_B: Any, a_B: Any) -> FusionStatus:
         """A UAV IMU sample on its own clock (strictly increasing times)."""
-        if self._fast:
-            tf = _time(t)
-            tu, tt, md = self._tu, self._tt, self.max_delay
-            # no gap, the target neither held (behind by more than max_delay) nor ahead by more than max_delay
-            if tf > tu and tf - tu <= self.params.max_imu_gap and tf - md <= tt <= tf + md:
-                x = imu_sample(omega_B, a_B, _NAMES_B)
-                self._fast_step(1, tf, x, _ZERO6, min(tf, tt))
-                return FusionStatus.ACCEPTED
+        if self._fast and self._fast_one(1, t, omega_B, a_B):
+            return FusionStatus.ACCEPTED
         try:
             return self._add_imu_uav_slow(t, omega_B, a_B)
         finally:
@@ -468,17 +462,25 @@ class StreamingObserver:
 
     def add_imu_target(self, t: float, omega_T: Any, a_T: Any) -> FusionStatus:
         """A target IMU sample (strictly increasing times), possibly late by up to ``max_delay``."""
-        if self._fast:
-            tf = _time(t)
-            tu, tt, md = self._tu, self._tt, self.max_delay
-            if tf > tt and tf - tt <= self.params.max_imu_gap and tu - md <= tf <= tu + md:
-                x = imu_sample(omega_T, a_T, _NAMES_T)
-                self._fast_step(2, tf, x, _ZERO6, min(tu, tf))
-                return FusionStatus.ACCEPTED
+        if self._fast and self._fast_one(2, t, omega_T, a_T):
+            return FusionStatus.ACCEPTED
         try:
             return self._add_imu_target_slow(t, omega_T, a_T)
         finally:
             self._sync()
+
+    def _fast_one(self, which: int, t: Any, omega: Any, a: Any) -> bool:
+        """One stream's sample (``which`` 1: the UAV's, 2: the target's) on the one-call path, if it applies: no
+        gap, and the other stream neither more than ``max_delay`` behind (a held target, or a stalled UAV) nor
+        ahead; False (nothing done) otherwise."""
+        tf = _time(t)
+        mine, other = (self._tu, self._tt) if which == 1 else (self._tt, self._tu)
+        md = self.max_delay
+        if not (tf > mine and tf - mine <= self.params.max_imu_gap and tf - md <= other <= tf + md):
+            return False
+        x = imu_sample(omega, a, _NAMES_B if which == 1 else _NAMES_T)
+        self._fast_step(which, tf, x, _ZERO6, min(tf, other))
+        return True
 
     def _fast_step(self, which: int, t: float, x: tuple[float, ...], y: tuple[float, ...], horizon: float) -> None:
         """Append the sample(s) and advance to ``horizon`` in one compiled call (what :meth:`_advance` does on
