@@ -111,9 +111,9 @@ def test_bias_acceptance_position_10cm():
     assert pos_on < 0.10
 
 
-def _acceptance_position(fixed_heading: bool, seed: int) -> float:
-    """Mean position error over 55-60 s of the acceptance run (paper's gains, bias estimation on), the UAV turning
-    its heading with its velocity (the paper's scenario) or holding it."""
+def _acceptance_position(fixed_heading: bool, seed: int, **kw: object) -> float:
+    """Mean position error over 55-60 s of the acceptance run (paper's gains, bias estimation on, ``kw`` besides),
+    the UAV turning its heading with its velocity (the paper's scenario) or holding it."""
     sc = _scenario(
         uav_imu=preset("consumer", G_B, A_B),
         target_imu=preset("consumer", G_T, A_T),
@@ -123,7 +123,8 @@ def _acceptance_position(fixed_heading: bool, seed: int) -> float:
     if fixed_heading:
         sc = dataclasses.replace(sc, uav=dataclasses.replace(sc.uav, yaw_follows_velocity=False))
     d = sc.simulate(seed)
-    h = _run(d, ObserverParams.cascade(estimate_bias=True), d.R[0], d.xi[0] + np.array([1.0, -1.0, 0.5]), d.v[0])
+    p = ObserverParams.cascade(estimate_bias=True, **kw)
+    h = _run(d, p, d.R[0], d.xi[0] + np.array([1.0, -1.0, 0.5]), d.v[0])
     _, pos = _errors(h, d, 10)
     return float(pos[h.t >= 55.0].mean())
 
@@ -132,10 +133,13 @@ def _acceptance_position(fixed_heading: bool, seed: int) -> float:
 def test_fixed_heading_separates_the_range_from_the_accelerometer_bias(seed):
     """The mode behind the 10 cm xfail is the trajectory's, not the estimator's: on the same circle with the UAV
     holding its heading, its specific force turns in its own frame, a constant ``b_aB`` can no longer mimic a range
-    scale, and the acceptance run's position error drops from 1.01-1.14 m to 0.05-0.13 m (measured, seeds 0-3;
-    bounds 0.25 m and 0.8 m: about twice the largest of the one and 0.8 times the smallest of the other)."""
+    scale, and the acceptance run's position error drops from 1.01-1.14 m to 0.05-0.13 m (measured, seeds 0-3,
+    the steady circle without the range gate, ``range_excitation_tau = 0``; bounds 0.25 m and 0.8 m: about twice
+    the largest of the one and 0.8 times the smallest of the other).  The gate, which holds the bias along the
+    force while the mode lasts, leaves the steady circle between the two (0.61-0.65 m, seeds 0-1)."""
     assert _acceptance_position(True, seed) < 0.25
-    assert _acceptance_position(False, seed) > 0.8
+    assert _acceptance_position(False, seed, range_excitation_tau=0.0) > 0.8
+    assert 0.25 < _acceptance_position(False, seed) < 0.8
 
 
 # ------------------------------------------------------------------------------ gyro biases under PE
@@ -342,7 +346,7 @@ def test_pseudo_linear_bias_compensation_removes_the_range_pull(sigma):
     assert abs(comp.mean()) < 0.1 * abs(plain.mean())
 
 
-def _long_cascade(tuned: bool, seed: int, duration: float):
+def _long_cascade(tuned: bool, seed: int, duration: float, **extra: object):
     sc = _scenario(
         duration=duration,
         uav_imu=preset("consumer", G_B, A_B),
@@ -365,7 +369,7 @@ def _long_cascade(tuned: bool, seed: int, duration: float):
     )
     h = _run(
         d,
-        ObserverParams.cascade(estimate_bias=True, **kw),
+        ObserverParams.cascade(estimate_bias=True, **kw, **extra),
         d.R[0],
         d.xi[0] + np.array([1.0, -1.0, 0.5]),
         d.v[0],
@@ -381,13 +385,16 @@ def test_long_run_range_holds_with_the_compensated_bearing():
     of the bearing update moves the range along it.  With the paper's gains (noise undeclared, no compensation)
     the range shrinks (measured seed 0: 0.80 m in minute 1 -> 4.10 m in minute 10, |xi| 6.4 -> 2.2 m); with
     ``tuned_gains`` (declared noise: compensated pseudo-linear output) it holds (0.36 -> 0.33 m; seeds 0-3:
-    0.15-0.5 m in every minute)."""
+    0.15-0.5 m in every minute).  Those two figures are without the range gate (``range_excitation_tau = 0``),
+    which since holds the paper's uncompensated form as well (measured 0.52 -> 0.61 m; test_range_bias_gate.py)."""
     t, pos = _long_cascade(True, 0, 600.0)
     first, last = (t >= 60) & (t < 120), t >= 540
     rms = lambda m: float(np.sqrt(np.mean(pos[m] ** 2)))
     assert rms(last) < 0.6 and rms(last) < 1.5 * rms(first) + 0.1, (rms(first), rms(last))
-    t, pos = _long_cascade(False, 0, 600.0)
+    t, pos = _long_cascade(False, 0, 600.0, range_excitation_tau=0.0)
     assert rms(last) > 2.0  # the paper's uncompensated form: the drift this guards against (measured 4.1 m)
+    t, pos = _long_cascade(False, 0, 600.0)
+    assert rms(last) < 1.0 and rms(last) < 1.5 * rms(first) + 0.2, (rms(first), rms(last))
 
 
 def _level_static_yaw(

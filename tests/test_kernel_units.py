@@ -325,6 +325,7 @@ PERTURB = {
     "ups_transport_shrink": False,
     "bias_excitation_gate": False,
     "bias_excitation_tau": 0.05,
+    "range_excitation_tau": 2.0,
     "s_theta_adapt": 3e-3,
     "nis_tau": 0.3,
     "gating": False,

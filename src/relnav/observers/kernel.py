@@ -348,6 +348,8 @@ def propagate(s, p, t1, imu0, imu1, w):
         _propagate_bias_sensitivity(s, p, w, h)
     if p.estimate_bias or p.kalman_attitude:
         _low_pass_rates(s, p, w, h)
+    if _range_gate_on(p):
+        _low_pass_force(s, p, w, h)
     mtv3(GB, w.X, xi)
     mtv3(GB, w.V, v)
     copy3x3(w.R1, R)
@@ -480,6 +482,33 @@ def _low_pass_rates(s, p, w, h):
         we[0, i] += a * (wTi - we[0, i])
         we[1, i] += a * (wri - we[1, i])
         we[2, i] += a * (0.5 * (u0[3, i] + u1[3, i]) - we[2, i])
+
+
+@njit(cache=True, error_model="numpy")
+def _range_gate_on(p):
+    """core._range_gate_on."""
+    return p.estimate_bias and p.bias_excitation_gate and p.range_excitation_tau > 0
+
+
+@njit(cache=True, error_model="numpy")
+def _low_pass_force(s, p, w, h):
+    """``a_exc`` over the step (core._low_pass_force): the relative specific force, low-passed, and the normalised
+    means over ``range_excitation_tau`` of it in B and T and of its square, with ``R_hat`` at the step start."""
+    u0, u1, R, ax = w.u0, w.u1, s.R, s.a_exc
+    a1 = -math.expm1(-h / p.bias_excitation_tau)
+    for i in range(3):
+        ar = 0.5 * (u0[1, i] + u1[1, i])
+        for k in range(3):
+            ar -= R[k, i] * (0.5 * (u0[3, k] + u1[3, k]))
+        ax[i] += a1 * (ar - ax[i])
+    n1 = -math.expm1(-(s.t + h - s.t0) / p.bias_excitation_tau)
+    f0, f1, f2 = ax[0] / n1, ax[1] / n1, ax[2] / n1
+    a2 = -math.expm1(-h / p.range_excitation_tau)
+    for i in range(3):
+        fi = f0 if i == 0 else (f1 if i == 1 else f2)
+        ax[3 + i] += a2 * (fi - ax[3 + i])
+        ax[6 + i] += a2 * (R[i, 0] * f0 + R[i, 1] * f1 + R[i, 2] * f2 - ax[6 + i])
+    ax[9] += a2 * (f0 * f0 + f1 * f1 + f2 * f2 - ax[9])
 
 
 # ------------------------------------------------------------------------------------------ innovation
@@ -780,8 +809,31 @@ def _bearing_output(s, p, w, dt):
 @njit(cache=True, error_model="numpy")
 def _accel_excitation_project(s, p, KT, dx, d):
     """``K <- M K``, ``dx <- M dx`` on the accelerometer-bias rows (:func:`.core.accel_excitation_projector`):
-    ``d_k = (R_hat^T e_k, e_k) / sqrt 2``, ``c_k = |w_r x e_k|^2 / (|w_r x e_k|^2 + 2 p0_bg)``."""
+    ``d_k = (R_hat^T e_k, e_k) / sqrt 2``, ``c_k = |w_r x e_k|^2 / (|w_r x e_k|^2 + 2 p0_bg)``, then the two
+    two directions of :func:`.core.range_bias_excitation` (before those)."""
     ib, wr = p._i_bias, s.w_exc[1]
+    if _range_gate_on(p):  # first the biases along the relative force, as far as it varies
+        # (core.range_bias_excitation); the null pairs after, so their gating stays exact
+        ax = s.a_exc
+        n2 = -math.expm1(-(s.t - s.t0) / p.range_excitation_tau)
+        if n2 > 0:
+            s2 = ax[9] / n2
+            for side in range(2):
+                m0, m1, m2 = ax[3 + 3 * side] / n2, ax[4 + 3 * side] / n2, ax[5 + 3 * side] / n2
+                mm = m0 * m0 + m1 * m1 + m2 * m2
+                if mm > 1e-12:
+                    q = max(s2 - mm, 0.0)
+                    g = n2 * (1.0 - q / (q + 2.0 * p.p0_ba)) * mm * mm / (mm * mm + p.p0_ba * p.p0_ba)
+                    nm = math.sqrt(mm)
+                    for j in range(6):
+                        d[j] = 0.0
+                    d[3 * side], d[3 * side + 1], d[3 * side + 2] = m0 / nm, m1 / nm, m2 / nm
+                    _deflate_rows(KT, ib, d, g)
+                    acc = 0.0
+                    for j in range(6):
+                        acc += dx[ib + j] * d[j]
+                    for j in range(6):
+                        dx[ib + j] -= g * acc * d[j]
     for k in range(3):
         q = wr[0] * wr[0] + wr[1] * wr[1] + wr[2] * wr[2] - wr[k] * wr[k]
         g = 1.0 - q / (q + 2.0 * p.p0_bg)
@@ -1286,6 +1338,7 @@ PARAMS_READ = frozenset(
         "p0_ba",
         "p0_bg",
         "p_BC",
+        "range_excitation_tau",
         "range_gate_chi2",
         "range_sigma",
         "s_ba",

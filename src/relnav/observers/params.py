@@ -59,6 +59,7 @@ _UPPER = {
     "max_vision_dt": 1e3,
     "nis_tau": 1e6,
     "bias_excitation_tau": 1e6,
+    "range_excitation_tau": 1e6,
     "linearize_deg": 180.0,
     "gate_chi2": 1e12,
     "range_gate_chi2": 1e12,
@@ -175,6 +176,16 @@ class ObserverParams:
     attitude_noise_tau: float = 0.0
     #: time constant of those low-passed rates [s]
     bias_excitation_tau: float = 1.0
+    #: with ``estimate_bias`` and ``bias_excitation_gate``: the window [s] over which the relative specific force
+    #: ``a_rel = a_B - R_hat^T a_T`` (low-passed over ``bias_excitation_tau``) must vary for the range to be told
+    #: apart from an accelerometer bias along it.  While ``a_rel`` is constant in the body frame (a steady circle
+    #: flown heading along the velocity) a UAV accelerometer bias along it trades with a range scale (``lambda xi,
+    #: lambda v`` with the bias ``(1 - lambda) a_rel``) and nothing in the bearings tells them apart; any small
+    #: systematic pull on the range (the pseudo-linear output's, a misdeclared bearing noise) then moves the
+    #: estimate along that mode for as long as the run lasts.  The Riccati gain's components along the mean ``m``
+    #: of ``a_rel`` in B (``b_aB``) and of ``R_hat a_rel`` in T (``b_aT``) are deflated as far as the force does not
+    #: vary over this window and stands out from a bias error (core.range_bias_excitation; docs/biases.md).  0: off
+    range_excitation_tau: float = 10.0
     #: initial covariance and random-walk density of the accelerometer-bias states [(m/s^2)^2, (m/s^2)^2/s]
     p0_ba: float = 0.05
     s_ba: float = 1e-6
@@ -246,6 +257,7 @@ class ObserverParams:
                 raise InputError(f"must be > 0, got {getattr(self, name)!r}", where=name)
         for name in (
             "attitude_noise_tau",
+            "range_excitation_tau",
             "range_sigma",
             "range_gate_chi2",
             "s_xi",
