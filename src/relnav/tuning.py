@@ -10,8 +10,9 @@ reading of the Riccati observer) and the attitude gain is the steady-state Kalma
   ``p_t = sqrt(q r)`` per axis; the attitude filter's tilt error decays at ``2 k_R``, so ``k_R = sqrt(q / r) / 2``;
 * the velocity model ``v_dot = ... + a_B - R_hat^T a_T`` sees both accelerometers' noise and the tilt error
   times ``|a_T| ~ g``; the latter is coloured (correlation time ``1 / (2 k_R)``), entered as a white density of
-  the same low-frequency power ``2 p_t g^2 / (2 k_R)``: ``s_v gamma = 2 accel_noise^2 + g^2 p_t / k_R`` at
-  convergence, where ``gamma ~ g^2 gamma_floor`` (the §5 rule is kept: it inflates the velocity noise while the
+  the same low-frequency power ``2 p_t g^2 / (2 k_R)``, the correlation time capped at ``TILT_NOISE_HORIZON``:
+  ``s_v gamma = 2 accel_noise^2 + 2 g^2 p_t min(1 / (2 k_R), TILT_NOISE_HORIZON)`` at convergence, where
+  ``gamma ~ g^2 gamma_floor`` (the §5 rule is kept: it inflates the velocity noise while the
   attitude has not converged, which large initial errors need);
 * the bearing enters with its declared per-sample noise (``bearing_noise``: covariance ``(|xi_hat| sigma)^2``);
 * the coupled observer's yaw state is a random walk of density ``q`` (``s_theta``), raised to ``S_THETA_MIN``
@@ -56,6 +57,16 @@ S_THETA_MIN = 1e-4
 #: large initial yaw error and slow to remove it).  Not the default: from a good initial attitude it is a wrong
 #: prior, and the first noisy bearings then knock the yaw off
 P0_THETA = math.pi**2 / 3.0
+#: longest correlation time [s] with which the tilt error enters the velocity noise as white (``s_v``): the
+#: error of a fixed-gain tilt filter of bandwidth ``2 k_R`` is correlated over ``1 / (2 k_R)``, and its white
+#: equivalent (the same low-frequency power, ``2 p_t g^2 / (2 k_R)``) holds only on longer time scales.  With precise
+#: gyros and a noisy normal that time is minutes (tactical IMU, normal 1.7 deg at 5 Hz: 270 s), while the bearings
+#: fix the range and velocity over seconds, where the error acts as a near-constant tilt of variance ``p_t``; the
+#: white equivalent then overstated the velocity noise ~50-fold (the range wandered by metres where the EKF holds
+#: it).  Chosen on the bank's development draws (seeds 0-199, tuned_gains from each draw's datasheet; coupled
+#: observer without biases diverged on 28 of its 77 judged draws against 35 unbounded, 32 / 30 / 29 at 2 / 10 /
+#: 20 s; docs/robustness.md)
+TILT_NOISE_HORIZON = 5.0
 #: nominal range for the gyro-noise term of ``s_xi`` (``xi_dot = -omega_B x xi + v``) [m]
 NOMINAL_RANGE = 5.0
 #: the cascade observer learns the yaw only through the platform's rotation (eq. PE eta), so with the paper's fixed
@@ -171,7 +182,9 @@ def tuned_gains(
             k_R = min(max(k_R, CASCADE_K_R[0]), CASCADE_K_R[1])
     K = 2.0 * k_R
     p_t = (q + K * K * r) / (2.0 * K)  # steady tilt variance of the fixed-gain loop (sqrt(q r) at the optimum)
-    s_v = 2.0 * a_d**2 + yaw * G**2 * p_t / k_R
+    # the tilt error as a white velocity noise of its low-frequency power over at most TILT_NOISE_HORIZON
+    tau_c = min(0.5 / k_R, TILT_NOISE_HORIZON)
+    s_v = 2.0 * a_d**2 + yaw * G**2 * p_t * 2.0 * tau_c
     if kalman and observer == "cascade":  # k_R is then only the floor of the Kalman fraction: the fixed gain's best
         k_R = min(max(k_R, CASCADE_K_R[0]), CASCADE_K_R[1])
     out: dict[str, Any] = dict(
@@ -207,4 +220,4 @@ def tuned_gains(
     return out
 
 
-__all__ = ["tuned_gains"]
+__all__ = ["TILT_NOISE_HORIZON", "tuned_gains"]
