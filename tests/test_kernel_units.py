@@ -80,7 +80,15 @@ def _state(
     )
     t_b = s.t - rng.uniform(0.0, 0.3) if rng.uniform() < 0.8 else float("nan")
     t_n = s.t - rng.uniform(0.0, 0.3) if rng.uniform() < 0.8 else float("nan")
+    # the relative force's means (core.range_bias_excitation) as a run leaves them: normalised means mB, mT of
+    # ~1 m/s^2 and a mean square above both (a variance of 0-0.05 (m/s^2)^2: the range gate mostly closed),
+    # stored times the weights w1, w2 they have had
+    w1, w2 = rng.uniform(0.5, 1.0), rng.uniform(0.2, 1.0)
+    mB, mT = rng.normal(scale=0.7, size=3), rng.normal(scale=0.7, size=3)
+    s2 = max(mB @ mB, mT @ mT) + rng.uniform(0.0, 0.05)
+    a_exc = np.concatenate([w1 * rng.normal(size=3), w2 * mB, w2 * mT, [w2 * s2, w1, w2]])
     return s.replace(
+        a_exc=a_exc,
         P=P,
         normal_err=np.array(rng.uniform(0, 2)),
         b_gB=rng.normal(scale=0.01, size=3),

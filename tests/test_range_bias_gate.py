@@ -39,11 +39,12 @@ def _propagated(a_of_t, R_of_t, seconds: float = 30.0, rate: float = 40.0, **kw)
 
 def _weights(st: core.ObserverState, **kw) -> tuple[np.ndarray, np.ndarray]:
     p = ObserverParams.cascade(estimate_bias=True, **kw)
-    return core.range_bias_excitation(st.a_exc, st.t - st.t0, p)
+    return core.range_bias_excitation(st.a_exc, p)
 
 
 def _closed(a: float, p0_ba: float, n2: float) -> float:
-    """The weight of a direction whose force (magnitude ``a``) does not vary: ``1 - n2 a^4 / (a^4 + p0_ba^2)``."""
+    """The weight of a direction whose force (magnitude ``a``) does not vary: ``1 - n2 a^4 / (a^4 + p0_ba^2)``,
+    ``n2 = 1 - exp(-t / range_excitation_tau)`` the window's weight ``t`` s after its start."""
     return 1.0 - n2 * a**4 / (a**4 + p0_ba**2)
 
 
@@ -84,6 +85,27 @@ def test_varying_force_opens_the_gate():
     st = _propagated(lambda t: np.array([np.sin(0.7 * t), np.cos(0.4 * t), 0.3]), lambda t: np.eye(3))
     _, c = _weights(st)
     assert np.all(c > 0.75), c
+
+
+def test_the_means_restart_with_the_attitude():
+    """The weights are the means' own (slots 10, 11): zeros restart them cleanly wherever they are set (a first
+    normal, a rest start, a recovery), and the window's weight follows ``1 - exp(-t / tau)`` from there."""
+    A = np.array([0.0, 1.5, 0.0])
+    st = _propagated(lambda t: A, lambda t: np.eye(3), seconds=20.0)
+    np.testing.assert_allclose(st.a_exc[11], -np.expm1(-20.0 / 10.0), rtol=1e-12)
+    p = ObserverParams.cascade(estimate_bias=True)
+    # a first normal sets R_hat and restarts the means
+    fresh = st.replace(R_init=False)
+    after = core.fuse_vision(fresh, p, None, np.array([0.0, 0.0, 1.0]))
+    assert np.all(after.a_exc == 0.0)
+    # and a restarted window closes again on the same constant force within it (no stale means)
+    h = 1.0 / 40.0
+    s = after
+    for _ in range(400):
+        i0 = core.ImuSample(np.zeros(3), A, np.zeros(3), np.zeros(3))
+        s = core.propagate(s, p, s.t + h, i0, i0)
+    _, c = core.range_bias_excitation(s.a_exc, p)
+    np.testing.assert_allclose(c[0], _closed(1.5, 0.05, -np.expm1(-10.0 / 10.0)), atol=1e-9)
 
 
 def test_window_and_off_switch():
@@ -133,7 +155,7 @@ def test_gated_direction_is_neither_moved_nor_taught(seed):
         b1 = np.concatenate([out.b_aB, out.b_aT])
         change[gate_tau] = (abs(dB[i : i + 6] @ (b1 - b0)), abs(dB @ out.P @ dB - dB @ P @ dB))
         assert np.all(np.linalg.eigvalsh(out.P) > 0)
-    _, c = core.range_bias_excitation(st.a_exc, st.t - st.t0, ObserverParams.cascade(range_excitation_tau=1.0, **kw))
+    _, c = core.range_bias_excitation(st.a_exc, ObserverParams.cascade(range_excitation_tau=1.0, **kw))
     assert c[0] < 1e-7, c
     (m_on, t_on), (m_off, t_off) = change[1.0], change[0.0]
     assert m_off > 1e-7 and t_off > 1e-8, change
@@ -188,3 +210,26 @@ def test_misdeclared_bearing_noise_does_not_run_away():
     last = lambda e: float(np.sqrt(np.mean(e[540:600] ** 2)))
     assert last(_long_run("paper-cascade", "cascade", 600.0, 0, **kw)) < 2.0
     assert last(_long_run("paper-cascade", "cascade", 600.0, 0, range_excitation_tau=0.0, **kw)) > 20.0
+
+
+def test_a_recovery_restarts_the_means():
+    """Streaming: after the UAV IMU stream is lost beyond ``max_imu_gap`` and returns, the observer restarts from
+    its last estimate at a new time origin; the relative force's means restart with it (kept, their normalisation
+    by the weight since ``t0`` had read a constant force as excited for more than a minute: found by review)."""
+    from relnav import CascadeObserver
+
+    G = [0.0, 0.0, -9.81]
+    o = CascadeObserver(estimate_bias=True, R0=np.eye(3), xi0=[1.0, 2.0, -6.0], v0=[0.0, 0.0, 0.0])
+    aB = [1.5, 0.0, -9.81]
+    for k in range(4000):  # 20 s at 200 Hz, a constant force in B
+        o.add_imu(0.005 * k, [0.0, 0.0, 0.0], aB, [0.0, 0.0, 0.0], G)
+    assert o.state.a_exc[11] > 0.8  # the window's weight after 20 s: 1 - exp(-2)
+    t_end = 0.005 * 3999
+    for k in range(1, 2001):  # 10 s of target samples only: the UAV stream is lost
+        o.add_imu_target(t_end + 0.005 * k, [0.0, 0.0, 0.0], G)
+    t1 = t_end + 10.0 + 0.005
+    o.add_imu_uav(t1, [0.0, 0.0, 0.0], aB)
+    o.add_imu_target(t1 + 0.001, [0.0, 0.0, 0.0], G)
+    o.add_imu_uav(t1 + 0.005, [0.0, 0.0, 0.0], aB)
+    assert o.status.recoveries == 1
+    assert o.state.a_exc[11] < 0.01, o.state.a_exc  # restarted: a few steps' weight

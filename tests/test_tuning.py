@@ -94,6 +94,17 @@ def test_initial_yaw_unknown_sets_the_uniform_yaw_prior():
     assert "p0_theta" not in tuned_gains("cascade", **NOISE, initial_yaw_unknown=True)  # no yaw state
 
 
+def test_initial_yaw_std_sets_a_known_yaw_prior():
+    """A known initial yaw uncertainty (3 deg) is the yaw state's prior; refused beside initial_yaw_unknown."""
+    sd = math.radians(3.0)
+    g = tuned_gains("coupled", **NOISE, initial_yaw_std=sd)
+    assert g["p0_theta"] == pytest.approx(sd**2)
+    assert ObserverParams.coupled_default(**g).P0[6, 6] == pytest.approx(sd**2)
+    assert "p0_theta" not in tuned_gains("cascade", **NOISE, initial_yaw_std=sd)  # no yaw state
+    with pytest.raises(InputError, match="not both"):
+        tuned_gains("coupled", **NOISE, initial_yaw_std=sd, initial_yaw_unknown=True)
+
+
 @pytest.mark.parametrize(
     "bad",
     [
@@ -106,6 +117,9 @@ def test_initial_yaw_unknown_sets_the_uniform_yaw_prior():
         dict(initial_yaw_unknown=1),
         dict(kalman_attitude="yes"),
         dict(estimate_bias=1),
+        dict(initial_yaw_std=0.0),
+        dict(initial_yaw_std=4.0),
+        dict(initial_yaw_std=float("nan")),
     ],
 )
 def test_bad_input_is_a_typed_error(bad):
@@ -193,3 +207,22 @@ def test_the_unsafe_yaw_noise_combination_is_refused():
         for kal in (True, False):
             g = tuned_gains("coupled", **NOISE, estimate_bias=e_b, kalman_attitude=kal)
             ObserverParams.coupled_default(**{**g, "linearize_deg": 0.0})
+
+
+def test_tilt_noise_horizon_caps_the_white_equivalent():
+    """The tilt error's white velocity noise uses its correlation time ``1 / (2 k_R)`` up to TILT_NOISE_HORIZON:
+    with a tactical gyro and a noisy normal (k_R ~ 0.002 /s, 270 s) the capped value, ``2 g^2 p_t T_H`` on top of
+    the accelerometers'; with consumer figures (k_R ~ 0.19 /s, 2.6 s) the uncapped one."""
+    from relnav.tuning import GAMMA_FLOOR, TILT_NOISE_HORIZON
+
+    g = 9.81
+    for gyro, normal, rate, capped in ((3.3e-5, 0.029, 5.3, True), (2.4e-4, 0.005, 30.0, False)):
+        kw = dict(gyro_noise=gyro, accel_noise=1e-3, bearing_noise=0.005, normal_noise=normal, vision_rate=rate)
+        out = tuned_gains("coupled", **kw)
+        q, r = 2.0 * gyro**2, normal**2 / rate
+        k_R = 0.5 * math.sqrt(q / r)
+        p_t = math.sqrt(q * r)
+        tau = 0.5 / k_R
+        assert (tau > TILT_NOISE_HORIZON) == capped
+        expect = 2.0 * 1e-3**2 + 2.0 * g**2 * p_t * min(tau, TILT_NOISE_HORIZON)
+        assert out["s_v"] * g**2 * GAMMA_FLOOR == pytest.approx(expect, rel=1e-12)

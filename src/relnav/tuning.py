@@ -115,6 +115,7 @@ def tuned_gains(
     normal_noise: float,
     vision_rate: float,
     initial_yaw_unknown: bool = False,
+    initial_yaw_std: float | None = None,
     kalman_attitude: bool | None = None,
     estimate_bias: bool | None = None,
     gyro_bias: float | None = None,
@@ -130,6 +131,11 @@ def tuned_gains(
     ``initial_yaw_unknown`` (coupled observer): the yaw state's prior is that of an unknown yaw, ``P0_THETA``
     (``pi^2 / 3``), instead of the paper's 0.1 rad^2: use it when the initial relative yaw is not known (no
     ``R0``, or an ``R0`` whose yaw is a guess).
+    ``initial_yaw_std`` (coupled observer) [rad]: the standard deviation of the initial relative yaw error when it
+    is known (a compass, a previous fix, a known initial-error law): the yaw state's prior ``p0_theta`` is its
+    square instead of the paper's 0.1 rad^2 (~18 deg), which from a good initial yaw lets the first noisy bearings
+    knock it off where the yaw information is weak.  Not with ``initial_yaw_unknown``; no effect on the cascade
+    (no yaw state).
     ``kalman_attitude`` (default True, both observers): the normal's gain from the attitude-error covariance
     (``ObserverParams.kalman_attitude``): large while the attitude is uncertain, the Kalman gain at convergence,
     never below ``0.05 k_R`` (Lemma 1's almost-global convergence stands); for the coupled observer the yaw
@@ -156,6 +162,11 @@ def tuned_gains(
     f = _positive(vision_rate, "vision_rate")
     if not isinstance(initial_yaw_unknown, bool):
         raise InputError("must be True or False", where="initial_yaw_unknown")
+    yaw_std = None if initial_yaw_std is None else _positive(initial_yaw_std, "initial_yaw_std")
+    if yaw_std is not None and initial_yaw_unknown:
+        raise InputError("give initial_yaw_unknown=True or initial_yaw_std, not both", where="initial_yaw_std")
+    if yaw_std is not None and yaw_std > math.pi:
+        raise InputError(f"must be <= pi rad, got {initial_yaw_std!r}", where="initial_yaw_std")
     if kalman_attitude is not None and not isinstance(kalman_attitude, bool):
         raise InputError("must be True, False or None", where="kalman_attitude")
     if estimate_bias is not None and not isinstance(estimate_bias, bool):
@@ -209,6 +220,8 @@ def tuned_gains(
         out["yaw_rate_bias_state"] = estimate_bias is not False
         if initial_yaw_unknown:
             out["p0_theta"] = P0_THETA
+        elif yaw_std is not None:  # floored as ObserverParams requires
+            out["p0_theta"] = max(yaw_std**2, 1e-12)
     else:
         if kalman and linearised:
             out["attitude_noise_tau"] = CASCADE_ATTITUDE_TAU

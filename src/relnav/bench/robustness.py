@@ -236,16 +236,21 @@ def _datasheet(sens: Any) -> dict[str, float]:
 
 def observer_params(observer: str, sc: Any, estimate_bias: bool) -> Any:
     """The observer's parameters in the benchmark's configuration: ``tuned_gains`` from the draw's datasheet,
-    ``estimate_bias`` as said, the yaw prior unknown when the initial attitude may be far off."""
+    ``estimate_bias`` as said, the yaw prior unknown when the initial attitude may be far off and else that of the
+    initial-error law (``initial_yaw_std``, the EKF's prior)."""
     from ..observers.params import ObserverParams
     from ..tuning import tuned_gains
 
     init = sc.initial
     unknown = bool(init.uniform_attitude or abs(init.attitude_mean_deg) + 2 * init.attitude_std_deg > 45.0)
     ds = _datasheet(sc.sensors)
+    # otherwise the yaw prior of the initial-error law, as the EKF's P0 (EKFParams.from_sensors)
+    yaw = (
+        {} if unknown else {"initial_yaw_std": math.radians(math.hypot(init.attitude_mean_deg, init.attitude_std_deg))}
+    )
     try:
-        g = tuned_gains(observer, **ds, estimate_bias=estimate_bias, initial_yaw_unknown=unknown)
-    except TypeError:  # a tuned_gains without initial_yaw_unknown
+        g = tuned_gains(observer, **ds, estimate_bias=estimate_bias, initial_yaw_unknown=unknown, **yaw)
+    except TypeError:  # a tuned_gains without initial_yaw_unknown / initial_yaw_std
         g = tuned_gains(observer, **ds, estimate_bias=estimate_bias)
     g = {**g, "estimate_bias": estimate_bias}
     g.setdefault("p_BC", tuple(sc.sensors.p_BC))

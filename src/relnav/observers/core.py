@@ -81,10 +81,11 @@ class ObserverState:
     ``(b_gB, b_gT)`` that weights the adaptation (docs/biases.md); ``w_exc`` (3x3) holds the low-passed
     bias-corrected platform rate ``w_T``, relative rate ``R_hat w_B - w_T`` and platform specific force ``a_T``
     (all in T) that decide which gyro-bias combinations the motion excites (:func:`bias_excitation`); ``a_exc``
-    (10) the low-passed relative specific force ``a_rel = a_B - R_hat^T a_T`` (0:3, in B, over
+    (12) the low-passed relative specific force ``a_rel = a_B - R_hat^T a_T`` (0:3, in B, over
     ``bias_excitation_tau``) and, over ``range_excitation_tau``, its mean in B (3:6), the mean of ``R_hat a_rel`` in T
-    (6:9) and the mean of ``|a_rel|^2`` (9), which decide whether the range is told apart from an accelerometer
-    bias along that force (:func:`range_bias_excitation`).
+    (6:9) and the mean of ``|a_rel|^2`` (9), with the weights both exponential means have had (10, 11), which decide
+    whether the range is told apart from an accelerometer bias along that force (:func:`range_bias_excitation`);
+    zeros restart them (done when ``R_hat`` is set: the first normal, a rest start, a recovery).
     ``P_att`` (3x3) is the covariance of the attitude error ``eps`` (target frame) of the attitude filter (the
     paper's fixed gain, or the Kalman one with ``kalman_attitude``): gyro noise, the platform's rotation (which
     turns a yaw error into a tilt error, eq. PE eta) and the normal's correction of the tilt; for the coupled
@@ -127,7 +128,7 @@ class ObserverState:
     #: ``params.has_yaw_rate_bias``) [rad/s]: the platform rate is corrected by ``-b_gT + b_psi e3``
     b_psi: Array | float = _f((), default=0.0)
     #: see above (zeros: no force seen yet; optional so that states built field by field keep working)
-    a_exc: Array = _f((10,), default_factory=lambda: np.zeros(10))
+    a_exc: Array = _f((12,), default_factory=lambda: np.zeros(12))
 
     @property
     def batch_shape(self) -> tuple[int, ...]:
@@ -176,7 +177,7 @@ def initial_state(
         ups=np.zeros(batch_shape + (3, 6)),
         P_bg=np.broadcast_to(params.p0_bg * np.eye(6), batch_shape + (6, 6)).copy(),
         w_exc=np.zeros(batch_shape + (3, 3)),
-        a_exc=np.zeros(batch_shape + (10,)),
+        a_exc=np.zeros(batch_shape + (12,)),
         b_psi=np.zeros(batch_shape),
         R_init=R0 is not None,
         xi_init=xi0 is not None,
@@ -361,7 +362,7 @@ def propagate(
         extra.update(_propagate_bias_sensitivity(state, params, st))
     if params.estimate_bias or params.kalman_attitude:
         extra["w_exc"] = _low_pass_rates(state, params, st)
-    if _range_gate_on(params):
+    if _range_gate_on(params) and state.R_init:  # (before the first normal R_hat is a guess: nothing to low-pass)
         extra["a_exc"] = _low_pass_force(state, params, st)
     return state.replace(t=float(t1), R=R1, xi=_mv(GBt, X), v=_mv(GBt, V), P=P1, P_att=P_att, **extra)
 
@@ -492,22 +493,25 @@ def _low_pass_force(state: ObserverState, params: ObserverParams, st: _Step) -> 
     """``a_exc`` after the step: the bias-corrected relative specific force ``a_rel = a_B - R_hat^T a_T`` at the step
     middle (``R_hat`` at the step start) low-passed over ``bias_excitation_tau`` (which averages the accelerometers'
     white noise and vibration out), then, over ``range_excitation_tau``, the means of it (in B), of ``R_hat a_rel``
-    (in T) and of its square.  The means are exponential and normalised by the weight they have had since ``t0``
-    (a constant force has zero variance from the first step)."""
+    (in T) and of its square.  The means are exponential and normalised by the weight they have had since they
+    were last zero (slots 10, 11: ``w <- w + a (1 - w)``), so a constant force has zero variance from the first
+    step after any restart."""
     imu0, imu1, h = st.imu0, st.imu1, st.h
     ax = state.a_exc
     ar = 0.5 * (imu0.a_B + imu1.a_B) - _mv(st.Rt, 0.5 * (imu0.a_T + imu1.a_T))
-    elapsed = state.t + h - state.t0
-    f = ax[..., 0:3] + -np.expm1(-h / params.bias_excitation_tau) * (ar - ax[..., 0:3])
-    fh = f / -np.expm1(-elapsed / params.bias_excitation_tau)
+    a1 = -np.expm1(-h / params.bias_excitation_tau)
+    f = ax[..., 0:3] + a1 * (ar - ax[..., 0:3])
+    w1 = ax[..., 10] + a1 * (1.0 - ax[..., 10])
+    fh = f / w1[..., None]
     a2 = -np.expm1(-h / params.range_excitation_tau)
     mB = ax[..., 3:6] + a2 * (fh - ax[..., 3:6])
     mT = ax[..., 6:9] + a2 * (_mv(state.R, fh) - ax[..., 6:9])
     s2 = ax[..., 9] + a2 * (np.sum(fh * fh, axis=-1) - ax[..., 9])
-    return np.concatenate([f, mB, mT, s2[..., None]], axis=-1)
+    w2 = ax[..., 11] + a2 * (1.0 - ax[..., 11])
+    return np.concatenate([f, mB, mT, s2[..., None], w1[..., None], w2[..., None]], axis=-1)
 
 
-def range_bias_excitation(a_exc: Array, elapsed: Array | float, params: ObserverParams) -> tuple[Array, Array]:
+def range_bias_excitation(a_exc: Array, params: ObserverParams) -> tuple[Array, Array]:
     """The two accelerometer-bias directions that trade with the range while the relative specific force stays
     constant in one IMU's frame, and their excitation weights: ``d`` (..., 2, 6) in ``(b_aB, b_aT)``, the unit mean
     ``m`` of ``a_rel`` in B (placed at ``b_aB``) and of ``R_hat a_rel`` in T (at ``b_aT``); ``c`` (..., 2) =
@@ -515,8 +519,8 @@ def range_bias_excitation(a_exc: Array, elapsed: Array | float, params: Observer
     ``range_excitation_tau`` (its Wiener weight against the bias prior, as the other gates), the second factor
     whether ``m`` is a force at all rather than a bias error (two IMUs moving together leave only their bias
     difference in ``a_rel``, which bias estimation must stay free to remove; squared, because the mode must be held
-    almost completely to stop the drift), ``n = 1 - exp(-elapsed / range_excitation_tau)`` the share of the window
-    seen (``elapsed`` s since ``t0``): open while there is too little of the run to judge.
+    almost completely to stop the drift), ``n`` the weight the window's mean has had (slot 11, ``1 - exp(-t /
+    range_excitation_tau)`` ``t`` s after a restart): open while there is too little of the run to judge.
 
     A range scale ``(lambda xi, lambda v)`` makes the same bearings as the true state if a constant bias makes up
     the force it changes.  With ``a_rel`` constant in B (a steady circle flown heading along the velocity over a
@@ -525,9 +529,8 @@ def range_bias_excitation(a_exc: Array, elapsed: Array | float, params: Observer
     range (the pseudo-linear output's, a misdeclared bearing noise) moves the estimate along it for as long as that
     lasts (docs/biases.md).  Where the mean force is below 1e-6 m/s^2 (or nothing was seen yet), ``c = 1``: no
     direction to gate."""
-    n2 = -np.expm1(-np.asarray(elapsed, float) / params.range_excitation_tau)
     batch = a_exc.shape[:-1]
-    n2 = np.broadcast_to(n2, batch)
+    n2 = a_exc[..., 11]
     safe = np.where(n2 > 0, n2, 1.0)
     s2 = a_exc[..., 9] / safe
     d = np.zeros(batch + (2, 6))
@@ -912,17 +915,15 @@ def excitation_projector(w_exc: Array, R: Array, params: ObserverParams) -> Arra
     return _deflated(6, 0, dirs, R.shape[:-2])
 
 
-def accel_excitation_projector(
-    w_exc: Array, R: Array, params: ObserverParams, a_exc: Array | None = None, elapsed: Array | float = 0.0
-) -> Array:
+def accel_excitation_projector(w_exc: Array, R: Array, params: ObserverParams, a_exc: Array | None = None) -> Array:
     """``M`` (n x n) for the Riccati gain of the bearing update: identity but on the accelerometer-bias rows, where
     it is ``I6 - sum_k (1 - c_k) d_k d_k^T`` over ``d_k = (R_hat^T e_k, e_k) / sqrt 2``, k = 1..3 (in
     ``(b_aB, b_aT)``).  Those directions are the null space of the biases' effect on the relative acceleration
     (``-b_aB + R_hat^T b_aT``) while the relative attitude is still; a relative rotation ``w_r`` reveals ``d_k`` as far
     as ``w_r x e_k`` is not zero, so ``c_k = |w_r x e_k|^2 / (|w_r x e_k|^2 + 2 p0_bg)`` (the low-passed ``w_r`` of
     ``w_exc``, its error prior as for the gyro biases).  Unexcited, they are neither corrected nor taught (the
-    Schmidt-Kalman consider form, as :func:`excitation_projector` for the gyro biases).  With ``a_exc`` (and
-    ``elapsed`` s since ``t0``) the two directions of :func:`range_bias_excitation` are deflated before those (B
+    Schmidt-Kalman consider form, as :func:`excitation_projector` for the gyro biases).  With ``a_exc`` the two
+    directions of :func:`range_bias_excitation` are deflated before those (B
     first): ``M = M_null (I - (1 - c_T) d_T d_T^T) (I - (1 - c_B) d_B d_B^T)``."""
     w2 = w_exc[..., 1, :] ** 2
     q = np.sum(w2, axis=-1, keepdims=True) - w2  # |w_r x e_k|^2
@@ -930,7 +931,7 @@ def accel_excitation_projector(
     M = _deflated(params.n, params.i_bias, [(_null_pair(R, k), c[..., k]) for k in range(3)], R.shape[:-2])
     if a_exc is not None:  # first the biases along the relative force, as far as that force varies; the null
         # pairs last, so that their gating stays exact (the force's directions are not orthogonal to them)
-        d, c = range_bias_excitation(a_exc, elapsed, params)
+        d, c = range_bias_excitation(a_exc, params)
         for side in (1, 0):
             M = M @ _deflated(params.n, params.i_bias, [(d[..., side, :], c[..., side])], R.shape[:-2])
     if params.has_yaw_rate_bias:  # b_psi only as far as the platform's horizontal force reveals the yaw
@@ -1150,7 +1151,7 @@ def _kalman_correct(
         dx = dx + c[..., None] * _mv(P[..., :, 0:3], np.broadcast_to(y, cam.shape))
     if params.estimate_bias and params.bias_excitation_gate:  # the accelerometer biases' null space (docs/biases.md)
         a_exc = state.a_exc if _range_gate_on(params) else None
-        M = accel_excitation_projector(state.w_exc, state.R, params, a_exc, state.t - state.t0)
+        M = accel_excitation_projector(state.w_exc, state.R, params, a_exc)
         K = M @ K
         dx = _mv(M, dx)
     KC = np.zeros(state.batch_shape + (n, n))
@@ -1297,7 +1298,11 @@ def fuse_vision(
     if normal is not None:
         eta = np.asarray(normal, dtype=float)
         if not s.R_init:
-            s = s.replace(R=np.broadcast_to(rotation_between(eta, E3), s.R.shape).copy(), R_init=True)
+            s = s.replace(
+                R=np.broadcast_to(rotation_between(eta, E3), s.R.shape).copy(),
+                R_init=True,
+                a_exc=np.zeros_like(s.a_exc),
+            )
         s = normal_update(s, params, eta, _dt_since(s, s.t_normal, params), normal_cov).replace(t_normal=s.t)
     if bearing is not None:
         y = np.asarray(bearing, dtype=float)

@@ -348,7 +348,7 @@ def propagate(s, p, t1, imu0, imu1, w):
         _propagate_bias_sensitivity(s, p, w, h)
     if p.estimate_bias or p.kalman_attitude:
         _low_pass_rates(s, p, w, h)
-    if _range_gate_on(p):
+    if _range_gate_on(p) and s.R_init:  # (before the first normal R_hat is a guess: nothing to low-pass)
         _low_pass_force(s, p, w, h)
     mtv3(GB, w.X, xi)
     mtv3(GB, w.V, v)
@@ -501,7 +501,8 @@ def _low_pass_force(s, p, w, h):
         for k in range(3):
             ar -= R[k, i] * (0.5 * (u0[3, k] + u1[3, k]))
         ax[i] += a1 * (ar - ax[i])
-    n1 = -math.expm1(-(s.t + h - s.t0) / p.bias_excitation_tau)
+    ax[10] += a1 * (1.0 - ax[10])
+    n1 = ax[10]
     f0, f1, f2 = ax[0] / n1, ax[1] / n1, ax[2] / n1
     a2 = -math.expm1(-h / p.range_excitation_tau)
     for i in range(3):
@@ -509,6 +510,7 @@ def _low_pass_force(s, p, w, h):
         ax[3 + i] += a2 * (fi - ax[3 + i])
         ax[6 + i] += a2 * (R[i, 0] * f0 + R[i, 1] * f1 + R[i, 2] * f2 - ax[6 + i])
     ax[9] += a2 * (f0 * f0 + f1 * f1 + f2 * f2 - ax[9])
+    ax[11] += a2 * (1.0 - ax[11])
 
 
 # ------------------------------------------------------------------------------------------ innovation
@@ -532,6 +534,8 @@ def _init_attitude(s, p, eta):
         ax0, ax1, ax2 = al0 / nal, al1 / nal, al2 / nal
     exp_so3(ax0 * ang, ax1 * ang, ax2 * ang, p._small, s.R)
     s.R_init = True
+    for i in range(s.a_exc.shape[0]):  # the force's means restart with the attitude (core.fuse_vision)
+        s.a_exc[i] = 0.0
 
 
 @njit(cache=True, error_model="numpy")
@@ -815,7 +819,7 @@ def _accel_excitation_project(s, p, KT, dx, d):
     if _range_gate_on(p):  # first the biases along the relative force, as far as it varies
         # (core.range_bias_excitation); the null pairs after, so their gating stays exact
         ax = s.a_exc
-        n2 = -math.expm1(-(s.t - s.t0) / p.range_excitation_tau)
+        n2 = ax[11]
         if n2 > 0:
             s2 = ax[9] / n2
             for side in range(2):

@@ -212,8 +212,8 @@ def apply_rest_start(
         P[..., :, j] = 0.0
         P[..., j, j] = _yaw_rate_bias_var(rest)
         kw.update(P=P, b_psi=np.zeros(batch))
-    if set_tilt and not state.R_init:
-        kw.update(R=np.broadcast_to(rest.R0_tilt, batch + (3, 3)).copy(), R_init=True)
+    if set_tilt and not state.R_init:  # and the relative force's means restart with the attitude
+        kw.update(R=np.broadcast_to(rest.R0_tilt, batch + (3, 3)).copy(), R_init=True, a_exc=np.zeros_like(state.a_exc))
     return state.replace(**kw)
 
 
@@ -239,6 +239,7 @@ def apply_rest_start_record(rec: Array, params: ObserverParams, rest: RestStart,
     if set_tilt and not bool(r["R_init"]):
         r["R"] = rest.R0_tilt
         r["R_init"] = True
+        r["a_exc"] = 0.0  # the relative force's means restart with the attitude (core.range_bias_excitation)
 
 
 #: most samples a :class:`RestAccumulator` holds (13 float64 each: 27 MB): 120 s of two 1 kHz IMU clocks and a

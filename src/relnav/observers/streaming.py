@@ -897,6 +897,7 @@ class StreamingObserver:
             if self._restart is not None:  # after a recovery: the last estimate, moved to the new time origin
                 state = self._restart.copy()
                 state[0]["t"] = state[0]["t0"] = t0
+                state[0]["a_exc"] = 0.0  # the relative force's means restart (core.range_bias_excitation)
                 n0 = self._restart_n
             else:
                 state = pack_states(initial_state(self.params, t0, self._R0, self._xi0, self._v0), self.params.n)
