@@ -813,8 +813,8 @@ def _bearing_output(s, p, w, dt):
 @njit(cache=True, error_model="numpy")
 def _accel_excitation_project(s, p, KT, dx, d):
     """``K <- M K``, ``dx <- M dx`` on the accelerometer-bias rows (:func:`.core.accel_excitation_projector`):
-    ``d_k = (R_hat^T e_k, e_k) / sqrt 2``, ``c_k = |w_r x e_k|^2 / (|w_r x e_k|^2 + 2 p0_bg)``, then the two
-    two directions of :func:`.core.range_bias_excitation` (before those)."""
+    ``d_k = (R_hat^T e_k, e_k) / sqrt 2``, ``c_k = |w_r x e_k|^2 / (|w_r x e_k|^2 + 2 p0_bg)``, and before those
+    the two directions of :func:`.core.range_bias_excitation`."""
     ib, wr = p._i_bias, s.w_exc[1]
     if _range_gate_on(p):  # first the biases along the relative force, as far as it varies
         # (core.range_bias_excitation); the null pairs after, so their gating stays exact
