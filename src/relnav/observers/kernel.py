@@ -811,6 +811,18 @@ def _bearing_output(s, p, w, dt):
 
 
 @njit(cache=True, error_model="numpy")
+def _deflate_gain_and_correction(KT, dx, off, d, g):
+    """``K <- (I - g d d^T) K`` and ``dx <- (I - g d d^T) dx`` on the 6 rows from ``off`` (one direction of
+    :func:`.core._deflated` applied to the Riccati gain and its correction)."""
+    _deflate_rows(KT, off, d, g)
+    acc = 0.0
+    for j in range(6):
+        acc += dx[off + j] * d[j]
+    for j in range(6):
+        dx[off + j] -= g * acc * d[j]
+
+
+@njit(cache=True, error_model="numpy")
 def _accel_excitation_project(s, p, KT, dx, d):
     """``K <- M K``, ``dx <- M dx`` on the accelerometer-bias rows (:func:`.core.accel_excitation_projector`):
     ``d_k = (R_hat^T e_k, e_k) / sqrt 2``, ``c_k = |w_r x e_k|^2 / (|w_r x e_k|^2 + 2 p0_bg)``, and before those
@@ -832,22 +844,12 @@ def _accel_excitation_project(s, p, KT, dx, d):
                     for j in range(6):
                         d[j] = 0.0
                     d[3 * side], d[3 * side + 1], d[3 * side + 2] = m0 / nm, m1 / nm, m2 / nm
-                    _deflate_rows(KT, ib, d, g)
-                    acc = 0.0
-                    for j in range(6):
-                        acc += dx[ib + j] * d[j]
-                    for j in range(6):
-                        dx[ib + j] -= g * acc * d[j]
+                    _deflate_gain_and_correction(KT, dx, ib, d, g)
     for k in range(3):
         q = wr[0] * wr[0] + wr[1] * wr[1] + wr[2] * wr[2] - wr[k] * wr[k]
         g = 1.0 - q / (q + 2.0 * p.p0_bg)
         _null_pair(s.R, k, 1.0, d)
-        _deflate_rows(KT, ib, d, g)
-        acc = 0.0
-        for j in range(6):
-            acc += dx[ib + j] * d[j]
-        for j in range(6):
-            dx[ib + j] -= g * acc * d[j]
+        _deflate_gain_and_correction(KT, dx, ib, d, g)
     if p.coupled and p.yaw_rate_bias_state:  # b_psi as far as the platform's force reveals the yaw (core)
         j, c = p._n - 1, _yaw_force_weight(s, p)
         for a in range(3):

@@ -82,6 +82,19 @@ def _first_after(S, lo, hi, t):
 
 
 @njit(cache=True, error_model="numpy")
+def _bisect_right(RT, lo, hi, t):
+    """``bisect.bisect_right(RT, t, lo, hi)`` on the sorted times ``RT``."""
+    a, b = lo, hi
+    while a < b:
+        m = (a + b) // 2
+        if t < RT[m]:
+            b = m
+        else:
+            a = m + 1
+    return a
+
+
+@njit(cache=True, error_model="numpy")
 def _hold(S, lo, hi, t, out, row):
     """First-order hold of the stream at ``t`` into ``out[row:row+2]`` (omega, a): exact at a sample, held beyond
     the last one and before the first (the twin of :meth:`ImuBuffer.at`, to the bit)."""
@@ -135,14 +148,7 @@ def prune(RT, US, TS, IX, max_delay, max_snapshots):
     cut = RT[hi - 1] - max_delay
     i = 0
     if RT[lo] < cut:
-        a, b = lo, hi  # bisect_right(cut) - 1
-        while a < b:
-            m = (a + b) // 2
-            if cut < RT[m]:
-                b = m
-            else:
-                a = m + 1
-        i = a - 1 - lo
+        i = _bisect_right(RT, lo, hi, cut) - 1 - lo
     excess = hi - lo - max_snapshots
     if excess > i:
         IX[IX_TRIMMED] += excess - i
@@ -263,14 +269,7 @@ def replay(RT, RI, RN, RPRE, RPOST, US, TS, IX, VP, horizon, held, max_delay, ma
     re-fused vision at ``RT[i]`` is not finite; ``IX_FAIL`` names the slot)."""
     rhi = IX[IX_RHI]
     t = VP[0, V_T]
-    a, b = IX[IX_RLO], rhi  # i: bisect_right(t) - 1
-    while a < b:
-        m = (a + b) // 2
-        if t < RT[m]:
-            b = m
-        else:
-            a = m + 1
-    i = a - 1
+    i = _bisect_right(RT, IX[IX_RLO], rhi, t) - 1
     refuse = RT[i] == t
     cap = RT.shape[0]
     n_old = rhi - i  # slots i .. rhi-1 are replaced (slot i's post only, with refuse)

@@ -666,18 +666,7 @@ class StreamingObserver:
         range: Any = None,
         range_sigma: Any = None,
     ) -> FusionStatus:
-        """A vision sample captured at ``t``: bearing ``y = xi/|xi|`` and/or normal ``eta = R^T e3`` (body frame).
-
-        Optional per frame: ``bearing_cov``/``normal_cov`` (3x3, rank 2, in the tangent plane of the direction,
-        rad^2; e.g. ``relnav.vision.measure``'s) replace the fixed noise in the gates, the Riccati update and the
-        attitude gain; ``range`` [m] (camera to pad centre, e.g. a pad pose's translation) with ``range_sigma`` [m]
-        (default ``params.range_sigma``) is fused too (:func:`.core.range_update`; opt-in: bearing-only otherwise).
-
-        Fused at its own time when it is within ``max_delay`` of the fused horizon (replaying later samples),
-        queued if newer than the horizon (also when newer than the latest IMU sample, by at most
-        ``max_vision_wait``: it waits until both IMU streams have passed it), rejected (state untouched, counted in :attr:`status`)
-        when stale, further in the future, or before the buffer.
-        """
+        """The body of :meth:`add_vision` (documented there); the wrapper refreshes the fast path's copies after it."""
         t = _time(t)
         y = None if bearing is None else unit_vector(bearing, "bearing")
         eta = None if normal is None else unit_vector(normal, "normal")
