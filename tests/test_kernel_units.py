@@ -340,6 +340,7 @@ PERTURB = {
     "gate_chi2": 3.0,
     "gate_reacquire": 2,
     "gate_bearing_noise": 0.001,
+    "gate_tilt_sigma_deg": 60.0,
     "normal_noise": 0.002,
     "gyro_noise_density": 0.2,
     "range_sigma": 0.5,

@@ -314,6 +314,36 @@ def test_a_180_degree_attitude_error_is_not_valid():
     assert not o.status.valid
 
 
+@pytest.mark.parametrize("cls", [CascadeObserver, CoupledObserver])
+def test_the_cheap_valid_agrees_with_the_status(cls):
+    """``valid`` and ``t_latest_uav`` (what ``relnav live`` asks at every output without building the status) are
+    ``status.valid`` and ``status.t_latest_uav`` at every sample: before anything is fused, while converging from
+    a 10 m / 30 deg error, converged, while only one stream arrives, and across a recovery's restart state."""
+    d = simulate(
+        BodyMotion(p0=(0, 0, -5), circle_radius=4, circle_rate=0.5, yaw_follows_velocity=True),
+        BodyMotion(roll=Signal(amp=(0.3,), freq=(0.5,), phase=(0.0,))),
+        12.0,
+        SensorConfig(imu_rate=200.0, vision_rate=30.0),
+        seed=2,
+    )
+    o = cls(R0=exp_so3([0.5, 0.0, 0.0]) @ d.R[0], xi0=d.xi[0] + [6.0, -6.0, 5.0], v0=d.v[0])
+    assert not o.valid and math.isnan(o.t_latest_uav)
+    seen, iv = set(), 0
+    for k in range(len(d.t)):
+        o.add_imu(d.t[k], d.omega_B[k], d.a_B[k], d.omega_T[k], d.a_T[k])
+        while iv < len(d.t_vis) and d.t_vis[iv] <= d.t[k]:
+            o.add_vision(d.t_vis[iv], d.bearing[iv], d.normal[iv])
+            iv += 1
+        st = o.status
+        assert o.valid == st.valid and o.t_latest_uav == st.t_latest_uav
+        seen.add(st.valid)
+    assert seen == {False, True}  # both branches were exercised
+    t1 = d.t[-1] + 1.0  # the UAV stream alone after a gap beyond max_imu_gap: a recovery's restart state
+    o.add_imu_uav(t1, d.omega_B[-1], d.a_B[-1])
+    st = o.status
+    assert st.restart_pending and o.valid == st.valid is False and o.t_latest_uav == st.t_latest_uav
+
+
 def test_status_is_cheap_with_an_excitation_window():
     """status reads cached margins (refreshed every excitation_refresh s of data), so repeated calls do not
     recompute them: the same object is returned until the next refresh."""

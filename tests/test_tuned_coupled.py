@@ -140,10 +140,13 @@ def test_converges_without_biases(case, init):
 @pytest.mark.parametrize("init", ["moderate", "large"])
 def test_ship_deck_holds_with_biases(init):
     """Consumer-grade biases (0.01 rad/s, 0.1 m/s^2 per axis) and random walks, estimated, on the rolling deck:
-    within 1.5 deg / 0.8 m (measured seeds 0-5: 0.34-0.75 deg, 0.18-0.44 m)."""
+    within 1.5 deg / 1 m, the robustness benchmark's divergence bound (measured on 0.4.3, seeds 0-2: 0.43-1.26 deg,
+    0.23-0.89 m with tuned_gains' vision gates, the default since 0.4.3; 0.43-1.07 deg, 0.23-0.75 m without them;
+    the gates cost up to 0.14 m here from the 80 deg start, and halve the coupled observer's divergences on the
+    bank's development draws, docs/robustness.md)."""
     for seed in range(3):
         att, pos = _rmse("ship", True, init, seed)
-        assert att < 1.5 and pos < 0.8, (init, seed, att, pos)
+        assert att < 1.5 and pos < 1.0, (init, seed, att, pos)
 
 
 @pytest.mark.parametrize("init", ["moderate", "large"])

@@ -226,3 +226,20 @@ def test_tilt_noise_horizon_caps_the_white_equivalent():
         assert (tau > TILT_NOISE_HORIZON) == capped
         expect = 2.0 * 1e-3**2 + 2.0 * g**2 * p_t * min(tau, TILT_NOISE_HORIZON)
         assert out["s_v"] * g**2 * GAMMA_FLOOR == pytest.approx(expect, rel=1e-12)
+
+
+@pytest.mark.parametrize("observer", ["cascade", "coupled"])
+def test_the_vision_gates_are_part_of_the_configuration(observer):
+    """``tuned_gains`` returns the vision gates (0.4.3) with its re-acquisition count, and ``gating=False`` turns
+    them off (the count then left at the constructor's default); anything but a bool is refused."""
+    from relnav.tuning import GATE_REACQUIRE
+
+    kw = dict(gyro_noise=0.003, accel_noise=0.03, bearing_noise=0.005, normal_noise=0.01, vision_rate=30.0)
+    g = tuned_gains(observer, **kw)
+    assert g["gating"] is True and g["gate_reacquire"] == GATE_REACQUIRE
+    p = ObserverParams.cascade(**g) if observer == "cascade" else ObserverParams.coupled_default(**g)
+    assert p.gating and p.gate_reacquire == GATE_REACQUIRE < ObserverParams().gate_reacquire
+    off = tuned_gains(observer, **kw, gating=False)
+    assert off["gating"] is False and "gate_reacquire" not in off
+    with pytest.raises(InputError, match="gating"):
+        tuned_gains(observer, **kw, gating=1)

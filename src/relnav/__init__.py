@@ -15,7 +15,7 @@ from typing import Any
 
 from .errors import ConfigError, InputError, RelnavError
 
-__version__ = "0.4.2"
+__version__ = "0.4.3"
 
 #: public name -> module that defines it (imported on first access)
 _LAZY = {

@@ -365,11 +365,16 @@ def cmd_bench(args: argparse.Namespace) -> int:
         ).items()
         if v is not None
     }
-    takes = {"roa": ("draws", "ekf_draws", "scheduler", "workers"), "robustness": ("draws", "scheduler", "workers")}
+    takes = {
+        "roa": ("draws", "ekf_draws", "scheduler", "workers"),
+        "robustness": ("draws", "scheduler", "workers"),
+        "accuracy": ("draws", "workers"),
+    }
     named = [n for n in takes if args.only and n in args.only]
     if sweep and not named:
         raise InputError(
-            "--draws, --ekf-draws, --scheduler and --workers are options of the roa and robustness benchmarks",
+            "--draws, --ekf-draws, --scheduler and --workers are options of the roa and robustness benchmarks"
+            " (--draws and --workers also of accuracy)",
             where="--only",
         )
     if "ekf_draws" in sweep and "roa" not in named:
@@ -618,7 +623,7 @@ def _add_bench(sub: Any) -> None:
         type=draws,
         metavar="N",
         help="region of attraction: draws per observer case, equal in each 15-degree bin; robustness: test "
-        "draws (default 200) (1 to 10^8)",
+        "draws (default 200); accuracy: held-out bank draws instead of the paper's scenarios (1 to 10^8)",
     )
     b.add_argument(
         "--ekf-draws",
@@ -635,7 +640,8 @@ def _add_bench(sub: Any) -> None:
         "--workers",
         type=_WORKERS,
         metavar="N",
-        help=f"region of attraction / robustness: local Dask workers, 1 to {MAX_WORKERS} (default: the cores)",
+        help=f"region of attraction / robustness: local Dask workers, 1 to {MAX_WORKERS} (default: the cores); "
+        "accuracy (--draws): processes (default 1)",
     )
     b.set_defaults(func=cmd_bench)
 

@@ -106,6 +106,15 @@ def _positive(x: Any, name: str) -> float:
     return v
 
 
+#: consecutive rejections after which the gates force a sample in (``ObserverParams.gate_reacquire``, whose
+#: default is 20), with ``gating``: chosen on the scenario bank's development draws 0-199 (judged draws diverged,
+#: coupled without / with biases, cascade without / with: 11 / 14 / 2 / 2 at 20, 14 / 11 / 1 / 1 at 10,
+#: 9 / 9 / 1 / 1 at 5, 10 / 14 / 1 / 2 at 3).  A run of k independent outliers at the bank's rates (up to 2 %) has
+#: probability below 1e-8 at k = 5, while a tilt or position error the covariance does not cover (a gyro-bias
+#: drift, a wrong attitude's push) is re-acquired within 5 frames instead of 20 (3 s at 7 Hz)
+GATE_REACQUIRE = 5
+
+
 def tuned_gains(
     observer: str,
     *,
@@ -122,6 +131,7 @@ def tuned_gains(
     accel_bias: float | None = None,
     gyro_bias_rw: float | None = None,
     accel_bias_rw: float | None = None,
+    gating: bool = True,
 ) -> dict[str, Any]:
     """Constructor overrides (``ObserverParams`` field -> value) of ``"cascade"`` or ``"coupled"`` for sensors of
     the given noise: ``gyro_noise`` [rad/s/sqrt(Hz)] and ``accel_noise`` [m/s^2/sqrt(Hz)] are each IMU's own
@@ -152,6 +162,11 @@ def tuned_gains(
     ``gyro_bias`` [rad/s] and ``accel_bias`` [m/s^2], the turn-on bias (1 sigma per axis) -> ``p0_bg``,
     ``p0_ba``; ``gyro_bias_rw`` [rad/s^2/sqrt(Hz)] and ``accel_bias_rw`` [m/s^3/sqrt(Hz)], the bias random walk
     (or bias instability read as one) -> ``s_bg``, ``s_ba``.  They are returned only when given.
+    ``gating`` (default True): the chi-square gates of the vision (outliers, flipped normals, re-acquisition;
+    ``ObserverParams.gating``) with the declared noise: a detector produces outliers, and on held-out bank draws
+    with outliers or flipped normals the ungated configuration diverged two to three times as often
+    (docs/robustness.md); ``False`` for vision known to be clean (the gates' 0.1 % false rejections are then a
+    small loss).
     """
     if observer not in ("cascade", "coupled"):
         raise InputError(f"observer must be 'cascade' or 'coupled', got {observer!r}"[:120], where="observer")
@@ -171,6 +186,8 @@ def tuned_gains(
         raise InputError("must be True, False or None", where="kalman_attitude")
     if estimate_bias is not None and not isinstance(estimate_bias, bool):
         raise InputError("must be True, False or None", where="estimate_bias")
+    if not isinstance(gating, bool):
+        raise InputError("must be True or False", where="gating")
     bias_figures = {}
     for name, value, field, lo in (
         ("gyro_bias", gyro_bias, "p0_bg", 1e-12),
@@ -209,7 +226,10 @@ def tuned_gains(
         gate_bearing_noise=s_b,
         normal_noise=s_n,
         gyro_noise_density=math.sqrt(q),
+        gating=gating,
     )
+    if gating:
+        out["gate_reacquire"] = GATE_REACQUIRE
     if observer == "coupled":
         # the yaw random walk is the gyros' q; the floor only while the bearings disagree (s_theta_adapt)
         out["s_theta"] = q
@@ -233,4 +253,4 @@ def tuned_gains(
     return out
 
 
-__all__ = ["TILT_NOISE_HORIZON", "tuned_gains"]
+__all__ = ["GATE_REACQUIRE", "TILT_NOISE_HORIZON", "tuned_gains"]

@@ -150,7 +150,20 @@ def run(
     burn_in: float | None = None,
     seed: int = 1000,
     scenario_names: tuple[str, ...] = ("paper-cascade", "paper-coupled"),
+    draws: int | None = None,
+    workers: int | None = None,
 ) -> dict[str, Any]:
+    """The named scenarios' runs (above); with ``draws``, instead ``draws`` held-out draws of the scenario bank
+    (:mod:`relnav.bench.accuracy_bank`, in ``workers`` processes; ``runs`` noise seeds each), written to
+    ``out/accuracy-bank.json``."""
+    if draws is not None:
+        from .accuracy_bank import RUNS_PER_DRAW, run_bank
+
+        res_b = run_bank(int(draws), runs=runs or RUNS_PER_DRAW, workers=workers)
+        res_b["benchmark"] = "accuracy-bank"
+        print(res_b["table"])
+        write_json(out, "accuracy-bank", res_b)
+        return res_b
     M = runs or (20 if quick else 100)
     T = duration or (20.0 if quick else 60.0)
     burn = burn_in if burn_in is not None else (5.0 if quick else 10.0)

@@ -781,10 +781,16 @@ class Bridge:
             )  # MAV_CMD_SET_MESSAGE_INTERVAL
 
     def _estimate(self) -> tuple[Any, Any] | None:
-        st = self._obs.status
+        """``(status or None, the estimate at the latest UAV IMU sample)``, or None (and ``_reason``) when nothing
+        may be sent.  The full status (tens of microseconds) is built only when it is needed: for the reason, or
+        for the viewer; the output path asks the observer's cheap ``valid``."""
         if self.counts.imu_uav == 0:
             self._reason = "no UAV IMU yet (HIGHRES_IMU from the autopilot)"
             return None
+        if self._obs.valid:
+            st = self._obs.status if self._fox is not None else None
+            return st, self._obs.estimate_at(self._obs.t_latest_uav)
+        st = self._obs.status
         if not st.valid:
             if st.restart_pending:
                 self._reason = "restarting after an IMU gap"

@@ -29,7 +29,6 @@ Sent (``-xi`` is the pad centre from the vehicle in FRD):
 
 from __future__ import annotations
 
-import bisect
 import math
 from collections import deque
 from dataclasses import dataclass
@@ -162,17 +161,21 @@ class VehicleTrack:
 
     @staticmethod
     def _interp(ts: deque[float], xs: deque[Array], t: float) -> Array:
-        tl = list(ts)
-        k = bisect.bisect_left(tl, t)
+        # bisect_left, searched from the newest end: the asked time is almost always near it (a deque indexes
+        # its ends in O(1); a list copy of it at every output cost more than the interpolation)
+        n = len(ts)
+        k = n
+        while k > 0 and ts[k - 1] >= t:
+            k -= 1
         if k <= 0:
             return xs[0]
-        if k >= len(tl):  # beyond the newest sample: extrapolated by the last two (at most 0.2 s)
-            if len(tl) < 2:
+        if k >= n:  # beyond the newest sample: extrapolated by the last two (at most 0.2 s)
+            if n < 2:
                 return xs[-1]
-            t0, t1 = tl[-2], tl[-1]
+            t0, t1 = ts[-2], ts[-1]
             s = min(t - t1, 200_000.0) / (t1 - t0)
             return xs[-1] + s * (xs[-1] - xs[-2])
-        t0, t1 = tl[k - 1], tl[k]
+        t0, t1 = ts[k - 1], ts[k]
         s = (t - t0) / (t1 - t0)
         return xs[k - 1] + s * (xs[k] - xs[k - 1])
 
@@ -180,8 +183,7 @@ class VehicleTrack:
         """``Q_B`` (FRD -> NED) at ``t_us``, or None without an attitude."""
         if not self._q:
             return None
-        q = self._interp(self._qt, self._q, t_us)
-        return quat_wxyz_to_matrix(q / np.linalg.norm(q))
+        return quat_wxyz_to_matrix(self._interp(self._qt, self._q, t_us))  # it normalises
 
     def position(self, t_us: float) -> Array | None:
         """``p_B`` in local NED at ``t_us``; beyond the newest sample extrapolated with its velocity."""

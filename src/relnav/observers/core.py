@@ -750,7 +750,7 @@ def normal_update(
 
     nis_n = nis(eta)
     if params.gating:
-        ok = nis_n <= params.gate_chi2
+        ok = (nis_n <= params.gate_chi2) | ~_gates_apply(state, params)
         y = state.xi + np.asarray(params.p_BC)
         y = y / np.maximum(np.linalg.norm(y, axis=-1, keepdims=True), 1e-12)
         mirror = 2.0 * np.sum(y * eta, axis=-1, keepdims=True) * y - eta
@@ -984,7 +984,7 @@ def bearing_update(
     Pi, z, y_plane, cam, rng2, r_d, pseudo_linear = _bearing_output(state, params, y, dt)
     Rm, Rg = _bearing_covariances(params, y, rng2, r_d, bearing_cov)
     nis = _bearing_nis(state.P, z, y_plane, Rg)
-    gate, accept, P = _bearing_gate(state, params, y, cam, nis)
+    gate, accept, P = _bearing_gate(state, params, y, cam, nis, z, y_plane)
     if accept is not None and not np.any(accept):
         return state.replace(gate=gate, nis_bearing=nis)
     nis_lp = _nis_low_pass(state, params, nis, dt)
@@ -1073,20 +1073,42 @@ def _bearing_nis(P: Array, z: Array, y_plane: Array, Rg: Array) -> Array:
     return np.sum(z2 * np.linalg.solve(S2, z2[..., None])[..., 0], axis=-1)
 
 
+def _gates_apply(state: ObserverState, params: ObserverParams) -> Array:
+    """Whether the chi-square gates test (per member): the tilt's standard deviation is below
+    ``gate_tilt_sigma_deg`` (:class:`ObserverParams`: before, the tests' Gaussian model does not hold)."""
+    return np.asarray(state.p_tilt <= math.radians(params.gate_tilt_sigma_deg) ** 2)
+
+
 def _bearing_gate(
-    state: ObserverState, params: ObserverParams, y: Array, cam: Array, nis: Array
+    state: ObserverState, params: ObserverParams, y: Array, cam: Array, nis: Array, z: Array, y_plane: Array
 ) -> tuple[Array, Array | None, Array]:
     """The chi-square gate (with ``gating``; else ``accept`` None): the counted ``gate``, the members accepted, and
-    ``P`` re-opened by ``P0`` where a run of rejections forces re-acquisition."""
+    ``P`` re-opened where a run of rejections forces re-acquisition (below).  No test while the tilt is not known
+    (:func:`_gates_apply`)."""
     gate, P = state.gate, state.P
     if not params.gating:
         return gate, None, P
-    ok = (nis <= params.gate_chi2) & (np.sum(y * cam, axis=-1) > 0.0)
+    ok = ((nis <= params.gate_chi2) & (np.sum(y * cam, axis=-1) > 0.0)) | ~_gates_apply(state, params)
     force = ~ok & (gate[..., G_BEARING_RUN] + 1 >= params.gate_reacquire)
     accept = ok | force
     gate = _count(gate, ~accept, G_BEARING_OUTLIER, G_BEARING_RUN)
-    if np.any(force):  # re-acquisition: re-open the gain so a drifted estimate can be pulled back
-        P = P + force[..., None, None] * params.P0
+    if np.any(force):
+        # re-acquisition: re-open the gain so that a drifted estimate can be pulled back.  A run of rejections
+        # means the innovation is inconsistent with P (the estimate drifted while its covariance did not say so,
+        # e.g. through a wrong attitude during convergence): P0 alone does not cover a drift of hundreds of metres,
+        # so the position-velocity block is first scaled by c = NIS_P / gate_chi2 (a congruence: P stays definite),
+        # NIS_P the innovation's NIS against P alone: then its NIS against c P plus the sensor noise is at most the
+        # gate (the noise only lowers it), the forced innovation is consistent.  Then every variance is raised to
+        # at least its prior P0 (a non-negative diagonal added: definite still), not P0 added, so that repeated
+        # re-acquisitions cannot grow the coupled observer's linearised yaw variance beyond its prior (they grew
+        # it to 250 deg)
+        nis_p = _bearing_nis(P, z, y_plane, np.zeros(3))
+        c = np.where(force & np.isfinite(nis_p), np.maximum(nis_p / params.gate_chi2, 1.0), 1.0)
+        sc = np.ones(state.batch_shape + (params.n,))
+        sc[..., 0:6] = np.sqrt(c)[..., None]
+        P = sc[..., :, None] * P * sc[..., None, :]
+        lift = np.maximum(np.diagonal(params.P0) - np.diagonal(P, axis1=-2, axis2=-1), 0.0)
+        P = P + (force[..., None] * lift)[..., :, None] * np.eye(params.n)
     return gate, accept, P
 
 

@@ -539,10 +539,17 @@ def _init_attitude(s, p, eta):
 
 
 @njit(cache=True, error_model="numpy")
+def _gates_apply(s, p):
+    """Whether the chi-square gates test: the tilt's standard deviation below ``gate_tilt_sigma_deg``
+    (core._gates_apply)."""
+    return 0.5 * (s.P_att[0, 0] + s.P_att[1, 1]) <= math.radians(p.gate_tilt_sigma_deg) ** 2
+
+
+@njit(cache=True, error_model="numpy")
 def _normal_gate(s, p, eta, var):
     """Chi-square gate of the normal (core.normal_update): returns (accept, force); counts the rejection."""
     R, xi, gate, chi2 = s.R, s.xi, s.gate, p.gate_chi2
-    ok = tilt_nis(R, eta[0], eta[1], eta[2], var) <= chi2
+    ok = tilt_nis(R, eta[0], eta[1], eta[2], var) <= chi2 or not _gates_apply(s, p)
     y0, y1, y2 = xi[0] + p.p_BC[0], xi[1] + p.p_BC[1], xi[2] + p.p_BC[2]
     ny = max(math.sqrt(y0 * y0 + y1 * y1 + y2 * y2), 1e-12)
     y0, y1, y2 = y0 / ny, y1 / ny, y2 / ny
@@ -776,6 +783,25 @@ def _bearing_nis(s, p, w, rng2):
     zz0, zz1 = z2[0, 0], z2[1, 0]
     solve(S2, 2, z2, 1)
     return zz0 * z2[0, 0] + zz1 * z2[1, 0]
+
+
+@njit(cache=True, error_model="numpy")
+def _bearing_nis_p(s, w):
+    """The NIS of ``w.z`` against ``P`` alone (no sensor noise), in the plane ``w.Bt`` of :func:`_bearing_nis`."""
+    Bt, z, P = w.Bt, w.z, s.P
+    z0 = Bt[0, 0] * z[0] + Bt[0, 1] * z[1] + Bt[0, 2] * z[2]
+    z1 = Bt[1, 0] * z[0] + Bt[1, 1] * z[1] + Bt[1, 2] * z[2]
+    S = w.S2
+    for i in range(2):
+        for j in range(2):
+            acc = 0.0
+            for k in range(3):
+                acc += Bt[i, k] * (P[k, 0] * Bt[j, 0] + P[k, 1] * Bt[j, 1] + P[k, 2] * Bt[j, 2])
+            S[i, j] = acc
+    det = S[0, 0] * S[1, 1] - S[0, 1] * S[1, 0]
+    if not det > 0.0:
+        return math.inf
+    return (S[1, 1] * z0 * z0 - (S[0, 1] + S[1, 0]) * z0 * z1 + S[0, 0] * z1 * z1) / det
 
 
 @njit(cache=True, error_model="numpy")
@@ -1013,7 +1039,7 @@ def bearing_update(s, p, y, dt, w, bc):
     _bearing_covariances(p, w, rng2, r_d, bc)
     nis = _bearing_nis(s, p, w, rng2)
     s.nis_bearing = nis
-    if not _bearing_gate(s, p, y, w.cam, nis):
+    if not _bearing_gate(s, p, y, w.cam, nis, w):
         return
     _nis_low_pass(s, p, nis, dt)
     tr_noise = 0.0 if linearised else _bias_trace(p, bc)
@@ -1033,22 +1059,31 @@ def bearing_update(s, p, y, dt, w, bc):
 
 
 @njit(cache=True, error_model="numpy")
-def _bearing_gate(s, p, y, cam, nis):
+def _bearing_gate(s, p, y, cam, nis, w):
     """The chi-square gate (with ``gating``; else True): counts a rejection and returns False, or accepts (a run of
-    rejections forces re-acquisition, re-opening ``P`` by ``P0``) and returns True (core._bearing_gate)."""
+    rejections forces re-acquisition, re-opening ``P``) and returns True (core._bearing_gate)."""
     if not p.gating:
         return True
     gate = s.gate
-    ok = nis <= p.gate_chi2 and y[0] * cam[0] + y[1] * cam[1] + y[2] * cam[2] > 0.0
+    ok = (nis <= p.gate_chi2 and y[0] * cam[0] + y[1] * cam[1] + y[2] * cam[2] > 0.0) or not _gates_apply(s, p)
     force = (not ok) and (gate[G_BEARING_RUN] + 1 >= p.gate_reacquire)
     if not (ok or force):
         gate[G_BEARING_OUTLIER] += 1
         gate[G_BEARING_RUN] += 1
         return False
     gate[G_BEARING_RUN] = 0
-    if force:  # re-acquisition: re-open the gain so a drifted estimate can be pulled back
+    if force:  # re-acquisition: the position-velocity block scaled by NIS_P / gate_chi2 (the NIS against P alone),
+        # then every variance raised to at least its prior (core._bearing_gate)
+        nis_p = _bearing_nis_p(s, w)
+        c = nis_p / p.gate_chi2 if math.isfinite(nis_p) else 1.0
+        if c > 1.0:
+            r = math.sqrt(c)
+            for i in range(p._n):
+                fi = r if i < 6 else 1.0
+                for j in range(p._n):
+                    s.P[i, j] = (fi * s.P[i, j]) * (r if j < 6 else 1.0)
         for i in range(p._n):
-            s.P[i, i] = s.P[i, i] + p._P0[i]
+            s.P[i, i] = s.P[i, i] + max(p._P0[i] - s.P[i, i], 0.0)
     return True
 
 
@@ -1333,6 +1368,7 @@ PARAMS_READ = frozenset(
         "gate_bearing_noise",
         "gate_chi2",
         "gate_reacquire",
+        "gate_tilt_sigma_deg",
         "gating",
         "gyro_noise_density",
         "init_range",

@@ -61,6 +61,7 @@ _UPPER = {
     "bias_excitation_tau": 1e6,
     "range_excitation_tau": 1e6,
     "linearize_deg": 180.0,
+    "gate_tilt_sigma_deg": 180.0,
     "gate_chi2": 1e12,
     "range_gate_chi2": 1e12,
 }
@@ -207,6 +208,13 @@ class ObserverParams:
     gate_reacquire: int = 20
     #: angular noise of the bearing per tangent axis [rad] assumed by its gate when bearing_noise is 0
     gate_bearing_noise: float = 0.01
+    #: the gates test only once the tilt's standard deviation (``P_att``) is below this [deg]: before, the attitude
+    #: is far from the regime where the chi-square tests hold, and the position's ``P`` does not know the error a
+    #: wrong attitude feeds it (the cascade's second stage takes ``R_hat`` as true), so a Gaussian test rejects
+    #: good samples (measured: a 160 deg start with gating let the position run away by 100 m/s while the gates
+    #: rejected the normals and bearings that would have fixed it).  The streaming classes' default
+    #: ``valid_tilt_sigma_deg``: a sample is tested against the estimate once the estimate could be called valid
+    gate_tilt_sigma_deg: float = 10.0
     #: angular noise of the normal per tangent axis [rad], for its gate
     normal_noise: float = 0.02
     #: gyro noise density of both IMUs together [rad/s/sqrt(Hz)]: growth of the tilt variance for the gate
@@ -251,6 +259,7 @@ class ObserverParams:
             "p0_bg",
             "bias_excitation_tau",
             "nis_tau",
+            "gate_tilt_sigma_deg",
         )
         for name in positive:
             if getattr(self, name) <= 0:

@@ -1170,6 +1170,44 @@ class StreamingObserver:
             "normal_flipped": int(g[G_NORMAL_FLIPPED]),
         }
 
+    def _validity(self, r: Any, since_b: float) -> tuple[bool, float, float]:
+        """``(valid, sigma_position [m], sigma_tilt [rad])`` of the post-update record ``r`` (None: none yet):
+        initialised, a bearing within ``valid_timeout``, the uncertainties under their bounds, and the last
+        normal consistent with the estimate (a 180-deg attitude error is a fixed point of the filter with a small
+        p_tilt)."""
+        if r is None:
+            return False, math.inf, math.inf
+        Pxx = r["P"][:3, :3]
+        sig_p = math.sqrt(max(Pxx[0, 0], Pxx[1, 1], Pxx[2, 2]))
+        sig_t = math.sqrt(float(tilt_variance(r["P_att"])))
+        valid = bool(
+            r["R_init"]
+            and r["xi_init"]
+            and since_b <= self.valid_timeout
+            and sig_p <= self.valid_position_sigma
+            and sig_t <= self.valid_tilt_sigma
+            and not (float(r["nis_normal"]) > self.params.gate_chi2)
+        )
+        return valid, sig_p, sig_t
+
+    @property
+    def t_latest_uav(self) -> float:
+        """``status.t_latest_uav``: the newest UAV IMU sample's time (NaN before the first), without the status."""
+        return self._uav.last_t if self._uav else math.nan
+
+    @property
+    def valid(self) -> bool:
+        """``status.valid`` without building the whole status (no excitation margins, no counters): for a loop
+        that asks it at every output, as ``relnav live`` does."""
+        snaps = self._snaps
+        if not snaps:
+            return self.status.valid  # a recovery's restart state or nothing yet: the rare path
+        k = snaps.hi - 1
+        r = snaps.post(k)[0]
+        now = max(self._uav.last_t if self._uav else -math.inf, self._tgt.last_t if self._tgt else -math.inf)
+        tb = float(r["t_bearing"])
+        return self._validity(r, math.inf if math.isnan(tb) else now - tb)[0]
+
     @property
     def status(self) -> ObserverStatus:
         snap = self._head()
@@ -1180,23 +1218,7 @@ class StreamingObserver:
         tn = float(r["t_normal"]) if r is not None else math.nan
         since_b = now - tb if r is not None and not math.isnan(tb) else math.inf
         since_n = now - tn if r is not None and not math.isnan(tn) else math.inf
-        sig_p = sig_t = math.inf
-        valid = False
-        if r is not None:
-            Pxx = r["P"][:3, :3]
-            sig_p = math.sqrt(max(Pxx[0, 0], Pxx[1, 1], Pxx[2, 2]))
-            sig_t = math.sqrt(float(tilt_variance(r["P_att"])))
-            nis_n = float(r["nis_normal"])
-            # initialised, a recent bearing, uncertainties under their bounds, and the last normal consistent
-            # with the estimate (a 180-deg attitude error is a fixed point of the filter with a small p_tilt)
-            valid = bool(
-                r["R_init"]
-                and r["xi_init"]
-                and since_b <= self.valid_timeout
-                and sig_p <= self.valid_position_sigma
-                and sig_t <= self.valid_tilt_sigma
-                and not (nis_n > self.params.gate_chi2)
-            )
+        valid, sig_p, sig_t = self._validity(r, since_b)
         exc = self._margins()
         gb = None
         if r is not None and self.params.estimate_bias:
