@@ -95,8 +95,13 @@ def _seed0_run(i: int, seconds: float, old: bool, anti_windup: bool | None = Non
     from relnav.landing.loop import run_landing
     from relnav.landing.scenarios import get_scenario
 
+    # issue 30's second-round defaults, where these runs were measured (the third round's feed-forwards,
+    # levelled hand-over and approach before the first bearing change the flights the regressions describe)
     sc = get_scenario("ship-ss4")
-    g = sc.guidance
+    g = dataclasses.replace(
+        sc.guidance, spiral_feedforward=False, drag_feedforward_tau=0.0, approach_before_first_bearing=False
+    )
+    sc = dataclasses.replace(sc, initial=dataclasses.replace(sc.initial, level_handover=False))
     sn = dataclasses.replace(sc.sensors, **sensors)
     if old:  # as before: short image side forward, integrator always on
         sn = dataclasses.replace(sn, image_long_side_forward=False)

@@ -170,6 +170,15 @@ def _image_run(i: int, seconds: float, old: bool) -> object:
     from relnav.landing.scenarios import get_scenario
 
     sc = get_scenario("ship-ss4")
+    # issue 30's second-round defaults, where these runs were measured (the third round's feed-forwards,
+    # levelled hand-over and approach before the first bearing change the flights the regression describes)
+    sc = dataclasses.replace(
+        sc,
+        guidance=dataclasses.replace(
+            sc.guidance, spiral_feedforward=False, drag_feedforward_tau=0.0, approach_before_first_bearing=False
+        ),
+        initial=dataclasses.replace(sc.initial, level_handover=False),
+    )
     if old:  # as the runs failed: short image side forward, integrator always on
         g = dataclasses.replace(sc.guidance, anti_windup=False)
         sn = dataclasses.replace(sc.sensors, image_long_side_forward=False)

@@ -12,12 +12,17 @@ required specific force in the body frame follows from ``Q_B^T (v_dot_B - v_dot_
 through the *estimated relative attitude and the platform IMU* -- the relnav estimate -- while the onboard
 filter only rotates the small ``a_rel``.  Until the estimate is ``valid`` (before the first normals its relative
 attitude can be tens of degrees off) the feed-forward is gravity along the onboard filter's vertical instead.
-The tilt limit is applied in ``{L}``.  An inner attitude loop at the IMU rate turns ``-e3`` of the body towards ``f`` (body-rate command ``k_att e3 x d``), with heading aligned
+The drag, which the vehicle cannot see otherwise (no airspeed, no
+GNSS), is the specific force its accelerometer reads along the body x, y axes (the thrust is along body z):
+low-passed (``drag_feedforward_tau``) it is subtracted from ``f``, so the thrust makes up for it at once and the
+integrator is left the slow residuals.  The tilt limit is applied in ``{L}``.  An inner attitude loop at the IMU
+rate turns ``-e3`` of the body towards ``f`` (body-rate command ``k_att e3 x d``), heading aligned
 with the deck's (from ``Q_hat_B R_hat^T``); the collective thrust is ``m f . (-e3)``.
 
 Phases: ``approach`` -> ``hover`` (estimate valid, error within ``hover_tolerance`` for ``hover_hold`` s) ->
-``descend`` (``descent_rate``, circling the pad axis on a closing cone for excitation) -> [``align``: optional
-hold at ``align_height`` until centred within ``align_tolerance`` for ``align_hold`` s] -> ``final`` (``final_rate``,
+``descend`` (``descent_rate``, circling the pad axis on a closing cone for excitation, the cone's closing rate
+fed forward) -> [``align``: optional hold at ``align_height`` until centred within ``align_tolerance`` for
+``align_hold`` s] -> ``final`` (``final_rate``,
 committed: the pad leaves the camera's near range here) -> touchdown; ``waveoff`` (climb back to the hover
 point, then ``hover``) when, while descending or aligning, the estimate is not ``valid``, no bearing came for
 ``lost_timeout`` s, the lateral error from the reference exceeds ``lateral_gate + lateral_gate_slope * height``
@@ -71,11 +76,17 @@ class GuidanceParams:
     spiral_rate: float = 0.8
     #: the cone closes at this height [m] (the last part of the descent is straight, to centre the vehicle)
     spiral_end_height: float = 0.6
+    #: the closing rate of the cone in the reference's velocity and acceleration (``_with_spiral``)
+    spiral_feedforward: bool = True
     climb_rate: float = 1.0
     #: with the pad out of view while approaching or hovering the reference climbs to this height above the pad
     #: [m] (a larger camera footprint) and holds its horizontal position until the pad is seen again
     search_height: float = 8.0
     lost_timeout: float = 0.6
+    #: approach on the hand-over estimate until the pad is first seen (false: search from the start).  A start
+    #: with the pad just outside the view (ship-ss4 development seed 100, run 44: 50.5 deg off the camera axis)
+    #: otherwise held and climbed on an estimate dead-reckoning off, never saw the pad and missed the deck
+    approach_before_first_bearing: bool = True
     lateral_gate: float = 0.4
     lateral_gate_slope: float = 0.2
     #: PID on the relative position: natural frequency [rad/s], damping, integral gain [1/s^2 per m]
@@ -91,6 +102,12 @@ class GuidanceParams:
     max_accel_unconverged: float = math.inf
     #: conditional integration: the integrator holds while the pad is out of view or the PID saturates
     anti_windup: bool = True
+    #: time constant [s] of the low-pass on the body x, y accelerometer reading fed forward as the non-thrust
+    #: specific force (drag; 0: off, the PID's integrator alone takes it out).  A multirotor's thrust is along
+    #: its body z axis, so the accelerometer's body x, y components measure the rest -- rotor and body drag in
+    #: the (gusty) air the vehicle cannot otherwise see (no airspeed, no GNSS); PX4's EKF2 estimates the wind
+    #: from the same reading (multirotor drag fusion)
+    drag_feedforward_tau: float = 0.3
     k_att: float = 7.0
     k_yaw: float = 1.0
     #: cutoff of the low-pass on the platform IMU's specific force (removes vibration) [Hz]
@@ -115,6 +132,8 @@ class GuidanceParams:
         ):
             if not getattr(self, name) > 0:
                 raise ValueError(f"guidance.{name} must be > 0")
+        if not self.drag_feedforward_tau >= 0:
+            raise ValueError("guidance.drag_feedforward_tau must be >= 0")
         if not 0 < self.align_height < self.hover_height:
             raise ValueError("guidance: need 0 < align_height < hover_height")
 
@@ -159,6 +178,8 @@ class Controller:
         self.in_tol_since: float | None = None
         self.a_T_f: Array | None = None  # low-passed platform specific force (T)
         self.height = math.inf
+        self.a_xy_f: Array | None = None  # low-passed body x, y accelerometer reading (non-thrust specific force)
+        self.Q_hat = np.eye(3)
 
     # ----------------------------------------------------------------------------- platform IMU
     def target_imu(self, dt: float, a_T: Array) -> None:
@@ -168,6 +189,18 @@ class Controller:
             return
         alpha = 1.0 - math.exp(-2.0 * math.pi * self.p.target_accel_cutoff * dt)
         self.a_T_f = self.a_T_f + alpha * (a_T - self.a_T_f)
+
+    def uav_accel(self, dt: float, a_m: Array) -> None:
+        """Low-pass the vehicle's body x, y accelerometer reading (first order, ``drag_feedforward_tau``): the
+        specific force that is not thrust (the thrust is along body z), fed forward in ``_specific_force``."""
+        tau = self.p.drag_feedforward_tau
+        if tau <= 0:
+            return
+        a = np.array([a_m[0], a_m[1], 0.0])
+        if self.a_xy_f is None:
+            self.a_xy_f = a
+            return
+        self.a_xy_f = self.a_xy_f + (1.0 - math.exp(-dt / tau)) * (a - self.a_xy_f)
 
     def _set(self, phase: str, t: float) -> None:
         self.phase, self.t_phase = phase, t
@@ -180,6 +213,7 @@ class Controller:
             self.f_L = np.array([0.0, 0.0, -GRAVITY])
             return
         t = fb.t
+        self.Q_hat = Q_hat
         pos = Q_hat @ fb.xi
         vel = Q_hat @ fb.v
         self.height = -pos[2]
@@ -197,7 +231,10 @@ class Controller:
             self.ref, self.ref_v = pos.copy(), np.zeros(3)
             self._set("approach", t)
         lost = not fb.valid or fb.time_since_bearing > p.lost_timeout
-        if self.phase in ("approach", "hover") and fb.time_since_bearing > p.lost_timeout:
+        # before the first bearing the approach flies on the hand-over estimate (searching then would hold a
+        # reference from which a pad just outside the view may never come into it); once seen and lost, search
+        never_seen = p.approach_before_first_bearing and self.phase == "approach" and math.isinf(fb.time_since_bearing)
+        if self.phase in ("approach", "hover") and fb.time_since_bearing > p.lost_timeout and not never_seen:
             self._search()
         elif self.phase == "approach":
             self._to_hover(hover, p.approach_speed, t)
@@ -326,6 +363,10 @@ class Controller:
         else:
             ff = np.array([0.0, 0.0, -float(np.linalg.norm(self.a_T_f))])
         f_L = a_rel + ff
+        # the non-thrust specific force the accelerometer reads (drag): the thrust makes up for it at once, not
+        # after the integrator's slow mode (poles -0.55 +- 0.13j at the defaults: 0.4 m of lag for 0.7 m/s^2)
+        if self.a_xy_f is not None:
+            f_L = f_L - self.Q_hat @ self.a_xy_f
         # tilt limit in L: the specific force points up (-z); keep its horizontal part within tan(tilt) |f_z|
         fz = min(f_L[2], -0.2 * GRAVITY)
         h = math.hypot(f_L[0], f_L[1])
@@ -336,16 +377,27 @@ class Controller:
         return f_L
 
     def _with_spiral(self, t: float, ref: Array, ref_v: Array | None = None) -> tuple[Array, Array, Array]:
-        """Reference plus the excitation circle: position, velocity, acceleration (L)."""
+        """Reference plus the excitation circle: position, velocity, acceleration (L).
+
+        The circle's radius ``rho(h)`` closes with the height (the cone), so while descending its velocity and
+        acceleration hold the closing rate ``rho_dot = spiral_slope dh/dt`` (``dh/dt = -ref_v_z``), from
+        ``d/dt [rho (c, s)] = rho_dot (c, s) + rho w (-s, c)`` and ``d2/dt2 = 2 rho_dot w (-s, c) - rho w^2 (c, s)``
+        (``rho_ddot = 0`` at a constant descent rate).  Without them (``spiral_feedforward = false``) the vehicle
+        lagged the closing cone by 0.3-0.45 m through the descent, the integrator took that lag in, and the
+        offset it left was the truth-fed loop's 0.12 m median touchdown error (ship-ss4, development seed 100)."""
         p = self.p
         h = min(-ref[2], self.height) if self.phase in ("final", "align") else -ref[2]
-        rho = min(p.spiral_radius, p.spiral_slope * max(0.0, h - p.spiral_end_height))
+        cone = p.spiral_slope * max(0.0, h - p.spiral_end_height)
+        rho = min(p.spiral_radius, cone)
+        rv = np.zeros(3) if ref_v is None else ref_v
+        closing = p.spiral_feedforward and 0.0 < cone < p.spiral_radius
+        rho_dot = -p.spiral_slope * float(rv[2]) if closing else 0.0
         w = p.spiral_rate
         c, s = math.cos(w * t), math.sin(w * t)
-        off = rho * np.array([c, s, 0.0])
-        v = rho * w * np.array([-s, c, 0.0])
-        a = -rho * w * w * np.array([c, s, 0.0])
-        rv = np.zeros(3) if ref_v is None else ref_v
+        radial, tangential = np.array([c, s, 0.0]), np.array([-s, c, 0.0])
+        off = rho * radial
+        v = rho_dot * radial + rho * w * tangential
+        a = 2.0 * rho_dot * w * tangential - rho * w * w * radial
         return ref + off, rv + v, a
 
     # ----------------------------------------------------------------------------- inner loop

@@ -313,11 +313,15 @@ def _level_handover(sc: LandingScenario, world: _World, start: _Start) -> _Start
     specific force onto the platform's: ``R a_B = a_T`` holds for two unaccelerated bodies, so the tilt of
     ``R_hat`` is observable before any normal (an 18 deg hand-over error otherwise puts ``g sin 18 deg`` into the
     velocity model until the first normal, and the estimate runs off by metres); the heading is left as it is.
-    The heave and roll accelerations of the deck (a few tenths of m/s^2) leave a few degrees."""
+    The heave and roll accelerations of the deck (a few tenths of m/s^2) leave a few degrees.  The platform's
+    specific force is its mean over ``initial.level_window`` (its blocks from the start: the deck's motion is
+    stationary there, so they stand for the window before the hand-over) -- one 10 ms block on a vibrating road
+    deck is tens of degrees off the vertical; the vehicle's is its first block (trimmed, unaccelerated)."""
     from ..lie import rotation_between
 
     f_B = specific_force(sc.vehicle, start.state, world.wind[0]) + world.uav.accel[: world.dec].mean(axis=0)
-    a_T = world.platform.accel_block[0]
+    n_blk = max(1, int(round(sc.initial.level_window * sc.sensors.estimator_rate)))
+    a_T = world.platform.accel_block[:n_blk].mean(axis=0)
     R = rotation_between(start.R_hat @ f_B, a_T) @ start.R_hat
     return _Start(state=start.state, R_hat=R, xi_hat=start.xi_hat, v_hat=start.v_hat, filter_Q=start.filter_Q)
 
@@ -702,6 +706,7 @@ class _Flight:
             # the horizontal acceleration the controller commands (its specific force in the level frame): the
             # filter's accelerometer correction fades with it (AttitudeFilterParams.maneuver_gate)
             self.att.update(h, w_m, a_m, maneuver=math.hypot(self.ctrl.f_L[0], self.ctrl.f_L[1]))
+        self.ctrl.uav_accel(h, a_m)
         self.acc_w += w_m
         self.acc_a += a_m
         if k % dec == dec - 1:

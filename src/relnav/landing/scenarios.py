@@ -173,8 +173,15 @@ class InitialCondition:
     filter_tilt_std_deg: float = 1.0
     #: level the hand-over relative attitude with both IMUs' first specific forces before the first normal
     #: (``R a_B = a_T`` for two unaccelerated bodies: the tilt part of ``R`` is observable at once, the heading
-    #: part is not); off by default (the results of docs/landing.md's table are without it)
-    level_handover: bool = False
+    #: part is not).  The default since issue 30's third round: every ship-ss4 vector failure of the
+    #: development campaigns (seed 100, runs 5 and 44: 19 and 10 deg of hand-over error) was the estimate
+    #: running off on ``g sin(error)`` before the first normal; false: the earlier results' hand-over
+    level_handover: bool = True
+    #: the platform's specific force is averaged over this window [s] for the levelling (the deck's motion and
+    #: vibration are stationary over it, so it stands for the window before the hand-over): a single 10 ms block
+    #: on the truck's 3-12 Hz road vibration is tens of degrees off the vertical (20-122 deg on development
+    #: seed 100) and tilted the hand-over instead of levelling it
+    level_window: float = 0.5
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "position", tuple(float(x) for x in self.position))
@@ -186,6 +193,8 @@ class InitialCondition:
             or min(self.velocity_std, self.attitude_std_deg, self.xi_std, self.v_std, self.filter_tilt_std_deg) < 0
         ):
             raise ValueError("initial spreads must be >= 0")
+        if not self.level_window > 0:
+            raise ValueError("initial.level_window must be > 0")
 
 
 @dataclass(frozen=True)
@@ -308,6 +317,9 @@ def tuned_landing_gains(observer: str, sensors: "LandingSensors | None" = None) 
     out.pop("linearize_deg", None)
     out.pop("D", None)
     out.pop("kalman_attitude", None)
+    # the landing figures were measured without the vision gates (tuned_gains' default since 0.4.3): kept so until
+    # the loop is re-measured with them
+    out["gating"] = False
     return out
 
 
