@@ -179,8 +179,12 @@ def _write(results: Path, task: Task, table: Any) -> None:
     import pyarrow.parquet as pq
 
     tmp = results / f".part-{task.id}.parquet.tmp"
-    pq.write_table(table, tmp, write_page_checksum=True)
-    os.replace(tmp, results / f"part-{task.id}.parquet")
+    try:
+        pq.write_table(table, tmp, write_page_checksum=True)
+        os.replace(tmp, results / f"part-{task.id}.parquet")
+    except BaseException:  # a Ctrl-C (KeyboardInterrupt) or a full disk mid-write: no half file left behind
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def read_manifest(out: str | Path) -> dict[str, Any]:
