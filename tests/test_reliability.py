@@ -134,14 +134,19 @@ def test_numpy_scalars_are_numbers_and_strings_are_not():
 # ------------------------------------------------------------------------------- item 3: prediction bounds
 
 
-def _flying(cls=CascadeObserver, T=2.0, **kw):
-    d = simulate(
+def _circling_data(T: float, seed: int):
+    """The UAV circling above a rolling pad, 200 Hz IMU, 30 Hz vision."""
+    return simulate(
         BodyMotion(p0=(0, 0, -5), circle_radius=4, circle_rate=0.5, yaw_follows_velocity=True),
         BodyMotion(roll=Signal(amp=(0.3,), freq=(0.5,), phase=(0.0,))),
         T,
         SensorConfig(imu_rate=200.0, vision_rate=30.0),
-        seed=1,
+        seed=seed,
     )
+
+
+def _flying(cls=CascadeObserver, T=2.0, **kw):
+    d = _circling_data(T, seed=1)
     o = cls(R0=d.R[0], xi0=d.xi[0], v0=d.v[0], **kw)
     vis = {float(t): j for j, t in enumerate(d.t_vis)}
     for k in range(len(d.t)):
@@ -319,13 +324,7 @@ def test_the_cheap_valid_agrees_with_the_status(cls):
     """``valid`` and ``t_latest_uav`` (what ``relnav live`` asks at every output without building the status) are
     ``status.valid`` and ``status.t_latest_uav`` at every sample: before anything is fused, while converging from
     a 10 m / 30 deg error, converged, while only one stream arrives, and across a recovery's restart state."""
-    d = simulate(
-        BodyMotion(p0=(0, 0, -5), circle_radius=4, circle_rate=0.5, yaw_follows_velocity=True),
-        BodyMotion(roll=Signal(amp=(0.3,), freq=(0.5,), phase=(0.0,))),
-        12.0,
-        SensorConfig(imu_rate=200.0, vision_rate=30.0),
-        seed=2,
-    )
+    d = _circling_data(12.0, seed=2)
     o = cls(R0=exp_so3([0.5, 0.0, 0.0]) @ d.R[0], xi0=d.xi[0] + [6.0, -6.0, 5.0], v0=d.v[0])
     assert not o.valid and math.isnan(o.t_latest_uav)
     seen, iv = set(), 0
